@@ -1,0 +1,1 @@
+"""geonn_ros: geometric NN formation control on matrix Lie groups."""

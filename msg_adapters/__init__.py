@@ -1,0 +1,1 @@
+"""The only place ROS messages meet numpy."""

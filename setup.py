@@ -1,0 +1,59 @@
+"""ament_python package geonn_ros (also pip-installable; ROS 2 wheels in the [ros] extra)."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'geonn_ros'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(include=['geonn_ros', 'geonn_ros.*', 'msg_adapters', 'msg_adapters.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+    ],
+    package_data={PACKAGE: ['data/*.yaml']},
+    python_requires='>=3.10',
+    install_requires=[
+        'numpy>=1.24',
+        'scipy>=1.10',
+        'pyyaml>=6',
+        'mcap>=1.1',
+        'mcap-ros2-support>=0.5',
+    ],
+    extras_require={
+        # ROS 2 Jazzy from PyPI wheels; leave out on a machine with a system ROS install.
+        'ros': [
+            'ros-jazzy-rclpy[fastrtps]',
+            'ros-jazzy-geometry-msgs',
+            'ros-jazzy-rosgraph-msgs',
+            'ros-jazzy-diagnostic-msgs',
+            'ros-jazzy-std-msgs',
+        ],
+        'plot': ['matplotlib>=3.7'],
+        'test': [
+            'pytest>=7',
+            'hypothesis>=6',
+            'ruff>=0.5',
+            'rosbags>=0.10',
+            'colcon-common-extensions',
+            'matplotlib>=3.7',
+        ],
+    },
+    zip_safe=True,
+    maintainer='geonn_ros developers',
+    maintainer_email='dev@geonn-ros.invalid',
+    description='Geometric fault-tolerant NN formation control on SE(3) for ROS 2 Jazzy.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'geonn-ros = geonn_ros.cli:main',
+            'leader = geonn_ros.nodes.leader:main',
+            'agent = geonn_ros.nodes.agent:main',
+            'plant = geonn_ros.nodes.plant:main',
+            'recorder = geonn_ros.nodes.recorder:main',
+        ],
+    },
+)
