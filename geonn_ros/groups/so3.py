@@ -1,0 +1,187 @@
+"""SO(3): rotation matrices, tangent vector omega [rad] (body frame), omega^ r = omega x r.
+
+Closed forms follow Sophus (so3.hpp) with Taylor branches near zero angle.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .base import MatrixLieGroup
+
+_SMALL = 1e-4   # [rad] below this angle use Taylor series
+
+
+def skew(w):
+    """omega^ for w of shape (..., 3) -> (..., 3, 3)."""
+    w = np.asarray(w, dtype=float)
+    S = np.zeros(w.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -w[..., 2], w[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = w[..., 2], -w[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -w[..., 1], w[..., 0]
+    return S
+
+
+def unskew(S):
+    """(S)^vee of the skew part of S, (..., 3, 3) -> (..., 3)."""
+    return 0.5 * np.stack([S[..., 2, 1] - S[..., 1, 2],
+                           S[..., 0, 2] - S[..., 2, 0],
+                           S[..., 1, 0] - S[..., 0, 1]], axis=-1)
+
+
+def _rodrigues_coeffs(theta):
+    """A = sin(t)/t, B = (1-cos t)/t^2, C = (t - sin t)/t^3 with Taylor branches."""
+    t2 = theta * theta
+    small = theta < _SMALL
+    ts = np.where(small, 1.0, theta)
+    A = np.where(small, 1 - t2 / 6 + t2 * t2 / 120, np.sin(ts) / ts)
+    B = np.where(small, 0.5 - t2 / 24 + t2 * t2 / 720, (1 - np.cos(ts)) / ts ** 2)
+    C = np.where(small, 1 / 6 - t2 / 120 + t2 * t2 / 5040, (ts - np.sin(ts)) / ts ** 3)
+    return A, B, C
+
+
+def exp_so3(w):
+    """R = exp(omega^) (Rodrigues), (..., 3) -> (..., 3, 3)."""
+    w = np.asarray(w, dtype=float)
+    theta = np.linalg.norm(w, axis=-1)
+    A, B, _ = _rodrigues_coeffs(theta)
+    S = skew(w)
+    return np.eye(3) + A[..., None, None] * S + B[..., None, None] * (S @ S)
+
+
+def log_so3(R):
+    """omega with exp(omega^) = R, |omega| <= pi, (..., 3, 3) -> (..., 3)."""
+    R = np.asarray(R, dtype=float)
+    cos_t = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    theta = np.arccos(cos_t)
+    v = unskew(R)                                  # = sin(theta) * axis
+    sin_t = np.sin(theta)
+    small = theta < _SMALL
+    near_pi = theta > np.pi - 1e-3
+    safe = np.where(small | near_pi, 1.0, sin_t)
+    factor = np.where(small, 1 + theta ** 2 / 6 + 7 * theta ** 4 / 360, theta / safe)
+    w = factor[..., None] * v
+    if np.any(near_pi):
+        # axis from the largest diagonal of (R + I)/2 = c c^T (1 - cos t)/... : robust near pi
+        idx = np.nonzero(near_pi)
+        for k in zip(*idx) if R.ndim > 2 else [()]:
+            Rk = R[k]
+            M = (Rk + Rk.T) / 2 - cos_t[k] * np.eye(3)       # = (1 - cos t) a a^T
+            j = int(np.argmax(np.diag(M)))
+            a = M[:, j] / np.sqrt(max(M[j, j], 1e-300))
+            a = a / np.linalg.norm(a)
+            if np.dot(a, unskew(Rk)) < 0:
+                a = -a
+            w[k] = theta[k] * a
+    return w
+
+
+def left_jacobian_so3(w):
+    """J_l(omega) = I + B omega^ + C omega^2, the V matrix of SE(3) exp."""
+    theta = np.linalg.norm(w, axis=-1)
+    _, B, C = _rodrigues_coeffs(theta)
+    S = skew(w)
+    return np.eye(3) + B[..., None, None] * S + C[..., None, None] * (S @ S)
+
+
+def quat_from_rot(R):
+    """Unit quaternion (x, y, z, w), w >= 0, from a rotation matrix (Shepperd's method)."""
+    R = np.asarray(R, dtype=float)
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    d = np.stack([R[..., 0, 0], R[..., 1, 1], R[..., 2, 2], tr], axis=-1)
+    k = np.argmax(d, axis=-1)
+    q = np.empty(R.shape[:-2] + (4,))
+    # case w largest
+    qw = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                   R[..., 1, 0] - R[..., 0, 1], 1 + tr], axis=-1)
+    qx = np.stack([1 + 2 * R[..., 0, 0] - tr, R[..., 0, 1] + R[..., 1, 0],
+                   R[..., 0, 2] + R[..., 2, 0], R[..., 2, 1] - R[..., 1, 2]], axis=-1)
+    qy = np.stack([R[..., 0, 1] + R[..., 1, 0], 1 + 2 * R[..., 1, 1] - tr,
+                   R[..., 1, 2] + R[..., 2, 1], R[..., 0, 2] - R[..., 2, 0]], axis=-1)
+    qz = np.stack([R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1],
+                   1 + 2 * R[..., 2, 2] - tr, R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    cand = np.stack([qx, qy, qz, qw], axis=-2)
+    q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., 3:4] < 0, -q, q)
+
+
+def rot_from_quat(q):
+    """Rotation matrix from a unit quaternion (x, y, z, w)."""
+    q = np.asarray(q, dtype=float)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - z * w)
+    R[..., 0, 2] = 2 * (x * z + y * w)
+    R[..., 1, 0] = 2 * (x * y + z * w)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - x * w)
+    R[..., 2, 0] = 2 * (x * z - y * w)
+    R[..., 2, 1] = 2 * (y * z + x * w)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+class SO3Group(MatrixLieGroup):
+    """SO(3) with tangent vector omega [rad/s or rad], angular only."""
+
+    n = 3
+    N = 3
+
+    def hat(self, xi):
+        return skew(xi)
+
+    def vee(self, X):
+        return unskew(X)
+
+    def exp(self, xi):
+        return exp_so3(xi)
+
+    def log(self, g):
+        return log_so3(g)
+
+    def inv(self, g):
+        return np.swapaxes(g, -1, -2)
+
+    def Ad(self, g):
+        return np.array(g, dtype=float)
+
+    def ad(self, xi):
+        return skew(xi)
+
+    def nn_features(self, g):
+        return np.swapaxes(g, -1, -2).reshape(g.shape[:-2] + (9,))
+
+
+SO3 = SO3Group()
+
+
+QUAT_NORM_TOL = 1e-3   # |1 - |q|| above this: the quaternion is rejected, below it renormalized
+
+
+class QuaternionError(ValueError):
+    """A quaternion that is non-finite or too far from unit norm to be a rotation."""
+
+
+def rot_from_quat_checked(q, tol=QUAT_NORM_TOL):
+    """Rotation matrix from quaternion (x, y, z, w), the one path every received pose takes.
+
+    Renormalizes when ``|1 - |q|| <= tol``, raises :class:`QuaternionError` otherwise or on
+    non-finite input. The simulator sends its poses through this same function (see
+    :func:`wire_roundtrip_pose`) so that it sees the numbers a ROS node sees.
+    """
+    q = np.asarray(q, dtype=float)
+    if not np.all(np.isfinite(q)):
+        raise QuaternionError('quaternion has non-finite entries')
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    if np.any(np.abs(norm - 1.0) > tol):
+        raise QuaternionError(f'quaternion norm {float(np.max(np.abs(norm - 1))) + 1:.6g} is not unit '
+                              f'(tolerance {tol})')
+    return rot_from_quat(q / norm)
+
+
+def wire_roundtrip_pose(g):
+    """g -> (p, quaternion) -> g, exactly as a PoseStamped on the wire transforms it."""
+    out = np.array(g, dtype=float)
+    out[..., :3, :3] = rot_from_quat_checked(quat_from_rot(out[..., :3, :3]))
+    return out
