@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 OUT     ?= out
 # DDS stays on this host; every run gets its own domain unless the caller chose one.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
-export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 100 + 100 )))
+export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 90 + 10 )))
 
 .PHONY: setup run test bench clean
 
