@@ -1,0 +1,201 @@
+"""Controllers (paper Section IV), written once for any matrix Lie group and batched over agents.
+
+Every controller has ``reset()``, ``step(t, g, xi, g_d, xi_d, dxi_d) -> u`` (arrays with a
+leading agent axis) and ``monitor()`` (the stability-monitor quantities of the last step).
+Tangent order for SE(3) is [omega; v]; u = [torque; force] in the body frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class NominalGains:
+    """The nominal (PD-type) gains: kp >= 1, A symmetric positive-definite (n x n)."""
+
+    kp: float
+    A: np.ndarray
+
+
+@dataclass(frozen=True)
+class NNParams:
+    """NN sizes and learning rates (paper Section V-B values as defaults)."""
+
+    hidden: int = 50
+    varsigma: float = 0.1
+    rho1: float = 800.0
+    rho2: float = 2.0
+    gamma1: float = 2.0
+    gamma2: float = 0.7
+    alpha1: float = 0.5
+    alpha2: float = 0.5
+    varpi: float = 0.0        # assumed bound on the ideal ||W|| for the r1 monitor
+
+    def r1(self) -> float:
+        """Theorem 1 ultimate bound on ||W_tilde||."""
+        m = self.hidden
+        beta = max(self.rho1 * self.alpha1 * np.sqrt(m) / (self.varsigma * self.gamma1),
+                   self.rho1 * self.alpha1 / self.gamma1, self.rho1 * self.alpha2 / self.gamma1)
+        return float(beta + self.varpi)
+
+
+def tracking_errors(group, g, xi, g_d, xi_d):
+    """g_tilde = g_d^-1 g (eq. conferr), xi_tilde = xi - Ad_{g_tilde^-1} xi_d (eq. velerr)."""
+    g_tilde = group.inv(g_d) @ g
+    xi_tilde = xi - np.einsum('...ij,...j->...i', group.Ad(group.inv(g_tilde)), xi_d)
+    return g_tilde, xi_tilde
+
+
+def error_feedforward(group, g_tilde, xi_tilde, xi_d, dxi_d):
+    """The kinematic part of tau: ad_{xi~} Ad_{g~^-1} xi_d - Ad_{g~^-1} dxi_d."""
+    Ad_inv = group.Ad(group.inv(g_tilde))
+    xd = np.einsum('...ij,...j->...i', Ad_inv, xi_d)
+    dxd = np.einsum('...ij,...j->...i', Ad_inv, dxi_d)
+    return np.einsum('...ij,...j->...i', group.ad(xi_tilde), xd) - dxd
+
+
+def model_based_control(model, group, err_fn, gains: NominalGains, t, g, xi, g_d, xi_d, dxi_d):
+    """eq. ustar1 with a known model: u = B^-1 (-tau - A xi~ - kp (d^L psi)^T), B = I^-1 E.
+
+    tau = model drift (I^-1 ad^T I xi + mu + d) + ad_{xi~} Ad_{g~^-1} xi_d - Ad_{g~^-1} dxi_d.
+    Serves the virtual leader (its own known model) and the ``oracle`` baseline (true model).
+    """
+    g_tilde, xi_tilde = tracking_errors(group, g, xi, g_d, xi_d)
+    tau = model.drift(t, g, xi) + error_feedforward(group, g_tilde, xi_tilde, xi_d, dxi_d)
+    v = -tau - xi_tilde @ gains.A.T - gains.kp * err_fn.dpsi(g_tilde)
+    return v / model.input_gain(t)
+
+
+class PDController:
+    """Baseline ``pd``: u = -A xi~ - kp (d^L psi(g~))^T; no model, no fault knowledge."""
+
+    name = 'pd'
+
+    def __init__(self, group, err_fn, gains: NominalGains, batch: int):
+        self.group, self.err_fn, self.gains, self.batch = group, err_fn, gains, batch
+        self._last = {}
+
+    def reset(self):
+        self._last = {}
+
+    def step(self, t, g, xi, g_d, xi_d, dxi_d):
+        g_tilde, xi_tilde = tracking_errors(self.group, g, xi, g_d, xi_d)
+        u = -xi_tilde @ self.gains.A.T - self.gains.kp * self.err_fn.dpsi(g_tilde)
+        self._last = {'psi': self.err_fn.psi(g_tilde), 'xi_tilde_norm': np.linalg.norm(xi_tilde, axis=-1)}
+        return u
+
+    def monitor(self):
+        return dict(self._last)
+
+
+class OracleController:
+    """Baseline ``oracle``: eq. ustar1 with the true tau, I, mu, d and E."""
+
+    name = 'oracle'
+
+    def __init__(self, group, err_fn, gains: NominalGains, model):
+        self.group, self.err_fn, self.gains, self.model = group, err_fn, gains, model
+        self.batch = model.batch
+
+    def reset(self):
+        pass
+
+    def step(self, t, g, xi, g_d, xi_d, dxi_d):
+        return model_based_control(self.model, self.group, self.err_fn, self.gains, t, g, xi, g_d, xi_d, dxi_d)
+
+    def monitor(self):
+        return {}
+
+
+class NNController:
+    """The geometric NN controller u = W sigma(V x) with learning laws w3, v3, gradwg1.
+
+    State per agent (leading axis b): W (n, m), V (m, M), grad_W g~ (n, n m) with block j
+    (columns n j .. n j + n - 1) = d g~ / d W[:, j] (breve order), nominal error (g*, xi*).
+    Forward-Euler updates at the control period ``dt`` (the paper's laws are continuous-time;
+    with its gains the loop needs dt <= 2 ms, SPEC section 4).
+    """
+
+    name = 'nn'
+
+    def __init__(self, group, err_fn, gains: NominalGains, params: NNParams, dt: float, V0):
+        self.group, self.err_fn, self.gains, self.p, self.dt = group, err_fn, gains, params, dt
+        V0 = np.asarray(V0, dtype=float)
+        self.batch, self.m, self.M = V0.shape
+        self.n = group.n
+        self.V0 = V0.copy()
+        self.A_inv = np.linalg.inv(gains.A)
+        self.reset()
+
+    def reset(self):
+        B, n, m = self.batch, self.n, self.m
+        self.W = np.zeros((B, n, m))                   # W_hat(0) = 0 (SPEC section 3)
+        self.V = self.V0.copy()
+        self.grad_W_g = np.zeros((B, n, n * m))        # grad^L_W g~ (0) = 0
+        self.g_star = None
+        self.xi_star = None
+        self.k = 0
+        self._last = {}
+
+    def features(self, g_tilde, xi_tilde, g_d, xi_d, dxi_d):
+        """NN input x = [breve(g~), xi~, breve(g_d), xi_d, dxi_d] (eq. xx), (B, M)."""
+        grp = self.group
+        return np.concatenate([grp.nn_features(g_tilde), xi_tilde, grp.nn_features(g_d), xi_d, dxi_d], axis=-1)
+
+    def step(self, t, g, xi, g_d, xi_d, dxi_d):
+        grp, ef, p, kp, dt = self.group, self.err_fn, self.p, self.gains.kp, self.dt
+        n, m = self.n, self.m
+        g_tilde, xi_tilde = tracking_errors(grp, g, xi, g_d, xi_d)
+        if self.g_star is None:                        # nominal error starts at the actual error
+            self.g_star, self.xi_star = g_tilde.copy(), xi_tilde.copy()
+        x = self.features(g_tilde, xi_tilde, g_d, xi_d, dxi_d)
+        sigma = np.tanh(np.einsum('bij,bj->bi', self.V, x))        # eq. sigma (tanh form)
+        u = np.einsum('bij,bj->bi', self.W, sigma)                   # eq. opt-con2
+
+        Xi = xi_tilde - self.xi_star                                 # Xi = xi~ - xi*
+        bg = grp.inv(self.g_star) @ g_tilde                          # (g*)^-1 g~
+        d_bg = ef.dpsi(bg)                                           # d^L psi at (g*)^-1 g~
+        H = ef.hess(g_tilde)                                         # H^L psi at g~
+        G = self.grad_W_g
+        HG = H @ G
+        norm_G = np.linalg.norm(G, axis=(-2, -1))
+        norm_H = np.linalg.norm(H, axis=(-2, -1))
+        norm_Xi = np.linalg.norm(Xi, axis=-1)
+
+        def unbreve(vec):                                            # R^{nm} -> R^{n x m}, column-major
+            return np.swapaxes(vec.reshape(vec.shape[0], m, n), -1, -2)
+
+        damping = p.gamma1 * (np.linalg.norm(d_bg, axis=-1) * norm_G + norm_Xi * (1 + kp * norm_H * norm_G))
+        dW = (-(p.rho1 * p.alpha1 / p.varsigma) * Xi[:, :, None] * sigma[:, None, :]   # eq. w3
+              + kp * p.rho1 * p.alpha1 * unbreve(np.einsum('bij,bi->bj', HG, Xi))
+              - p.rho1 * p.alpha2 * unbreve(np.einsum('bij,bi->bj', G, d_bg))
+              - damping[:, None, None] * self.W)
+        Pi_WtWs = (1.0 - sigma ** 2) * np.einsum('bji,bj->bi', self.W, u)          # Pi W^T W sigma
+        dV = (-p.rho2 * Pi_WtWs[:, :, None] * x[:, None, :]                         # eq. v3
+              - p.gamma2 * np.linalg.norm(xi_tilde, axis=-1)[:, None, None] * self.V)
+        forcing = np.einsum('bj,rc->brjc', sigma / p.varsigma, self.A_inv).reshape(G.shape)
+        dG = -grp.ad(xi_tilde) @ G - self.A_inv @ (kp * HG) + forcing                 # eq. gradwg1
+        dxi_star = -self.xi_star @ self.gains.A.T - kp * ef.dpsi(self.g_star)         # eq. ideal-error-dynamicsm2
+
+        self._last = {
+            'W_norm': np.linalg.norm(self.W, axis=(-2, -1)),
+            'V_norm': np.linalg.norm(self.V, axis=(-2, -1)),
+            'psi': ef.psi(g_tilde),
+            'xi_dev_norm': norm_Xi,
+            'r1': np.full(self.batch, p.r1()),
+        }
+        self.W = self.W + dt * dW
+        self.V = self.V + dt * dV
+        self.grad_W_g = G + dt * dG
+        self.g_star = self.g_star @ grp.exp(dt * self.xi_star)                      # eq. ideal-error-dynamicsm1
+        self.xi_star = self.xi_star + dt * dxi_star
+        self.k += 1
+        return u
+
+    def monitor(self):
+        return dict(self._last)
+
+    def nominal_state(self):
+        return self.g_star, self.xi_star

@@ -1,0 +1,98 @@
+"""Tracking metrics shared by `geonn-ros sim`, `geonn-ros run` and `geonn-ros report`.
+
+Fed one sample per control step with the poses and twists as the controllers saw them.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .controller import tracking_errors
+from .groups import SE3
+from .groups.se3 import Ad_se3, inv_se3
+
+
+class Formation:
+    """Agent references from the leader: g_bar_l = g0 g_bar_l0, xi_bar_l = Ad_{g_bar_l0^-1} xi0,
+    dxi_bar_l = Ad_{g_bar_l0^-1} dxi0 (SPEC section 4). ``offsets`` (B, 4, 4)."""
+
+    def __init__(self, offsets):
+        self.offsets = np.asarray(offsets, dtype=float)
+        self.Ad_inv = Ad_se3(inv_se3(self.offsets))
+
+    def desired(self, g0, xi0, dxi0):
+        """g0 (4, 4) or (1, 4, 4), xi0 and dxi0 (6,) or (1, 6) -> per-agent g_d, xi_d, dxi_d."""
+        g_d = g0 @ self.offsets
+        xi0, dxi0 = np.reshape(xi0, 6), np.reshape(dxi0, 6)
+        return g_d, self.Ad_inv @ xi0, self.Ad_inv @ dxi0
+
+
+def rotation_angle(R):
+    """theta = arccos((tr R - 1)/2) [rad]."""
+    return np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
+
+
+def error_norms(g, xi, g_d, xi_d):
+    """Per-agent |p~| [m], rotation angle of R~ [rad], |v~| [m/s] of (g~, xi~)."""
+    g_tilde, xi_tilde = tracking_errors(SE3, g, xi, g_d, xi_d)
+    return (np.linalg.norm(g_tilde[..., :3, 3], axis=-1), rotation_angle(g_tilde[..., :3, :3]),
+            np.linalg.norm(xi_tilde[..., 3:], axis=-1))
+
+
+class MetricsAccumulator:
+    """Running settled-window statistics, O(agents) memory however long the run."""
+
+    def __init__(self, agent_ids, settle_time: float, diverge_pos_err: float = 1e3):
+        B = len(agent_ids)
+        self.ids = list(agent_ids)
+        self.settle_time = settle_time
+        self.diverge_pos_err = diverge_pos_err
+        self.pos_max = np.zeros(B)
+        self.pos_sq = np.zeros(B)
+        self.rot_max = np.zeros(B)
+        self.vel_sq = np.zeros(B)
+        self.u_max = np.zeros(B)
+        self.n_settled = 0
+        self.n = 0
+        self.diverged = np.zeros(B, bool)
+
+    def update(self, t, g, xi, g_d, xi_d, u):
+        pos, rot, vel = error_norms(g, xi, g_d, xi_d)
+        return self.update_norms(t, pos, rot, vel, u)
+
+    def update_norms(self, t, pos, rot, vel, u):
+        """Add one sample; returns True while no agent has diverged."""
+        bad = ~(np.isfinite(pos) & np.isfinite(vel) & np.all(np.isfinite(u), axis=-1)) | (pos > self.diverge_pos_err)
+        self.diverged |= bad
+        self.n += 1
+        with np.errstate(invalid='ignore'):
+            self.u_max = np.fmax(self.u_max, np.max(np.abs(u), axis=-1))
+            if t >= self.settle_time - 1e-12:
+                self.n_settled += 1
+                self.pos_max = np.fmax(self.pos_max, pos)
+                self.rot_max = np.fmax(self.rot_max, rot)
+                self.pos_sq = self.pos_sq + np.where(np.isfinite(pos), pos, np.inf) ** 2
+                self.vel_sq = self.vel_sq + np.where(np.isfinite(vel), vel, np.inf) ** 2
+        return not bool(self.diverged.any())
+
+    def agents(self):
+        """The per-agent part of the SPEC section 5 JSON (non-finite values become null)."""
+        k = max(self.n_settled, 1)
+
+        def num(x):
+            x = float(x)
+            return x if math.isfinite(x) else None
+        out = []
+        for i, aid in enumerate(self.ids):
+            settled = self.n_settled > 0
+            out.append({
+                'id': int(aid),
+                'pos_err_max_settled': num(self.pos_max[i]) if settled else None,
+                'pos_err_rms_settled': num(math.sqrt(self.pos_sq[i] / k)) if settled else None,
+                'rot_err_max_settled': num(self.rot_max[i]) if settled else None,
+                'vel_err_rms_settled': num(math.sqrt(self.vel_sq[i] / k)) if settled else None,
+                'u_max': num(self.u_max[i]),
+                'diverged': bool(self.diverged[i]),
+            })
+        return out

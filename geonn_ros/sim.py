@@ -1,0 +1,153 @@
+"""In-process closed loop of the formation study: leader, agents' controllers, true plant.
+
+Each step k (t = k dt): the leader computes its known-model control from its own state; the
+agents' controllers see their own pose and the leader's as they arrive over ROS (the
+PoseStamped quaternion round trip, :func:`wire_roundtrip_pose`); then leader and plant are
+integrated over [t, t + dt] with u held.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .controller import NNController, OracleController, PDController, model_based_control
+from .groups import SE3
+from .groups.so3 import wire_roundtrip_pose
+from .metrics import Formation, MetricsAccumulator
+from .model import step_rkmk4
+from .scenario import NS_PER_S, Scenario
+
+CONTROLLERS = ('nn', 'pd', 'oracle')
+
+
+def make_controller(name: str, scenario: Scenario, ids=None, dt=None):
+    """One controller object for the given agents (batched in the order of ``ids``)."""
+    ids = scenario.agent_ids if ids is None else list(ids)
+    err_fn = scenario.error_function()
+    if name == 'nn':
+        V0 = np.stack([scenario.initial_V(i) for i in ids])
+        return NNController(SE3, err_fn, scenario.gains, scenario.nn, scenario.dt if dt is None else dt, V0)
+    if name == 'pd':
+        return PDController(SE3, err_fn, scenario.gains, len(ids))
+    if name == 'oracle':
+        return OracleController(SE3, err_fn, scenario.gains, scenario.agent_model(ids))
+    raise ValueError(f'unknown controller {name!r} (choose from {", ".join(CONTROLLERS)})')
+
+
+class Leader:
+    """The virtual leader: known model, controlled by eq. ustar1 to track its reference."""
+
+    def __init__(self, scenario: Scenario):
+        self.spec = scenario.leader
+        self.model = scenario.leader_model()
+        self.err_fn = scenario.error_function()
+        self.gains = scenario.gains
+        self.substeps = scenario.substeps
+        self.g = self.spec.g0[None].copy()
+        self.xi = self.spec.xi0[None].copy()
+        self.u = np.zeros((1, 6))
+
+    def control(self, t):
+        """Compute u0(t) from the leader's own state; returns its acceleration dxi0(t)."""
+        g_ref, xi_ref, dxi_ref = self.spec.reference(t)
+        self.u = model_based_control(self.model, SE3, self.err_fn, self.gains, t, self.g, self.xi,
+                                     g_ref[None], xi_ref[None], dxi_ref[None])
+        return self.model.accel(t, self.g, self.xi, self.u)
+
+    def advance(self, t, dt):
+        self.g, self.xi = step_rkmk4(self.model, t, dt, self.g, self.xi, self.u, self.substeps)
+
+
+class Plant:
+    """The agents' true dynamics (faults, disturbances) for the given ids."""
+
+    def __init__(self, scenario: Scenario, ids=None):
+        self.ids = scenario.agent_ids if ids is None else list(ids)
+        self.model = scenario.agent_model(self.ids)
+        self.substeps = scenario.substeps
+        self.g = np.stack([scenario.agent(i).g0 for i in self.ids])
+        self.xi = np.stack([scenario.agent(i).xi0 for i in self.ids])
+
+    def advance(self, t, dt, u):
+        self.g, self.xi = step_rkmk4(self.model, t, dt, self.g, self.xi, u, self.substeps)
+
+
+@dataclass
+class SimResult:
+    controller: str
+    duration: float
+    dt: float
+    seed: int
+    wall_s: float
+    steps: int
+    agents: list
+    history: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        """The SPEC section 5 JSON object."""
+        return {'controller': self.controller, 'duration': self.duration, 'dt': self.dt, 'seed': self.seed,
+                'wall_s': round(self.wall_s, 4),
+                'realtime_factor': round(self.duration / self.wall_s, 3) if self.wall_s > 0 else None,
+                'agents': self.agents}
+
+
+def step_count(duration: float, dt_ns: int) -> int:
+    return int(round(duration * NS_PER_S / dt_ns))
+
+
+def step_time(k: int, dt_ns: int) -> float:
+    """t_k [s] from integer nanoseconds, the same number a /clock stamp carries."""
+    return (k * dt_ns) / NS_PER_S
+
+
+def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_every: int = 0) -> SimResult:
+    """Run the closed loop for scenario.duration; ``progress(fraction)`` is called now and then.
+
+    ``history_every`` > 0 keeps every n-th sample of errors, inputs and the nominal error.
+    """
+    ids = scenario.agent_ids
+    leader, plant = Leader(scenario), Plant(scenario, ids)
+    ctrl = make_controller(controller, scenario, ids)
+    formation = Formation(np.stack([scenario.agent(i).offset for i in ids]))
+    metrics = MetricsAccumulator(ids, scenario.settle_time, scenario.diverge_pos_err)
+    n_steps = step_count(scenario.duration, scenario.dt_ns)
+    dt = scenario.dt
+    hist = {k: [] for k in ('t', 'g', 'g_d', 'xi_tilde', 'u', 'xi_star', 'g0')} if history_every else {}
+    report_every = max(1, n_steps // 100)
+    t0 = time.perf_counter()
+    k = 0
+    for k in range(n_steps):
+        t = step_time(k, scenario.dt_ns)
+        dxi0 = leader.control(t)
+        g0_seen = wire_roundtrip_pose(leader.g)
+        g_seen = wire_roundtrip_pose(plant.g)
+        g_d, xi_d, dxi_d = formation.desired(g0_seen, leader.xi, dxi0)
+        u = ctrl.step(t, g_seen, plant.xi, g_d, xi_d, dxi_d)
+        ok = metrics.update(t, g_seen, plant.xi, g_d, xi_d, u)
+        if history_every and k % history_every == 0:
+            from .controller import tracking_errors
+            hist['t'].append(t)
+            hist['g'].append(g_seen.copy())
+            hist['g_d'].append(g_d.copy())
+            hist['g0'].append(g0_seen[0].copy())
+            hist['xi_tilde'].append(tracking_errors(SE3, g_seen, plant.xi, g_d, xi_d)[1])
+            hist['u'].append(u.copy())
+            if isinstance(ctrl, NNController):
+                hist['xi_star'].append(ctrl.xi_star.copy())
+        if not ok:
+            break
+        leader.advance(t, dt)
+        plant.advance(t, dt, u)
+        if progress is not None and k % report_every == 0:
+            progress(k / n_steps)
+    wall = time.perf_counter() - t0
+    if progress is not None:
+        progress(1.0)
+    history = {key: np.array(v) for key, v in hist.items() if v}
+    return SimResult(controller, scenario.duration, dt, scenario.seed, wall, k + 1, metrics.agents(), history)
+
+
+__all__ = ['simulate', 'SimResult', 'make_controller', 'Leader', 'Plant', 'CONTROLLERS', 'PDController',
+           'OracleController', 'NNController', 'step_time', 'step_count']
