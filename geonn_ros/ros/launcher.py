@@ -1,0 +1,265 @@
+"""Process supervisor for ``geonn-ros run`` and graph tests (no rclpy import here).
+
+Every child runs in its own session / process group (``start_new_session=True``), so a stop
+reaches the child and anything it forked. :meth:`ProcessGroup.stop` escalates per child group:
+SIGINT, then SIGTERM, then SIGKILL, each on a deadline, and returns the exit codes. Used as a
+context manager a group always stops everything, also when the body raises.
+
+DDS stays on this host: :func:`ros_env` gives ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a
+``ROS_DOMAIN_ID``, and every child inherits the group's environment.
+"""
+from __future__ import annotations
+
+import atexit
+import os
+import signal
+import subprocess
+import time
+import weakref
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Self
+
+__all__ = ['ChildFailed', 'ProcessGroup', 'install_sigterm_exit', 'pick_domain_id', 'ros_env']
+
+DOMAIN_MIN, DOMAIN_MAX = 10, 99           # the ids this project picks for itself
+PIPE = 'pipe'                             # stdout/stderr value: a pipe readable from the parent
+
+
+def pick_domain_id(seed: int | None = None) -> int:
+    """A ROS domain id in 10..99 derived from ``seed`` (default: this process id)."""
+    seed = os.getpid() if seed is None else seed
+    return DOMAIN_MIN + seed % (DOMAIN_MAX - DOMAIN_MIN + 1)
+
+
+def ros_env(domain_id: int | None = None, base: dict | None = None) -> dict[str, str]:
+    """A copy of ``base`` (default ``os.environ``) that keeps DDS discovery on this host.
+
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``; ``ROS_DOMAIN_ID`` is ``domain_id`` if given,
+    else the caller's ``ROS_DOMAIN_ID`` if set, else :func:`pick_domain_id`. Removes
+    ``ROS_STATIC_PEERS`` (static peers are contacted whatever the range) and the deprecated
+    ``ROS_LOCALHOST_ONLY``.
+    """
+    env = dict(os.environ if base is None else base)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.pop('ROS_STATIC_PEERS', None)
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    if domain_id is None:
+        current = env.get('ROS_DOMAIN_ID', '').strip()
+        domain_id = int(current) if current else pick_domain_id()
+    domain_id = int(domain_id)
+    if not 0 <= domain_id <= 232:
+        raise ValueError(f'ROS_DOMAIN_ID must be in 0..232, got {domain_id}')
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    return env
+
+
+class ChildFailed(RuntimeError):
+    """A child process exited with a non-zero status while the group was waiting."""
+
+    def __init__(self, name: str, returncode: int):
+        super().__init__(f'process {name!r} exited with status {returncode}')
+        self.name, self.returncode = name, returncode
+
+
+@dataclass
+class Child:
+    """One started command: its name, argv, Popen and the files its output goes to."""
+
+    name: str
+    argv: list[str]
+    popen: subprocess.Popen
+    stdout_path: Path | None = None
+    stderr_path: Path | None = None
+    _files: list[IO] = field(default_factory=list, repr=False)
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def group_alive(self) -> bool:
+        """True while any process of the child's process group exists (pgid = child pid)."""
+        if self.popen.poll() is None:
+            return True
+        try:
+            os.killpg(self.popen.pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:          # pgid reused by someone else's process: not ours
+            return False
+        return True
+
+    def signal_group(self, sig: int) -> None:
+        try:
+            os.killpg(self.popen.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def close_files(self) -> None:
+        for f in self._files:
+            f.close()
+        self._files.clear()
+
+
+_LIVE_GROUPS: weakref.WeakSet[ProcessGroup] = weakref.WeakSet()
+
+
+@atexit.register
+def _stop_leftover_groups() -> None:
+    for group in list(_LIVE_GROUPS):
+        group.stop(sigint_timeout=2.0, sigterm_timeout=1.0)
+
+
+class ProcessGroup:
+    """Start commands, each in its own process group; stop them all with escalating signals.
+
+    >>> with ProcessGroup(env=ros_env(57), log_dir='out/logs') as group:   # doctest: +SKIP
+    ...     group.start('plant', ['plant', '--ros-args', '-p', 'dt:=0.001'])
+    ...     group.wait_for('plant', timeout=60)
+    ... # leaving the block: SIGINT, SIGTERM, SIGKILL to whatever is still running
+
+    ``env`` (default :func:`ros_env`) and ``cwd`` apply to every child unless ``start`` overrides
+    them. With ``log_dir``, output goes to ``<log_dir>/<name>.out`` and ``.err`` by default.
+    """
+
+    def __init__(self, env: dict | None = None, log_dir: str | os.PathLike | None = None,
+                 cwd: str | os.PathLike | None = None):
+        self.env = ros_env() if env is None else dict(env)
+        self.log_dir = None if log_dir is None else Path(log_dir)
+        self.cwd = cwd
+        self.children: dict[str, Child] = {}
+        self.returncodes: dict[str, int] = {}
+        _LIVE_GROUPS.add(self)
+
+    # ------------------------------------------------------------ start
+    def _open(self, target, name: str, suffix: str, files: list):
+        if target is None and self.log_dir is not None:
+            target = self.log_dir / f'{name}.{suffix}'
+        if target is None:
+            return None, None                              # inherit the parent's stream
+        if target == PIPE:
+            return subprocess.PIPE, None
+        if target is subprocess.DEVNULL or target is subprocess.STDOUT:
+            return target, None
+        path = Path(target)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(path, 'wb')                                # noqa: SIM115 (closed in stop)
+        files.append(f)
+        return f, path
+
+    def start(self, name: str, argv: list[str], *, env: dict | None = None, stdout=None, stderr=None,
+              cwd: str | os.PathLike | None = None) -> subprocess.Popen:
+        """Start ``argv`` as child ``name`` in a new session; returns its Popen.
+
+        ``stdout``/``stderr``: None (log file under ``log_dir``, else inherited), ``'pipe'``,
+        a path, ``subprocess.DEVNULL`` or (stderr only) ``subprocess.STDOUT``.
+        """
+        if name in self.children:
+            raise ValueError(f'a child named {name!r} already exists')
+        if not argv:
+            raise ValueError('empty argv')
+        files: list[IO] = []
+        out, out_path = self._open(stdout, name, 'out', files)
+        err, err_path = self._open(stderr, name, 'err', files)
+        try:
+            popen = subprocess.Popen([str(a) for a in argv], env=self.env if env is None else env,
+                                     cwd=self.cwd if cwd is None else cwd, stdin=subprocess.DEVNULL,
+                                     stdout=out, stderr=err, start_new_session=True)
+        except BaseException:
+            for f in files:
+                f.close()
+            raise
+        self.children[name] = Child(name, list(argv), popen, out_path, err_path, files)
+        return popen
+
+    # ------------------------------------------------------------ query / wait
+    def __getitem__(self, name: str) -> subprocess.Popen:
+        return self.children[name].popen
+
+    def poll(self) -> dict[str, int | None]:
+        """name -> exit status, None while running."""
+        return {name: c.popen.poll() for name, c in self.children.items()}
+
+    def running(self) -> list[str]:
+        """Names of children whose process group still has a live member."""
+        return [name for name, c in self.children.items() if c.group_alive()]
+
+    def wait_for(self, names: str | list[str] | None = None, timeout: float | None = None,
+                 fail_fast: bool = False, poll_s: float = 0.02) -> dict[str, int]:
+        """Wait until the named children (default: all) have exited; name -> exit status.
+
+        Raises TimeoutError after ``timeout`` [s]. With ``fail_fast``, a non-zero exit of any
+        child of the group (named or not) raises :class:`ChildFailed` at once. Does not stop
+        anything: leave that to :meth:`stop` or the ``with`` block.
+        """
+        if names is None:
+            names = list(self.children)
+        elif isinstance(names, str):
+            names = [names]
+        unknown = [n for n in names if n not in self.children]
+        if unknown:
+            raise KeyError(f'no such child: {unknown}')
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            if fail_fast:
+                for name, c in self.children.items():
+                    rc = c.popen.poll()
+                    if rc not in (None, 0):
+                        raise ChildFailed(name, rc)
+            codes = {n: self.children[n].popen.poll() for n in names}
+            if all(rc is not None for rc in codes.values()):
+                return codes
+            if deadline is not None and time.monotonic() >= deadline:
+                waiting = [n for n, rc in codes.items() if rc is None]
+                raise TimeoutError(f'still running after {timeout} s: {waiting}')
+            time.sleep(poll_s)
+
+    def wait_until(self, predicate, timeout: float, poll_s: float = 0.02, what: str = 'condition') -> None:
+        """Poll ``predicate()`` until true; TimeoutError after ``timeout`` [s]."""
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f'{what} not reached within {timeout} s')
+            time.sleep(poll_s)
+
+    # ------------------------------------------------------------ stop
+    def stop(self, sigint_timeout: float = 5.0, sigterm_timeout: float = 3.0,
+             sigkill_timeout: float = 2.0) -> dict[str, int]:
+        """Stop every child's process group: SIGINT, SIGTERM after ``sigint_timeout`` [s],
+        SIGKILL after a further ``sigterm_timeout`` [s]. Returns name -> exit status of each
+        direct child (negative: killed by that signal, as in Popen). Idempotent.
+
+        All groups get each signal together, so the deadlines do not add up per child.
+        """
+        stages = [(signal.SIGINT, sigint_timeout), (signal.SIGTERM, sigterm_timeout),
+                  (signal.SIGKILL, sigkill_timeout)]
+        for sig, timeout in stages:
+            alive = [c for c in self.children.values() if c.group_alive()]
+            if not alive:
+                break
+            for c in alive:
+                c.signal_group(sig)
+            deadline = time.monotonic() + timeout
+            while alive and time.monotonic() < deadline:
+                time.sleep(0.01)
+                alive = [c for c in alive if c.group_alive()]
+        for name, c in self.children.items():
+            try:
+                self.returncodes[name] = c.popen.wait(timeout=sigkill_timeout)
+            except subprocess.TimeoutExpired:      # unkillable (e.g. stuck in the kernel)
+                self.returncodes[name] = c.popen.returncode
+            c.close_files()                        # pipes stay open for the caller to read
+        return dict(self.returncodes)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.stop()
+
+
+def install_sigterm_exit(exit_code: int = 128 + signal.SIGTERM) -> None:
+    """Make SIGTERM raise SystemExit in the main thread so ``with ProcessGroup()`` still cleans up."""
+    def _handler(signum, frame):
+        raise SystemExit(exit_code)
+    signal.signal(signal.SIGTERM, _handler)

@@ -1,0 +1,233 @@
+"""ProcessGroup: children in their own process groups, escalating stop, nothing left running.
+
+Children are trivial Python processes (no ROS); each test checks afterwards that no process of
+any child's group survives.
+"""
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from geonn_ros.ros.launcher import ChildFailed, ProcessGroup, pick_domain_id, ros_env
+
+PY = sys.executable
+
+
+def _script(body: str) -> list[str]:
+    """argv running ``body``; the child prints 'ready' once its handlers are installed."""
+    return [PY, '-u', '-c', textwrap.dedent(body)]
+
+
+SLEEPER = _script("""
+    import time
+    print('ready', flush=True)
+    while True:
+        time.sleep(0.05)
+""")
+IGNORES_SIGINT = _script("""
+    import signal, time
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    print('ready', flush=True)
+    while True:
+        time.sleep(0.05)
+""")
+IGNORES_SIGINT_SIGTERM = _script("""
+    import signal, time
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    print('ready', flush=True)
+    while True:
+        time.sleep(0.05)
+""")
+CLEAN_EXIT_ON_SIGINT = _script("""
+    import time
+    try:
+        print('ready', flush=True)
+        while True:
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        raise SystemExit(0)
+""")
+# forks a grandchild that ignores SIGINT, then the parent exits on SIGINT: the group must die too
+FORKS_STUBBORN_GRANDCHILD = _script("""
+    import os, signal, sys, time
+    pid = os.fork()
+    if pid == 0:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        while True:
+            time.sleep(0.05)
+    try:
+        print('ready', pid, flush=True)
+        while True:
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        os._exit(0)
+""")
+
+
+def _alive_pgid(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _wait_ready(popen, timeout=10.0) -> str:
+    line = popen.stdout.readline().decode()
+    assert line.startswith('ready'), line
+    return line
+
+
+def _assert_nothing_left(group: ProcessGroup):
+    for c in group.children.values():
+        assert c.popen.poll() is not None, c.name
+        assert not _alive_pgid(c.pid), f'process group of {c.name} still has members'
+
+
+# ---------------------------------------------------------------- environment
+
+def test_ros_env_localhost_and_domain(monkeypatch):
+    monkeypatch.setenv('ROS_STATIC_PEERS', '192.0.2.1')
+    monkeypatch.setenv('ROS_LOCALHOST_ONLY', '0')
+    monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)
+    env = ros_env()
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    assert 10 <= int(env['ROS_DOMAIN_ID']) <= 99
+    assert 'ROS_STATIC_PEERS' not in env and 'ROS_LOCALHOST_ONLY' not in env
+    assert os.environ['ROS_STATIC_PEERS'] == '192.0.2.1'            # a copy, not os.environ
+    monkeypatch.setenv('ROS_DOMAIN_ID', '42')
+    assert ros_env()['ROS_DOMAIN_ID'] == '42'                        # the user's choice is kept
+    assert ros_env(domain_id=77)['ROS_DOMAIN_ID'] == '77'
+    assert ros_env(base={'PATH': '/bin'}, domain_id=12) == {
+        'PATH': '/bin', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'ROS_DOMAIN_ID': '12'}
+    with pytest.raises(ValueError):
+        ros_env(domain_id=300)
+
+
+def test_pick_domain_id_range():
+    assert {pick_domain_id(s) for s in range(1000)} == set(range(10, 100))
+
+
+def test_children_inherit_group_env():
+    env = ros_env(domain_id=58)
+    with ProcessGroup(env=env) as group:
+        code = 'import os; print(os.environ["ROS_DOMAIN_ID"], os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"])'
+        group.start('env', [PY, '-c', code], stdout='pipe')
+        assert group.wait_for('env', timeout=10) == {'env': 0}
+        assert group['env'].stdout.read().decode().split() == ['58', 'LOCALHOST']
+    _assert_nothing_left(group)
+
+
+# ---------------------------------------------------------------- stop escalation
+
+def test_stop_escalates_sigint_sigterm_sigkill():
+    group = ProcessGroup(env=ros_env(domain_id=59))
+    for name, argv in [('sleeper', SLEEPER), ('clean', CLEAN_EXIT_ON_SIGINT),
+                       ('no_int', IGNORES_SIGINT), ('no_int_term', IGNORES_SIGINT_SIGTERM)]:
+        group.start(name, argv, stdout='pipe')
+    for name in group.children:
+        _wait_ready(group[name])
+    assert sorted(group.running()) == sorted(group.children)
+    t0 = time.monotonic()
+    codes = group.stop(sigint_timeout=1.0, sigterm_timeout=1.0)
+    dt = time.monotonic() - t0
+    assert codes == {'sleeper': -signal.SIGINT,     # unhandled KeyboardInterrupt: dies of SIGINT
+                     'clean': 0,
+                     'no_int': -signal.SIGTERM,
+                     'no_int_term': -signal.SIGKILL}
+    assert 1.9 < dt < 4.0                           # deadlines run in parallel, not per child
+    _assert_nothing_left(group)
+    assert group.stop() == codes                    # idempotent
+    assert group.running() == []
+
+
+def test_stop_is_prompt_when_children_obey():
+    with ProcessGroup(env=ros_env(domain_id=60)) as group:
+        for i in range(4):
+            group.start(f'c{i}', CLEAN_EXIT_ON_SIGINT, stdout='pipe')
+        for name in group.children:
+            _wait_ready(group[name])
+        t0 = time.monotonic()
+        assert group.stop() == {f'c{i}': 0 for i in range(4)}
+        assert time.monotonic() - t0 < 1.0
+    _assert_nothing_left(group)
+
+
+def test_stop_reaches_grandchildren():
+    with ProcessGroup(env=ros_env(domain_id=61)) as group:
+        group.start('forker', FORKS_STUBBORN_GRANDCHILD, stdout='pipe')
+        grandchild = int(_wait_ready(group['forker']).split()[1])
+        codes = group.stop(sigint_timeout=0.5, sigterm_timeout=0.5)
+        assert codes == {'forker': 0}
+    with pytest.raises(ProcessLookupError):
+        os.kill(grandchild, 0)
+    _assert_nothing_left(group)
+
+
+def test_context_manager_stops_on_exception():
+    with pytest.raises(RuntimeError, match='boom'), ProcessGroup(env=ros_env(domain_id=62)) as group:
+        group.start('a', SLEEPER, stdout='pipe')
+        group.start('b', IGNORES_SIGINT_SIGTERM, stdout='pipe')
+        _wait_ready(group['a'])
+        _wait_ready(group['b'])
+        raise RuntimeError('boom')
+    _assert_nothing_left(group)
+    assert group.returncodes['b'] == -signal.SIGKILL
+
+
+def test_context_manager_stops_on_keyboard_interrupt():
+    with pytest.raises(KeyboardInterrupt), ProcessGroup(env=ros_env(domain_id=63)) as group:
+        group.start('a', IGNORES_SIGINT, stdout='pipe')
+        _wait_ready(group['a'])
+        raise KeyboardInterrupt
+    _assert_nothing_left(group)
+
+
+# ---------------------------------------------------------------- waiting, output, errors
+
+def test_wait_for_exit_codes_and_timeout(tmp_path):
+    with ProcessGroup(env=ros_env(domain_id=64), log_dir=tmp_path) as group:
+        group.start('ok', [PY, '-c', 'print("hello")'])
+        group.start('bad', [PY, '-c', 'import sys; sys.exit(3)'])
+        group.start('slow', SLEEPER)
+        assert group.wait_for(['ok', 'bad'], timeout=10) == {'ok': 0, 'bad': 3}
+        with pytest.raises(TimeoutError, match='slow'):
+            group.wait_for('slow', timeout=0.2)
+        assert group.running() == ['slow']
+    assert (tmp_path / 'ok.out').read_text() == 'hello\n'
+    assert (tmp_path / 'slow.out').read_text() == 'ready\n'
+    assert 'KeyboardInterrupt' in (tmp_path / 'slow.err').read_text()
+    _assert_nothing_left(group)
+
+
+def test_wait_for_fail_fast():
+    with ProcessGroup(env=ros_env(domain_id=65)) as group:
+        group.start('main', SLEEPER, stdout=subprocess.DEVNULL)
+        group.start('crash', [PY, '-c', 'import sys; sys.exit(7)'])
+        with pytest.raises(ChildFailed) as info:
+            group.wait_for('main', timeout=10, fail_fast=True)
+        assert (info.value.name, info.value.returncode) == ('crash', 7)
+    _assert_nothing_left(group)
+
+
+def test_wait_until_and_bad_arguments():
+    with ProcessGroup(env=ros_env(domain_id=66)) as group:
+        group.start('x', SLEEPER, stdout='pipe')
+        with pytest.raises(ValueError, match='already'):
+            group.start('x', SLEEPER)
+        with pytest.raises(ValueError):
+            group.start('y', [])
+        with pytest.raises(KeyError):
+            group.wait_for('nope', timeout=1)
+        group.wait_until(lambda: group['x'].stdout.readline() == b'ready\n', timeout=10, what='ready')
+        with pytest.raises(TimeoutError, match='never'):
+            group.wait_until(lambda: False, timeout=0.1, what='never')
+        with pytest.raises(FileNotFoundError):
+            group.start('missing', ['/nonexistent/binary'])
+        assert 'missing' not in group.children
+    _assert_nothing_left(group)
