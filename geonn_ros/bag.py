@@ -38,9 +38,12 @@ from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import IO, Any, NamedTuple, Self
+from typing import IO, TYPE_CHECKING, Any, NamedTuple
 
 import yaml
+
+if TYPE_CHECKING:  # typing.Self is Python >= 3.11; the package supports 3.10
+    from typing import Self
 
 __all__ = [
     'BagError',

@@ -208,6 +208,8 @@ def test_round_trip_bytesio(msgs):
 
 @pytest.mark.parametrize('compression', ['none', 'lz4'])
 def test_round_trip_file(tmp_path, msgs, compression):
+    if compression == 'lz4':
+        pytest.importorskip('lz4')
     path = tmp_path / 'sub' / 'run.mcap'
     write_bag(path, msgs, compression=compression, chunk_size=8192)
     with BagReader(path) as reader:
@@ -412,6 +414,7 @@ def test_truncated_anywhere(cut_source, frac):
 
 
 def test_truncated_compressed_chunk_keeps_complete_chunks(msgs):
+    pytest.importorskip('lz4')
     buf = io.BytesIO()
     write_bag(buf, msgs, chunk_size=3000, compression='lz4')
     data = buf.getvalue()
