@@ -68,6 +68,20 @@ def model_based_control(model, group, err_fn, gains: NominalGains, t, g, xi, g_d
     return v / model.input_gain(t)
 
 
+def lemma3_rhs(group, err_fn, gains: NominalGains, g_tilde, xi_tilde, S_g, S_xi, sigma, B_diag):
+    """Time derivatives of the exact sensitivities (Lemma 3, eqs. gradwg and gradwxi).
+
+    S_g = grad^L_W g~, S_xi = grad_W xi~, both (..., n, n m) in breve column order; the forcing
+    [sigma_1 B ... sigma_m B] uses the true input matrix B = I^-1 E (diagonal ``B_diag``).
+    A reference for tests and analysis; the controller integrates the static form gradwg1.
+    """
+    H = err_fn.hess(g_tilde)
+    dS_g = -group.ad(xi_tilde) @ S_g + S_xi                                      # eq. gradwg
+    forcing = np.einsum('...j,...r,rc->...rjc', sigma, B_diag, np.eye(group.n)).reshape(S_xi.shape)
+    dS_xi = -gains.A @ S_xi - gains.kp * (H @ S_g) + forcing                       # eq. gradwxi
+    return dS_g, dS_xi
+
+
 class PDController:
     """Baseline ``pd``: u = -A xi~ - kp (d^L psi(g~))^T; no model, no fault knowledge."""
 

@@ -12,19 +12,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .groups.se3 import exp_se3
+from .groups.so3 import cross3
 
 TWO_PI = 2.0 * np.pi
-
-
-def cross(a, b):
-    return np.cross(a, b)
 
 
 def ad_transpose_apply(xi, mu):
     """ad_xi^T mu for xi = [omega; v], mu = [mu_w; mu_v]: [mu_w x omega + mu_v x v ; mu_v x omega]."""
     w, v = xi[..., :3], xi[..., 3:]
     mw, mv = mu[..., :3], mu[..., 3:]
-    return np.concatenate([np.cross(mw, w) + np.cross(mv, v), np.cross(mv, w)], axis=-1)
+    return np.concatenate([cross3(mw, w) + cross3(mv, v), cross3(mv, w)], axis=-1)
 
 
 @dataclass
@@ -103,7 +100,7 @@ class RigidBodyModel:
         inertia = self.inertia(t) if inertia is None else inertia
         R = g[..., :3, :3]
         f_g = inertia[:, 3:4] * np.einsum('bji,j->bi', R, self.gravity)
-        w = np.concatenate([np.cross(self.com, f_g), f_g], axis=-1)
+        w = np.concatenate([cross3(self.com, f_g), f_g], axis=-1)
         return w - self.drag[:, None] * xi
 
     def drift(self, t, g, xi):
@@ -122,16 +119,17 @@ class RigidBodyModel:
 
 
 def dexpinv_se3_apply(theta, eta):
-    """dexp^-1_theta eta to 4th order: eta - 1/2 ad_theta eta + 1/12 ad_theta^2 eta (RKMK4)."""
+    """Theta' for g = g0 exp(Theta), g^-1 g' = eta^: dexp^-1_{-Theta} eta to 4th order,
+    eta + 1/2 ad_Theta eta + 1/12 ad_Theta^2 eta (RKMK4 on the right-multiplied group)."""
     a1 = _ad_apply(theta, eta)
-    return eta - 0.5 * a1 + _ad_apply(theta, a1) / 12.0
+    return eta + 0.5 * a1 + _ad_apply(theta, a1) / 12.0
 
 
 def _ad_apply(xi, eta):
     """ad_xi eta = [w x w' ; w x v' + v x w'] for xi = [w; v], eta = [w'; v']."""
     w, v = xi[..., :3], xi[..., 3:]
     we, ve = eta[..., :3], eta[..., 3:]
-    return np.concatenate([np.cross(w, we), np.cross(w, ve) + np.cross(v, we)], axis=-1)
+    return np.concatenate([cross3(w, we), cross3(w, ve) + cross3(v, we)], axis=-1)
 
 
 def step_rkmk4(model: RigidBodyModel, t, h, g, xi, u, substeps: int = 1):

@@ -248,7 +248,8 @@ def _int(key, v, src, lo=None, hi=None):
             raise ConfigError(f'{src}: parameter `{key}` must be an integer, got {v!r}') from None
     v = int(v)
     if lo is not None and v < lo or hi is not None and v > hi:
-        raise ConfigError(f'{src}: parameter `{key}` = {v} is out of range [{lo}, {hi}]')
+        rng = f'>= {lo}' if hi is None else f'in [{lo}, {hi}]'
+        raise ConfigError(f'{src}: parameter `{key}` = {v} is out of range (must be {rng})')
     return v
 
 

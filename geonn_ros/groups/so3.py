@@ -11,6 +11,16 @@ from .base import MatrixLieGroup
 _SMALL = 1e-4   # [rad] below this angle use Taylor series
 
 
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
+_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+
+
+def cross3(a, b):
+    """a x b over the last axis (np.cross is ~8x slower on small batches)."""
+    return np.einsum('ijk,...j,...k->...i', _LEVI_CIVITA, a, b)
+
+
 def skew(w):
     """omega^ for w of shape (..., 3) -> (..., 3, 3)."""
     w = np.asarray(w, dtype=float)
@@ -61,15 +71,13 @@ def log_so3(R):
     factor = np.where(small, 1 + theta ** 2 / 6 + 7 * theta ** 4 / 360, theta / safe)
     w = factor[..., None] * v
     if np.any(near_pi):
-        # axis from the largest diagonal of (R + I)/2 = c c^T (1 - cos t)/... : robust near pi
-        idx = np.nonzero(near_pi)
-        for k in zip(*idx) if R.ndim > 2 else [()]:
+        # near pi, sin(theta) ~ 0: axis from the symmetric part, (R + R^T)/2 - cos(t) I = (1 - cos t) a a^T
+        for k in zip(*np.nonzero(np.atleast_1d(near_pi))) if R.ndim > 2 else [()]:
             Rk = R[k]
-            M = (Rk + Rk.T) / 2 - cos_t[k] * np.eye(3)       # = (1 - cos t) a a^T
+            M = (Rk + Rk.T) / 2 - cos_t[k] * np.eye(3)
             j = int(np.argmax(np.diag(M)))
-            a = M[:, j] / np.sqrt(max(M[j, j], 1e-300))
-            a = a / np.linalg.norm(a)
-            if np.dot(a, unskew(Rk)) < 0:
+            a = M[:, j] / np.linalg.norm(M[:, j])
+            if np.dot(a, v[k]) < 0:
                 a = -a
             w[k] = theta[k] * a
     return w
