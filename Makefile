@@ -15,7 +15,7 @@ setup: $(STAMP)
 $(STAMP): setup.py setup.cfg package.xml
 	$(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q -U pip
-	$(VPY) -m pip install -q -e '.[ros,test]'
+	$(VPY) -m pip install -q -e '.[ros,test,fast]'
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -33,6 +33,8 @@ setup(
             'ros-jazzy-std-msgs',
         ],
         'plot': ['matplotlib>=3.7'],
+        # compiled kernels (geonn_ros/fast.py); the numpy code stays the reference without it
+        'fast': ['numba>=0.59'],
         'test': [
             'pytest>=7',
             'hypothesis>=6',

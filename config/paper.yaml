@@ -27,6 +27,7 @@
       alpha1: 0.5
       alpha2: 0.5
       varpi: 0.0                 # assumed ideal-weight bound for the r1 monitor
+      update_order: learn_first  # learn_first: u_k = W_{k+1} sigma_k; act_first: u_k = W_k sigma_k (see README)
 
     leader:                      # I0 = I6, g0(0) = I, xi0(0) = 0, tracks
       inertia_diag: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]   # exp(ref_offset^) exp(ref_amplitude sin(ref_omega t) ref_direction^)

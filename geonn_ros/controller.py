@@ -10,6 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import fast
+from .error_functions import SE3ErrorFunction
+from .groups.se3 import SE3Group
+
 
 @dataclass(frozen=True)
 class NominalGains:
@@ -17,6 +21,9 @@ class NominalGains:
 
     kp: float
     A: np.ndarray
+
+
+UPDATE_ORDERS = ('learn_first', 'act_first')
 
 
 @dataclass(frozen=True)
@@ -32,6 +39,15 @@ class NNParams:
     alpha1: float = 0.5
     alpha2: float = 0.5
     varpi: float = 0.0        # assumed bound on the ideal ||W|| for the r1 monitor
+    # Discretization of the continuous-time laws at the control period (both forward Euler):
+    # 'act_first'  : u_k = W_k sigma_k, then W_{k+1} = W_k + dt W'(t_k)   (SPEC reference runs)
+    # 'learn_first': W_{k+1} = W_k + dt W'(t_k), then u_k = W_{k+1} sigma_k (symplectic-Euler
+    #                ordering of the W / xi~ loop: no energy injected by the sampling; stable to 3 ms)
+    update_order: str = 'learn_first'
+
+    def __post_init__(self):
+        if self.update_order not in UPDATE_ORDERS:
+            raise ValueError(f'nn.update_order must be one of {", ".join(UPDATE_ORDERS)}, got {self.update_order!r}')
 
     def r1(self) -> float:
         """Theorem 1 ultimate bound on ||W_tilde||."""
@@ -56,16 +72,26 @@ def error_feedforward(group, g_tilde, xi_tilde, xi_d, dxi_d):
     return np.einsum('...ij,...j->...i', group.ad(xi_tilde), xd) - dxd
 
 
-def model_based_control(model, group, err_fn, gains: NominalGains, t, g, xi, g_d, xi_d, dxi_d):
+def model_based_control(model, group, err_fn, gains: NominalGains, t, g, xi, g_d, xi_d, dxi_d,
+                        backend='auto', with_accel=False):
     """eq. ustar1 with a known model: u = B^-1 (-tau - A xi~ - kp (d^L psi)^T), B = I^-1 E.
 
     tau = model drift (I^-1 ad^T I xi + mu + d) + ad_{xi~} Ad_{g~^-1} xi_d - Ad_{g~^-1} dxi_d.
     Serves the virtual leader (its own known model) and the ``oracle`` baseline (true model).
+    ``with_accel`` also returns xi'(t) under that u.
     """
+    if backend != 'numpy' and fast.HAVE_NUMBA and isinstance(group, SE3Group) and isinstance(err_fn, SE3ErrorFunction):
+        f64 = np.ascontiguousarray
+        u, acc = np.empty((model.batch, 6)), np.empty((model.batch, 6))
+        fast.model_control_se3(float(t), f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float),
+                               f64(dxi_d, float), *model.kernel_args(), err_fn.chi, err_fn.K, gains.A,
+                               float(gains.kp), u, acc)
+        return (u, acc) if with_accel else u
     g_tilde, xi_tilde = tracking_errors(group, g, xi, g_d, xi_d)
     tau = model.drift(t, g, xi) + error_feedforward(group, g_tilde, xi_tilde, xi_d, dxi_d)
     v = -tau - xi_tilde @ gains.A.T - gains.kp * err_fn.dpsi(g_tilde)
-    return v / model.input_gain(t)
+    u = v / model.input_gain(t)
+    return (u, model.accel(t, g, xi, u)) if with_accel else u
 
 
 def lemma3_rhs(group, err_fn, gains: NominalGains, g_tilde, xi_tilde, S_g, S_xi, sigma, B_diag):
@@ -134,8 +160,14 @@ class NNController:
 
     name = 'nn'
 
-    def __init__(self, group, err_fn, gains: NominalGains, params: NNParams, dt: float, V0):
+    def __init__(self, group, err_fn, gains: NominalGains, params: NNParams, dt: float, V0, backend='auto'):
         self.group, self.err_fn, self.gains, self.p, self.dt = group, err_fn, gains, params, dt
+        if backend not in ('auto', 'numpy', 'numba'):
+            raise ValueError(f'unknown backend {backend!r}')
+        eligible = isinstance(group, SE3Group) and isinstance(err_fn, SE3ErrorFunction) and V0.shape[-1] == 42
+        if backend == 'numba' and not (fast.HAVE_NUMBA and eligible):
+            raise ValueError('numba backend needs numba installed and the SE(3) paper input layout')
+        self.backend = 'numba' if (backend != 'numpy' and fast.HAVE_NUMBA and eligible) else 'numpy'
         V0 = np.asarray(V0, dtype=float)
         self.batch, self.m, self.M = V0.shape
         self.n = group.n
@@ -152,6 +184,15 @@ class NNController:
         self.xi_star = None
         self.k = 0
         self._last = {}
+        if self.backend == 'numba':
+            self.g_star = np.tile(np.eye(4), (B, 1, 1))
+            self.xi_star = np.zeros((B, n))
+            self._first = np.ones(B, dtype=np.bool_)
+            self._mon = np.zeros((B, 4))
+            self._u = np.zeros((B, n))
+            p = self.p
+            self._sp = np.array([self.gains.kp, p.varsigma, p.rho1, p.rho2, p.gamma1, p.gamma2, p.alpha1, p.alpha2,
+                                 self.dt, 1.0 if p.update_order == 'learn_first' else 0.0], dtype=float)
 
     def features(self, g_tilde, xi_tilde, g_d, xi_d, dxi_d):
         """NN input x = [breve(g~), xi~, breve(g_d), xi_d, dxi_d] (eq. xx), (B, M)."""
@@ -159,6 +200,8 @@ class NNController:
         return np.concatenate([grp.nn_features(g_tilde), xi_tilde, grp.nn_features(g_d), xi_d, dxi_d], axis=-1)
 
     def step(self, t, g, xi, g_d, xi_d, dxi_d):
+        if self.backend == 'numba':
+            return self._step_numba(g, xi, g_d, xi_d, dxi_d)
         grp, ef, p, kp, dt = self.group, self.err_fn, self.p, self.gains.kp, self.dt
         n, m = self.n, self.m
         g_tilde, xi_tilde = tracking_errors(grp, g, xi, g_d, xi_d)
@@ -201,6 +244,8 @@ class NNController:
             'r1': np.full(self.batch, p.r1()),
         }
         self.W = self.W + dt * dW
+        if p.update_order == 'learn_first':                                        # u_k = W_{k+1} sigma_k
+            u = np.einsum('bij,bj->bi', self.W, sigma)
         self.V = self.V + dt * dV
         self.grad_W_g = G + dt * dG
         self.g_star = self.g_star @ grp.exp(dt * self.xi_star)                      # eq. ideal-error-dynamicsm1
@@ -208,8 +253,22 @@ class NNController:
         self.k += 1
         return u
 
+    def _step_numba(self, g, xi, g_d, xi_d, dxi_d):
+        f64 = np.ascontiguousarray
+        fast.nn_step_se3(self.W, self.V, self.grad_W_g, self.g_star, self.xi_star, self._first,
+                    f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float), f64(dxi_d, float),
+                    self.err_fn.chi, self.err_fn.K, self.gains.A, self.A_inv, self._sp, self._u, self._mon)
+        self.k += 1
+        self._last = None                              # built from self._mon on demand
+        return self._u.copy()
+
     def monitor(self):
-        return dict(self._last)
+        """||W||, ||V||, psi(g~), ||xi~ - xi*|| of the last step (before its update) and r1, per agent."""
+        if self.backend == 'numba' and self._last is None and self.k:
+            mon = self._mon
+            return {'W_norm': mon[:, 0].copy(), 'V_norm': mon[:, 1].copy(), 'psi': mon[:, 2].copy(),
+                    'xi_dev_norm': mon[:, 3].copy(), 'r1': np.full(self.batch, self.p.r1())}
+        return dict(self._last or {})
 
     def nominal_state(self):
         return self.g_star, self.xi_star

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 
+from . import fast
 from .controller import tracking_errors
 from .groups import SE3
 from .groups.se3 import Ad_se3, inv_se3
@@ -23,9 +24,15 @@ class Formation:
 
     def desired(self, g0, xi0, dxi0):
         """g0 (4, 4) or (1, 4, 4), xi0 and dxi0 (6,) or (1, 6) -> per-agent g_d, xi_d, dxi_d."""
-        g_d = g0 @ self.offsets
-        xi0, dxi0 = np.reshape(xi0, 6), np.reshape(dxi0, 6)
-        return g_d, self.Ad_inv @ xi0, self.Ad_inv @ dxi0
+        g0 = np.reshape(np.asarray(g0, dtype=float), (4, 4))
+        xi0, dxi0 = np.reshape(np.asarray(xi0, dtype=float), 6), np.reshape(np.asarray(dxi0, dtype=float), 6)
+        if fast.HAVE_NUMBA:
+            B = self.offsets.shape[0]
+            g_d, xi_d, dxi_d = np.empty((B, 4, 4)), np.empty((B, 6)), np.empty((B, 6))
+            fast.formation_desired(np.ascontiguousarray(g0), np.ascontiguousarray(xi0), np.ascontiguousarray(dxi0),
+                                   self.offsets, self.Ad_inv, g_d, xi_d, dxi_d)
+            return g_d, xi_d, dxi_d
+        return g0 @ self.offsets, self.Ad_inv @ xi0, self.Ad_inv @ dxi0
 
 
 def rotation_angle(R):
@@ -33,8 +40,13 @@ def rotation_angle(R):
     return np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
 
 
-def error_norms(g, xi, g_d, xi_d):
+def error_norms(g, xi, g_d, xi_d, backend='auto'):
     """Per-agent |p~| [m], rotation angle of R~ [rad], |v~| [m/s] of (g~, xi~)."""
+    if backend != 'numpy' and fast.HAVE_NUMBA:
+        out = np.empty((g.shape[0], 3))
+        c = np.ascontiguousarray
+        fast.error_norms_into(c(g, float), c(xi, float), c(g_d, float), c(xi_d, float), out)
+        return out[:, 0], out[:, 1], out[:, 2]
     g_tilde, xi_tilde = tracking_errors(SE3, g, xi, g_d, xi_d)
     return (np.linalg.norm(g_tilde[..., :3, 3], axis=-1), rotation_angle(g_tilde[..., :3, :3]),
             np.linalg.norm(xi_tilde[..., 3:], axis=-1))
@@ -58,6 +70,15 @@ class MetricsAccumulator:
         self.diverged = np.zeros(B, bool)
 
     def update(self, t, g, xi, g_d, xi_d, u):
+        if fast.HAVE_NUMBA:
+            c = np.ascontiguousarray
+            norms = np.empty((len(self.ids), 3))
+            fast.error_norms_into(c(g, float), c(xi, float), c(g_d, float), c(xi_d, float), norms)
+            self.n += 1
+            self.n_settled += fast.accumulate_metrics(
+                float(t), self.settle_time, self.diverge_pos_err, norms, c(u, float), self.pos_max, self.pos_sq,
+                self.rot_max, self.vel_sq, self.u_max, self.diverged)
+            return not bool(self.diverged.any())
         pos, rot, vel = error_norms(g, xi, g_d, xi_d)
         return self.update_norms(t, pos, rot, vel, u)
 

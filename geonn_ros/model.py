@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import fast
 from .groups.se3 import exp_se3
 from .groups.so3 import cross3
 
@@ -68,6 +69,12 @@ class RigidBodyModel:
         self.fault_start = arr(self.fault_start, (B,))
         self.fault_base = np.ones(B) if self.fault_base is None else arr(self.fault_base, (B,))
         self.fault_amp = arr(self.fault_amp, (B,))
+
+    def kernel_args(self):
+        """The parameter arrays in the order the compiled kernels (fast.py) take them."""
+        return (self.inertia_diag, self.inertia_osc, float(self.inertia_period), self.gravity, self.com, self.drag,
+                self.dist_amp, float(self.dist_period), self.fault_mask, self.fault_start, self.fault_base,
+                self.fault_amp, float(self.fault_period))
 
     @property
     def batch(self) -> int:
@@ -132,11 +139,17 @@ def _ad_apply(xi, eta):
     return np.concatenate([cross3(w, we), cross3(w, ve) + cross3(v, we)], axis=-1)
 
 
-def step_rkmk4(model: RigidBodyModel, t, h, g, xi, u, substeps: int = 1):
+def step_rkmk4(model: RigidBodyModel, t, h, g, xi, u, substeps: int = 1, backend: str = 'auto'):
     """Advance (g, xi) over [t, t+h] with u held (zero-order hold) by Runge-Kutta-Munthe-Kaas 4.
 
     The configuration stays on SE(3) (g is only ever multiplied by exp of se(3) elements).
+    With numba installed the compiled twin in fast.py runs instead (``backend='numpy'`` forces this code).
     """
+    if backend != 'numpy' and fast.HAVE_NUMBA:
+        g, xi = np.array(g, dtype=float), np.array(xi, dtype=float)
+        fast.rkmk4_se3(float(t), float(h), int(substeps), g, xi, np.ascontiguousarray(u, dtype=float),
+                       *model.kernel_args())
+        return g, xi
     hs = h / substeps
     for s in range(substeps):
         ts = t + s * hs

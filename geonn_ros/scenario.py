@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .controller import NNParams, NominalGains
+from . import fast
+from .controller import UPDATE_ORDERS, NNParams, NominalGains
 from .error_functions import SE3ErrorFunction
 from .groups.se3 import exp_se3, inv_se3, make_pose
 from .model import RigidBodyModel
@@ -37,6 +38,16 @@ class AgentSpec:
     fault_period: float = 30.0
 
 
+def _exp_one(xi):
+    """exp of one se(3) element, compiled when numba is there (called every step by the leader)."""
+    if fast.HAVE_NUMBA:
+        g = np.zeros((4, 4))
+        g[3, 3] = 1.0
+        fast.exp_se3_into(xi, g)
+        return g
+    return exp_se3(xi)
+
+
 @dataclass(frozen=True)
 class LeaderSpec:
     inertia_diag: np.ndarray
@@ -50,8 +61,11 @@ class LeaderSpec:
     def reference(self, t):
         """Desired leader pose, body velocity and acceleration at time t [s] (left-trivialized)."""
         a, w, eta = self.ref_amplitude, self.ref_omega, self.ref_direction
-        g = exp_se3(self.ref_offset) @ exp_se3(a * math.sin(w * t) * eta)
+        g = self._g_offset @ _exp_one(a * math.sin(w * t) * eta)
         return g, a * w * math.cos(w * t) * eta, -a * w * w * math.sin(w * t) * eta
+
+    def __post_init__(self):
+        object.__setattr__(self, '_g_offset', exp_se3(self.ref_offset))
 
 
 @dataclass(frozen=True)
@@ -253,6 +267,12 @@ def _int(key, v, src, lo=None, hi=None):
     return v
 
 
+def _choice(key, v, choices, src):
+    if v not in choices:
+        raise ConfigError(f'{src}: parameter `{key}` must be one of {", ".join(choices)}, got {v!r}')
+    return v
+
+
 def _vec(key, v, n, src, positive=False):
     if not isinstance(v, (list, tuple)) or len(v) != n:
         raise ConfigError(f'{src}: parameter `{key}` must be a list of {n} numbers, got {v!r}')
@@ -285,7 +305,8 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
         gamma1=_float('nn.gamma1', g('nn.gamma1'), s, lo=0, open_lo=True),
         gamma2=_float('nn.gamma2', g('nn.gamma2'), s, lo=0),
         alpha1=_float('nn.alpha1', g('nn.alpha1'), s, lo=0), alpha2=_float('nn.alpha2', g('nn.alpha2'), s, lo=0),
-        varpi=_float('nn.varpi', P.get('nn.varpi', 0.0), s, lo=0))
+        varpi=_float('nn.varpi', P.get('nn.varpi', 0.0), s, lo=0),
+        update_order=_choice('nn.update_order', P.get('nn.update_order', 'learn_first'), UPDATE_ORDERS, s))
     leader = LeaderSpec(
         inertia_diag=_vec('leader.inertia_diag', g('leader.inertia_diag'), 6, s, positive=True),
         g0=make_pose(p=_vec('leader.initial_position', g('leader.initial_position'), 3, s),

@@ -52,9 +52,9 @@ class Leader:
     def control(self, t):
         """Compute u0(t) from the leader's own state; returns its acceleration dxi0(t)."""
         g_ref, xi_ref, dxi_ref = self.spec.reference(t)
-        self.u = model_based_control(self.model, SE3, self.err_fn, self.gains, t, self.g, self.xi,
-                                     g_ref[None], xi_ref[None], dxi_ref[None])
-        return self.model.accel(t, self.g, self.xi, self.u)
+        self.u, accel = model_based_control(self.model, SE3, self.err_fn, self.gains, t, self.g, self.xi,
+                                            g_ref[None], xi_ref[None], dxi_ref[None], with_accel=True)
+        return accel
 
     def advance(self, t, dt):
         self.g, self.xi = step_rkmk4(self.model, t, dt, self.g, self.xi, self.u, self.substeps)

@@ -92,25 +92,29 @@ def left_jacobian_so3(w):
 
 
 def quat_from_rot(R):
-    """Unit quaternion (x, y, z, w), w >= 0, from a rotation matrix (Shepperd's method)."""
+    """Unit quaternion (x, y, z, w), w >= 0, from a rotation matrix (Shepperd's method).
+
+    Written elementwise (no reductions) so that fast.quat_from_rot_into gives the same bits.
+    """
     R = np.asarray(R, dtype=float)
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    d = np.stack([R[..., 0, 0], R[..., 1, 1], R[..., 2, 2], tr], axis=-1)
-    k = np.argmax(d, axis=-1)
-    q = np.empty(R.shape[:-2] + (4,))
-    # case w largest
-    qw = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
-                   R[..., 1, 0] - R[..., 0, 1], 1 + tr], axis=-1)
-    qx = np.stack([1 + 2 * R[..., 0, 0] - tr, R[..., 0, 1] + R[..., 1, 0],
-                   R[..., 0, 2] + R[..., 2, 0], R[..., 2, 1] - R[..., 1, 2]], axis=-1)
-    qy = np.stack([R[..., 0, 1] + R[..., 1, 0], 1 + 2 * R[..., 1, 1] - tr,
-                   R[..., 1, 2] + R[..., 2, 1], R[..., 0, 2] - R[..., 2, 0]], axis=-1)
-    qz = np.stack([R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1],
-                   1 + 2 * R[..., 2, 2] - tr, R[..., 1, 0] - R[..., 0, 1]], axis=-1)
-    cand = np.stack([qx, qy, qz, qw], axis=-2)
+    r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
+    r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
+    r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
+    tr = r00 + r11 + r22
+    k = np.argmax(np.stack([r00, r11, r22, tr], axis=-1), axis=-1)
+    cand = np.stack([
+        np.stack([1 + 2 * r00 - tr, r01 + r10, r02 + r20, r21 - r12], axis=-1),
+        np.stack([r01 + r10, 1 + 2 * r11 - tr, r12 + r21, r02 - r20], axis=-1),
+        np.stack([r02 + r20, r12 + r21, 1 + 2 * r22 - tr, r10 - r01], axis=-1),
+        np.stack([r21 - r12, r02 - r20, r10 - r01, 1 + tr], axis=-1)], axis=-2)
     q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = q / quat_norm(q)[..., None]
     return np.where(q[..., 3:4] < 0, -q, q)
+
+
+def quat_norm(q):
+    """sqrt(x^2 + y^2 + z^2 + w^2), summed left to right."""
+    return np.sqrt(((q[..., 0] * q[..., 0] + q[..., 1] * q[..., 1]) + q[..., 2] * q[..., 2]) + q[..., 3] * q[..., 3])
 
 
 def rot_from_quat(q):
@@ -181,15 +185,20 @@ def rot_from_quat_checked(q, tol=QUAT_NORM_TOL):
     q = np.asarray(q, dtype=float)
     if not np.all(np.isfinite(q)):
         raise QuaternionError('quaternion has non-finite entries')
-    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    norm = quat_norm(q)[..., None]
     if np.any(np.abs(norm - 1.0) > tol):
-        raise QuaternionError(f'quaternion norm {float(np.max(np.abs(norm - 1))) + 1:.6g} is not unit '
-                              f'(tolerance {tol})')
+        worst = float(np.ravel(norm)[np.argmax(np.abs(np.ravel(norm) - 1.0))])
+        raise QuaternionError(f'quaternion norm {worst:.6g} is not unit (tolerance {tol})')
     return rot_from_quat(q / norm)
 
 
 def wire_roundtrip_pose(g):
     """g -> (p, quaternion) -> g, exactly as a PoseStamped on the wire transforms it."""
+    from .. import fast
+    if fast.HAVE_NUMBA:
+        out = np.array(g, dtype=float)
+        fast.wire_roundtrip_into(out.reshape(-1, 4, 4))
+        return out
     out = np.array(g, dtype=float)
     out[..., :3, :3] = rot_from_quat_checked(quat_from_rot(out[..., :3, :3]))
     return out
