@@ -18,7 +18,10 @@ import time
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Self
+from typing import IO, TYPE_CHECKING
+
+if TYPE_CHECKING:                         # typing.Self is Python >= 3.11; setup.py allows 3.10
+    from typing import Self
 
 __all__ = ['ChildFailed', 'ProcessGroup', 'install_sigterm_exit', 'pick_domain_id', 'ros_env']
 
