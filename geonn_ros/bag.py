@@ -23,6 +23,7 @@ only to serialize or decode message objects.
 """
 from __future__ import annotations
 
+import functools
 import heapq
 import importlib
 import io
@@ -1062,7 +1063,7 @@ class BagReader:
                 try:
                     from rclpy.serialization import deserialize_message
                     cls = _message_class(type_name)
-                    dec = (lambda data, cls=cls: deserialize_message(data, cls))
+                    dec = functools.partial(_deserialize_as, deserialize_message, cls)
                 except (ImportError, AttributeError, BagError):
                     if backend == 'rclpy':
                         raise BagError(f'{self._name}: no rclpy message class for {type_name}') from None
@@ -1082,7 +1083,8 @@ class BagReader:
         s = next((s for s in self._schemas.values() if s.name == type_name), None)
         if s is None:
             raise BagError(f'{self._name}: no schema stored for {type_name}')
-        dec = DecoderFactory().decoder_for(MESSAGE_ENCODING, Schema(id=s.id, name=s.name, encoding=s.encoding, data=s.data))
+        schema = Schema(id=s.id, name=s.name, encoding=s.encoding, data=s.data)
+        dec = DecoderFactory().decoder_for(MESSAGE_ENCODING, schema)
         if dec is None:
             raise BagError(f'{self._name}: mcap_ros2 cannot decode schema encoding {s.encoding!r}')
         return dec
@@ -1099,3 +1101,7 @@ class BagReader:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _deserialize_as(deserialize, cls, data):
+    return deserialize(data, cls)

@@ -35,6 +35,8 @@ def build_parser():
     parser = _Parser(prog='geonn-ros', description='Geometric fault-tolerant NN formation control on SE(3).')
     sub = parser.add_subparsers(dest='command', required=True, parser_class=_Parser)
     _add_sim(sub)
+    from . import run
+    run.add_arguments(sub)
     return parser
 
 

@@ -4,8 +4,7 @@ import pytest
 
 from geonn_ros import fast
 from geonn_ros.controller import NNController, model_based_control
-from geonn_ros.groups import SE3
-from geonn_ros.groups import so3
+from geonn_ros.groups import SE3, so3
 from geonn_ros.metrics import Formation, error_norms
 from geonn_ros.model import step_rkmk4
 from geonn_ros.scenario import load_scenario

@@ -6,8 +6,13 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from geonn_ros.groups import SE3, SO3, GenericMatrixLieGroup
-from geonn_ros.groups.so3 import (QuaternionError, quat_from_rot, rot_from_quat, rot_from_quat_checked,
-                                  wire_roundtrip_pose)
+from geonn_ros.groups.so3 import (
+    QuaternionError,
+    quat_from_rot,
+    rot_from_quat,
+    rot_from_quat_checked,
+    wire_roundtrip_pose,
+)
 
 finite = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False)
 vec6 = arrays(np.float64, 6, elements=finite)

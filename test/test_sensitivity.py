@@ -7,11 +7,11 @@ with sigma(t) = tanh(V x(t)) along an exogenous input x(t), W and V frozen.
 """
 import numpy as np
 import pytest
+from test_error_functions import spd
 
 from geonn_ros.controller import NominalGains, lemma3_rhs
 from geonn_ros.error_functions import SE3ErrorFunction
 from geonn_ros.groups import SE3
-from test_error_functions import spd
 
 N, M_HID, M_IN = 6, 5, 4
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .base import MatrixLieGroup
-from .so3 import exp_so3, left_jacobian_so3, log_so3, skew, unskew, _rodrigues_coeffs
+from .so3 import _rodrigues_coeffs, exp_so3, left_jacobian_so3, log_so3, skew, unskew
 
 
 def hat_se3(xi):

@@ -1,0 +1,1 @@
+"""rclpy nodes: thin shells over the math core (leader, agent, plant, recorder)."""

@@ -1,0 +1,152 @@
+"""What every node shares: parameters from the scenario file, QoS, the executor, main().
+
+Every scenario parameter of the config file is declared on the node with a descriptor (and a
+range for numbers), so ``--ros-args --params-file config/paper.yaml`` and ``-p name:=value``
+override it exactly as ROS users expect; the scenario is then validated by the same code as
+``geonn-ros sim`` (:func:`geonn_ros.scenario.scenario_from_params`).
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+from pathlib import Path
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..scenario import ConfigError, read_params_file, scenario_from_params
+
+EXIT_BAD_INPUT = 2
+
+#: reliable, volatile, keep-last; depth covers a publisher running a few steps ahead (leader).
+LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+
+# Ranges ROS enforces when a parameter is set (name prefix -> (low, high)).
+_FLOAT_RANGES = {
+    'dt': (1e-6, 0.1), 'duration': (1e-3, 1e6), 'settle_time': (0.0, 1e6), 'diverge_pos_err': (1e-6, 1e9),
+    'gains.kp': (1e-6, 1e6), 'nn.varsigma': (1e-9, 1e6), 'nn.rho1': (0.0, 1e9), 'nn.rho2': (0.0, 1e9),
+    'nn.gamma1': (1e-9, 1e9), 'nn.gamma2': (0.0, 1e9), 'nn.alpha1': (0.0, 1e6), 'nn.alpha2': (0.0, 1e6),
+    'nn.varpi': (0.0, 1e9), 'plant.drag': (0.0, 1e6), 'plant.inertia_random': (0.0, 1e6),
+    'plant.inertia_osc': (0.0, 1e6), 'plant.inertia_period': (1e-6, 1e9), 'plant.disturbance_period': (1e-6, 1e9),
+}
+_INT_RANGES = {'seed': (0, 2 ** 31 - 1), 'plant_substeps': (1, 1000), 'nn.hidden': (1, 10000)}
+
+
+def default_config_path() -> str:
+    """config/paper.yaml from the installed share directory (colcon / pip), else the source tree."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        p = Path(get_package_share_directory('geonn_ros')) / 'config' / 'paper.yaml'
+        if p.is_file():
+            return str(p)
+    except Exception:                                     # noqa: BLE001 - not installed through ament
+        pass
+    for p in (Path(sys.prefix) / 'share' / 'geonn_ros' / 'config' / 'paper.yaml',
+              Path(__file__).resolve().parents[2] / 'config' / 'paper.yaml'):
+        if p.is_file():
+            return str(p)
+    return 'config/paper.yaml'
+
+
+def describe(description: str, lo=None, hi=None, read_only: bool = False, integer: bool = False):
+    d = ParameterDescriptor(description=description, read_only=read_only)
+    if lo is not None:
+        if integer:
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    return d
+
+
+class NodeConfigError(ConfigError):
+    pass
+
+
+def declare(node, name, default, description, lo=None, hi=None, read_only=False):
+    """Declare one parameter with a descriptor; a rejected value becomes a one-line NodeConfigError."""
+    integer = isinstance(default, int) and not isinstance(default, bool)
+    try:
+        return node.declare_parameter(name, default, describe(description, lo, hi, read_only, integer)).value
+    except (InvalidParameterValueException, InvalidParameterTypeException, ParameterException) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        rng = f' (allowed range [{lo}, {hi}])' if lo is not None else ''
+        raise NodeConfigError(f'{node.get_name()}: parameter `{name}` rejected{rng}: {msg}') from None
+
+
+def declare_scenario(node, config_path: str):
+    """Declare every parameter of the scenario file on ``node``; returns the validated Scenario."""
+    flat = read_params_file(config_path)
+    values = {}
+    for key, default in flat.items():
+        if isinstance(default, float) and not math.isfinite(default):
+            raise NodeConfigError(f'{config_path}: parameter `{key}` must be finite, got {default}')
+        lo_hi = _FLOAT_RANGES.get(key) if isinstance(default, float) else _INT_RANGES.get(key)
+        lo, hi = lo_hi if lo_hi else (None, None)
+        if isinstance(default, list) and default and all(isinstance(v, int) for v in default) and \
+                not key.endswith(('_axes', 'agent_ids')):
+            default = [float(v) for v in default]            # vectors are doubles even if written 1
+        values[key] = declare(node, key, default, f'scenario parameter from {Path(config_path).name}', lo, hi)
+    for key, v in values.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            raise NodeConfigError(f'{node.get_name()}: parameter `{key}` must be finite, got {v}')
+    known = sorted({int(k.split('.')[0][6:]) for k in flat if k.startswith('agent_') and k.split('.')[0][6:].isdigit()})
+    unknown = [i for i in values.get('agent_ids', []) if i not in known]
+    if unknown:
+        raise NodeConfigError(f'{node.get_name()}: agent id {unknown[0]} is not in {config_path} '
+                              f'(agents there: {", ".join(map(str, known))})')
+    return scenario_from_params({k: (list(v) if not isinstance(v, (str, int, float, bool)) else v)
+                                 for k, v in values.items()}, source=config_path)
+
+
+def make_executor():
+    """One executor per process, reused (EventsExecutor unless GEONN_ROS_EXECUTOR=single)."""
+    if os.environ.get('GEONN_ROS_EXECUTOR', 'events') == 'single':
+        return SingleThreadedExecutor()
+    from rclpy.experimental import EventsExecutor
+    return EventsExecutor()
+
+
+def run_node(node_factory, args=None, prog='node'):
+    """The STYLE.md main(): init, build, spin until done or signalled, clean up.
+
+    ``node_factory(executor) -> node``; the node may expose ``done_future`` (spin stops when it
+    completes) and ``finish()`` (called on every exit path). Bad parameters: one line, exit 2.
+    """
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        executor = make_executor()
+        node = node_factory(executor)
+        executor.add_node(node)
+        done = getattr(node, 'done_future', None)
+        # spin_once in a loop: EventsExecutor.spin() in these wheels never returns to Python, so
+        # it would ignore SIGINT/SIGTERM; between spin_once calls the shutdown is seen at once.
+        while node.context.ok() and not (done is not None and done.done()):
+            executor.spin_once(timeout_sec=0.1)
+        code = getattr(node, 'exit_code', 0)
+    except (ConfigError, ValueError) as exc:
+        if not isinstance(exc, ConfigError) and 'parameter' not in str(exc):
+            raise
+        print(f'{prog}: error: {exc}', file=sys.stderr)
+        code = EXIT_BAD_INPUT
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    except RCLError:
+        if node is not None and node.context.ok():
+            raise
+        code = 0                                          # shut down between ok() and the next rcl call
+    finally:
+        if node is not None:
+            finish = getattr(node, 'finish', None)
+            if finish is not None:
+                finish()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

@@ -1,0 +1,58 @@
+"""Virtual leader node: its known model and eq. ustar1, stepped by /clock.
+
+Publishes /leader/pose, /leader/twist, /leader/accel (AccelStamped, the body acceleration dxi0).
+Its trajectory does not depend on the agents, so on /clock(t_k) it publishes its state up to
+t_{k + lead_steps}: the leader stays off the lockstep's critical path.
+"""
+from __future__ import annotations
+
+import sys
+
+from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+import msg_adapters as ma
+
+from ..sim import Leader, step_time
+from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, run_node
+
+
+class LeaderNode(Node):
+    def __init__(self):
+        super().__init__('leader', enable_rosout=False)
+        config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
+        self.lead_steps = declare(self, 'lead_steps', 1, 'steps published ahead of /clock', 0, 100)
+        self.scenario = declare_scenario(self, config)
+        self.leader = Leader(self.scenario)
+        self.dt_ns = self.scenario.dt_ns
+        self.next_k = 0                                   # next step whose state is not yet published
+        self.pub_pose = self.create_publisher(PoseStamped, '/leader/pose', LOCKSTEP_QOS)
+        self.pub_twist = self.create_publisher(TwistStamped, '/leader/twist', LOCKSTEP_QOS)
+        self.pub_accel = self.create_publisher(AccelStamped, '/leader/accel', LOCKSTEP_QOS)
+        self._pose, self._twist, self._accel = PoseStamped(), TwistStamped(), AccelStamped()
+        self.create_subscription(Clock, '/clock', self.on_clock, LOCKSTEP_QOS)
+
+    def on_clock(self, msg: Clock):
+        k = ma.clock_to_ns(msg) // self.dt_ns
+        while self.next_k <= k + self.lead_steps:
+            self.publish_step(self.next_k)
+            self.next_k += 1
+
+    def publish_step(self, k: int):
+        """Control at t_k, publish the state at t_k, integrate to t_{k+1} (the simulator's order)."""
+        t = step_time(k, self.dt_ns)
+        stamp = k * self.dt_ns
+        dxi0 = self.leader.control(t)
+        self.pub_pose.publish(ma.matrix_to_pose_stamped(self.leader.g[0], stamp, msg=self._pose))
+        self.pub_twist.publish(ma.xi_to_twist_stamped(self.leader.xi[0], stamp, msg=self._twist))
+        self.pub_accel.publish(ma.dxi_to_accel_stamped(dxi0[0], stamp, msg=self._accel))
+        self.leader.advance(t, self.scenario.dt)
+
+
+def main(args=None):
+    return run_node(lambda executor: LeaderNode(), args, prog='leader')
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,210 @@
+"""Simulated plant node: the agents' true dynamics, faults and disturbances; owns /clock.
+
+Publishes /clock, /agent_<id>/pose, /agent_<id>/twist (and ground truth on /plant/agent_<id>/truth,
+which no controller subscribes to); applies /agent_<id>/wrench.
+
+Lockstep (default): for step k it publishes /clock = t_k and every agent's state at t_k, waits
+until every agent's wrench stamped t_k has arrived, integrates to t_{k+1}, and goes on. A wrench
+missing after ``wrench_timeout`` [s] wall time is applied as zero, counted and warned about.
+``realtime:=true``: steps on a wall-clock timer, applies the latest wrench of each agent (zero-
+order hold) and counts a missed deadline when an agent's wrench for the previous step is late.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped, TwistStamped, WrenchStamped
+from rclpy.node import Node
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray
+
+import msg_adapters as ma
+
+from ..sim import Plant, step_count, step_time
+from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, run_node
+
+TRUTH_LAYOUT = ('t', 'disturbance[6]', 'efficiency[6]', 'inertia[6]')
+
+
+class PlantNode(Node):
+    def __init__(self):
+        super().__init__('plant', enable_rosout=False)
+        config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
+        self.realtime = declare(self, 'realtime', False, 'step on a wall-clock timer instead of lockstep',
+                                read_only=True)
+        self.wrench_timeout = declare(self, 'wrench_timeout', 2.0,
+                                      'lockstep: apply zero after waiting this long for a wrench [s]', 0.001, 3600.0)
+        self.startup_timeout = declare(self, 'startup_timeout', 60.0, 'wait this long for the graph [s]', 0.1, 3600.0)
+        self.summary_out = declare(self, 'summary_out', '', 'write the run summary JSON here on exit')
+        self.truth_every = declare(self, 'truth_every', 10, 'publish ground truth every n steps', 1, 100000)
+        self.scenario = sc = declare_scenario(self, config)
+        self.ids = sc.agent_ids
+        self.plant = Plant(sc, self.ids)
+        self.dt_ns = sc.dt_ns
+        self.n_steps = step_count(sc.duration, sc.dt_ns)
+        self.k = 0
+        self.u = np.zeros((len(self.ids), 6))
+        self.got = np.zeros(len(self.ids), bool)
+        self.missed = {i: 0 for i in self.ids}
+        self.bad = {i: 0 for i in self.ids}
+        self.done_future = Future()
+        self.started = None
+        self.step_published = None
+        self.pub_clock = self.create_publisher(Clock, '/clock', LOCKSTEP_QOS)
+        self.pub_pose, self.pub_twist, self.pub_truth = [], [], []
+        for i in self.ids:
+            self.pub_pose.append(self.create_publisher(PoseStamped, f'/agent_{i}/pose', LOCKSTEP_QOS))
+            self.pub_twist.append(self.create_publisher(TwistStamped, f'/agent_{i}/twist', LOCKSTEP_QOS))
+            self.pub_truth.append(self.create_publisher(Float64MultiArray, f'/plant/agent_{i}/truth', LOCKSTEP_QOS))
+            self.create_subscription(WrenchStamped, f'/agent_{i}/wrench', self._wrench_cb(len(self.pub_pose) - 1),
+                                     LOCKSTEP_QOS)
+        self._clock_msg, self._pose, self._twist = Clock(), PoseStamped(), TwistStamped()
+        self._t_created = time.monotonic()
+        self._ready_since = None
+        self._wait_timer = self.create_timer(0.05, self._wait_for_graph)
+        self._timeout_timer = None
+        self._rt_timer = None
+
+    # --- start-up -----------------------------------------------------------------------
+    def _graph_ready(self) -> bool:
+        n = len(self.ids)
+        for idx, i in enumerate(self.ids):
+            if self.count_publishers(f'/agent_{i}/wrench') < 1 or self.pub_pose[idx].get_subscription_count() < 1 \
+                    or self.pub_twist[idx].get_subscription_count() < 1:
+                return False
+        return (self.count_publishers('/leader/pose') >= 1 and self.count_subscribers('/leader/accel') >= n
+                and self.pub_clock.get_subscription_count() >= 1 + n)
+
+    def _wait_for_graph(self):
+        now = time.monotonic()
+        if self._graph_ready():
+            if self._ready_since is None:
+                self._ready_since = now
+            elif now - self._ready_since > 0.5:          # let the other pairs finish matching too
+                self._wait_timer.cancel()
+                self.get_logger().info(f'graph up: leader and agents {self.ids}; {self.n_steps} steps of '
+                                       f'{self.dt_ns / 1e6:g} ms{" in real time" if self.realtime else " in lockstep"}')
+                self.started = time.perf_counter()
+                if self.realtime:
+                    self._rt_timer = self.create_timer(self.dt_ns / 1e9, self._realtime_tick)
+                else:
+                    self._timeout_timer = self.create_timer(min(0.05, self.wrench_timeout / 4), self._check_timeout)
+                    self._publish_step()
+        else:
+            self._ready_since = None
+            if now - self._t_created > self.startup_timeout:
+                self.get_logger().error(f'graph not up after {self.startup_timeout} s '
+                                        '(need the leader and every agent); giving up')
+                self.exit_code = 1
+                self._finish_run()
+
+    # --- stepping -----------------------------------------------------------------------
+    def _publish_step(self):
+        k, stamp = self.k, self.k * self.dt_ns
+        self.pub_clock.publish(ma.ns_to_clock(stamp, self._clock_msg))
+        for idx, i in enumerate(self.ids):
+            self.pub_pose[idx].publish(ma.matrix_to_pose_stamped(self.plant.g[idx], stamp, msg=self._pose))
+            self.pub_twist[idx].publish(ma.xi_to_twist_stamped(self.plant.xi[idx], stamp, f'agent_{i}',
+                                                               msg=self._twist))
+        if k % self.truth_every == 0:
+            self._publish_truth(step_time(k, self.dt_ns))
+        self.got[:] = False
+        self.step_published = time.monotonic()
+
+    def _publish_truth(self, t):
+        m = self.plant.model
+        d, E, inertia = m.disturbance(t), m.efficiency(t), m.inertia(t)
+        for idx in range(len(self.ids)):
+            self.pub_truth[idx].publish(Float64MultiArray(data=[t, *d[idx], *E[idx], *inertia[idx]]))
+
+    def _wrench_cb(self, idx):
+        def cb(msg):
+            try:
+                stamp, u = ma.header_ns(msg), ma.wrench_to_u(msg)
+            except (ma.AdapterError, ValueError) as exc:
+                self.bad[self.ids[idx]] += 1
+                self.get_logger().warning(f'agent_{self.ids[idx]}: rejected wrench ({exc}); applying zero',
+                                          throttle_duration_sec=1.0)
+                stamp, u = ma.header_ns(msg), np.zeros(6)
+            if self.realtime:
+                self.u[idx] = u
+                self.got[idx] = True
+                return
+            if self.started is None or stamp != self.k * self.dt_ns or self.got[idx]:
+                return                                   # stale (after a timeout) or duplicate
+            self.u[idx] = u
+            self.got[idx] = True
+            if self.got.all():
+                self._advance()
+        return cb
+
+    def _check_timeout(self):
+        if self.step_published is None or self.done_future.done():
+            return
+        if time.monotonic() - self.step_published > self.wrench_timeout:
+            late = [i for idx, i in enumerate(self.ids) if not self.got[idx]]
+            for idx, i in enumerate(self.ids):
+                if not self.got[idx]:
+                    self.missed[i] += 1
+                    self.u[idx] = 0.0
+            self.get_logger().warning(f't={self.k * self.dt_ns / 1e9:.6f} s: no wrench from agents {late} within '
+                                      f'{self.wrench_timeout} s; applying zero and going on', throttle_duration_sec=2.0)
+            self._advance()
+
+    def _advance(self):
+        t = step_time(self.k, self.dt_ns)
+        self.plant.advance(t, self.scenario.dt, self.u)
+        self.k += 1
+        if self.k >= self.n_steps:
+            self._finish_run()
+        else:
+            self._publish_step()
+
+    def _realtime_tick(self):
+        if self.k > 0:
+            for idx, i in enumerate(self.ids):
+                if not self.got[idx]:
+                    self.missed[i] += 1                   # deadline missed: hold the last wrench
+            self.plant.advance(step_time(self.k - 1, self.dt_ns), self.scenario.dt, self.u)
+        if self.k >= self.n_steps:
+            self._finish_run()
+            return
+        self._publish_step()
+        self.k += 1
+
+    def _finish_run(self):
+        for timer in (self._rt_timer, self._timeout_timer, self._wait_timer):
+            if timer is not None:
+                timer.cancel()
+        if not self.done_future.done():
+            self.done_future.set_result(True)
+
+    def summary(self) -> dict:
+        wall = time.perf_counter() - self.started if self.started is not None else 0.0
+        steps = self.k
+        sim_s = steps * self.dt_ns / 1e9
+        return {'mode': 'realtime' if self.realtime else 'lockstep', 'steps': steps, 'steps_planned': self.n_steps,
+                'sim_s': sim_s, 'wall_s': wall, 'realtime_factor': sim_s / wall if wall > 0 else None,
+                'achieved_rate_hz': steps / wall if wall > 0 else None,
+                'missed_steps': {str(i): n for i, n in self.missed.items()},
+                'rejected_wrenches': {str(i): n for i, n in self.bad.items()}}
+
+    def finish(self):
+        if self.summary_out:
+            with open(self.summary_out, 'w') as f:
+                json.dump(self.summary(), f)
+        s = self.summary()
+        self.get_logger().info(f'{s["steps"]} steps, {s["wall_s"]:.2f} s wall '
+                               f'({s["realtime_factor"] or 0:.3f}x real time), missed {s["missed_steps"]}')
+
+
+def main(args=None):
+    return run_node(lambda executor: PlantNode(), args, prog='plant')
+
+
+if __name__ == '__main__':
+    sys.exit(main())
