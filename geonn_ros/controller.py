@@ -255,7 +255,8 @@ class NNController:
 
     def _step_numba(self, g, xi, g_d, xi_d, dxi_d):
         f64 = np.ascontiguousarray
-        fast.nn_step_se3(self.W, self.V, self.grad_W_g, self.g_star, self.xi_star, self._first,
+        kernel = fast.nn_step_se3_parallel if self.batch >= fast.PARALLEL_MIN_AGENTS else fast.nn_step_se3
+        kernel(self.W, self.V, self.grad_W_g, self.g_star, self.xi_star, self._first,
                     f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float), f64(dxi_d, float),
                     self.err_fn.chi, self.err_fn.K, self.gains.A, self.A_inv, self._sp, self._u, self._mon)
         self.k += 1

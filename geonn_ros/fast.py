@@ -149,18 +149,18 @@ def _hess(g, chi, K, H):
 
 
 @_njit
-def nn_step_se3(W, V, G, gs, xs, first, g, xi, gd, xid, dxid, chi, K, A, A_inv, sp, u_out, mon_out):
-    """One NNController.step for every agent b (eqs. w3, v3, gradwg1, ideal-error-dynamics).
+def _nn_agent(W, V, G, gs, xs, first, g, xi, gd, xid, dxid, chi, K, A, A_inv, sp, u_out, mon_out):
+    """NNController.step for one agent (eqs. w3, v3, gradwg1, ideal-error-dynamics), in place.
 
-    State, updated in place: W (B,6,m), V (B,m,M), G = grad^L_W g~ (B,6,6m), gs = g* (B,4,4),
-    xs = xi* (B,6), first (B,) bool. Inputs g/gd (B,4,4), xi/xid/dxid (B,6).
-    sp = [kp, varsigma, rho1, rho2, gamma1, gamma2, alpha1, alpha2, dt].
-    Out: u_out (B,6), mon_out (B,4) = ||W||, ||V||, psi(g~), ||xi~ - xi*|| before the update.
+    W (6,m), V (m,M), G = grad^L_W g~ (6,6m), gs = g* (4,4), xs = xi* (6,), first (1,) bool;
+    g/gd (4,4), xi/xid/dxid (6,). sp = [kp, varsigma, rho1, rho2, gamma1, gamma2, alpha1, alpha2, dt,
+    learn_first]. Out: u_out (6,), mon_out (4,) = ||W||, ||V||, psi(g~), ||xi~ - xi*|| before the update.
+    Each of G and V is swept twice (a read pass, then the update), the memory-bound minimum.
     """
     kp, varsigma, rho1, rho2, gamma1, gamma2, alpha1, alpha2, dt = (sp[0], sp[1], sp[2], sp[3], sp[4],
                                                                    sp[5], sp[6], sp[7], sp[8])
-    B, n, m = W.shape
-    M = V.shape[2]
+    n, m = W.shape
+    M = V.shape[1]
     gt = np.empty((3, 4))
     bg = np.empty((3, 4))
     ex = np.empty((3, 4))
@@ -172,86 +172,154 @@ def nn_step_se3(W, V, G, gs, xs, first, g, xi, gd, xid, dxid, chi, K, A, A_inv, 
     H = np.empty((6, 6))
     L = np.empty((6, 6))
     adm = np.zeros((6, 6))
+    sig = np.empty(m)
+    HtXi = np.empty(6 * m)
+    Gtd = np.empty(6 * m)
+    col = np.empty(6)
     c1 = rho1 * alpha1 / varsigma
     c2 = kp * rho1 * alpha1
     c3 = rho1 * alpha2
-    for b in range(B):
-        _tracking_error(g[b, :3, :], xi[b], gd[b, :3, :], xid[b], gt, xt)
-        if first[b]:                                       # nominal error starts at the actual error
-            gs[b, :3, :] = gt
-            xs[b] = xt
-            first[b] = False
-        k = 0                                              # NN input, eq. xx
-        for j in range(4):
-            for i in range(3):
-                x[k] = gt[i, j]
-                x[18 + k] = gd[b, i, j]
-                k += 1
-        for i in range(6):
-            x[12 + i] = xt[i]
-            x[30 + i] = xid[b, i]
-            x[36 + i] = dxid[b, i]
-        Vb = V[b]
-        Wb = W[b]
-        Gb = G[b]
-        sig = np.tanh(Vb @ x)
-        u = Wb @ sig                                       # eq. opt-con2
-        u_out[b] = u
-        Xi = xt - xs[b]
-        _inv_mul_pose(gs[b, :3, :], gt, bg)
-        _dpsi(bg, chi, K, d_bg)                            # d^L psi at (g*)^-1 g~
-        psi = _hess(gt, chi, K, H)                         # H^L psi at g~
-        nG = _fro(Gb)
-        nH = _fro(H)
-        nXi = _fro1(Xi)
-        ndb = _fro1(d_bg)
-        nxt = _fro1(xt)
-        mon_out[b, 0] = _fro(Wb)
-        mon_out[b, 1] = _fro(Vb)
-        mon_out[b, 2] = psi
-        mon_out[b, 3] = nXi
-        damping = gamma1 * (ndb * nG + nXi * (1 + kp * nH * nG))
-        HtXi = Gb.T @ (H.T @ Xi)                           # (H G)^T Xi = G^T (H^T Xi)
-        Gtd = Gb.T @ d_bg
-        WtU = Wb.T @ u
-        for i in range(n):                                 # eq. w3
-            for j in range(m):
-                dW = (-c1 * Xi[i] * sig[j] + c2 * HtXi[6 * j + i] - c3 * Gtd[6 * j + i] - damping * Wb[i, j])
-                Wb[i, j] = Wb[i, j] + dt * dW
-        if sp[9] != 0.0:                                   # learn, then act: u_k = W_{k+1} sigma_k
-            u = Wb @ sig
-            u_out[b] = u
-        for j in range(m):                                 # eq. v3
-            a = (1.0 - sig[j] ** 2) * WtU[j]
-            for kk in range(M):
-                Vb[j, kk] = Vb[j, kk] + dt * (-rho2 * a * x[kk] - gamma2 * nxt * Vb[j, kk])
-        # eq. gradwg1: G' = L G + [sigma_j / varsigma A^-1]_j with L = -ad_{xi~} - kp A^-1 H
-        w0, w1, w2, v0, v1, v2 = xt[0], xt[1], xt[2], xt[3], xt[4], xt[5]
-        for o in (0, 3):
-            adm[o + 0, o + 1], adm[o + 0, o + 2] = -w2, w1
-            adm[o + 1, o + 0], adm[o + 1, o + 2] = w2, -w0
-            adm[o + 2, o + 0], adm[o + 2, o + 1] = -w1, w0
-        adm[3, 1], adm[3, 2] = -v2, v1
-        adm[4, 0], adm[4, 2] = v2, -v0
-        adm[5, 0], adm[5, 1] = -v1, v0
-        AH = A_inv @ H
-        for r in range(6):
-            for c in range(6):
-                L[r, c] = -adm[r, c] - kp * AH[r, c]
-        LG = L @ Gb
+    _tracking_error(g[:3, :], xi, gd[:3, :], xid, gt, xt)           # eqs. conferr, velerr
+    if first[0]:                                                    # nominal error starts at the actual error
+        gs[:3, :] = gt
+        xs[:] = xt
+        first[0] = False
+    k = 0                                                           # NN input, eq. xx
+    for j in range(4):
+        for i in range(3):
+            x[k] = gt[i, j]
+            x[18 + k] = gd[i, j]
+            k += 1
+    for i in range(6):
+        x[12 + i] = xt[i]
+        x[30 + i] = xid[i]
+        x[36 + i] = dxid[i]
+    nV2 = 0.0
+    for j in range(m):                                              # sigma = tanh(V x), and ||V||
+        acc = 0.0
+        for kk in range(M):
+            v = V[j, kk]
+            acc += v * x[kk]
+            nV2 += v * v
+        sig[j] = math.tanh(acc)
+    u = np.zeros(6)
+    nW2 = 0.0
+    for i in range(6):                                              # eq. opt-con2
+        acc = 0.0
         for j in range(m):
-            s = sig[j] / varsigma
-            for r in range(6):
-                for c in range(6):
-                    cc = 6 * j + c
-                    Gb[r, cc] = Gb[r, cc] + dt * (LG[r, cc] + s * A_inv[r, c])
-        _dpsi(gs[b, :3, :], chi, K, d_s)
-        dxs = -(A @ xs[b]) - kp * d_s                      # eq. ideal-error-dynamicsm2
-        _exp_se3_into(dt * xs[b, 0], dt * xs[b, 1], dt * xs[b, 2], dt * xs[b, 3], dt * xs[b, 4], dt * xs[b, 5], ex)
-        _mul_pose(gs[b, :3, :], ex, gnew)                  # eq. ideal-error-dynamicsm1
-        gs[b, :3, :] = gnew
+            acc += W[i, j] * sig[j]
+            nW2 += W[i, j] * W[i, j]
+        u[i] = acc
+    u_out[:] = u
+    Xi = xt - xs
+    _inv_mul_pose(gs[:3, :], gt, bg)
+    _dpsi(bg, chi, K, d_bg)                                         # d^L psi at (g*)^-1 g~
+    psi = _hess(gt, chi, K, H)                                      # H^L psi at g~
+    HtX = np.zeros(6)
+    for r in range(6):
+        for q in range(6):
+            HtX[r] += H[q, r] * Xi[q]
+    nG2 = 0.0
+    for c in range(6 * m):                                          # (H G)^T Xi = G^T (H^T Xi), G^T dpsi, ||G||
+        a1 = 0.0
+        a2 = 0.0
+        for r in range(6):
+            v = G[r, c]
+            a1 += v * HtX[r]
+            a2 += v * d_bg[r]
+            nG2 += v * v
+        HtXi[c] = a1
+        Gtd[c] = a2
+    nG = math.sqrt(nG2)
+    nH = _fro(H)
+    nXi = _fro1(Xi)
+    ndb = _fro1(d_bg)
+    nxt = _fro1(xt)
+    mon_out[0] = math.sqrt(nW2)
+    mon_out[1] = math.sqrt(nV2)
+    mon_out[2] = psi
+    mon_out[3] = nXi
+    damping = gamma1 * (ndb * nG + nXi * (1 + kp * nH * nG))
+    WtU = np.zeros(m)
+    for j in range(m):
+        acc = 0.0
         for i in range(6):
-            xs[b, i] = xs[b, i] + dt * dxs[i]
+            acc += W[i, j] * u[i]
+        WtU[j] = acc
+    for i in range(n):                                              # eq. w3
+        for j in range(m):
+            dW = (-c1 * Xi[i] * sig[j] + c2 * HtXi[6 * j + i] - c3 * Gtd[6 * j + i] - damping * W[i, j])
+            W[i, j] = W[i, j] + dt * dW
+    if sp[9] != 0.0:                                                # learn, then act: u_k = W_{k+1} sigma_k
+        for i in range(6):
+            acc = 0.0
+            for j in range(m):
+                acc += W[i, j] * sig[j]
+            u_out[i] = acc
+    for j in range(m):                                              # eq. v3
+        a = (1.0 - sig[j] ** 2) * WtU[j]
+        for kk in range(M):
+            V[j, kk] = V[j, kk] + dt * (-rho2 * a * x[kk] - gamma2 * nxt * V[j, kk])
+    # eq. gradwg1: G' = L G + [sigma_j / varsigma A^-1]_j with L = -ad_{xi~} - kp A^-1 H
+    w0, w1, w2, v0, v1, v2 = xt[0], xt[1], xt[2], xt[3], xt[4], xt[5]
+    for o in (0, 3):
+        adm[o + 0, o + 1], adm[o + 0, o + 2] = -w2, w1
+        adm[o + 1, o + 0], adm[o + 1, o + 2] = w2, -w0
+        adm[o + 2, o + 0], adm[o + 2, o + 1] = -w1, w0
+    adm[3, 1], adm[3, 2] = -v2, v1
+    adm[4, 0], adm[4, 2] = v2, -v0
+    adm[5, 0], adm[5, 1] = -v1, v0
+    for r in range(6):
+        for c in range(6):
+            acc = 0.0
+            for q in range(6):
+                acc += A_inv[r, q] * H[q, c]
+            L[r, c] = -adm[r, c] - kp * acc
+    for j in range(m):
+        s = sig[j] / varsigma
+        for c in range(6):
+            cc = 6 * j + c
+            for r in range(6):
+                acc = 0.0
+                for q in range(6):
+                    acc += L[r, q] * G[q, cc]
+                col[r] = acc + s * A_inv[r, c]
+            for r in range(6):
+                G[r, cc] = G[r, cc] + dt * col[r]
+    _dpsi(gs[:3, :], chi, K, d_s)
+    dxs = -(A @ xs) - kp * d_s                                      # eq. ideal-error-dynamicsm2
+    _exp_se3_into(dt * xs[0], dt * xs[1], dt * xs[2], dt * xs[3], dt * xs[4], dt * xs[5], ex)
+    _mul_pose(gs[:3, :], ex, gnew)                                  # eq. ideal-error-dynamicsm1
+    gs[:3, :] = gnew
+    for i in range(6):
+        xs[i] = xs[i] + dt * dxs[i]
+
+
+@_njit
+def nn_step_se3(W, V, G, gs, xs, first, g, xi, gd, xid, dxid, chi, K, A, A_inv, sp, u_out, mon_out):
+    """One NNController.step for every agent b: arrays with a leading agent axis (see _nn_agent)."""
+    for b in range(W.shape[0]):
+        _nn_agent(W[b], V[b], G[b], gs[b], xs[b], first[b:b + 1], g[b], xi[b], gd[b], xid[b], dxid[b],
+                  chi, K, A, A_inv, sp, u_out[b], mon_out[b])
+
+
+def _prange_driver():
+    if numba is None:
+        return nn_step_se3
+
+    @numba.njit(cache=True, parallel=True, nogil=True)
+    def nn_step_se3_parallel(W, V, G, gs, xs, first, g, xi, gd, xid, dxid, chi, K, A, A_inv, sp, u_out, mon_out):
+        """nn_step_se3 with the agents spread over threads (same per-agent code, same numbers)."""
+        for b in numba.prange(W.shape[0]):
+            _nn_agent(W[b], V[b], G[b], gs[b], xs[b], first[b:b + 1], g[b], xi[b], gd[b], xid[b], dxid[b],
+                      chi, K, A, A_inv, sp, u_out[b], mon_out[b])
+    return nn_step_se3_parallel
+
+
+nn_step_se3_parallel = _prange_driver()
+# Teams this large use the prange drivers (below, the thread hand-off costs more than it saves);
+# GEONN_ROS_PARALLEL=0 keeps every kernel on one thread (shared or busy machines).
+PARALLEL_MIN_AGENTS = 16 if os.environ.get('GEONN_ROS_PARALLEL', '1') != '0' else 1 << 62
 
 
 @_njit
@@ -313,10 +381,9 @@ def _dexpinv(th, eta, out):
 
 
 @_njit
-def rkmk4_se3(t, h, substeps, g, xi, u, inertia_diag, inertia_osc, inertia_period, gravity, com, drag,
-              dist_amp, dist_period, fault_mask, fault_start, fault_base, fault_amp, fault_period):
-    """model.step_rkmk4 for every body, in place on g (B,4,4) and xi (B,6)."""
-    B = g.shape[0]
+def _rkmk4_body(t, h, substeps, g, xi, u, inertia_diag, inertia_osc, inertia_period, gravity, com, drag,
+                dist_amp, dist_period, fault_mask, fault_start, fault_base, fault_amp, fault_period):
+    """model.step_rkmk4 for one body, in place on g (4,4) and xi (6,)."""
     hs = h / substeps
     a = np.empty((4, 6))
     k = np.empty((4, 6))
@@ -324,31 +391,56 @@ def rkmk4_se3(t, h, substeps, g, xi, u, inertia_diag, inertia_osc, inertia_perio
     gst = np.empty((3, 4))
     th = np.empty(6)
     xs = np.empty(6)
-    for b in range(B):
-        args = (inertia_diag[b], inertia_osc[b], inertia_period, gravity, com[b], drag[b], dist_amp[b],
-                dist_period, fault_mask[b], fault_start[b], fault_base[b], fault_amp[b], fault_period)
-        for s in range(substeps):
-            ts = t + s * hs
-            gb = g[b, :3, :]
-            xb = xi[b]
-            _accel(ts, gb[:, :3], xb, u[b], *args, a[0])
-            k[0] = xb
-            for st in range(3):
-                c_k = 1.0 if st == 2 else 0.5
-                c_t = c_k
-                for i in range(6):
-                    th[i] = c_k * hs * k[st, i]
-                    xs[i] = xb[i] + c_k * hs * a[st, i]
-                _exp_se3_into(th[0], th[1], th[2], th[3], th[4], th[5], ex)
-                _mul_pose(gb, ex, gst)
-                _accel(ts + c_t * hs, gst[:, :3], xs, u[b], *args, a[st + 1])
-                _dexpinv(th, xs, k[st + 1])
+    args = (inertia_diag, inertia_osc, inertia_period, gravity, com, drag, dist_amp,
+            dist_period, fault_mask, fault_start, fault_base, fault_amp, fault_period)
+    for s in range(substeps):
+        ts = t + s * hs
+        gb = g[:3, :]
+        _accel(ts, gb[:, :3], xi, u, *args, a[0])
+        k[0] = xi
+        for st in range(3):
+            c_k = 1.0 if st == 2 else 0.5
             for i in range(6):
-                th[i] = hs / 6.0 * (k[0, i] + 2 * k[1, i] + 2 * k[2, i] + k[3, i])
+                th[i] = c_k * hs * k[st, i]
+                xs[i] = xi[i] + c_k * hs * a[st, i]
             _exp_se3_into(th[0], th[1], th[2], th[3], th[4], th[5], ex)
-            _mul_pose(gb.copy(), ex, g[b, :3, :])
-            for i in range(6):
-                xi[b, i] = xb[i] + hs / 6.0 * (a[0, i] + 2 * a[1, i] + 2 * a[2, i] + a[3, i])
+            _mul_pose(gb, ex, gst)
+            _accel(ts + c_k * hs, gst[:, :3], xs, u, *args, a[st + 1])
+            _dexpinv(th, xs, k[st + 1])
+        for i in range(6):
+            th[i] = hs / 6.0 * (k[0, i] + 2 * k[1, i] + 2 * k[2, i] + k[3, i])
+        _exp_se3_into(th[0], th[1], th[2], th[3], th[4], th[5], ex)
+        _mul_pose(gb.copy(), ex, g[:3, :])
+        for i in range(6):
+            xi[i] = xi[i] + hs / 6.0 * (a[0, i] + 2 * a[1, i] + 2 * a[2, i] + a[3, i])
+
+
+@_njit
+def rkmk4_se3(t, h, substeps, g, xi, u, inertia_diag, inertia_osc, inertia_period, gravity, com, drag,
+              dist_amp, dist_period, fault_mask, fault_start, fault_base, fault_amp, fault_period):
+    """model.step_rkmk4 for every body, in place on g (B,4,4) and xi (B,6)."""
+    for b in range(g.shape[0]):
+        _rkmk4_body(t, h, substeps, g[b], xi[b], u[b], inertia_diag[b], inertia_osc[b], inertia_period, gravity,
+                    com[b], drag[b], dist_amp[b], dist_period, fault_mask[b], fault_start[b], fault_base[b],
+                    fault_amp[b], fault_period)
+
+
+def _rkmk4_parallel():
+    if numba is None:
+        return rkmk4_se3
+
+    @numba.njit(cache=True, parallel=True, nogil=True)
+    def rkmk4_se3_parallel(t, h, substeps, g, xi, u, inertia_diag, inertia_osc, inertia_period, gravity, com, drag,
+                           dist_amp, dist_period, fault_mask, fault_start, fault_base, fault_amp, fault_period):
+        """rkmk4_se3 with the bodies spread over threads (same per-body code, same numbers)."""
+        for b in numba.prange(g.shape[0]):
+            _rkmk4_body(t, h, substeps, g[b], xi[b], u[b], inertia_diag[b], inertia_osc[b], inertia_period,
+                        gravity, com[b], drag[b], dist_amp[b], dist_period, fault_mask[b], fault_start[b],
+                        fault_base[b], fault_amp[b], fault_period)
+    return rkmk4_se3_parallel
+
+
+rkmk4_se3_parallel = _rkmk4_parallel()
 
 
 @_njit

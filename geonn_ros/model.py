@@ -147,8 +147,8 @@ def step_rkmk4(model: RigidBodyModel, t, h, g, xi, u, substeps: int = 1, backend
     """
     if backend != 'numpy' and fast.HAVE_NUMBA:
         g, xi = np.array(g, dtype=float), np.array(xi, dtype=float)
-        fast.rkmk4_se3(float(t), float(h), int(substeps), g, xi, np.ascontiguousarray(u, dtype=float),
-                       *model.kernel_args())
+        kernel = fast.rkmk4_se3_parallel if g.shape[0] >= fast.PARALLEL_MIN_AGENTS else fast.rkmk4_se3
+        kernel(float(t), float(h), int(substeps), g, xi, np.ascontiguousarray(u, dtype=float), *model.kernel_args())
         return g, xi
     hs = h / substeps
     for s in range(substeps):

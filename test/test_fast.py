@@ -103,3 +103,30 @@ def test_closed_loop_short_horizon_matches_numpy(sc, monkeypatch):
     scale = np.abs(b.history['u']).max()
     assert np.abs(a.history['u'] - b.history['u']).max() <= 1e-9 * scale
     assert np.abs(a.history['g'] - b.history['g']).max() <= 1e-9
+
+
+def test_parallel_kernels_give_the_serial_numbers(sc):
+    """Large teams use the prange drivers: the same per-agent code, bit for bit."""
+    big = sc.generated(20)
+    ids = big.agent_ids
+    V0 = np.stack([big.initial_V(i) for i in ids])
+    rng = np.random.default_rng(9)
+    states = []
+    for kernel in (fast.nn_step_se3, fast.nn_step_se3_parallel):
+        c = NNController(SE3, big.error_function(), big.gains, big.nn, big.dt, V0, backend='numba')
+        r = np.random.default_rng(9)
+        for _ in range(5):
+            args = [np.ascontiguousarray(a) for a in near_identity_inputs(r, len(ids))]
+            kernel(c.W, c.V, c.grad_W_g, c.g_star, c.xi_star, c._first, *args, c.err_fn.chi, c.err_fn.K,
+                   c.gains.A, c.A_inv, c._sp, c._u, c._mon)
+        states.append((c.W.copy(), c.V.copy(), c.grad_W_g.copy(), c._u.copy()))
+    for x, y in zip(*states):
+        assert np.array_equal(x, y)
+    m = big.agent_model()
+    g, xi, u = SE3.exp(rng.normal(size=(20, 6))), rng.normal(size=(20, 6)), rng.normal(size=(20, 6))
+    outs = []
+    for kernel in (fast.rkmk4_se3, fast.rkmk4_se3_parallel):
+        gg, xx = g.copy(), xi.copy()
+        kernel(5.0, 1e-3, 1, gg, xx, u, *m.kernel_args())
+        outs.append((gg, xx))
+    assert np.array_equal(outs[0][0], outs[1][0]) and np.array_equal(outs[0][1], outs[1][1])
