@@ -16,6 +16,7 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped, WrenchStamped
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
@@ -74,7 +75,8 @@ class AgentNode(Node):
                                        ('/leader/twist', 'twist', TwistStamped, ma.twist_to_xi),
                                        ('/leader/accel', 'accel', AccelStamped, ma.accel_to_dxi)):
             self.create_subscription(typ, topic, self._lead_cb(kind, conv), LOCKSTEP_QOS)
-        self.create_timer(0.5, self._watchdog)
+        # wall (steady) clock: on sim time the watchdog would stop with the /clock it watches for
+        self.create_timer(0.5, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     # --- inputs ------------------------------------------------------------------------
     @staticmethod
