@@ -5,7 +5,10 @@ which no controller subscribes to); applies /agent_<id>/wrench.
 
 Lockstep (default): for step k it publishes /clock = t_k and every agent's state at t_k, waits
 until every agent's wrench stamped t_k has arrived, integrates to t_{k+1}, and goes on. A wrench
-missing after ``wrench_timeout`` [s] wall time is applied as zero, counted and warned about.
+missing after ``wrench_timeout`` [s] wall time is applied as zero, counted and warned about;
+after ``lost_after`` such timeouts in a row the plant stops waiting for that agent (zero wrench,
+a missed step each step) until a wrench of it arrives again, so a dead agent costs the others
+``lost_after * wrench_timeout`` once, not ``wrench_timeout`` every step.
 ``realtime:=true``: steps on a wall-clock timer, applies the latest wrench of each agent (zero-
 order hold) and counts a missed deadline when an agent's wrench for the previous step is late.
 """
@@ -38,6 +41,8 @@ class PlantNode(Node):
                                 read_only=True)
         self.wrench_timeout = declare(self, 'wrench_timeout', 2.0,
                                       'lockstep: apply zero after waiting this long for a wrench [s]', 0.001, 3600.0)
+        self.lost_after = declare(self, 'lost_after', 3, 'lockstep: stop waiting for an agent after this many '
+                                  'wrench timeouts in a row, until it answers again', 1, 1000000)
         self.startup_timeout = declare(self, 'startup_timeout', 60.0, 'wait this long for the graph [s]', 0.1, 3600.0)
         self.summary_out = declare(self, 'summary_out', '', 'write the run summary JSON here on exit')
         self.truth_every = declare(self, 'truth_every', 10, 'publish ground truth every n steps', 1, 100000)
@@ -49,6 +54,8 @@ class PlantNode(Node):
         self.k = 0
         self.u = np.zeros((len(self.ids), 6))
         self.got = np.zeros(len(self.ids), bool)
+        self.late = np.zeros(len(self.ids), int)         # wrench timeouts in a row
+        self.lost = np.zeros(len(self.ids), bool)        # not waited for (until it answers again)
         self.missed = {i: 0 for i in self.ids}
         self.bad = {i: 0 for i in self.ids}
         self.done_future = Future()
@@ -134,11 +141,17 @@ class PlantNode(Node):
                 self.u[idx] = u
                 self.got[idx] = True
                 return
-            if self.started is None or stamp != self.k * self.dt_ns or self.got[idx]:
+            if self.started is None:
+                return
+            if self.lost[idx]:
+                self.lost[idx] = False
+                self.get_logger().info(f'agent_{self.ids[idx]} answers again; waiting for it from now on')
+            if stamp != self.k * self.dt_ns or self.got[idx]:
                 return                                   # stale (after a timeout) or duplicate
             self.u[idx] = u
             self.got[idx] = True
-            if self.got.all():
+            self.late[idx] = 0
+            if (self.got | self.lost).all():
                 self._advance()
         return cb
 
@@ -147,15 +160,22 @@ class PlantNode(Node):
             return
         if time.monotonic() - self.step_published > self.wrench_timeout:
             late = [i for idx, i in enumerate(self.ids) if not self.got[idx]]
-            for idx, i in enumerate(self.ids):
-                if not self.got[idx]:
-                    self.missed[i] += 1
-                    self.u[idx] = 0.0
             self.get_logger().warning(f't={self.k * self.dt_ns / 1e9:.6f} s: no wrench from agents {late} within '
                                       f'{self.wrench_timeout} s; applying zero and going on', throttle_duration_sec=2.0)
+            for idx, i in enumerate(self.ids):
+                if not self.got[idx] and not self.lost[idx]:
+                    self.late[idx] += 1
+                    if self.late[idx] >= self.lost_after:
+                        self.lost[idx] = True
+                        self.get_logger().warning(f'agent_{i}: {self.late[idx]} wrench timeouts in a row; no longer '
+                                                  'waiting for it (zero wrench) until it answers again')
             self._advance()
 
     def _advance(self):
+        for idx, i in enumerate(self.ids):
+            if not self.got[idx]:                        # timed out or lost: zero wrench, one missed step
+                self.missed[i] += 1
+                self.u[idx] = 0.0
         t = step_time(self.k, self.dt_ns)
         self.plant.advance(t, self.scenario.dt, self.u)
         self.k += 1
