@@ -55,6 +55,7 @@ class AgentNode(Node):
         self.ctrl = make_controller(self.controller_name, sc, [self.id])
         self.formation = Formation(sc.agent(self.id).offset[None])
         self.metrics = MetricsAccumulator([self.id], sc.settle_time, sc.diverge_pos_err)
+        self._warm_up(sc)                                 # before the graph sees us (the plant waits for it)
         name = f'agent_{self.id}'
         self.frame = name
         self.own = {}                                     # stamp -> {'pose': g | str, 'twist': xi | str}
@@ -77,6 +78,22 @@ class AgentNode(Node):
             self.create_subscription(typ, topic, self._lead_cb(kind, conv), LOCKSTEP_QOS)
         # wall (steady) clock: on sim time the watchdog would stop with the /clock it watches for
         self.create_timer(0.5, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _warm_up(self, sc):
+        """First calls of the compiled kernels load them (~0.1 s); do it on throwaway copies now,
+        so the first lockstep step is as quick as the others (and within the plant's wrench_timeout)."""
+        a = sc.agent(self.id)
+        g, xi = a.g0[None], a.xi0[None]
+        g = ma.pose_to_matrix(ma.matrix_to_pose_stamped(g[0], 0))[None]
+        xi = ma.twist_to_xi(ma.xi_to_twist_stamped(xi[0], 0))[None]
+        g_d, xi_d, dxi_d = self.formation.desired(np.eye(4), np.zeros(6), ma.accel_to_dxi(ma.dxi_to_accel_stamped(
+            np.zeros(6), 0)))
+        ctrl = make_controller(self.controller_name, sc, [self.id])
+        u = ctrl.step(0.0, g, xi, g_d, xi_d, dxi_d)
+        ctrl.monitor()
+        tracking_errors(SE3, g, xi, g_d, xi_d)
+        MetricsAccumulator([self.id], sc.settle_time, sc.diverge_pos_err).update(0.0, g, xi, g_d, xi_d, u)
+        ma.u_to_wrench_stamped(np.zeros(6), 0)
 
     # --- inputs ------------------------------------------------------------------------
     @staticmethod

@@ -25,6 +25,9 @@ class LeaderNode(Node):
         self.lead_steps = declare(self, 'lead_steps', 1, 'steps published ahead of /clock', 0, 100)
         self.scenario = declare_scenario(self, config)
         self.leader = Leader(self.scenario)
+        warm = Leader(self.scenario)                      # load the compiled kernels now, not in step 0
+        warm.control(0.0)
+        warm.advance(0.0, self.scenario.dt)
         self.dt_ns = self.scenario.dt_ns
         self.next_k = 0                                   # next step whose state is not yet published
         self.pub_pose = self.create_publisher(PoseStamped, '/leader/pose', LOCKSTEP_QOS)
