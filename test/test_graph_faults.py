@@ -1,0 +1,257 @@
+"""Faults and bad input on the real node processes (SPEC 5: one line on stderr, exit 2; SPEC 6).
+
+- an agent id not in the config, a parameter out of range: one clear line naming it, exit 2;
+- NaN / non-unit quaternion / inf in a received message: zero wrench (never NaN on a topic),
+  an ERROR on /diagnostics, recovery with the next good sample (single agent node driven by a
+  probe that plays plant and leader step by step);
+- a silent leader: the agent waits, warns on stderr, publishes no wrench;
+- an agent SIGKILLed mid-run: the plant goes on after its wrench_timeout, the other agents
+  finish unaffected, the plant's summary counts the killed agent's missed steps.
+"""
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped, WrenchStamped
+from rosgraph_msgs.msg import Clock
+from test_graph import CONFIG, IDS, METRICS, ROOT, UP_TIMEOUT, Probe, log_of, start_graph, wait_stepping, write_config
+
+import msg_adapters as ma
+from geonn_ros.metrics import Formation
+from geonn_ros.ros.launcher import ProcessGroup, ros_env
+from geonn_ros.run import node_argv
+from geonn_ros.scenario import load_scenario
+from geonn_ros.sim import Leader, make_controller
+
+DT_NS = 1_000_000
+
+
+def _run_to_exit(tmp_path, kind: str, params: dict, timeout: float = 30.0):
+    """Start one node, wait for it to exit; (exit code, stderr text)."""
+    with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group:
+        group.start(kind, node_argv(kind, params))
+        rc = group.wait_for(kind, timeout=timeout)[kind]
+    return rc, group.children[kind].stderr_path.read_text(errors='replace')
+
+
+def _one_clear_line(err: str) -> str:
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1, f'expected one line on stderr, got:\n{err}'
+    assert 'Traceback' not in err
+    return lines[0]
+
+
+# ----------------------------------------------------------------------------------------------
+# (a) agent ids not in the config, (e) parameters out of range: rejected by name, exit 2
+
+@pytest.mark.parametrize('kind,params,needle', [
+    ('agent', {'id': 7}, '`id` = 7 is not an agent'),
+    ('plant', {'agent_ids': [1, 7]}, 'agent id 7 is not in'),
+    ('agent', {'id': 1, 'nn.rho1': -5.0}, '`nn.rho1` rejected'),
+    ('agent', {'id': 1, 'dt': 5.0}, '`dt` rejected'),
+    ('plant', {'dt': 5.0}, '`dt` rejected'),
+    ('leader', {'dt': 5.0}, '`dt` rejected'),
+    ('plant', {'wrench_timeout': -1.0}, '`wrench_timeout` rejected'),
+    ('agent', {'id': 1, 'duration': float('nan')}, '`duration`'),
+], ids=['agent-id-7', 'plant-ids-1-7', 'agent-rho1', 'agent-dt', 'plant-dt', 'leader-dt', 'plant-timeout',
+        'agent-nan'])
+def test_bad_parameter_is_one_line_and_exit_2(tmp_path, kind, params, needle):
+    rc, err = _run_to_exit(tmp_path, kind, {'config': str(CONFIG), **params})
+    assert rc == 2, err
+    line = _one_clear_line(err)
+    assert line.startswith(f'{kind}: error:') and needle in line, line
+
+
+# ----------------------------------------------------------------------------------------------
+# (b) bad samples into one agent node; (c) silent leader
+
+class AgentDriver:
+    """Plays plant and leader for agent <aid>: publishes its five inputs of stamp k, collects the outputs."""
+
+    def __init__(self, probe: Probe, aid: int = 1):
+        self.probe, self.aid = probe, aid
+        sc = load_scenario(CONFIG)
+        self.leader = Leader(sc)
+        self.dt = sc.dt
+        self.g = sc.agent(aid).g0.copy()
+        self.reference = make_controller('nn', sc, [aid])       # the agent's law, in this process
+        self.formation = Formation(sc.agent(aid).offset[None])
+        self.pubs = {
+            'pose': probe.publisher(PoseStamped, f'/agent_{aid}/pose'),
+            'twist': probe.publisher(TwistStamped, f'/agent_{aid}/twist'),
+            'lpose': probe.publisher(PoseStamped, '/leader/pose'),
+            'ltwist': probe.publisher(TwistStamped, '/leader/twist'),
+            'laccel': probe.publisher(AccelStamped, '/leader/accel'),
+        }
+        self.wrench = probe.collect(WrenchStamped, f'/agent_{aid}/wrench')
+        self.diag = probe.collect(DiagnosticArray, '/diagnostics')
+
+    def wait_matched(self, timeout=UP_TIMEOUT):
+        self.probe.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in self.pubs.values())
+                              and self.probe.node.count_publishers(f'/agent_{self.aid}/wrench') >= 1,
+                              timeout, f'agent_{self.aid} matched')
+        self.probe.spin_for(0.5)                  # let the reverse direction of each pair match too
+
+    def messages(self, k: int) -> dict:
+        """Good inputs of step k (leader on its real trajectory; the agent at rest at its start)."""
+        t, stamp = k * self.dt, k * DT_NS
+        dxi0 = self.leader.control(t)
+        msgs = {'pose': ma.matrix_to_pose_stamped(self.g, stamp),
+                'twist': ma.xi_to_twist_stamped(np.zeros(6), stamp),
+                'lpose': ma.matrix_to_pose_stamped(self.leader.g[0], stamp),
+                'ltwist': ma.xi_to_twist_stamped(self.leader.xi[0], stamp),
+                'laccel': ma.dxi_to_accel_stamped(dxi0[0], stamp)}
+        self.leader.advance(t, self.dt)
+        return msgs
+
+    def reference_u(self, k: int, msgs: dict) -> np.ndarray:
+        """The wrench the agent must answer good inputs ``msgs`` of step k with (same decoding, same law)."""
+        g, xi = ma.pose_to_matrix(msgs['pose'])[None], ma.twist_to_xi(msgs['twist'])[None]
+        g_d, xi_d, dxi_d = self.formation.desired(ma.pose_to_matrix(msgs['lpose']), ma.twist_to_xi(msgs['ltwist']),
+                                                  ma.accel_to_dxi(msgs['laccel']))
+        return self.reference.step(k * self.dt, g, xi, g_d, xi_d, dxi_d)[0]
+
+    def publish(self, msgs: dict, only=None) -> None:
+        for key, msg in msgs.items():
+            if only is None or key in only:
+                self.pubs[key].publish(msg)
+
+    def wrench_at(self, k: int, timeout: float = 10.0) -> np.ndarray:
+        def find():
+            for _, m in self.wrench:
+                if ma.header_ns(m) == k * DT_NS:
+                    return m
+        m = self.probe.spin_until(find, timeout, f'wrench of step {k}')
+        u = np.array([m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z,
+                      m.wrench.force.x, m.wrench.force.y, m.wrench.force.z])
+        return u
+
+    def statuses_at(self, k: int, timeout: float = 5.0) -> list:
+        def find():
+            return [s for _, a in self.diag if ma.header_ns(a) == k * DT_NS for s in a.status
+                    if s.hardware_id == f'agent_{self.aid}']
+        return self.probe.spin_until(find, timeout, f'diagnostics of step {k}')
+
+
+def _nan_position(m):
+    m.pose.position.y = float('nan')
+    return m
+
+
+def _double_quaternion(m):
+    q = m.pose.orientation
+    q.x, q.y, q.z, q.w = 0.0, 0.0, 0.0, 2.0               # |q| = 2
+    return m
+
+
+def _inf_twist(m):
+    m.twist.linear.z = float('inf')
+    return m
+
+
+BAD = {3: ('pose', _nan_position), 6: ('lpose', _double_quaternion), 9: ('ltwist', _inf_twist)}
+
+
+def test_bad_samples_give_zero_wrench_error_and_recovery(tmp_path):
+    with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
+        drv = AgentDriver(probe)
+        group.start('agent_1', node_argv('agent', {'config': str(CONFIG), 'id': 1, 'monitor_every': 1},
+                                         remap_name='agent_1'))
+        drv.wait_matched()
+        wrenches, expected = {}, {}
+        for k in range(12):
+            msgs = drv.messages(k)
+            if k in BAD:
+                key, spoil = BAD[k]
+                msgs[key] = spoil(msgs[key])
+                expected[k] = np.zeros(6)                   # and no learning step
+            else:
+                expected[k] = drv.reference_u(k, msgs)
+            drv.publish(msgs)
+            wrenches[k] = drv.wrench_at(k)
+        for k, u in wrenches.items():
+            assert np.all(np.isfinite(u)), f'step {k}: non-finite wrench {u}'
+            levels = {s.level for s in drv.statuses_at(k)}
+            if k in BAD:
+                assert np.all(u == 0.0), f'step {k} (bad {BAD[k][0]}): wrench {u}, expected zero'
+                assert levels == {DiagnosticStatus.ERROR}, f'step {k}: levels {levels}'
+            else:
+                assert DiagnosticStatus.ERROR not in levels, f'step {k}: ERROR after good input'
+            # recovery: after each bad sample the law goes on exactly as if that step had not been there
+            np.testing.assert_allclose(u, expected[k], rtol=0, atol=1e-9, err_msg=f'step {k}')
+        assert np.linalg.norm(wrenches[11]) > 0.0
+        errors = [s.message for _, a in drv.diag for s in a.status if s.level == DiagnosticStatus.ERROR]
+        assert any('pose' in m.lower() or 'finite' in m.lower() for m in errors), errors
+        assert all(np.all(np.isfinite(ma.wrench_to_u(m))) for _, m in drv.wrench)   # nothing non-finite ever
+        assert group['agent_1'].poll() is None, 'agent died on bad input'
+        codes = group.stop()
+    assert codes == {'agent_1': 0}
+    err = log_of(group, 'agent_1')
+    assert 'Traceback' not in err and 'bad input' in err
+
+
+def test_silent_leader_agent_waits_and_warns(tmp_path):
+    with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
+        drv = AgentDriver(probe)
+        clock_pub = probe.publisher(Clock, '/clock')
+        group.start('agent_1', node_argv('agent', {'config': str(CONFIG), 'id': 1, 'leader_timeout': 0.3},
+                                         remap_name='agent_1'))
+        drv.wait_matched()
+        msgs = drv.messages(0)
+        clock_pub.publish(ma.ns_to_clock(0))
+        drv.publish(msgs, only=('pose', 'twist'))          # own state only: the leader stays silent
+        probe.spin_until(lambda: 'no leader state' in log_of(group, 'agent_1'), 10.0, 'leader warning on stderr')
+        assert drv.wrench == [], 'agent published a wrench without the leader'
+        assert group['agent_1'].poll() is None
+        drv.publish(msgs, only=('lpose', 'ltwist', 'laccel'))   # the leader speaks: the agent acts
+        np.testing.assert_allclose(drv.wrench_at(0), drv.reference_u(0, msgs), rtol=0, atol=1e-9)
+        codes = group.stop()
+    assert codes == {'agent_1': 0}
+    warning = [ln for ln in log_of(group, 'agent_1').splitlines() if 'no leader state' in ln]
+    assert warning and 'WARN' in warning[0], warning
+
+
+# ----------------------------------------------------------------------------------------------
+# (d) an agent SIGKILLed mid-run
+
+def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
+    config = write_config(tmp_path / 'kill.yaml', settle_time=0.3, duration=1.0)
+    sim = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', str(config), '--json'],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert sim.returncode == 0, sim.stderr
+    ref = {a['id']: a for a in json.loads(sim.stdout)['agents']}
+    killed = 2
+    with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
+        clock = probe.collect(Clock, '/clock')
+        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.2})
+        wait_stepping(probe, clock, group, min_t=0.2)
+        group.children[f'agent_{killed}'].signal_group(signal.SIGKILL)
+        t_kill = ma.clock_to_ns(clock[-1][1]) / 1e9
+        rc = group.wait_for('plant', timeout=60.0)['plant']
+        assert rc == 0, log_of(group, 'plant')
+        codes = group.stop()
+    assert codes[f'agent_{killed}'] == -signal.SIGKILL
+    assert all(rc == 0 for n, rc in codes.items() if n != f'agent_{killed}'), codes
+    summary = json.loads((tmp_path / 'plant.json').read_text())
+    assert summary['steps'] == summary['steps_planned'] == 1000
+    missed = summary['missed_steps']
+    assert all(missed[str(i)] == 0 for i in IDS if i != killed), missed
+    # every step after the kill is missed (the plant saw /clock up to t_kill before it)
+    assert 1000 - round(t_kill * 1000) - 5 <= missed[str(killed)] <= 1000 - 1, (missed, t_kill)
+    assert 'no wrench from agents [2]' in log_of(group, 'plant')
+    assert not (tmp_path / f'agent_{killed}.json').exists()
+    for i in IDS:
+        if i == killed:
+            continue
+        got = json.loads((tmp_path / f'agent_{i}.json').read_text())
+        assert got['steps'] == 1000 and got['bad_input_steps'] == 0
+        for key in METRICS:              # decentralized: the others' closed loops are the simulator's
+            assert got[key] is not None and math.isfinite(got[key])
+            assert got[key] == pytest.approx(ref[i][key], rel=0, abs=1e-9), (i, key)
