@@ -35,8 +35,17 @@ def build_parser():
     parser = _Parser(prog='geonn-ros', description='Geometric fault-tolerant NN formation control on SE(3).')
     sub = parser.add_subparsers(dest='command', required=True, parser_class=_Parser)
     _add_sim(sub)
-    from . import run
+    from . import replay, report, run, verify
     run.add_arguments(sub)
+    report.add_arguments(sub)
+    replay.add_arguments(sub)
+    verify.add_arguments(sub)
+    try:
+        from .nodes import recorder
+    except ImportError:                                   # no rclpy here: no recorder subcommand
+        recorder = None
+    if recorder is not None:
+        recorder.add_arguments(sub)
     return parser
 
 

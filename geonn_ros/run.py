@@ -34,6 +34,55 @@ def node_argv(kind: str, params: dict, remap_name: str | None = None) -> list[st
     return argv
 
 
+def yaml_string(text: str) -> str:
+    """A ``-p name:=value`` value that ROS's YAML parser reads back as the string ``text``."""
+    return "'" + text.replace("'", "''") + "'"
+
+
+def start_recorder(group, record: str, common: dict, tmp: Path, run_info: dict, timeout: float = 60.0) -> None:
+    """Start the recorder and wait until it has subscribed to the graph's topics (its ready file)."""
+    ready = tmp / 'recorder.ready'
+    group.start('recorder', node_argv('recorder', {**common, 'output': str(Path(record).resolve()),
+                                                   'controller': run_info['controller'],
+                                                   'realtime': bool(run_info['realtime']),
+                                                   'run_info': yaml_string(json.dumps(run_info)),
+                                                   'ready_file': str(ready),
+                                                   'status_file': str(tmp / 'recorder.status')}))
+    deadline = time.monotonic() + timeout
+    while not ready.exists():
+        rc = group['recorder'].poll()
+        if rc is not None:
+            raise RuntimeError(f'the recorder exited with status {rc} before it was ready (logs: {group.log_dir})')
+        if time.monotonic() > deadline:
+            raise TimeoutError(f'the recorder was not ready within {timeout:.0f} s (logs: {group.log_dir})')
+        time.sleep(0.05)
+
+
+def wait_recorder_matched(group, tmp: Path, ids, timeout: float = 30.0) -> None:
+    """Wait until the recorder is matched with the plant's and the leader's publishers.
+
+    The plant steps once the agents are up; started after this, they cannot let it publish into
+    a recorder that has not discovered it yet (its first messages would be lost).
+    """
+    status = tmp / 'recorder.status'
+    topics = ['/clock', '/leader/pose', '/leader/twist', '/leader/accel']
+    topics += [f'{pre}agent_{i}/{k}' for i in ids for pre, k in (('/', 'pose'), ('/', 'twist'), ('/plant/', 'truth'))]
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            matched = json.loads(status.read_text())['matched_publishers']
+            if all(matched.get(t, 0) >= 1 for t in topics):
+                time.sleep(0.2)                           # the publishers' side of the match settles too
+                return
+        except (OSError, ValueError, KeyError):
+            pass
+        if group['recorder'].poll() is not None:
+            raise RuntimeError(f'the recorder exited with status {group["recorder"].poll()} (logs: {group.log_dir})')
+        time.sleep(0.05)
+    print(f'geonn-ros run: warning: the recorder did not see every publisher within {timeout:.0f} s; '
+          'the first messages may be missing from the recording', file=sys.stderr)
+
+
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False) -> dict:
@@ -48,18 +97,25 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     timeout = timeout if timeout is not None else 120.0 + expected
     t0 = time.perf_counter()
     failed = []
+    rec_group = ProcessGroup(env=env, log_dir=logs)      # stopped after the rest: it drains last
     try:
-        with ProcessGroup(env=env, log_dir=logs) as group:
+        with rec_group, ProcessGroup(env=env, log_dir=logs) as group:
             if record:
-                group.start('recorder', node_argv('recorder', {**common, 'output': str(Path(record).resolve())}))
+                start_recorder(rec_group, record, common, tmp, {'controller': controller, 'realtime': realtime,
+                                                                'agent_ids': list(ids), 'overrides': overrides or {}})
             group.start('leader', node_argv('leader', common))
+            if record:                                    # the plant first: nothing moves before the agents are up
+                group.start('plant', node_argv('plant', {**common, 'realtime': realtime,
+                                                         'summary_out': str(tmp / 'plant.json')}))
+                wait_recorder_matched(rec_group, tmp, ids)
             for i in ids:
                 group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i, 'controller': controller,
                                                               'realtime': realtime,
                                                               'metrics_out': str(tmp / f'agent_{i}.json')},
                                                     remap_name=f'agent_{i}'))
-            group.start('plant', node_argv('plant', {**common, 'realtime': realtime,
-                                                     'summary_out': str(tmp / 'plant.json')}))
+            if not record:
+                group.start('plant', node_argv('plant', {**common, 'realtime': realtime,
+                                                         'summary_out': str(tmp / 'plant.json')}))
             deadline = time.monotonic() + timeout
             while group['plant'].poll() is None:
                 if time.monotonic() > deadline:
@@ -72,6 +128,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
                     progress(time.perf_counter() - t0)
                 time.sleep(0.1)
             codes = group.stop()
+            codes.update(rec_group.stop())
         for name, rc in codes.items():
             if rc != 0 and name not in failed:
                 failed.append(name)

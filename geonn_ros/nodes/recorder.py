@@ -1,0 +1,321 @@
+"""Recorder node: every topic of the graph, as serialized CDR, into one rosbag2-compatible MCAP file.
+
+``python -m geonn_ros.nodes.recorder --ros-args -p output:=run.mcap -p config:=config/paper.yaml``
+
+- Topics: subscribes up front to the topics the config implies (``/clock``, ``/leader/*``,
+  ``/agent_<id>/pose|twist|wrench|monitor``, ``/plant/agent_<id>/truth``, ``/diagnostics``) and
+  polls the graph every ``discovery_period`` [s] for anything else. Raw (``raw=True``): the bytes
+  go to the file unchanged. Reliable, volatile, KEEP_LAST ``qos_depth`` (>= 100), so a recorder
+  that falls behind for a while loses nothing in lockstep.
+- Time: ``log_time`` is sim time: the header stamp for types with a ``std_msgs/Header`` first,
+  the ``/clock`` value for ``rosgraph_msgs/Clock``, ``data[0]`` (t [s]) for the monitor and truth
+  arrays, and the latest ``/clock`` for any other headerless type. ``publish_time`` is the
+  wall-clock receive time [ns since the epoch].
+- Metadata (``geonn_ros`` record, written when the file opens): the config YAML text, the
+  effective scenario parameters (JSON, after ``-p`` overrides), the recorder's parameters,
+  ``controller``, ``realtime`` and ``run_info`` (JSON from the orchestrator). A second record at
+  close adds the wall time and message counts.
+- Ready: once subscribed, it writes ``ready_file`` (JSON), and keeps ``status_file`` (JSON) up
+  to date with the number of publishers matched per topic, so that ``geonn-ros run`` can hold
+  back the agents (and so the plant's first step) until the recorder is matched with the plant
+  and the leader: DDS discovery between two processes can lag behind the plant's own graph check,
+  and a volatile subscription misses whatever is published before it is matched.
+- Shutdown (SIGINT/SIGTERM): whatever already sits in the subscriptions' queues is taken and
+  written, then the file is finalized (summary, statistics, rosbag2 metadata). After SIGKILL the
+  file is readable up to its last flushed chunk (``flush_period`` [s]).
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import struct
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..bag import BagError, BagWriter, Qos, normalize_type_name
+from ..bag import _message_class as message_class
+from ..scenario import read_params_file
+from .common import NodeConfigError, declare, declare_scenario, default_config_path, run_node
+
+_STAMP_LE, _STAMP_BE = struct.Struct('<iI'), struct.Struct('>iI')
+_ARRAY_T_TOPIC = re.compile(r'^/(agent_\d+/monitor|plant/agent_\d+/truth)$')
+
+# How a message's log time is found (see the module docstring).
+HEADER, CLOCK, ARRAY_T, LATEST_CLOCK = 'header', 'clock', 'array_t', 'latest_clock'
+
+
+def known_topics(agent_ids) -> dict[str, str]:
+    """The graph's topics (SPEC section 6) for these agents: ``{topic: pkg/msg/Type}``."""
+    topics = {'/clock': 'rosgraph_msgs/msg/Clock', '/leader/pose': 'geometry_msgs/msg/PoseStamped',
+              '/leader/twist': 'geometry_msgs/msg/TwistStamped', '/leader/accel': 'geometry_msgs/msg/AccelStamped',
+              '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
+    for i in agent_ids:
+        topics.update({f'/agent_{i}/pose': 'geometry_msgs/msg/PoseStamped',
+                       f'/agent_{i}/twist': 'geometry_msgs/msg/TwistStamped',
+                       f'/agent_{i}/wrench': 'geometry_msgs/msg/WrenchStamped',
+                       f'/agent_{i}/monitor': 'std_msgs/msg/Float64MultiArray',
+                       f'/plant/agent_{i}/truth': 'std_msgs/msg/Float64MultiArray'})
+    return topics
+
+
+def time_source(topic: str, type_name: str, cls) -> str:
+    """Which of HEADER, CLOCK, ARRAY_T, LATEST_CLOCK gives this topic's log time."""
+    if type_name == 'rosgraph_msgs/msg/Clock':
+        return CLOCK
+    fields = list(cls.get_fields_and_field_types().items())
+    if fields and fields[0] == ('header', 'std_msgs/Header'):
+        return HEADER
+    if type_name == 'std_msgs/msg/Float64MultiArray' and _ARRAY_T_TOPIC.match(topic):
+        return ARRAY_T
+    return LATEST_CLOCK
+
+
+def cdr_leading_stamp_ns(data: bytes) -> int | None:
+    """builtin_interfaces/Time at the start of a CDR payload (header stamp, Clock.clock) [ns]."""
+    if len(data) < 12:
+        return None
+    sec, nanosec = (_STAMP_LE if data[1] & 1 else _STAMP_BE).unpack_from(data, 4)
+    if nanosec >= 1_000_000_000:
+        return None
+    return sec * 1_000_000_000 + nanosec
+
+
+class _StopRequest:
+    """What run_node polls as ``done_future``: set by SIGINT/SIGTERM, never raises in a callback."""
+
+    def __init__(self):
+        self.requested = False
+
+    def done(self) -> bool:
+        return self.requested
+
+
+class RecorderNode(Node):
+    def __init__(self):
+        super().__init__('recorder', enable_rosout=False)
+        self.t_wall0 = time.time()
+        # A KeyboardInterrupt raised inside a write could leave a chunk half built: replace rclpy's
+        # SIGINT/SIGTERM handling by a flag that ends the spin loop between callbacks.
+        self.done_future = _StopRequest()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+        self.output = declare(self, 'output', '', 'MCAP file to write (created; parents too)', read_only=True)
+        config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
+        self.controller = declare(self, 'controller', '', 'controller the agents run (nn | pd), for the metadata',
+                                  read_only=True)
+        realtime = declare(self, 'realtime', False, 'the run steps on wall time (metadata only)', read_only=True)
+        run_info = declare(self, 'run_info', '{}', 'JSON object from the orchestrator, kept in the metadata',
+                           read_only=True)
+        self.ready_file = declare(self, 'ready_file', '', 'write this file (JSON) once subscribed', read_only=True)
+        self.status_file = declare(self, 'status_file', '', 'keep the matched publisher count per topic here (JSON)',
+                                   read_only=True)
+        self.qos_depth = declare(self, 'qos_depth', 1000, 'KEEP_LAST depth of every subscription', 100, 1000000,
+                                 read_only=True)
+        period = declare(self, 'discovery_period', 0.5, 'poll the graph for new topics this often [s]', 0.01, 60.0)
+        flush_period = declare(self, 'flush_period', 1.0, 'flush the file at least this often [s] (wall)', 0.01, 3600.0)
+        compression = declare(self, 'compression', 'none', 'chunk compression: none | lz4 | zstd', read_only=True)
+        if not self.output:
+            raise NodeConfigError('recorder: parameter `output` (the MCAP file to write) is required')
+        try:
+            info = json.loads(run_info)
+            if not isinstance(info, dict):
+                raise ValueError('not an object')
+        except ValueError as exc:
+            raise NodeConfigError(f'recorder: parameter `run_info` must be a JSON object ({exc})') from None
+        self.scenario = sc = declare_scenario(self, config)
+        flat = {k: self.get_parameter(k).value for k in read_params_file(config)}
+        params = {k: (list(v) if isinstance(v, (list, tuple)) or type(v).__name__ == 'array' else v)
+                  for k, v in flat.items()}
+        try:
+            config_text = Path(config).read_text()
+        except OSError as exc:
+            raise NodeConfigError(f'recorder: cannot read config {config}: {exc.strerror}') from None
+        metadata = {
+            'config_yaml': config_text, 'config_path': str(Path(config).resolve()),
+            'parameters': json.dumps(params), 'controller': self.controller,
+            'realtime': 'true' if realtime else 'false', 'run_info': json.dumps(info),
+            'agent_ids': json.dumps(list(sc.agent_ids)), 'time_source': 'sim',
+            'recorder_parameters': json.dumps({'output': self.output, 'qos_depth': self.qos_depth,
+                                               'discovery_period': period, 'flush_period': flush_period,
+                                               'compression': compression}),
+            'started_utc': datetime.now(timezone.utc).isoformat(timespec='seconds'),
+        }
+        try:
+            self.bag = BagWriter(self.output, metadata, compression=compression, flush_period_s=flush_period)
+        except BagError as exc:
+            raise NodeConfigError(f'recorder: {exc}') from None
+        self.latest_clock = 0
+        self.counts: dict[str, int] = {}
+        self.subs = {}                                    # topic -> (subscription, type name)
+        self.skipped: set[str] = set()
+        self.closed = False
+        for topic, type_name in known_topics(sc.agent_ids).items():
+            self._subscribe(topic, type_name, Qos())
+        self._discover()
+        self.create_timer(period, self._discover)
+        self.matched: dict[str, int] = {}
+        if self.status_file:
+            self.create_timer(0.05, self._write_status)
+        if self.ready_file:
+            tmp = f'{self.ready_file}.tmp'
+            with open(tmp, 'w') as f:
+                json.dump({'pid': os.getpid(), 'output': self.output, 'topics': sorted(self.subs)}, f)
+            os.replace(tmp, self.ready_file)
+        self.get_logger().info(f'recording {len(self.subs)} topics to {self.output}')
+
+    # --- subscriptions -------------------------------------------------------------------
+    def _subscribe(self, topic: str, type_name: str, offered, best_effort: bool = False) -> None:
+        try:
+            type_name = normalize_type_name(type_name)
+            cls = message_class(type_name)
+            self.bag.add_topic(topic, type_name, offered)
+        except (BagError, ImportError, AttributeError, ValueError) as exc:
+            self.skipped.add(topic)
+            self.get_logger().warning(f'not recording {topic} ({type_name}): {exc}')
+            return
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.qos_depth,
+                         reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        source = time_source(topic, type_name, cls)
+        self.counts[topic] = 0
+        sub = self.create_subscription(cls, topic, self._callback(topic, source), qos, raw=True)
+        self.subs[topic] = (sub, source)
+
+    def _write_status(self) -> None:
+        """Rewrite ``status_file`` when the number of matched publishers of a topic changes."""
+        matched = {t: sub.get_publisher_count() for t, (sub, _) in self.subs.items()}
+        if matched != self.matched:
+            self.matched = matched
+            tmp = f'{self.status_file}.tmp'
+            with open(tmp, 'w') as f:
+                json.dump({'matched_publishers': matched}, f)
+            os.replace(tmp, self.status_file)
+
+    def _discover(self) -> None:
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self.subs or topic in self.skipped:
+                continue
+            if len(types) != 1:
+                self.skipped.add(topic)
+                self.get_logger().warning(f'not recording {topic}: more than one type {types}')
+                continue
+            infos = self.get_publishers_info_by_topic(topic)
+            if not infos:
+                continue                                  # only subscribers so far: wait for a publisher
+            offered = [Qos.from_rclpy(i.qos_profile) for i in infos]
+            best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT for i in infos)
+            self._subscribe(topic, types[0], offered, best_effort)
+            self.get_logger().info(f'discovered {topic} ({types[0]})')
+
+    def _callback(self, topic: str, source: str):
+        write = self.bag.write
+        counts = self.counts
+        time_ns = time.time_ns
+
+        if source == HEADER:
+            def cb(data):
+                stamp = cdr_leading_stamp_ns(data)
+                write(topic, data, self.latest_clock if stamp is None or stamp < 0 else stamp, time_ns())
+                counts[topic] += 1
+        elif source == CLOCK:
+            def cb(data):
+                stamp = cdr_leading_stamp_ns(data)
+                if stamp is not None and stamp >= 0:
+                    self.latest_clock = stamp
+                write(topic, data, self.latest_clock, time_ns())
+                counts[topic] += 1
+        elif source == ARRAY_T:
+            from rclpy.serialization import deserialize_message
+            from std_msgs.msg import Float64MultiArray
+
+            def cb(data):
+                stamp = self.latest_clock
+                try:
+                    values = deserialize_message(data, Float64MultiArray).data
+                    if len(values) and 0.0 <= values[0] < 9e9:
+                        stamp = int(round(values[0] * 1e9))
+                except Exception:                         # noqa: BLE001 - any undecodable array: latest /clock
+                    pass
+                write(topic, data, stamp, time_ns())
+                counts[topic] += 1
+        else:
+            def cb(data):
+                write(topic, data, self.latest_clock, time_ns())
+                counts[topic] += 1
+        return cb
+
+    # --- shutdown ------------------------------------------------------------------------
+    def _on_signal(self, signum, frame) -> None:
+        self.done_future.requested = True
+
+    def drain(self) -> int:
+        """Take and write what is still queued in the subscriptions (works after the context is shut down)."""
+        n = 0
+        for topic, (sub, _source) in self.subs.items():
+            cb = sub.callback
+            try:
+                with sub.handle:
+                    while True:
+                        taken = sub.handle.take_message(sub.msg_type, True)
+                        if taken is None:
+                            break
+                        cb(taken[0])
+                        n += 1
+            except Exception as exc:                      # noqa: BLE001 - never lose the file over one topic
+                self.get_logger().warning(f'could not drain {topic}: {exc}')
+        return n
+
+    def finish(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        drained = self.drain()
+        try:
+            self.bag.add_metadata({'finished_utc': datetime.now(timezone.utc).isoformat(timespec='seconds'),
+                                   'recorder_wall_s': f'{time.time() - self.t_wall0:.3f}',
+                                   'message_counts': json.dumps(self.counts)})
+            self.bag.close()
+        except BagError as exc:
+            print(f'recorder: error: {exc}', file=sys.stderr)
+            self.exit_code = 1
+            return
+        total = sum(self.counts.values())
+        print(f'recorder: wrote {total} messages on {len(self.counts)} topics to {self.output} '
+              f'({drained} taken at shutdown)', file=sys.stderr)
+
+
+def main(args=None):
+    return run_node(lambda executor: RecorderNode(), args, prog='recorder')
+
+
+def add_arguments(sub):
+    p = sub.add_parser('recorder', help='record every topic of the graph to an MCAP file (the recorder node)')
+    p.add_argument('output', metavar='FILE.mcap')
+    p.add_argument('--config', default=default_config_path(), help='scenario YAML (ROS params format)')
+    p.add_argument('--controller', default='', help='controller name to note in the metadata')
+    p.add_argument('--ready-file', default='', help='write this file once subscribed')
+    p.add_argument('--compression', default='none', choices=['none', 'lz4', 'zstd'])
+    p.set_defaults(func=cmd_recorder)
+
+
+def cmd_recorder(args):
+    from ..ros.launcher import ros_env
+    os.environ.update(ros_env())                          # DDS stays on this host
+    ros_args = ['recorder', '--ros-args', '-p', f'output:={Path(args.output).resolve()}',
+                '-p', f'config:={Path(args.config).resolve()}', '-p', f'compression:={args.compression}']
+    if args.controller:
+        ros_args += ['-p', f'controller:={args.controller}']
+    if args.ready_file:
+        ros_args += ['-p', f'ready_file:={Path(args.ready_file).resolve()}']
+    return main(ros_args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

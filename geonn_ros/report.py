@@ -1,0 +1,363 @@
+"""`geonn-ros report FILE.mcap --out DIR [--json] [--compare OTHER.mcap]`: figures and metrics.
+
+Figures (PNG, matplotlib Agg) after the paper's Section V-B (leader black, agents 1, 2, 3 blue,
+green, red):
+
+- ``disturbances.png``: d_l(t) and the actuator efficiency diag E_l(t) from ``/plant/agent_<id>/truth``;
+- ``rotation_angles.png``: theta = arccos((tr R - 1)/2) of the leader and every agent;
+- ``positions_leader_frame.png``: 3D positions in the leader's frame, R0^T (p_l - p0), with the
+  desired offsets;
+- ``tracking_errors.png``: |p~| and the rotation angle of g~ per agent (log scale);
+- ``velocity_error_agent<id>.png``: xi~ against the nominal xi* from ``/agent_<id>/monitor``;
+- ``control_input_agent<id>.png``: the recorded wrench u = [torque; force];
+- ``compare.png`` (with ``--compare``): |p~| and u of both runs (e.g. nn against pd).
+
+``metrics.json`` (SPEC section 5 schema) is computed from the recorded topics with
+:class:`geonn_ros.metrics.MetricsAccumulator` on exactly the numbers the agents used, so it equals
+the run's own metrics. ``--json`` prints it on stdout.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .verify import (
+    EXIT_BAD_INPUT,
+    LEADER_TOPICS,
+    RecordingError,
+    bad_inputs,
+    complete_inputs,
+    iter_steps,
+    open_recording,
+)
+
+COLORS = {0: 'black', 1: 'tab:blue', 2: 'tab:green', 3: 'tab:red'}
+AXES6 = ('omega_x', 'omega_y', 'omega_z', 'v_x', 'v_y', 'v_z')
+WRENCH6 = ('tau_x', 'tau_y', 'tau_z', 'f_x', 'f_y', 'f_z')
+
+
+def color(i: int) -> str:
+    return COLORS.get(i, f'C{(i + 3) % 10}')
+
+
+@dataclass
+class AgentSeries:
+    t: list = field(default_factory=list)          # plotted samples [s]
+    p: list = field(default_factory=list)          # position (3,) world [m]
+    theta: list = field(default_factory=list)      # rotation angle of R [rad]
+    p_lead: list = field(default_factory=list)     # R0^T (p - p0) [m]
+    pos_err: list = field(default_factory=list)    # |p~| [m]
+    rot_err: list = field(default_factory=list)    # angle of R~ [rad]
+    u: list = field(default_factory=list)          # recorded wrench (6,)
+    mon_t: list = field(default_factory=list)
+    xi_tilde: list = field(default_factory=list)
+    xi_star: list = field(default_factory=list)
+    truth_t: list = field(default_factory=list)
+    disturbance: list = field(default_factory=list)
+    efficiency: list = field(default_factory=list)
+
+
+@dataclass
+class RunData:
+    path: str
+    controller: str
+    summary: dict
+    agents: dict                                   # id -> AgentSeries
+    leader_t: list
+    leader_theta: list
+    offsets: dict                                  # id -> offset position (3,)
+
+
+def _rotation_angle(R) -> float:
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def collect(rec, plot_every: int = 10) -> RunData:
+    """One pass over the recording: metrics on every step, plotted series every ``plot_every`` steps."""
+    from .metrics import Formation, MetricsAccumulator, error_norms
+    sc = rec.scenario
+    ids = rec.agent_ids
+    rec.need(LEADER_TOPICS, 'report')
+    rec.need([f'/agent_{i}/{k}' for i in ids for k in ('pose', 'twist', 'wrench')], 'report')
+    extra = [f'/agent_{i}/monitor' for i in ids] + [f'/plant/agent_{i}/truth' for i in ids]
+    formation = {i: Formation(sc.agent(i).offset[None]) for i in ids}
+    metrics = {i: MetricsAccumulator([i], sc.settle_time, sc.diverge_pos_err) for i in ids}
+    series = {i: AgentSeries() for i in ids}
+    leader_t, leader_theta = [], []
+    k = 0
+    for step in iter_steps(rec, ids, extra):
+        t = step.stamp / 1e9
+        plot = k % plot_every == 0
+        lead = step.leader
+        if plot and isinstance(lead.get('pose'), np.ndarray):
+            leader_t.append(t)
+            leader_theta.append(_rotation_angle(lead['pose'][:3, :3]))
+        for i in ids:
+            s = series[i]
+            mon = step.extra.get(f'/agent_{i}/monitor')
+            if mon is not None and len(mon.data) >= 13:
+                s.mon_t.append(float(mon.data[0]))
+                s.xi_tilde.append(np.array(mon.data[1:7]))
+                s.xi_star.append(np.array(mon.data[7:13]))
+            truth = step.extra.get(f'/plant/agent_{i}/truth')
+            if truth is not None and len(truth.data) >= 13:
+                s.truth_t.append(float(truth.data[0]))
+                s.disturbance.append(np.array(truth.data[1:7]))
+                s.efficiency.append(np.array(truth.data[7:13]))
+            inputs = complete_inputs(step, i)
+            u = step.wrench.get(i)
+            if inputs is None or u is None or isinstance(u, str):
+                continue
+            own, lead_i = inputs
+            if bad_inputs(own, lead_i):
+                continue                            # the agent took no step (zero wrench), no metrics
+            g, xi = own['pose'][None], own['twist'][None]
+            g_d, xi_d, _ = formation[i].desired(lead_i['pose'], lead_i['twist'], lead_i['accel'])
+            if np.all(np.isfinite(u)):
+                metrics[i].update(t, g, xi, g_d, xi_d, np.asarray(u)[None])   # as agent.py _act does
+            if plot:
+                g0 = lead_i['pose']
+                pos, rot, _vel = error_norms(g, xi, g_d, xi_d)
+                s.t.append(t)
+                s.p.append(g[0, :3, 3].copy())
+                s.theta.append(_rotation_angle(g[0, :3, :3]))
+                s.p_lead.append(g0[:3, :3].T @ (g[0, :3, 3] - g0[:3, 3]))
+                s.pos_err.append(float(pos[0]))
+                s.rot_err.append(float(rot[0]))
+                s.u.append(np.array(u))
+        k += 1
+    agents = [metrics[i].agents()[0] for i in ids]
+    summary = {'controller': rec.controller or None, 'duration': float(sc.duration), 'dt': float(sc.dt),
+               'seed': int(sc.seed), 'wall_s': None, 'realtime_factor': None, 'agents': agents}
+    wall = _wall_span(rec)
+    if wall is not None:
+        sim_s, wall_s = wall
+        summary['wall_s'] = round(wall_s, 4)
+        summary['realtime_factor'] = round(sim_s / wall_s, 3) if wall_s > 0 else None
+    return RunData(rec.path, rec.controller, summary, series, leader_t, leader_theta,
+                   {i: sc.agent(i).offset[:3, 3].copy() for i in ids})
+
+
+def _wall_span(rec):
+    """(sim seconds, wall seconds) between the first and last recorded /clock (publish time = wall receive)."""
+    if not rec.counts.get('/clock'):
+        return None
+    first = last = None
+    for m in rec.reader.messages('/clock'):
+        if first is None:
+            first = m
+        last = m
+    if first is None or last is first:
+        return None
+    return (last.log_time_ns - first.log_time_ns) / 1e9, (last.publish_time_ns - first.publish_time_ns) / 1e9
+
+
+# --------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------
+
+def _plt():
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _save(fig, out: Path, name: str, written: list) -> None:
+    path = out / name
+    fig.savefig(path, dpi=110, bbox_inches='tight')
+    written.append(str(path))
+
+
+def figures(run: RunData, out: Path, other: RunData | None = None, focus: int | None = None) -> list[str]:
+    plt = _plt()
+    written: list[str] = []
+    ids = sorted(run.agents)
+    focus = ids[0] if focus is None else focus
+    tag = f' ({run.controller})' if run.controller else ''
+
+    # disturbances and efficiency (ground truth)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    s = run.agents[focus]
+    if s.truth_t:
+        d = np.array(s.disturbance)
+        for j in range(6):
+            ax1.plot(s.truth_t, d[:, j], label=f'd[{j}] ({AXES6[j]})')
+        for i in ids:
+            si = run.agents[i]
+            if si.truth_t:
+                Ei = np.array(si.efficiency)
+                for j in range(6):
+                    if np.ptp(Ei[:, j]) > 0 or Ei[0, j] != 1.0:
+                        ax2.plot(si.truth_t, Ei[:, j], color=color(i), ls='-' if j == 0 else '--',
+                                 label=f'agent {i} E[{j}]')
+    ax1.set_ylabel('disturbance d(t) [m/s², rad/s²]')
+    ax1.set_title(f'Unknown time-dependent external disturbance (agent {focus}){tag}')
+    ax1.legend(fontsize=7, ncol=3)
+    ax1.grid(alpha=0.3)
+    ax2.set_ylabel('actuator efficiency')
+    ax2.set_xlabel('t [s]')
+    if ax2.get_legend_handles_labels()[0]:
+        ax2.legend(fontsize=7, ncol=3)
+    ax2.grid(alpha=0.3)
+    _save(fig, out, 'disturbances.png', written)
+    plt.close(fig)
+
+    # rotation angles
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(run.leader_t, run.leader_theta, color='black', label='leader')
+    for i in ids:
+        ax.plot(run.agents[i].t, run.agents[i].theta, color=color(i), label=f'agent {i}')
+    ax.set_xlabel('t [s]')
+    ax.set_ylabel(r'$\theta = \arccos((\mathrm{tr}\,R - 1)/2)$ [rad]')
+    ax.set_title(f'Rotation angles{tag}')
+    ax.legend()
+    ax.grid(alpha=0.3)
+    _save(fig, out, 'rotation_angles.png', written)
+    plt.close(fig)
+
+    # 3D positions in the leader's frame
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection='3d')
+    ax.scatter([0], [0], [0], color='black', marker='o', s=30, label='leader')
+    for i in ids:
+        P = np.array(run.agents[i].p_lead)
+        if len(P):
+            ax.plot(P[:, 0], P[:, 1], P[:, 2], color=color(i), label=f'agent {i}')
+            ax.scatter(*P[0], color=color(i), marker='^', s=25)
+        o = run.offsets[i]
+        ax.scatter(*o, color='black', marker='x', s=60)
+    ax.set_xlabel('x [m]')
+    ax.set_ylabel('y [m]')
+    ax.set_zlabel('z [m]')
+    ax.set_title(f'Positions in the leader frame $R_0^T(p_l - p_0)$ (x: desired offsets, ^: start){tag}')
+    ax.legend(fontsize=8)
+    _save(fig, out, 'positions_leader_frame.png', written)
+    plt.close(fig)
+
+    # tracking errors
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 5.5), sharex=True)
+    for i in ids:
+        si = run.agents[i]
+        ax1.semilogy(si.t, np.maximum(si.pos_err, 1e-12), color=color(i), label=f'agent {i}')
+        ax2.semilogy(si.t, np.maximum(si.rot_err, 1e-12), color=color(i), label=f'agent {i}')
+    ax1.set_ylabel(r'$|\tilde p|$ [m]')
+    ax2.set_ylabel(r'angle of $\tilde R$ [rad]')
+    ax2.set_xlabel('t [s]')
+    ax1.set_title(f'Formation tracking errors{tag}')
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3, which='both')
+        ax.legend(fontsize=8)
+    _save(fig, out, 'tracking_errors.png', written)
+    plt.close(fig)
+
+    # velocity error against its nominal
+    s = run.agents[focus]
+    fig, axes = plt.subplots(3, 2, figsize=(8, 6.5), sharex=True)
+    if s.mon_t:
+        X, Xs = np.array(s.xi_tilde), np.array(s.xi_star)
+        for j, ax in enumerate(axes.T.flat):
+            ax.plot(s.mon_t, X[:, j], color=color(focus), label=r'$\tilde\xi$')
+            ax.plot(s.mon_t, Xs[:, j], color='black', ls='--', lw=1, label=r'$\tilde\xi^*$ (nominal)')
+            ax.set_ylabel(AXES6[j])
+            ax.grid(alpha=0.3)
+        axes[0, 0].legend(fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel('t [s]')
+    fig.suptitle(f'Agent {focus}: velocity error against the nominal velocity error{tag}')
+    _save(fig, out, f'velocity_error_agent{focus}.png', written)
+    plt.close(fig)
+
+    # control input
+    fig, axes = plt.subplots(3, 2, figsize=(8, 6.5), sharex=True)
+    if s.t:
+        U = np.array(s.u)
+        for j, ax in enumerate(axes.T.flat):
+            ax.plot(s.t, U[:, j], color=color(focus), lw=0.8)
+            ax.set_ylabel(WRENCH6[j] + (' [N m]' if j < 3 else ' [N]'))
+            ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel('t [s]')
+    fig.suptitle(f'Agent {focus}: control input u = [torque; force]{tag}')
+    _save(fig, out, f'control_input_agent{focus}.png', written)
+    plt.close(fig)
+
+    if other is not None:
+        fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+        for r, ls in ((run, '-'), (other, '--')):
+            name = r.controller or Path(r.path).stem
+            for i in sorted(r.agents):
+                si = r.agents[i]
+                axes[0].semilogy(si.t, np.maximum(si.pos_err, 1e-12), color=color(i), ls=ls,
+                                 label=f'{name} agent {i}')
+            sf = r.agents.get(focus)
+            if sf is not None and sf.u:
+                axes[1].plot(sf.t, np.linalg.norm(np.array(sf.u), axis=1), ls=ls, color=color(focus),
+                             label=f'{name} agent {focus}')
+        axes[0].set_ylabel(r'$|\tilde p|$ [m]')
+        axes[1].set_ylabel(r'$\|u\|$')
+        axes[1].set_xlabel('t [s]')
+        axes[0].set_title('Comparison: ' + ' vs '.join(r.controller or Path(r.path).stem for r in (run, other)))
+        for ax in axes:
+            ax.grid(alpha=0.3, which='both')
+            ax.legend(fontsize=7, ncol=2)
+        _save(fig, out, 'compare.png', written)
+        plt.close(fig)
+    return written
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------
+
+def add_arguments(sub):
+    p = sub.add_parser('report', help='figures (PNG) and metrics JSON of a recording')
+    p.add_argument('bag', metavar='FILE.mcap')
+    p.add_argument('--out', required=True, metavar='DIR', help='write the PNGs and metrics.json here')
+    p.add_argument('--json', action='store_true', help='print the metrics JSON object on stdout')
+    p.add_argument('--compare', metavar='OTHER.mcap', help='a second run (e.g. pd) for the comparison figure')
+    p.add_argument('--agent', type=int, help='agent for the velocity-error and input figures (default: the first)')
+    p.add_argument('--plot-every', type=int, default=10, help='plot every n-th step (metrics use all steps)')
+    p.set_defaults(func=cmd_report)
+
+
+def _load(path: str, plot_every: int) -> RunData:
+    rec = open_recording(path, lambda line: print(f'report: {line}', file=sys.stderr))
+    try:
+        return collect(rec, plot_every)
+    finally:
+        rec.close()
+
+
+def cmd_report(args):
+    try:
+        if args.plot_every < 1:
+            raise RecordingError(f'--plot-every must be >= 1, got {args.plot_every}')
+        run = _load(args.bag, args.plot_every)
+        other = _load(args.compare, args.plot_every) if args.compare else None
+        if args.agent is not None and args.agent not in run.agents:
+            raise RecordingError(f'{args.bag}: agent {args.agent} is not in the recording '
+                                 f'(agents: {sorted(run.agents)})')
+        out = Path(args.out)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RecordingError(f'cannot create --out {args.out}: {exc.strerror}') from None
+    except RecordingError as exc:
+        print(f'geonn-ros report: error: {exc}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    written = figures(run, out, other, args.agent)
+    doc = dict(run.summary)
+    if other is not None:
+        doc['compare'] = other.summary
+    (out / 'metrics.json').write_text(json.dumps(doc, indent=2) + '\n')
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        print(f'report: {len(written) + 1} files in {out}: ' + ', '.join(Path(w).name for w in written)
+              + ', metrics.json')
+    return 0

@@ -1,0 +1,227 @@
+"""The recorder node: no loss in lockstep, metadata, raw bytes, interop (rosbags, mcap_ros2), SIGINT/SIGKILL.
+
+Graph tests start real processes (geonn_ros.ros.launcher.ProcessGroup, which stops them all even
+when a test fails); DDS stays on this host (test/conftest.py).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+
+from geonn_ros.bag import BagReader, BagTruncatedWarning
+from geonn_ros.ros.launcher import ProcessGroup, ros_env
+from geonn_ros.run import node_argv, run_graph, wait_recorder_matched
+from geonn_ros.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / 'config' / 'paper.yaml'
+DURATION = 0.3
+CLI = [sys.executable, '-m', 'geonn_ros.cli']
+
+
+@pytest.fixture(scope='module')
+def recorded(tmp_path_factory):
+    """A 0.3 s lockstep run of the paper scenario, recorded (the orchestrator stops it with SIGINT)."""
+    out = tmp_path_factory.mktemp('rec')
+    sc = load_scenario(CONFIG).with_overrides(duration=DURATION)
+    bag = out / 'run.mcap'
+    summary = run_graph(sc, str(CONFIG), 'nn', record=str(bag), overrides={'duration': DURATION},
+                        log_dir=str(out / 'logs'))
+    assert not summary['failed'], summary
+    return bag, summary, sc
+
+
+def test_lockstep_records_every_message(recorded):
+    bag, summary, sc = recorded
+    n = round(DURATION / sc.dt)
+    assert summary['steps'] == n and summary['exit_codes']['recorder'] == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter('error', BagTruncatedWarning)    # SIGINT finalized the file
+        reader = BagReader(bag)
+    counts = reader.message_counts()
+    every = math.ceil(n / 10)                                  # monitor_every = truth_every = 10
+    for i in sc.agent_ids:
+        for topic in (f'/agent_{i}/pose', f'/agent_{i}/twist', f'/agent_{i}/wrench'):
+            assert counts[topic] == n, topic
+            stamps = [m.log_time_ns for m in reader.messages(topic)]
+            assert stamps == [k * sc.dt_ns for k in range(n)], topic
+        assert counts[f'/agent_{i}/monitor'] == every
+        assert counts[f'/plant/agent_{i}/truth'] == every
+    assert counts['/clock'] == n
+    for topic in ('/leader/pose', '/leader/twist', '/leader/accel'):
+        assert counts[topic] == n + 1, topic                   # the leader publishes one step ahead
+    assert counts['/diagnostics'] == every * len(sc.agent_ids)
+    assert reader.rosbag2_metadata()['message_count'] == reader.message_count
+
+
+def test_metadata_describes_the_run(recorded):
+    bag, _, sc = recorded
+    meta = BagReader(bag).metadata()
+    assert meta['config_yaml'] == CONFIG.read_text()
+    params = json.loads(meta['parameters'])
+    assert params['duration'] == DURATION and params['agent_ids'] == [1, 2, 3]
+    assert meta['controller'] == 'nn' and meta['realtime'] == 'false'
+    info = json.loads(meta['run_info'])
+    assert info['controller'] == 'nn' and info['agent_ids'] == [1, 2, 3]
+    assert json.loads(meta['message_counts'])['/clock'] == round(DURATION / sc.dt)
+
+
+def test_recorded_fields_read_by_rosbags_and_mcap_ros2(recorded):
+    """Independent readers see the same counts and the same field values as rclpy's decoder."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    bag, _, sc = recorded
+    ours = BagReader(bag)
+    topics = ['/agent_1/pose', '/agent_2/wrench', '/leader/accel', '/clock', '/agent_3/monitor']
+
+    def fields(topic, m):
+        if topic.endswith('pose'):
+            p, q = m.pose.position, m.pose.orientation
+            return (m.header.stamp.sec, m.header.stamp.nanosec, p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+        if topic.endswith('wrench'):
+            w = m.wrench
+            return (m.header.frame_id, w.torque.x, w.torque.y, w.torque.z, w.force.x, w.force.y, w.force.z)
+        if topic.endswith('accel'):
+            a = m.accel
+            return (a.angular.x, a.angular.y, a.angular.z, a.linear.x, a.linear.y, a.linear.z)
+        if topic == '/clock':
+            return (m.clock.sec, m.clock.nanosec)
+        return tuple(float(x) for x in m.data)
+
+    expected = {t: [(d.log_time_ns, fields(t, d.msg)) for d in ours.decoded(t, backend='rclpy')] for t in topics}
+    first = expected['/agent_1/pose'][0][1]
+    assert first[:2] == (0, 0) and first[2:5] == (0.0, 1.0, 4.0)      # agent 1's initial pose from the config
+    with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        conns = {c.topic: c for c in reader.connections}
+        assert {t: conns[t].msgcount for t in topics} == {t: len(v) for t, v in expected.items()}
+        got = {t: [] for t in topics}
+        for conn, t, raw in reader.messages(connections=[conns[t] for t in topics]):
+            got[conn.topic].append((t, fields(conn.topic, reader.deserialize(raw, conn.msgtype))))
+    assert got == expected
+    with open(bag, 'rb') as f:
+        got = {t: [] for t in topics}
+        for _s, channel, message, decoded in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                topics=topics, log_time_order=True):
+            got[channel.topic].append((message.log_time, fields(channel.topic, decoded)))
+    assert got == expected
+
+
+def _wait_file(path: Path, proc, timeout=30.0):
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        assert proc.poll() is None, f'exited with {proc.returncode}'
+        assert time.monotonic() < deadline, f'{path} not written'
+        time.sleep(0.05)
+
+
+def test_recorder_standalone_fields_and_discovery(tmp_path):
+    """Messages published by this test (known topics, a discovered one) are all in the file, unchanged."""
+    import numpy as np
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import deserialize_message
+    from rosgraph_msgs.msg import Clock
+    from std_msgs.msg import Float64MultiArray, String
+
+    import msg_adapters as ma
+
+    bag, ready = tmp_path / 'alone.mcap', tmp_path / 'ready'
+    with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group:
+        proc = group.start('recorder', node_argv('recorder', {'config': str(CONFIG), 'output': str(bag),
+                                                              'ready_file': str(ready), 'discovery_period': 0.1}))
+        _wait_file(ready, proc)
+        assert '/agent_1/pose' in json.loads(ready.read_text())['topics']
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx)
+        try:
+            node = rclpy.create_node('pub', context=ctx)
+            qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+            pubs = {'/clock': node.create_publisher(Clock, '/clock', qos),
+                    '/agent_1/pose': node.create_publisher(PoseStamped, '/agent_1/pose', qos),
+                    '/agent_1/monitor': node.create_publisher(Float64MultiArray, '/agent_1/monitor', qos),
+                    '/extra/chatter': node.create_publisher(String, '/extra/chatter', qos)}
+            deadline = time.monotonic() + 20
+            while any(p.get_subscription_count() < 1 for p in pubs.values()):
+                assert time.monotonic() < deadline, 'recorder did not subscribe to every topic'
+                time.sleep(0.05)
+            sent = {t: [] for t in pubs}
+            for k in range(50):
+                stamp = 1_000_000_000 + k * 1_000_000
+                msgs = {'/clock': ma.ns_to_clock(stamp),
+                        '/agent_1/pose': ma.matrix_to_pose_stamped(np.eye(4), stamp),
+                        '/agent_1/monitor': Float64MultiArray(data=[stamp / 1e9, float(k)]),
+                        '/extra/chatter': String(data=f'hello {k}')}
+                msgs['/agent_1/pose'].pose.position.x = 0.1 * k
+                for t, m in msgs.items():
+                    pubs[t].publish(m)
+                    sent[t].append((stamp, m))
+            for p in pubs.values():
+                p.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
+            node.destroy_node()
+        finally:
+            ctx.try_shutdown()
+        time.sleep(0.3)
+        codes = group.stop()
+    assert codes['recorder'] == 0
+    reader = BagReader(bag)
+    for t, items in sent.items():
+        got = [(m.log_time_ns, deserialize_message(m.data, type(items[0][1]))) for m in reader.messages(t)]
+        assert [d for _, d in got] == [d for _, d in items], t      # every field of every message
+        if t != '/extra/chatter':
+            assert [s for s, _ in got] == [s for s, _ in items], t     # sim-time log times
+    assert reader.topics()['/extra/chatter'] == 'std_msgs/msg/String'
+
+
+def test_sigkill_leaves_a_readable_file(tmp_path):
+    """A recorder killed mid-run: report, replay and verify read up to the last complete record, warning."""
+    bag, ready = tmp_path / 'killed.mcap', tmp_path / 'ready'
+    env = ros_env()
+    common = {'config': str(CONFIG), 'duration': 3.0}
+    with ProcessGroup(env=env, log_dir=tmp_path / 'logs') as group:
+        rec = group.start('recorder', node_argv('recorder', {**common, 'output': str(bag), 'ready_file': str(ready),
+                                                             'status_file': str(tmp_path / 'recorder.status'),
+                                                             'controller': 'nn', 'flush_period': 0.1}))
+        _wait_file(ready, rec)
+        group.start('leader', node_argv('leader', common))
+        group.start('plant', node_argv('plant', common))
+        wait_recorder_matched(group, tmp_path, [1, 2, 3])     # as geonn-ros run does
+        for i in (1, 2, 3):
+            group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i}, remap_name=f'agent_{i}'))
+        deadline = time.monotonic() + 60
+        while not bag.exists() or bag.stat().st_size < 300_000:
+            assert time.monotonic() < deadline and rec.poll() is None
+            time.sleep(0.1)
+        os.kill(rec.pid, signal.SIGKILL)
+        rec.wait(10)
+    with pytest.warns(BagTruncatedWarning):
+        reader = BagReader(bag)
+    assert reader.truncated and reader.message_counts()['/agent_1/wrench'] > 10
+    for argv in (['verify', str(bag)], ['report', str(bag), '--out', str(tmp_path / 'rep'), '--json'],
+                 ['replay', str(bag), '--rate', '100', '--topics', '/agent_1/pose']):
+        r = subprocess.run(CLI + argv, capture_output=True, text=True, env=env, timeout=120)
+        assert r.returncode == 0, (argv, r.stdout, r.stderr)
+        assert 'truncated' in r.stderr and 'Traceback' not in r.stderr, r.stderr
+    assert (tmp_path / 'rep' / 'rotation_angles.png').stat().st_size > 1000
+
+
+def test_recorder_bad_parameters_exit_2(tmp_path):
+    r = subprocess.run(node_argv('recorder', {'config': str(CONFIG)}), capture_output=True, text=True,
+                       env=ros_env(), timeout=60)
+    assert r.returncode == 2 and 'output' in r.stderr and 'Traceback' not in r.stderr, r.stderr
+    r = subprocess.run(node_argv('recorder', {'config': str(CONFIG), 'output': str(tmp_path / 'x.mcap'),
+                                              'run_info': 'nope'}), capture_output=True, text=True,
+                       env=ros_env(), timeout=60)
+    assert r.returncode == 2 and 'run_info' in r.stderr and 'Traceback' not in r.stderr, r.stderr
