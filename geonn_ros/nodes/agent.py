@@ -65,6 +65,7 @@ class AgentNode(Node):
         self.bad_steps = 0
         self.last_stamp = -1
         self.waiting_since = None
+        self._last_error_log = -float('inf')
         self.pub_wrench = self.create_publisher(WrenchStamped, f'/{name}/wrench', LOCKSTEP_QOS)
         self.pub_monitor = self.create_publisher(Float64MultiArray, f'/{name}/monitor', LOCKSTEP_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', LOCKSTEP_QOS)
@@ -159,8 +160,10 @@ class AgentNode(Node):
         if bad:
             self.bad_steps += 1
             self._diagnose(stamp, ERROR, f'bad input at t={t:.6f} s, zero wrench: {bad[0]}', {})
-            self.get_logger().error(f'bad input at t={t:.6f} s (zero wrench): {bad[0]}',
-                                    throttle_duration_sec=1.0)
+            now = time.monotonic()
+            if now - self._last_error_log >= 1.0:          # throttled here: rclpy's throttle_duration_sec
+                self._last_error_log = now                 # inspects the caller's frame first (~2 ms a call)
+                self.get_logger().error(f'bad input at t={t:.6f} s (zero wrench): {bad[0]}')
         elif self.steps % self.monitor_every == 1 or self.monitor_every == 1:
             self._publish_monitor(stamp, g, xi, g_d, xi_d)
 
