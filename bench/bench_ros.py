@@ -143,32 +143,36 @@ def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool) -> dict:
 # ====================================================================== part latency
 
 def bench_latency(samples: int, warmup: int, log_dir: Path, quiet: bool) -> dict:
-    import numpy as np
     import rclpy
     from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped, WrenchStamped
     from rclpy.experimental import EventsExecutor
 
     import msg_adapters as ma
+    from geonn_ros.metrics import Formation
     from geonn_ros.nodes.common import LOCKSTEP_QOS
     from geonn_ros.scenario import load_scenario
-    from geonn_ros.sim import Leader
+    from geonn_ros.sim import Leader, make_controller
 
     sc = load_scenario(CONFIG)
     n = samples + warmup
-    leader, g_agent = Leader(sc), sc.agent(1).g0
+    leader, formation = Leader(sc), Formation(sc.agent(1).offset[None])
     steps = []                                        # the five inputs of each stamp, precomputed
     for k in range(n):
         t, stamp = k * sc.dt, k * sc.dt_ns
         dxi0 = leader.control(t)
+        # the agent exactly on its formation reference: an open loop held elsewhere lets the NN
+        # weights grow until the output is non-finite (then the agent takes its bad-input path)
+        g_d, xi_d, _ = formation.desired(leader.g[0], leader.xi[0], dxi0[0])
         steps.append((ma.matrix_to_pose_stamped(leader.g[0], stamp), ma.xi_to_twist_stamped(leader.xi[0], stamp),
-                      ma.dxi_to_accel_stamped(dxi0[0], stamp), ma.xi_to_twist_stamped(np.zeros(6), stamp),
-                      ma.matrix_to_pose_stamped(g_agent, stamp)))
+                      ma.dxi_to_accel_stamped(dxi0[0], stamp), ma.xi_to_twist_stamped(xi_d[0], stamp),
+                      ma.matrix_to_pose_stamped(g_d[0], stamp)))
         leader.advance(t, sc.dt)
 
     env = ros_env()
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
     with ProcessGroup(env=env, log_dir=log_dir) as group:
-        group.start('agent_1', node_argv('agent', {'config': str(CONFIG), 'id': 1}, remap_name='agent_1'))
+        group.start('agent_1', node_argv('agent', {'config': str(CONFIG), 'id': 1,
+                                                   'metrics_out': str(log_dir / 'agent_1.json')}, remap_name='agent_1'))
         group.start('echo', [sys.executable, __file__, '--echo'])
         rclpy.init()
         try:
@@ -223,19 +227,19 @@ def bench_latency(samples: int, warmup: int, log_dir: Path, quiet: bool) -> dict
             node.destroy_node()
             rclpy.try_shutdown()
         codes = group.stop()
-    # the controller law alone, in this process
-    from geonn_ros.metrics import Formation
-    from geonn_ros.sim import make_controller
-    ctrl, form = make_controller('nn', sc, [1]), Formation(sc.agent(1).offset[None])
-    g_d, xi_d, dxi_d = form.desired(ma.pose_to_matrix(steps[0][0]), np.zeros(6), np.zeros(6))
-    law = []
-    for k in range(300):
+    agent = json.loads((log_dir / 'agent_1.json').read_text())
+    # the controller law alone, in this process, on the same inputs
+    ctrl, law = make_controller('nn', sc, [1]), []
+    for k, msgs in enumerate(steps[:500]):
+        g_d, xi_d, dxi_d = formation.desired(*(f(m) for f, m in zip((ma.pose_to_matrix, ma.twist_to_xi,
+                                                                       ma.accel_to_dxi), msgs)))
+        g, xi = ma.pose_to_matrix(msgs[4])[None], ma.twist_to_xi(msgs[3])[None]
         t0 = time.perf_counter_ns()
-        ctrl.step(k * sc.dt, g_agent[None], np.zeros((1, 6)), g_d, xi_d, dxi_d)
+        ctrl.step(k * sc.dt, g, xi, g_d, xi_d, dxi_d)
         law.append((time.perf_counter_ns() - t0) / 1e3)
 
-    res = {'samples': samples, 'wall_s': wall, 'exit_codes': codes,
-           'controller_step_us_median': statistics.median(law[50:])}
+    res = {'samples': samples, 'wall_s': wall, 'exit_codes': codes, 'agent_steps': agent['steps'],
+           'agent_bad_input_steps': agent['bad_input_steps'], 'controller_step_us_median': statistics.median(law[100:])}
     for name, xs in lat.items():
         res[name] = {'p50_us': pct(xs, 50), 'p90_us': pct(xs, 90), 'p99_us': pct(xs, 99), 'max_us': max(xs),
                      'mean_us': statistics.fmean(xs), 'cpu_us_per_sample': cpu[name]}
@@ -245,7 +249,8 @@ def bench_latency(samples: int, warmup: int, log_dir: Path, quiet: bool) -> dict
             print(f'latency {name:5s}: p50 {r["p50_us"]:.0f} us, p90 {r["p90_us"]:.0f}, p99 {r["p99_us"]:.0f}, '
                   f'max {r["max_us"]:.0f} (n = {samples}); its CPU per answer {r["cpu_us_per_sample"]:.0f} us')
         print(f'        agent - echo: p50 {res["agent"]["p50_us"] - res["echo"]["p50_us"]:.0f} us; '
-              f'NN controller step alone (in process): {res["controller_step_us_median"]:.0f} us; exit codes {codes}')
+              f'NN controller step alone (in process): {res["controller_step_us_median"]:.0f} us; exit codes {codes}; '
+              f'agent bad-input steps {res["agent_bad_input_steps"]} of {res["agent_steps"]}')
     return res
 
 
