@@ -132,6 +132,9 @@ class AgentNode(Node):
                 lead = self.lead.get(stamp)
                 lead = lead if lead is not None and len(lead) == 3 else None
             if lead is None:
+                if any(s > stamp and len(e) == 3 for s, e in self.lead.items()):
+                    del self.own[stamp]                  # its leader state was overwritten in the queue
+                    continue                             # (KEEP_LAST, after a stall): it will not come
                 if self.waiting_since is None:
                     self.waiting_since = time.monotonic()
                 return                                   # wait for the leader (watchdog warns)
@@ -139,6 +142,8 @@ class AgentNode(Node):
             self._act(stamp, self.own.pop(stamp), lead)
             for s in [s for s in self.lead if s < stamp]:
                 del self.lead[s]
+            for s in [s for s in self.own if s < stamp]:
+                del self.own[s]                          # half-received older steps: too late now
 
     # --- control -----------------------------------------------------------------------
     def _act(self, stamp, own, lead):
