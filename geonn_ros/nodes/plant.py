@@ -145,6 +145,7 @@ class PlantNode(Node):
                 return
             if self.lost[idx]:
                 self.lost[idx] = False
+                self.late[idx] = 0
                 self.get_logger().info(f'agent_{self.ids[idx]} answers again; waiting for it from now on')
             if stamp != self.k * self.dt_ns or self.got[idx]:
                 return                                   # stale (after a timeout) or duplicate
