@@ -255,3 +255,31 @@ def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
         for key in METRICS:              # decentralized: the others' closed loops are the simulator's
             assert got[key] is not None and math.isfinite(got[key])
             assert got[key] == pytest.approx(ref[i][key], rel=0, abs=1e-9), (i, key)
+
+
+def test_stalled_agent_is_dropped_then_readmitted(tmp_path):
+    """SIGSTOP an agent: after lost_after timeouts the plant stops waiting; SIGCONT: it is waited for again."""
+    config = write_config(tmp_path / 'stall.yaml', duration=1.0)
+    stalled = f'agent_{2}'
+    with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
+        clock = probe.collect(Clock, '/clock')
+        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.1, 'lost_after': 3})
+        wait_stepping(probe, clock, group, min_t=0.1)
+        group.children[stalled].signal_group(signal.SIGSTOP)
+        try:
+            t_stop = ma.clock_to_ns(clock[-1][1])
+            probe.spin_until(lambda: ma.clock_to_ns(clock[-1][1]) >= t_stop + 100 * DT_NS, 20.0,
+                             'plant going on without the stalled agent')
+        finally:
+            group.children[stalled].signal_group(signal.SIGCONT)
+        assert group.wait_for('plant', timeout=60.0)['plant'] == 0, log_of(group, 'plant')
+        codes = group.stop()
+    assert set(codes.values()) == {0}, codes
+    summary = json.loads((tmp_path / 'plant.json').read_text())
+    missed = summary['missed_steps']
+    assert summary['steps'] == 1000 and missed['1'] == missed['3'] == 0, summary
+    assert 100 <= missed['2'] < 1000 - round(t_stop / DT_NS) - 10, (missed, t_stop)   # back before the end
+    plant_log = log_of(group, 'plant')
+    assert 'agent_2: 3 wrench timeouts in a row' in plant_log and 'agent_2 answers again' in plant_log
+    answered = json.loads((tmp_path / 'agent_2.json').read_text())['steps']
+    assert answered >= 1000 - missed['2'], (answered, missed)
