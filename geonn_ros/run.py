@@ -58,21 +58,33 @@ def start_recorder(group, record: str, common: dict, tmp: Path, run_info: dict, 
         time.sleep(0.05)
 
 
-def wait_recorder_matched(group, tmp: Path, ids, timeout: float = 30.0) -> None:
-    """Wait until the recorder is matched with the plant's and the leader's publishers.
+LEADER_TOPICS = ('/leader/pose', '/leader/twist', '/leader/accel')
 
-    The plant steps once the agents are up; started after this, they cannot let it publish into
-    a recorder that has not discovered it yet (its first messages would be lost).
-    """
+
+def start_agents(group, common, controller, realtime, ids, tmp: Path) -> None:
+    for i in ids:
+        group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i, 'controller': controller,
+                                                      'realtime': realtime,
+                                                      'metrics_out': str(tmp / f'agent_{i}.json')},
+                                            remap_name=f'agent_{i}'))
+
+
+def plant_and_leader_topics(ids) -> dict[str, int]:
+    """Topic -> publishers the recorder must have matched before the agents start."""
+    topics = {'/clock': 1, **{t: 1 for t in LEADER_TOPICS}}
+    for i in ids:
+        topics.update({f'/agent_{i}/pose': 1, f'/agent_{i}/twist': 1, f'/plant/agent_{i}/truth': 1})
+    return topics
+
+
+def wait_recorder_matched(group, tmp: Path, topics: dict[str, int], timeout: float = 60.0) -> None:
+    """Wait until the recorder (its status file) has matched ``topics`` (topic -> publisher count)."""
     status = tmp / 'recorder.status'
-    topics = ['/clock', '/leader/pose', '/leader/twist', '/leader/accel']
-    topics += [f'{pre}agent_{i}/{k}' for i in ids for pre, k in (('/', 'pose'), ('/', 'twist'), ('/plant/', 'truth'))]
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         try:
             matched = json.loads(status.read_text())['matched_publishers']
-            if all(matched.get(t, 0) >= 1 for t in topics):
-                time.sleep(0.2)                           # the publishers' side of the match settles too
+            if all(matched.get(t, 0) >= n for t, n in topics.items()):
                 return
         except (OSError, ValueError, KeyError):
             pass
@@ -103,17 +115,17 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
             if record:
                 start_recorder(rec_group, record, common, tmp, {'controller': controller, 'realtime': realtime,
                                                                 'agent_ids': list(ids), 'overrides': overrides or {}})
-            group.start('leader', node_argv('leader', common))
-            if record:                                    # the plant first: nothing moves before the agents are up
+                # The recorder must know every publisher before its first message (a volatile
+                # subscription misses what comes before): the plant steps only once the agents are
+                # up, so they start after the recorder has matched the plant and the leader.
+                group.start('leader', node_argv('leader', common))
                 group.start('plant', node_argv('plant', {**common, 'realtime': realtime,
                                                          'summary_out': str(tmp / 'plant.json')}))
-                wait_recorder_matched(rec_group, tmp, ids)
-            for i in ids:
-                group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i, 'controller': controller,
-                                                              'realtime': realtime,
-                                                              'metrics_out': str(tmp / f'agent_{i}.json')},
-                                                    remap_name=f'agent_{i}'))
-            if not record:
+                wait_recorder_matched(rec_group, tmp, plant_and_leader_topics(ids))
+                start_agents(group, common, controller, realtime, ids, tmp)
+            else:
+                group.start('leader', node_argv('leader', common))
+                start_agents(group, common, controller, realtime, ids, tmp)
                 group.start('plant', node_argv('plant', {**common, 'realtime': realtime,
                                                          'summary_out': str(tmp / 'plant.json')}))
             deadline = time.monotonic() + timeout
