@@ -3,7 +3,8 @@
 1. Flood: one publisher process sends N messages of each of a few topic kinds (PoseStamped,
    WrenchStamped, Float64MultiArray) at a target rate into the recorder; after SIGINT the file
    must hold all of them. The rate is raised until a message is lost; the best lossless rate is
-   reported. (The publisher waits for all acks, so a loss is the recorder's, not DDS's.)
+   reported. The publisher waits for all acks before exiting; a sample dropped in transport is
+   only resent while it is still in the publisher's KEEP_LAST history (``--pub-depth``).
 2. Paper scenario: ``geonn-ros run --record`` for ``--duration`` simulated seconds: file size per
    simulated second, messages per simulated second, and whether every lockstep topic has exactly
    one message per step.
@@ -35,10 +36,10 @@ import sys, time, rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from std_msgs.msg import Float64MultiArray
-n, rate = int(sys.argv[1]), float(sys.argv[2])
+n, rate, depth = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
 rclpy.init()
 node = rclpy.create_node('flood', enable_rosout=False)
-qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
 pubs = [(node.create_publisher(PoseStamped, '/agent_1/pose', qos), PoseStamped()),
         (node.create_publisher(WrenchStamped, '/agent_1/wrench', qos), WrenchStamped()),
         (node.create_publisher(Float64MultiArray, '/agent_1/monitor', qos), Float64MultiArray(data=[0.0] * 20))]
@@ -63,7 +64,7 @@ print(wall)
 '''
 
 
-def flood(rate: float, n: int, tmp: Path) -> dict:
+def flood(rate: float, n: int, tmp: Path, depth: int = 10) -> dict:
     bag, ready = tmp / f'flood_{int(rate)}.mcap', tmp / f'ready_{int(rate)}'
     with ProcessGroup(env=ros_env(), log_dir=tmp / 'logs') as group:
         rec = group.start(f'recorder_{int(rate)}', node_argv('recorder', {'config': str(CONFIG), 'output': str(bag),
@@ -72,14 +73,15 @@ def flood(rate: float, n: int, tmp: Path) -> dict:
             if rec.poll() is not None:
                 raise RuntimeError('recorder died')
             time.sleep(0.05)
-        pub = group.start(f'flood_{int(rate)}', [sys.executable, '-c', PUBLISHER, str(n), str(rate)], stdout='pipe')
+        pub = group.start(f'flood_{int(rate)}', [sys.executable, '-c', PUBLISHER, str(n), str(rate), str(depth)],
+                          stdout='pipe')
         out, _ = pub.communicate(timeout=600)
         wall = float(out.decode().strip().splitlines()[-1])
         time.sleep(0.5)
         group.stop()
     counts = BagReader(bag).message_counts()
     got = sum(counts.get(t, 0) for t in ('/agent_1/pose', '/agent_1/wrench', '/agent_1/monitor'))
-    return {'target_rate': rate, 'sent': 3 * n, 'recorded': got, 'lost': 3 * n - got,
+    return {'target_rate': rate, 'publisher_depth': depth, 'sent': 3 * n, 'recorded': got, 'lost': 3 * n - got,
             'achieved_rate': round(3 * n / wall, 1)}
 
 
@@ -110,6 +112,7 @@ def main():
                     help='total messages/s offered in the flood')
     ap.add_argument('--seconds', type=float, default=3.0, help='flood length at each rate [s]')
     ap.add_argument('--duration', type=float, default=3.0, help='paper scenario simulated time [s]')
+    ap.add_argument('--pub-depth', type=int, default=10, help='flood publisher KEEP_LAST depth (LOCKSTEP_QOS: 10)')
     ap.add_argument('--json', help='write the results here')
     args = ap.parse_args()
     results = {}
@@ -118,9 +121,10 @@ def main():
         if 'flood' in args.parts:
             results['flood'] = []
             for rate in args.rates:
-                r = flood(rate, int(rate * args.seconds / 3), tmp)
+                r = flood(rate, int(rate * args.seconds / 3), tmp, args.pub_depth)
                 results['flood'].append(r)
-                print(f"flood {r['target_rate']:>8.0f} msg/s offered: achieved {r['achieved_rate']:>8.0f} msg/s, "
+                print(f"flood {r['target_rate']:>8.0f} msg/s offered (publisher depth {args.pub_depth}): "
+                      f"achieved {r['achieved_rate']:>8.0f} msg/s, "
                       f"recorded {r['recorded']}/{r['sent']} (lost {r['lost']})", flush=True)
             ok = [r['achieved_rate'] for r in results['flood'] if r['lost'] == 0]
             results['max_lossless_rate'] = max(ok) if ok else None

@@ -76,7 +76,7 @@ def _rotation_angle(R) -> float:
     return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
 
 
-def collect(rec, plot_every: int = 10) -> RunData:
+def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     """One pass over the recording: metrics on every step, plotted series every ``plot_every`` steps."""
     from .metrics import Formation, MetricsAccumulator, error_norms
     sc = rec.scenario
@@ -89,6 +89,7 @@ def collect(rec, plot_every: int = 10) -> RunData:
     series = {i: AgentSeries() for i in ids}
     leader_t, leader_theta = [], []
     k = 0
+    missing: dict[int, int] = {}                    # agent id -> steps with inputs but no recorded wrench
     for step in iter_steps(rec, ids, extra):
         t = step.stamp / 1e9
         plot = k % plot_every == 0
@@ -110,6 +111,8 @@ def collect(rec, plot_every: int = 10) -> RunData:
                 s.efficiency.append(np.array(truth.data[7:13]))
             inputs = complete_inputs(step, i)
             u = step.wrench.get(i)
+            if inputs is not None and u is None:
+                missing[i] = missing.get(i, 0) + 1
             if inputs is None or u is None or isinstance(u, str):
                 continue
             own, lead_i = inputs
@@ -131,6 +134,9 @@ def collect(rec, plot_every: int = 10) -> RunData:
                 s.u.append(np.array(u))
         k += 1
     agents = [metrics[i].agents()[0] for i in ids]
+    if missing and warn is not None:
+        warn(f'warning: {rec.path}: steps with inputs but no recorded wrench (agent: steps) {missing}; '
+             'the metrics leave them out')
     summary = {'controller': rec.controller or None, 'duration': float(sc.duration), 'dt': float(sc.dt),
                'seed': int(sc.seed), 'wall_s': None, 'realtime_factor': None, 'agents': agents}
     wall = _wall_span(rec)
@@ -326,9 +332,11 @@ def add_arguments(sub):
 
 
 def _load(path: str, plot_every: int) -> RunData:
-    rec = open_recording(path, lambda line: print(f'report: {line}', file=sys.stderr))
+    def warn(line):
+        print(f'report: {line}', file=sys.stderr)
+    rec = open_recording(path, warn)
     try:
-        return collect(rec, plot_every)
+        return collect(rec, plot_every, warn)
     finally:
         rec.close()
 

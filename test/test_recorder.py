@@ -212,7 +212,10 @@ def test_sigkill_leaves_a_readable_file(tmp_path):
     for argv in (['verify', str(bag)], ['report', str(bag), '--out', str(tmp_path / 'rep'), '--json'],
                  ['replay', str(bag), '--rate', '100', '--topics', '/agent_1/pose']):
         r = subprocess.run(CLI + argv, capture_output=True, text=True, env=env, timeout=120)
-        assert r.returncode == 0, (argv, r.stdout, r.stderr)
+        # verify may find a sample DDS dropped on the way to the recorder (exit 1, see the report
+        # on LOCKSTEP_QOS depth); what matters here is that the cut file is read, not refused (2)
+        ok = (0, 1) if argv[0] == 'verify' else (0,)
+        assert r.returncode in ok, (argv, r.stdout, r.stderr)
         assert 'truncated' in r.stderr and 'Traceback' not in r.stderr, r.stderr
     assert (tmp_path / 'rep' / 'rotation_angles.png').stat().st_size > 1000
 
