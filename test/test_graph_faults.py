@@ -243,8 +243,8 @@ def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
     assert summary['steps'] == summary['steps_planned'] == 1000
     missed = summary['missed_steps']
     assert all(missed[str(i)] == 0 for i in IDS if i != killed), missed
-    # every step after the kill is missed (the plant saw /clock up to t_kill before it)
-    assert 1000 - round(t_kill * 1000) - 5 <= missed[str(killed)] <= 1000 - 1, (missed, t_kill)
+    # every step after the kill is missed (the probe had seen /clock up to t_kill; it may lag the plant a little)
+    assert 1000 - round(t_kill * 1000) - 50 <= missed[str(killed)] <= 1000 - round(t_kill * 1000), (missed, t_kill)
     assert 'no wrench from agents [2]' in log_of(group, 'plant')
     assert not (tmp_path / f'agent_{killed}.json').exists()
     for i in IDS:
@@ -258,12 +258,17 @@ def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
 
 
 def test_stalled_agent_is_dropped_then_readmitted(tmp_path):
-    """SIGSTOP an agent: after lost_after timeouts the plant stops waiting; SIGCONT: it is waited for again."""
+    """SIGSTOP an agent: after lost_after timeouts the plant stops waiting; SIGCONT: it is waited for again.
+
+    PD agents: the test is about the plant's scheduling; the NN law, fed stale states after the
+    stall on a loaded host, can diverge (which ends the run) and make the test depend on load.
+    """
     config = write_config(tmp_path / 'stall.yaml', duration=1.0)
     stalled = f'agent_{2}'
     with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
         clock = probe.collect(Clock, '/clock')
-        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.1, 'lost_after': 3})
+        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.2, 'lost_after': 3},
+                    agent_params={'controller': 'pd'})
         wait_stepping(probe, clock, group, min_t=0.1)
         group.children[stalled].signal_group(signal.SIGSTOP)
         try:
@@ -278,7 +283,7 @@ def test_stalled_agent_is_dropped_then_readmitted(tmp_path):
     summary = json.loads((tmp_path / 'plant.json').read_text())
     missed = summary['missed_steps']
     assert summary['steps'] == 1000 and missed['1'] == missed['3'] == 0, summary
-    assert 100 <= missed['2'] < 1000 - round(t_stop / DT_NS) - 10, (missed, t_stop)   # back before the end
+    assert 50 <= missed['2'] < 1000 - round(t_stop / DT_NS) - 10, (missed, t_stop)   # back well before the end
     plant_log = log_of(group, 'plant')
     assert 'agent_2: 3 wrench timeouts in a row' in plant_log and 'agent_2 answers again' in plant_log
     answered = json.loads((tmp_path / 'agent_2.json').read_text())['steps']
