@@ -18,16 +18,23 @@ $(STAMP): setup.py setup.cfg package.xml
 	$(VPY) -m pip install -q -e '.[ros,test,fast]'
 	touch $(STAMP)
 
+# The main job: the paper scenario as a ROS graph (leader, plant, 3 agents, recorder; lockstep),
+# checked by re-running the controllers on the recording, and the paper's figures drawn from it.
 run: $(STAMP)
 	mkdir -p $(OUT)
-	$(VENV)/bin/geonn-ros sim --config config/paper.yaml --controller nn --json > $(OUT)/paper_nn.json
-	cat $(OUT)/paper_nn.json
+	$(VENV)/bin/geonn-ros run --config config/paper.yaml --duration 30 --record $(OUT)/paper.mcap --json > $(OUT)/run.json
+	$(VENV)/bin/geonn-ros verify $(OUT)/paper.mcap
+	$(VENV)/bin/geonn-ros report $(OUT)/paper.mcap --out $(OUT)/report --json > $(OUT)/report.json
+	$(VENV)/bin/geonn-ros sim --config config/paper.yaml --json --quiet > $(OUT)/sim.json
+	@echo "metrics: $(OUT)/run.json (graph), $(OUT)/sim.json (in-process); figures: $(OUT)/report/"
+	@cat $(OUT)/run.json
 
 test: $(STAMP)
 	$(VPY) -m pytest -q test
 
 bench: $(STAMP)
 	$(VPY) bench/bench_core.py
+	$(VPY) bench/paper_table.py
 
 clean:
 	rm -rf $(VENV) $(OUT) build install log

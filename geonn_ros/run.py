@@ -69,11 +69,12 @@ def start_agents(group, common, controller, realtime, ids, tmp: Path) -> None:
                                             remap_name=f'agent_{i}'))
 
 
-def plant_and_leader_topics(ids) -> dict[str, int]:
-    """Topic -> publishers the recorder must have matched before the agents start."""
-    topics = {'/clock': 1, **{t: 1 for t in LEADER_TOPICS}}
+def graph_topics(ids) -> dict[str, int]:
+    """Topic -> publishers the recorder must have matched before the plant takes step 0."""
+    topics = {'/clock': 1, '/diagnostics': len(ids), **{t: 1 for t in LEADER_TOPICS}}
     for i in ids:
-        topics.update({f'/agent_{i}/pose': 1, f'/agent_{i}/twist': 1, f'/plant/agent_{i}/truth': 1})
+        topics.update({f'/agent_{i}/pose': 1, f'/agent_{i}/twist': 1, f'/plant/agent_{i}/truth': 1,
+                       f'/agent_{i}/wrench': 1, f'/agent_{i}/monitor': 1})
     return topics
 
 
@@ -112,22 +113,20 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     rec_group = ProcessGroup(env=env, log_dir=logs)      # stopped after the rest: it drains last
     try:
         with rec_group, ProcessGroup(env=env, log_dir=logs) as group:
+            plant_params = {**common, 'realtime': realtime, 'summary_out': str(tmp / 'plant.json')}
             if record:
+                # The recorder must know every publisher before its first message (a volatile
+                # subscription misses what comes before): the plant takes step 0 only once the
+                # recorder has matched every publisher of the graph (the start file).
                 start_recorder(rec_group, record, common, tmp, {'controller': controller, 'realtime': realtime,
                                                                 'agent_ids': list(ids), 'overrides': overrides or {}})
-                # The recorder must know every publisher before its first message (a volatile
-                # subscription misses what comes before): the plant steps only once the agents are
-                # up, so they start after the recorder has matched the plant and the leader.
-                group.start('leader', node_argv('leader', common))
-                group.start('plant', node_argv('plant', {**common, 'realtime': realtime,
-                                                         'summary_out': str(tmp / 'plant.json')}))
-                wait_recorder_matched(rec_group, tmp, plant_and_leader_topics(ids))
-                start_agents(group, common, controller, realtime, ids, tmp)
-            else:
-                group.start('leader', node_argv('leader', common))
-                start_agents(group, common, controller, realtime, ids, tmp)
-                group.start('plant', node_argv('plant', {**common, 'realtime': realtime,
-                                                         'summary_out': str(tmp / 'plant.json')}))
+                plant_params['start_file'] = str(tmp / 'start')
+            group.start('leader', node_argv('leader', common))
+            start_agents(group, common, controller, realtime, ids, tmp)
+            group.start('plant', node_argv('plant', plant_params))
+            if record:
+                wait_recorder_matched(rec_group, tmp, graph_topics(ids))
+                (tmp / 'start').touch()
             deadline = time.monotonic() + timeout
             while group['plant'].poll() is None:
                 if time.monotonic() > deadline:
@@ -154,6 +153,8 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
                 a = {'id': i, 'pos_err_max_settled': None, 'pos_err_rms_settled': None, 'rot_err_max_settled': None,
                      'vel_err_rms_settled': None, 'u_max': None, 'diverged': None, 'missing': True}
             a['missed_steps'] = plant.get('missed_steps', {}).get(str(i))
+            if i in plant.get('diverged', []):
+                a['diverged'] = True                     # the plant stopped the run on a non-finite state
             agents.append(a)
         wall = plant.get('wall_s') or (time.perf_counter() - t0)
         return {'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
@@ -173,6 +174,7 @@ def add_arguments(sub):
     p.add_argument('--controller', default='nn', choices=['nn', 'pd'])
     p.add_argument('--duration', type=float, help='simulated time [s] (default: the config)')
     p.add_argument('--seed', type=int, help='seed (default: the config)')
+    p.add_argument('--dt', type=float, help='control period [s] (default: the config)')
     p.add_argument('--record', metavar='FILE.mcap', help='record every topic to this MCAP file')
     p.add_argument('--realtime', action='store_true', help='step on wall-clock time, agents on the latest state')
     p.add_argument('--json', action='store_true', help='print the metrics JSON object on stdout')
@@ -184,7 +186,6 @@ def add_arguments(sub):
 
 def cmd_run(args):
     from .cli import format_table, scenario_from_args
-    args.dt = None
     args.agents = None
     sc = scenario_from_args(args)
     overrides = {}
@@ -192,6 +193,8 @@ def cmd_run(args):
         overrides['duration'] = float(sc.duration)
     if args.seed is not None:
         overrides['seed'] = int(sc.seed)
+    if args.dt is not None:
+        overrides['dt'] = sc.dt
     tty = sys.stderr.isatty() and not args.quiet
 
     def progress(elapsed):

@@ -19,7 +19,7 @@ import pytest
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
-from geonn_ros.run import node_argv, plant_and_leader_topics, run_graph, wait_recorder_matched
+from geonn_ros.run import graph_topics, node_argv, run_graph, wait_recorder_matched
 from geonn_ros.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -195,11 +195,13 @@ def test_sigkill_leaves_a_readable_file(tmp_path):
                                                              'status_file': str(tmp_path / 'recorder.status'),
                                                              'controller': 'nn', 'flush_period': 0.1}))
         _wait_file(ready, rec)
-        group.start('leader', node_argv('leader', common))    # in geonn-ros run's order
-        group.start('plant', node_argv('plant', common))
-        wait_recorder_matched(group, tmp_path, plant_and_leader_topics([1, 2, 3]))
+        start = tmp_path / 'start'                               # in geonn-ros run's order
+        group.start('leader', node_argv('leader', common))
         for i in (1, 2, 3):
             group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i}, remap_name=f'agent_{i}'))
+        group.start('plant', node_argv('plant', {**common, 'start_file': str(start)}))
+        wait_recorder_matched(group, tmp_path, graph_topics([1, 2, 3]))
+        start.touch()
         deadline = time.monotonic() + 60
         while not bag.exists() or bag.stat().st_size < 300_000:
             assert time.monotonic() < deadline and rec.poll() is None

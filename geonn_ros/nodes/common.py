@@ -23,8 +23,10 @@ from ..scenario import ConfigError, read_params_file, scenario_from_params
 
 EXIT_BAD_INPUT = 2
 
-#: reliable, volatile, keep-last; depth covers a publisher running a few steps ahead (leader).
-LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+#: reliable, volatile, keep-last. The depth is the publisher's resend buffer: a sample the recorder
+#: missed is resent from it only while it is still there, and at a few hundred steps/s Fast DDS's
+#: heartbeat period spans hundreds of samples (depth 10 lost samples under load, 1000 did not).
+LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
 
 # Ranges ROS enforces when a parameter is set (name prefix -> (low, high)).

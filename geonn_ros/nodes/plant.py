@@ -15,6 +15,7 @@ order hold) and counts a missed deadline when an agent's wrench for the previous
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 
@@ -45,6 +46,8 @@ class PlantNode(Node):
                                   'wrench timeouts in a row, until it answers again', 1, 1000000)
         self.startup_timeout = declare(self, 'startup_timeout', 60.0, 'wait this long for the graph [s]', 0.1, 3600.0)
         self.summary_out = declare(self, 'summary_out', '', 'write the run summary JSON here on exit')
+        self.start_file = declare(self, 'start_file', '', 'if set, also wait for this file before step 0 '
+                                  '(geonn-ros run --record creates it once the recorder has every publisher)')
         self.truth_every = declare(self, 'truth_every', 10, 'publish ground truth every n steps', 1, 100000)
         self.scenario = sc = declare_scenario(self, config)
         self.ids = sc.agent_ids
@@ -88,7 +91,7 @@ class PlantNode(Node):
 
     def _wait_for_graph(self):
         now = time.monotonic()
-        if self._graph_ready():
+        if self._graph_ready() and (not self.start_file or os.path.exists(self.start_file)):
             if self._ready_since is None:
                 self._ready_since = now
             elif now - self._ready_since > 0.5:          # let the other pairs finish matching too
@@ -180,6 +183,8 @@ class PlantNode(Node):
         t = step_time(self.k, self.dt_ns)
         self.plant.advance(t, self.scenario.dt, self.u)
         self.k += 1
+        if self._diverged():
+            return
         if self.k >= self.n_steps:
             self._finish_run()
         else:
@@ -191,11 +196,26 @@ class PlantNode(Node):
                 if not self.got[idx]:
                     self.missed[i] += 1                   # deadline missed: hold the last wrench
             self.plant.advance(step_time(self.k - 1, self.dt_ns), self.scenario.dt, self.u)
+            if self._diverged():
+                return
         if self.k >= self.n_steps:
             self._finish_run()
             return
         self._publish_step()
         self.k += 1
+
+    def _diverged(self) -> bool:
+        """A non-finite state (the closed loop blew up) ends the run with status 1; no NaN is published."""
+        ok = np.isfinite(self.plant.g).all(axis=(1, 2)) & np.isfinite(self.plant.xi).all(axis=1)
+        if ok.all():
+            return False
+        bad = [i for i, good in zip(self.ids, ok) if not good]
+        self.get_logger().error(f't={self.k * self.dt_ns / 1e9:.6f} s: the state of agents {bad} is not finite '
+                                '(the closed loop diverged); stopping the run')
+        self.diverged = bad
+        self.exit_code = 1
+        self._finish_run()
+        return True
 
     def _finish_run(self):
         for timer in (self._rt_timer, self._timeout_timer, self._wait_timer):
@@ -212,6 +232,7 @@ class PlantNode(Node):
                 'sim_s': sim_s, 'wall_s': wall, 'realtime_factor': sim_s / wall if wall > 0 else None,
                 'achieved_rate_hz': steps / wall if wall > 0 else None,
                 'missed_steps': {str(i): n for i, n in self.missed.items()},
+                'diverged': [int(i) for i in getattr(self, 'diverged', [])],
                 'rejected_wrenches': {str(i): n for i, n in self.bad.items()}}
 
     def finish(self):
