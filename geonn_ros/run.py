@@ -161,6 +161,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
                 'wall_s': round(wall, 4), 'realtime_factor': round(plant['realtime_factor'], 3)
                 if plant.get('realtime_factor') else None, 'agents': agents,
                 'mode': plant.get('mode', 'realtime' if realtime else 'lockstep'),
+                'diverged_agents': plant.get('diverged', []),
                 'steps': plant.get('steps'), 'exit_codes': codes, 'failed': failed,
                 'logs': str(logs) if (failed or keep_logs) else None}
     finally:
@@ -205,7 +206,10 @@ def cmd_run(args):
                         overrides, progress)
     if tty:
         sys.stderr.write('\n')
-    if summary['failed']:
+    if summary['diverged_agents']:
+        print(f"geonn-ros run: the closed loop diverged (agents {summary['diverged_agents']}) after "
+              f"{summary['steps']} steps; the plant stopped the run", file=sys.stderr)
+    elif summary['failed']:
         print(f"geonn-ros run: nodes failed: {', '.join(summary['failed'])} (exit codes {summary['exit_codes']}; "
               f"logs in {summary['logs']})", file=sys.stderr)
     out = {k: summary[k] for k in ('controller', 'duration', 'dt', 'seed', 'wall_s', 'realtime_factor', 'agents',
