@@ -448,30 +448,8 @@ def wire_roundtrip_into(g):
     """groups.so3.wire_roundtrip_pose in place on g (B, 4, 4), bit for bit the same numbers:
     quat_from_rot, then rot_from_quat_checked (renormalize), elementwise in the same order."""
     for b in range(g.shape[0]):
-        r00, r01, r02 = g[b, 0, 0], g[b, 0, 1], g[b, 0, 2]
-        r10, r11, r12 = g[b, 1, 0], g[b, 1, 1], g[b, 1, 2]
-        r20, r21, r22 = g[b, 2, 0], g[b, 2, 1], g[b, 2, 2]
-        tr = r00 + r11 + r22
-        k = 0
-        best = r00
-        if r11 > best:
-            k, best = 1, r11
-        if r22 > best:
-            k, best = 2, r22
-        if tr > best:
-            k = 3
-        if k == 0:
-            q0, q1, q2, q3 = 1 + 2 * r00 - tr, r01 + r10, r02 + r20, r21 - r12
-        elif k == 1:
-            q0, q1, q2, q3 = r01 + r10, 1 + 2 * r11 - tr, r12 + r21, r02 - r20
-        elif k == 2:
-            q0, q1, q2, q3 = r02 + r20, r12 + r21, 1 + 2 * r22 - tr, r10 - r01
-        else:
-            q0, q1, q2, q3 = r21 - r12, r02 - r20, r10 - r01, 1 + tr
-        n = math.sqrt(((q0 * q0 + q1 * q1) + q2 * q2) + q3 * q3)
-        q0, q1, q2, q3 = q0 / n, q1 / n, q2 / n, q3 / n
-        if q3 < 0:
-            q0, q1, q2, q3 = -q0, -q1, -q2, -q3
+        q0, q1, q2, q3 = _quat_from_rot(g[b, 0, 0], g[b, 0, 1], g[b, 0, 2], g[b, 1, 0], g[b, 1, 1], g[b, 1, 2],
+                                        g[b, 2, 0], g[b, 2, 1], g[b, 2, 2])
         n = math.sqrt(((q0 * q0 + q1 * q1) + q2 * q2) + q3 * q3)     # the receiver renormalizes
         x, y, z, w = q0 / n, q1 / n, q2 / n, q3 / n
         g[b, 0, 0] = 1 - 2 * (y * y + z * z)
@@ -594,3 +572,58 @@ def accumulate_metrics(t, settle_time, diverge_pos_err, norms, u, pos_max, pos_s
                 rot_max[b] = max(rot_max[b], rot)
             vel_sq[b] += vel * vel if math.isfinite(vel) else np.inf
     return settled
+
+
+@_njit
+def _quat_from_rot(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+    """groups.so3.quat_from_rot for one matrix, the same operations in the same order."""
+    tr = r00 + r11 + r22
+    k = 0
+    best = r00
+    if r11 > best:
+        k, best = 1, r11
+    if r22 > best:
+        k, best = 2, r22
+    if tr > best:
+        k = 3
+    if k == 0:
+        q0, q1, q2, q3 = 1 + 2 * r00 - tr, r01 + r10, r02 + r20, r21 - r12
+    elif k == 1:
+        q0, q1, q2, q3 = r01 + r10, 1 + 2 * r11 - tr, r12 + r21, r02 - r20
+    elif k == 2:
+        q0, q1, q2, q3 = r02 + r20, r12 + r21, 1 + 2 * r22 - tr, r10 - r01
+    else:
+        q0, q1, q2, q3 = r21 - r12, r02 - r20, r10 - r01, 1 + tr
+    n = math.sqrt(((q0 * q0 + q1 * q1) + q2 * q2) + q3 * q3)
+    q0, q1, q2, q3 = q0 / n, q1 / n, q2 / n, q3 / n
+    if q3 < 0:
+        q0, q1, q2, q3 = -q0, -q1, -q2, -q3
+    return q0, q1, q2, q3
+
+
+@_njit
+def quat_from_rot_into(R, q):
+    q[0], q[1], q[2], q[3] = _quat_from_rot(R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2],
+                                            R[2, 0], R[2, 1], R[2, 2])
+
+
+@_njit
+def rot_from_quat_checked_into(q, tol, R):
+    """groups.so3.rot_from_quat_checked for one quaternion: 0 ok, 1 non-finite, 2 not unit (R untouched)."""
+    for i in range(4):
+        if not math.isfinite(q[i]):
+            return 1
+    n = math.sqrt(((q[0] * q[0] + q[1] * q[1]) + q[2] * q[2]) + q[3] * q[3])
+    if abs(n - 1.0) > tol:
+        return 2
+    x, y, z, w = q[0] / n, q[1] / n, q[2] / n, q[3] / n
+    R[0, 0] = 1 - 2 * (y * y + z * z)
+    R[0, 1] = 2 * (x * y - z * w)
+    R[0, 2] = 2 * (x * z + y * w)
+    R[1, 0] = 2 * (x * y + z * w)
+    R[1, 1] = 1 - 2 * (x * x + z * z)
+    R[1, 2] = 2 * (y * z - x * w)
+    R[2, 0] = 2 * (x * z - y * w)
+    R[2, 1] = 2 * (y * z + x * w)
+    R[2, 2] = 1 - 2 * (x * x + y * y)
+    return 0

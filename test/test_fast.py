@@ -130,3 +130,20 @@ def test_parallel_kernels_give_the_serial_numbers(sc):
         kernel(5.0, 1e-3, 1, gg, xx, u, *m.kernel_args())
         outs.append((gg, xx))
     assert np.array_equal(outs[0][0], outs[1][0]) and np.array_equal(outs[0][1], outs[1][1])
+
+
+def test_single_quaternion_paths_are_bit_identical(monkeypatch):
+    """Messages take the one-matrix / one-quaternion compiled paths; batches take numpy: same bits."""
+    g = SE3.exp(np.random.default_rng(10).normal(scale=2.0, size=(2000, 6)))
+    Rs = g[:, :3, :3]
+    Rs[:3] = np.eye(3)
+    Rs[3] = np.diag([1.0, -1.0, -1.0])
+    qa = np.stack([so3.quat_from_rot(R) for R in Rs])
+    Ra = np.stack([so3.rot_from_quat_checked(q * (1 + 3e-4)) for q in qa])
+    with pytest.raises(so3.QuaternionError):
+        so3.rot_from_quat_checked(qa[0] * 2)
+    with pytest.raises(so3.QuaternionError):
+        so3.rot_from_quat_checked(np.array([np.nan, 0, 0, 1.0]))
+    monkeypatch.setattr(fast, 'HAVE_NUMBA', False)
+    assert np.array_equal(qa, so3.quat_from_rot(Rs))
+    assert np.array_equal(Ra, so3.rot_from_quat_checked(qa * (1 + 3e-4)))
