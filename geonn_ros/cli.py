@@ -6,6 +6,7 @@ import json
 import sys
 
 EXIT_BAD_INPUT = 2
+NODE_COMMANDS = ('leader', 'agent', 'plant')
 
 
 class UsageError(Exception):
@@ -46,7 +47,31 @@ def build_parser():
         recorder = None
     if recorder is not None:
         recorder.add_arguments(sub)
+    for name in ('leader', 'agent', 'plant'):
+        p = sub.add_parser(name, help=f'the {name} node alone, as `ros2 run geonn_ros {name}` starts it',
+                           description=f'Start the {name} node; everything after the name goes to rclpy, e.g. '
+                                       f'`geonn-ros {name} --ros-args -p config:=config/paper.yaml`.')
+        p.add_argument('ros_args', nargs=argparse.REMAINDER, help='--ros-args ...')
+        p.set_defaults(func=_cmd_node, node=name)   # main() hands these over before argparse sees them
     return parser
+
+
+def node_environment():
+    """DDS on this host unless the user chose a discovery range; the user's ROS_DOMAIN_ID (nodes
+    started one by one must share it, so none is invented here)."""
+    import os
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+
+def _cmd_node(args):
+    return run_node_command(args.node, args.ros_args)
+
+
+def run_node_command(name, ros_args):
+    import importlib
+    node_environment()
+    mod = importlib.import_module(f'geonn_ros.nodes.{name}')
+    return mod.main([f'geonn-ros-{name}', *ros_args])
 
 
 def scenario_from_args(args):
@@ -88,6 +113,9 @@ def format_table(summary: dict) -> str:
 
 def main(argv=None):
     from .scenario import ConfigError
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in NODE_COMMANDS and not {'-h', '--help'} & set(argv[1:2]):
+        return int(run_node_command(argv[0], argv[1:]) or 0)     # rclpy parses --ros-args, not argparse
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

@@ -8,7 +8,6 @@ prints the metrics in the `geonn-ros sim` schema, computed by the same code insi
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import sys
 import tempfile
@@ -220,6 +219,3 @@ def cmd_run(args):
         print(format_table(out))
     return 1 if summary['failed'] else 0
 
-
-if __name__ == '__main__':
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')

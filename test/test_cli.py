@@ -65,3 +65,14 @@ def test_nan_in_config_parameter(tmp_path):
     p.write_text(text)
     r = run('sim', '--config', str(p))
     assert r.returncode == 2 and 'nn.rho1' in r.stderr and 'finite' in r.stderr
+
+
+@pytest.mark.parametrize('node,args,needle', [
+    ('agent', ['-p', 'id:=9'], '`id` = 9'),
+    ('plant', ['-p', 'nn.rho1:=-1.0'], 'nn.rho1'),
+    ('leader', ['-p', 'dt:=5.0'], '`dt`'),
+])
+def test_node_subcommands_reject_bad_parameters(node, args, needle):
+    """geonn-ros leader|agent|plant hand --ros-args to rclpy; bad parameters: one line, exit 2."""
+    r = run(node, '--ros-args', *args)
+    assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

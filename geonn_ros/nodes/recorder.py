@@ -306,8 +306,8 @@ def add_arguments(sub):
 
 
 def cmd_recorder(args):
-    from ..ros.launcher import ros_env
-    os.environ.update(ros_env())                          # DDS stays on this host
+    from ..cli import node_environment
+    node_environment()                                    # DDS on this host; the graph's own domain id
     ros_args = ['recorder', '--ros-args', '-p', f'output:={Path(args.output).resolve()}',
                 '-p', f'config:={Path(args.config).resolve()}', '-p', f'compression:={args.compression}']
     if args.controller:
