@@ -120,7 +120,12 @@ def run_node(node_factory, args=None, prog='node'):
     ``node_factory(executor) -> node``; the node may expose ``done_future`` (spin stops when it
     completes) and ``finish()`` (called on every exit path). Bad parameters: one line, exit 2.
     """
-    rclpy.init(args=args)
+    try:
+        rclpy.init(args=args)
+    except RCLError as exc:                               # e.g. a malformed --params-file or --ros-args
+        msg = str(exc).split(', at /')[0]
+        print(f'{prog}: error: {msg}', file=sys.stderr)
+        return EXIT_BAD_INPUT
     node = None
     code = 0
     try:
