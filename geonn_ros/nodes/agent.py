@@ -22,6 +22,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
 import msg_adapters as ma
+from msg_adapters import cdr
 
 from ..controller import tracking_errors
 from ..groups import SE3
@@ -70,13 +71,15 @@ class AgentNode(Node):
         self.pub_monitor = self.create_publisher(Float64MultiArray, f'/{name}/monitor', LOCKSTEP_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', LOCKSTEP_QOS)
         self._wrench = WrenchStamped()
-        for topic, kind, typ, conv in ((f'/{name}/pose', 'pose', PoseStamped, ma.pose_to_matrix),
-                                       (f'/{name}/twist', 'twist', TwistStamped, ma.twist_to_xi)):
-            self.create_subscription(typ, topic, self._own_cb(kind, conv), LOCKSTEP_QOS)
-        for topic, kind, typ, conv in (('/leader/pose', 'pose', PoseStamped, ma.pose_to_matrix),
-                                       ('/leader/twist', 'twist', TwistStamped, ma.twist_to_xi),
-                                       ('/leader/accel', 'accel', AccelStamped, ma.accel_to_dxi)):
-            self.create_subscription(typ, topic, self._lead_cb(kind, conv), LOCKSTEP_QOS)
+        # raw=True: the inputs are decoded straight from CDR (msg_adapters.cdr: same numbers and
+        # checks as the message-object path, without building rclpy message objects each step)
+        for topic, kind, typ, conv in ((f'/{name}/pose', 'pose', PoseStamped, cdr.pose_stamped_cdr),
+                                       (f'/{name}/twist', 'twist', TwistStamped, cdr.twist_stamped_cdr)):
+            self.create_subscription(typ, topic, self._own_cb(kind, conv), LOCKSTEP_QOS, raw=True)
+        for topic, kind, typ, conv in (('/leader/pose', 'pose', PoseStamped, cdr.pose_stamped_cdr),
+                                       ('/leader/twist', 'twist', TwistStamped, cdr.twist_stamped_cdr),
+                                       ('/leader/accel', 'accel', AccelStamped, cdr.accel_stamped_cdr)):
+            self.create_subscription(typ, topic, self._lead_cb(kind, conv), LOCKSTEP_QOS, raw=True)
         # wall (steady) clock: on sim time the watchdog would stop with the /clock it watches for
         self.create_timer(0.5, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -97,23 +100,34 @@ class AgentNode(Node):
         ma.u_to_wrench_stamped(np.zeros(6), 0)
 
     # --- inputs ------------------------------------------------------------------------
-    @staticmethod
-    def _decode(msg, conv):
+    def _decode(self, data, conv):
+        """(stamp [ns], value), or (stamp, error text) for bad content, or None if not even the
+        header can be read (logged and dropped: there is no step to answer)."""
         try:
-            return ma.header_ns(msg), conv(msg)
+            return conv(data)
         except (ma.AdapterError, ValueError) as exc:
-            return ma.header_ns(msg), f'{type(msg).__name__}: {exc}'
+            try:
+                return cdr.stamp_cdr(data), str(exc)
+            except ma.AdapterError as exc2:
+                self._log_bad(f'dropped an unreadable message: {exc2}')
+                return None
 
     def _own_cb(self, kind, conv):
         def cb(msg):
-            stamp, value = self._decode(msg, conv)
+            decoded = self._decode(msg, conv)
+            if decoded is None:
+                return
+            stamp, value = decoded
             self.own.setdefault(stamp, {})[kind] = value
             self._try_steps()
         return cb
 
     def _lead_cb(self, kind, conv):
         def cb(msg):
-            stamp, value = self._decode(msg, conv)
+            decoded = self._decode(msg, conv)
+            if decoded is None:
+                return
+            stamp, value = decoded
             entry = self.lead.setdefault(stamp, {})
             entry[kind] = value
             if len(entry) == 3:
@@ -165,12 +179,15 @@ class AgentNode(Node):
         if bad:
             self.bad_steps += 1
             self._diagnose(stamp, ERROR, f'bad input at t={t:.6f} s, zero wrench: {bad[0]}', {})
-            now = time.monotonic()
-            if now - self._last_error_log >= 1.0:          # throttled here: rclpy's throttle_duration_sec
-                self._last_error_log = now                 # inspects the caller's frame first (~2 ms a call)
-                self.get_logger().error(f'bad input at t={t:.6f} s (zero wrench): {bad[0]}')
+            self._log_bad(f'bad input at t={t:.6f} s (zero wrench): {bad[0]}')
         elif self.steps % self.monitor_every == 1 or self.monitor_every == 1:
             self._publish_monitor(stamp, g, xi, g_d, xi_d)
+
+    def _log_bad(self, text):
+        now = time.monotonic()
+        if now - self._last_error_log >= 1.0:              # throttled here: rclpy's throttle_duration_sec
+            self._last_error_log = now                     # inspects the caller's frame first (~2 ms a call)
+            self.get_logger().error(text)
 
     def _publish_monitor(self, stamp, g, xi, g_d, xi_d):
         mon = self.ctrl.monitor()
