@@ -55,6 +55,7 @@ __all__ = [
     'monitor_to_diagnostic_status',
     'ns_to_clock',
     'ns_to_stamp',
+    'pose_from_parts',
     'pose_to_matrix',
     'stamp_to_ns',
     'twist_to_xi',
@@ -190,7 +191,13 @@ def pose_to_matrix(msg: Pose | PoseStamped) -> np.ndarray:
     pose, what = _pair_in(msg, Pose, PoseStamped, 'pose')
     p = _read3(pose.position, f'{what}.position')
     o = pose.orientation
-    q = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
+    return pose_from_parts(p, (o.x, o.y, o.z, o.w), what)
+
+
+def pose_from_parts(p, q, what: str) -> np.ndarray:
+    """Checked position (3,) and quaternion (x, y, z, w) -> g (4, 4): the one path every received
+    pose takes (``pose_to_matrix`` and ``cdr.pose_stamped_cdr``)."""
+    q = np.array(q, dtype=np.float64)
     try:
         R = rot_from_quat_checked(q)
     except QuaternionError as exc:

@@ -1,7 +1,7 @@
 """Serialized (CDR) stamped messages -> numpy, without building rclpy message objects.
 
 The agent subscribes with ``raw=True`` and decodes its five inputs here: the same numbers, the
-same validation and the same quaternion path (``rot_from_quat_checked``) as
+same validation and the same quaternion path (``pose_from_parts``) as
 :func:`msg_adapters.pose_to_matrix` and friends, at a fraction of the cost of rclpy's
 deserialization into Python objects. Layout (XCDR1, the rmw default): a 4-byte encapsulation
 header (byte 1: 1 little endian, 0 big endian), then the fields with alignment relative to
@@ -14,9 +14,7 @@ import struct
 
 import numpy as np
 
-from geonn_ros.groups.so3 import QuaternionError, rot_from_quat_checked
-
-from . import AdapterError, QuaternionAdapterError
+from . import AdapterError, pose_from_parts
 
 _NS_PER_S = 1_000_000_000
 
@@ -56,15 +54,7 @@ def pose_stamped_cdr(data: bytes) -> tuple[int, np.ndarray]:
     bo, stamp, off = _header(data, 'PoseStamped')
     v = _doubles(data, bo, off, 7, what)
     _finite(v[:3], _POSE_NAMES, what)
-    q = np.array(v[3:], dtype=np.float64)
-    try:
-        R = rot_from_quat_checked(q)
-    except QuaternionError as exc:
-        raise QuaternionAdapterError(f'{what}.orientation (x, y, z, w) = {q.tolist()}: {exc}') from None
-    g = np.eye(4)
-    g[:3, :3] = R
-    g[:3, 3] = v[:3]
-    return stamp, g
+    return stamp, pose_from_parts(v[:3], v[3:], what)
 
 
 def _six_stamped(data: bytes, type_name: str, field: str, first: str, second: str, swap: bool):
