@@ -686,6 +686,15 @@ def _decompress(seg: _Segment, raw: bytes) -> bytes:
     raise _Corrupt(f'unsupported chunk compression {seg.compression!r}')
 
 
+def open_bag(path) -> tuple['BagReader', list]:
+    """BagReader(path) with the warnings it raised while opening (a truncated file's
+    BagTruncatedWarning among them) returned instead of printed; BagError as BagReader raises it."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter('always', BagTruncatedWarning)
+        reader = BagReader(path)
+    return reader, list(caught)
+
+
 class BagReader:
     """Read a recording written by :class:`BagWriter` (or any rosbag2/ros2-profile MCAP file).
 

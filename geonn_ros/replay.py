@@ -21,7 +21,6 @@ import os
 import signal
 import sys
 import time
-import warnings
 
 EXIT_BAD_INPUT = 2
 CLOCK_TOPIC = '/clock'
@@ -77,7 +76,7 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
            start_offset: float = 0.0, wait_for_subscribers: float = 0.0, qos_depth: int = 1000,
            domain_id: int | None = None, log=None) -> int:
     """Publish the bag's messages; returns the number published."""
-    from .bag import BagError, BagReader, BagTruncatedWarning
+    from .bag import BagError, open_bag
     from .bag import _message_class as message_class
     from .ros.launcher import ros_env
     log = log or (lambda line: print(line, file=sys.stderr))
@@ -85,12 +84,10 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
         raise ReplayError(f'--rate must be a positive number, got {rate}')
     if not start_offset >= 0:
         raise ReplayError(f'--start-offset must be >= 0, got {start_offset}')
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter('always', BagTruncatedWarning)
-        try:
-            reader = BagReader(path)
-        except BagError as exc:
-            raise ReplayError(str(exc)) from None
+    try:
+        reader, caught = open_bag(path)
+    except BagError as exc:
+        raise ReplayError(str(exc)) from None
     for w in caught:
         log(f'replay: warning: {w.message}')
     try:

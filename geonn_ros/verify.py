@@ -18,7 +18,6 @@ from __future__ import annotations
 import itertools
 import json
 import sys
-import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,14 +62,12 @@ def open_recording(path: str, warn=None) -> Recording:
 
     A truncated file (recorder killed) opens with its warning passed to ``warn(line)``.
     """
-    from .bag import BagError, BagReader, BagTruncatedWarning
+    from .bag import BagError, BagTruncatedWarning, open_bag
     from .scenario import ConfigError, flatten, scenario_from_params
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter('always', BagTruncatedWarning)
-        try:
-            reader = BagReader(path)
-        except BagError as exc:
-            raise RecordingError(str(exc)) from None
+    try:
+        reader, caught = open_bag(path)
+    except BagError as exc:
+        raise RecordingError(str(exc)) from None
     warning = next((str(w.message) for w in caught if issubclass(w.category, BagTruncatedWarning)), None)
     if warning and warn is not None:
         warn(f'warning: {warning}')
