@@ -51,8 +51,8 @@ def build_parser():
         p = sub.add_parser(name, help=f'the {name} node alone, as `ros2 run geonn_ros {name}` starts it',
                            description=f'Start the {name} node; everything after the name goes to rclpy, e.g. '
                                        f'`geonn-ros {name} --ros-args -p config:=config/paper.yaml`.')
-        p.add_argument('ros_args', nargs=argparse.REMAINDER, help='--ros-args ...')
-        p.set_defaults(func=_cmd_node, node=name)   # main() hands these over before argparse sees them
+        p.add_argument('ros_args', nargs=argparse.REMAINDER, help='--ros-args ...')   # for --help only:
+        # main() hands `geonn-ros <node> ...` to rclpy before argparse sees it
     return parser
 
 
@@ -61,10 +61,6 @@ def node_environment():
     started one by one must share it, so none is invented here)."""
     import os
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-
-
-def _cmd_node(args):
-    return run_node_command(args.node, args.ros_args)
 
 
 def run_node_command(name, ros_args):

@@ -270,6 +270,3 @@ class NNController:
             return {'W_norm': mon[:, 0].copy(), 'V_norm': mon[:, 1].copy(), 'psi': mon[:, 2].copy(),
                     'xi_dev_norm': mon[:, 3].copy(), 'r1': np.full(self.batch, self.p.r1())}
         return dict(self._last or {})
-
-    def nominal_state(self):
-        return self.g_star, self.xi_star

@@ -80,14 +80,6 @@ class RigidBodyModel:
     def batch(self) -> int:
         return self.inertia_diag.shape[0]
 
-    def select(self, idx):
-        """The model of a subset of the bodies (index array or slice)."""
-        return RigidBodyModel(
-            self.inertia_diag[idx], self.inertia_osc[idx], self.inertia_period, self.gravity,
-            self.com[idx], self.drag[idx], self.dist_amp[idx], self.dist_period,
-            self.fault_mask[idx], self.fault_start[idx], self.fault_base[idx], self.fault_amp[idx],
-            self.fault_period)
-
     # --- time-varying parameters -------------------------------------------------------
     def inertia(self, t):
         """diag I(t), (B, 6)."""

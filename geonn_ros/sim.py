@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .controller import NNController, OracleController, PDController, model_based_control
+from .controller import NNController, OracleController, PDController, model_based_control, tracking_errors
 from .groups import SE3
 from .groups.so3 import wire_roundtrip_pose
 from .metrics import Formation, MetricsAccumulator
@@ -127,7 +127,6 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
         u = ctrl.step(t, g_seen, plant.xi, g_d, xi_d, dxi_d)
         ok = metrics.update(t, g_seen, plant.xi, g_d, xi_d, u)
         if history_every and k % history_every == 0:
-            from .controller import tracking_errors
             hist['t'].append(t)
             hist['g'].append(g_seen.copy())
             hist['g_d'].append(g_d.copy())

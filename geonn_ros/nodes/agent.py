@@ -75,11 +75,11 @@ class AgentNode(Node):
         # checks as the message-object path, without building rclpy message objects each step)
         for topic, kind, typ, conv in ((f'/{name}/pose', 'pose', PoseStamped, cdr.pose_stamped_cdr),
                                        (f'/{name}/twist', 'twist', TwistStamped, cdr.twist_stamped_cdr)):
-            self.create_subscription(typ, topic, self._own_cb(kind, conv), LOCKSTEP_QOS, raw=True)
+            self.create_subscription(typ, topic, self._input_cb(False, kind, conv), LOCKSTEP_QOS, raw=True)
         for topic, kind, typ, conv in (('/leader/pose', 'pose', PoseStamped, cdr.pose_stamped_cdr),
                                        ('/leader/twist', 'twist', TwistStamped, cdr.twist_stamped_cdr),
                                        ('/leader/accel', 'accel', AccelStamped, cdr.accel_stamped_cdr)):
-            self.create_subscription(typ, topic, self._lead_cb(kind, conv), LOCKSTEP_QOS, raw=True)
+            self.create_subscription(typ, topic, self._input_cb(True, kind, conv), LOCKSTEP_QOS, raw=True)
         # wall (steady) clock: on sim time the watchdog would stop with the /clock it watches for
         self.create_timer(0.5, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -112,25 +112,18 @@ class AgentNode(Node):
                 self._log_bad(f'dropped an unreadable message: {exc2}')
                 return None
 
-    def _own_cb(self, kind, conv):
-        def cb(msg):
-            decoded = self._decode(msg, conv)
-            if decoded is None:
-                return
-            stamp, value = decoded
-            self.own.setdefault(stamp, {})[kind] = value
-            self._try_steps()
-        return cb
+    def _input_cb(self, from_leader: bool, kind, conv):
+        """Store one decoded input under its stamp (own state or leader state), then try to act."""
+        store = self.lead if from_leader else self.own
 
-    def _lead_cb(self, kind, conv):
         def cb(msg):
             decoded = self._decode(msg, conv)
             if decoded is None:
                 return
             stamp, value = decoded
-            entry = self.lead.setdefault(stamp, {})
+            entry = store.setdefault(stamp, {})
             entry[kind] = value
-            if len(entry) == 3:
+            if from_leader and len(entry) == 3:
                 self.latest_lead = (stamp, entry)
             self._try_steps()
         return cb
