@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import fast
 from .base import MatrixLieGroup
 
 _SMALL = 1e-4   # [rad] below this angle use Taylor series
@@ -97,9 +98,9 @@ def quat_from_rot(R):
     Written elementwise (no reductions) so that fast.quat_from_rot_into gives the same bits.
     """
     R = np.asarray(R, dtype=float)
-    if R.shape == (3, 3) and _fast().HAVE_NUMBA:     # one matrix (a message): the compiled twin, same bits
+    if R.shape == (3, 3) and fast.HAVE_NUMBA:     # one matrix (a message): the compiled twin, same bits
         q = np.empty(4)
-        _fast().quat_from_rot_into(np.ascontiguousarray(R), q)
+        fast.quat_from_rot_into(np.ascontiguousarray(R), q)
         return q
     r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
@@ -114,11 +115,6 @@ def quat_from_rot(R):
     q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
     q = q / quat_norm(q)[..., None]
     return np.where(q[..., 3:4] < 0, -q, q)
-
-
-def _fast():
-    from .. import fast
-    return fast
 
 
 def quat_norm(q):
@@ -192,9 +188,9 @@ def rot_from_quat_checked(q, tol=QUAT_NORM_TOL):
     :func:`wire_roundtrip_pose`) so that it sees the numbers a ROS node sees.
     """
     q = np.asarray(q, dtype=float)
-    if q.shape == (4,) and _fast().HAVE_NUMBA:       # one quaternion (a message): the compiled twin, same bits
+    if q.shape == (4,) and fast.HAVE_NUMBA:       # one quaternion (a message): the compiled twin, same bits
         R = np.empty((3, 3))
-        status = _fast().rot_from_quat_checked_into(q, float(tol), R)
+        status = fast.rot_from_quat_checked_into(q, float(tol), R)
         if status == 0:
             return R                                 # else fall through for the error message
     if not np.all(np.isfinite(q)):
@@ -208,7 +204,6 @@ def rot_from_quat_checked(q, tol=QUAT_NORM_TOL):
 
 def wire_roundtrip_pose(g):
     """g -> (p, quaternion) -> g, exactly as a PoseStamped on the wire transforms it."""
-    from .. import fast
     if fast.HAVE_NUMBA:
         out = np.array(g, dtype=float)
         fast.wire_roundtrip_into(out.reshape(-1, 4, 4))
