@@ -483,7 +483,7 @@ def role_graph_agent(args) -> int:
                 (PoseStamped, '/leader/pose', arrived('lpose')),
                 (TwistStamped, '/leader/twist', arrived('ltwist')),
                 (AccelStamped, '/leader/accel', arrived('laccel')),
-                (Clock, '/clock', lambda msg: None)]          # subscribed (SPEC 6), not gating
+                (Clock, '/clock', lambda msg: None)]          # subscribed (docs/DESIGN.md 7.6), not gating
         waiter = Waiter(args.waiter, node, subs, qos)
         _say({'ready': args.id})
         cpu0 = time.process_time()

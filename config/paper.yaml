@@ -1,4 +1,4 @@
-# The paper's formation study (Section V-B) with SPEC.md section 4 choices.
+# The paper's formation study (Section V-B) with the choices of docs/DESIGN.md section 5.
 # ROS 2 params-file format: usable with `--ros-args --params-file config/paper.yaml`;
 # every node reads the `/**` section. Vectors are flat lists; rotations are rotation vectors [rad].
 /**:

@@ -1,4 +1,4 @@
-"""`geonn-ros` command line (SPEC section 5). Bad input: one line on stderr, exit status 2."""
+"""`geonn-ros` command line (docs/DESIGN.md section 8). Bad input: one line on stderr, exit status 2."""
 from __future__ import annotations
 
 import argparse

@@ -40,7 +40,7 @@ class NNParams:
     alpha2: float = 0.5
     varpi: float = 0.0        # assumed bound on the ideal ||W|| for the r1 monitor
     # Discretization of the continuous-time laws at the control period (both forward Euler):
-    # 'act_first'  : u_k = W_k sigma_k, then W_{k+1} = W_k + dt W'(t_k)   (SPEC reference runs)
+    # 'act_first'  : u_k = W_k sigma_k, then W_{k+1} = W_k + dt W'(t_k)   (the usual explicit ordering)
     # 'learn_first': W_{k+1} = W_k + dt W'(t_k), then u_k = W_{k+1} sigma_k (symplectic-Euler
     #                ordering of the W / xi~ loop: no energy injected by the sampling; stable to 3 ms)
     update_order: str = 'learn_first'
@@ -155,7 +155,7 @@ class NNController:
     State per agent (leading axis b): W (n, m), V (m, M), grad_W g~ (n, n m) with block j
     (columns n j .. n j + n - 1) = d g~ / d W[:, j] (breve order), nominal error (g*, xi*).
     Forward-Euler updates at the control period ``dt`` (the paper's laws are continuous-time;
-    with its gains the loop needs dt <= 2 ms, SPEC section 4).
+    with its gains it diverges from dt = 4 ms, docs/DESIGN.md section 3.5).
     """
 
     name = 'nn'
@@ -177,7 +177,7 @@ class NNController:
 
     def reset(self):
         B, n, m = self.batch, self.n, self.m
-        self.W = np.zeros((B, n, m))                   # W_hat(0) = 0 (SPEC section 3)
+        self.W = np.zeros((B, n, m))                   # W_hat(0) = 0 (docs/DESIGN.md section 3.4)
         self.V = self.V0.copy()
         self.grad_W_g = np.zeros((B, n, n * m))        # grad^L_W g~ (0) = 0
         self.g_star = None

@@ -22,7 +22,7 @@ def _rot_parts(chi, R):
     psi_rot = 0.5 * np.trace(chi - chiR, axis1=-2, axis2=-1)          # 1/2 tr(chi (I - R))
     d_rot = unskew(chiR)                                                # sk(chi R)^vee
     tr = np.trace(chiR, axis1=-2, axis2=-1)
-    # SPEC section 2 erratum: 1/2 (tr(chi R) I - (chi R)^T), not (chi R) as printed.
+    # Erratum (docs/DESIGN.md section 2.3): 1/2 (tr(chi R) I - (chi R)^T), not (chi R) as printed.
     H_rot = 0.5 * (tr[..., None, None] * np.eye(3) - np.swapaxes(chiR, -1, -2))
     return psi_rot, d_rot, H_rot
 

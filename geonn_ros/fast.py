@@ -127,7 +127,7 @@ def _tracking_error(g, xi, gd, xid, gt, xt):
 
 @_njit
 def _hess(g, chi, K, H):
-    """H^L psi at g (SPEC section 2 erratum form), written into H (6, 6)."""
+    """H^L psi at g (erratum form, docs/DESIGN.md section 2.3), written into H (6, 6)."""
     R = g[:, :3]
     p = g[:, 3]
     chiR = chi @ R

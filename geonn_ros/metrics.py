@@ -16,7 +16,7 @@ from .groups.se3 import Ad_se3, inv_se3
 
 class Formation:
     """Agent references from the leader: g_bar_l = g0 g_bar_l0, xi_bar_l = Ad_{g_bar_l0^-1} xi0,
-    dxi_bar_l = Ad_{g_bar_l0^-1} dxi0 (SPEC section 4). ``offsets`` (B, 4, 4)."""
+    dxi_bar_l = Ad_{g_bar_l0^-1} dxi0 (docs/DESIGN.md section 5.3). ``offsets`` (B, 4, 4)."""
 
     def __init__(self, offsets):
         self.offsets = np.asarray(offsets, dtype=float)
@@ -98,7 +98,7 @@ class MetricsAccumulator:
         return not bool(self.diverged.any())
 
     def agents(self):
-        """The per-agent part of the SPEC section 5 JSON (non-finite values become null)."""
+        """The per-agent part of the `--json` object, docs/DESIGN.md section 8 (non-finite values become null)."""
         k = max(self.n_settled, 1)
 
         def num(x):

@@ -1,4 +1,4 @@
-"""The uncertain Euler-Poincare plant on SE(3) (eq. agentdynamics, SPEC section 4), batched.
+"""The uncertain Euler-Poincare plant on SE(3) (eq. agentdynamics, docs/DESIGN.md section 5), batched.
 
 xi' = I^-1 ad_xi^T I xi + I^-1 E u + mu(g, xi) + d(t),   g' = g xi^,
 with diagonal time-varying inertia I(t), actuator efficiency E(t) (faults), mu = I^-1 w_ext,

@@ -12,7 +12,7 @@ green, red):
 - ``control_input_agent<id>.png``: the recorded wrench u = [torque; force];
 - ``compare.png`` (with ``--compare``): |p~| and u of both runs (e.g. nn against pd).
 
-``metrics.json`` (SPEC section 5 schema) is computed from the recorded topics with
+``metrics.json`` (the `--json` schema, docs/DESIGN.md section 8) is computed from the recorded topics with
 :class:`geonn_ros.metrics.MetricsAccumulator` on exactly the numbers the agents used, so it equals
 the run's own metrics. ``--json`` prints it on stdout.
 """

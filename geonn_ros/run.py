@@ -98,7 +98,7 @@ def wait_recorder_matched(group, tmp: Path, topics: dict[str, int], timeout: flo
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False) -> dict:
-    """Start the graph, run it to the end, stop it; returns the summary dict (SPEC section 5 + extras)."""
+    """Start the graph, run it to the end, stop it; returns the summary dict (docs/DESIGN.md section 8 + extras)."""
     tmp = Path(tempfile.mkdtemp(prefix='geonn_run_'))
     logs = Path(log_dir) if log_dir else tmp / 'logs'
     common = {'config': str(Path(config_path).resolve()), **(overrides or {})}

@@ -136,7 +136,7 @@ class Scenario:
         return rng.uniform(0.0, self.inertia_random, size=4)
 
     def initial_V(self, agent_id: int) -> np.ndarray:
-        """V_hat(0) ~ N(0, 1/M) (SPEC section 3) from generator (seed, id, 1), shape (m, M)."""
+        """V_hat(0) ~ N(0, 1/M) (docs/DESIGN.md section 3.4) from generator (seed, id, 1), shape (m, M)."""
         M = 2 * 12 + 3 * 6
         rng = np.random.default_rng([self.seed, agent_id, 1])
         return rng.normal(0.0, 1.0 / math.sqrt(M), size=(self.nn.hidden, M))

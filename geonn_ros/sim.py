@@ -86,7 +86,7 @@ class SimResult:
     history: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
-        """The SPEC section 5 JSON object."""
+        """The `--json` object (docs/DESIGN.md section 8)."""
         return {'controller': self.controller, 'duration': self.duration, 'dt': self.dt, 'seed': self.seed,
                 'wall_s': round(self.wall_s, 4),
                 'realtime_factor': round(self.duration / self.wall_s, 3) if self.wall_s > 0 else None,

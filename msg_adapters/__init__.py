@@ -1,7 +1,7 @@
 """The only place ROS messages meet numpy.
 
 Every function takes or returns numpy float64 arrays and needs no ``rclpy.init`` (message
-classes import and construct without a ROS context). Conventions (SPEC section 1, REP-103):
+classes import and construct without a ROS context). Conventions (docs/DESIGN.md section 1, REP-103):
 
 - pose ``g`` (4, 4) in SE(3): body pose in the world frame, position [m], quaternion
   ``(x, y, z, w)`` as geometry_msgs orders it;

@@ -1,4 +1,4 @@
-"""The paper scenario acceptance (SPEC section 4): 30 s, seeds 0-4, 1 ms, and at 0.5 ms."""
+"""The paper scenario acceptance (docs/DESIGN.md section 10): 30 s, seeds 0-4, 1 ms, and at 0.5 ms."""
 import pytest
 
 from geonn_ros.scenario import load_scenario

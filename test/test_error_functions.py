@@ -36,7 +36,7 @@ def test_se3_hessian_matches_finite_differences(seed):
 
 
 def test_printed_hessian_is_wrong_where_chi_R_is_not_symmetric():
-    """SPEC section 2 erratum: the paper's 1/2 (tr(chi R) I - chi R) fails at generic points."""
+    """The erratum (docs/DESIGN.md section 2.3): the paper's 1/2 (tr(chi R) I - chi R) fails at generic points."""
     ef, pts = random_points(11, count=1)
     g = pts[0]
     chiR = ef.chi @ g[:3, :3]

@@ -105,7 +105,7 @@ def _lockstep_qos():
 
 
 def expected_subscriptions(i: int) -> set[str]:
-    """SPEC 6: agent <i> subscribes to its own state, the leader's and /clock, nothing else."""
+    """docs/DESIGN.md 7.6: agent <i> subscribes to its own state, the leader's and /clock, nothing else."""
     return {f'/agent_{i}/pose', f'/agent_{i}/twist', '/leader/pose', '/leader/twist', '/leader/accel', '/clock'}
 
 

@@ -1,4 +1,4 @@
-"""Faults and bad input on the real node processes (SPEC 5: one line on stderr, exit 2; SPEC 6).
+"""Faults and bad input on the real node processes (docs/DESIGN.md 8: one line on stderr, exit 2; 7.4).
 
 - an agent id not in the config, a parameter out of range: one clear line naming it, exit 2;
 - NaN / non-unit quaternion / inf in a received message: zero wrench (never NaN on a topic),

@@ -87,7 +87,7 @@ def test_adjoint_identities(grp, gen, n, a, b, c):
 
 
 def test_se3_conventions():
-    """SPEC section 1: xi = [omega; v], Ad_g = [[R, 0], [p^ R, R]], ad = [[w^, 0], [v^, w^]]."""
+    """docs/DESIGN.md section 1: xi = [omega; v], Ad_g = [[R, 0], [p^ R, R]], ad = [[w^, 0], [v^, w^]]."""
     xi = np.array([0.1, -0.2, 0.3, 1.0, 2.0, 3.0])
     X = SE3.hat(xi)
     assert np.allclose(X[:3, 3], xi[3:]) and np.allclose(X[:3, :3] @ [1, 0, 0], np.cross(xi[:3], [1, 0, 0]))

@@ -1,7 +1,7 @@
 """Independent from-scratch reference of one NN-controller step on SE(3) (paper Sec. IV).
 
 Written from the paper (eqs. w3, v3, gradwg1, ideal-error-dynamicsm1/2, xx, conferr, velerr,
-phi_mlt) and SPEC sections 1-3 only, without looking at the project's controller/fast/
+phi_mlt) and docs/DESIGN.md sections 1-3 only, without looking at the project's controller/fast/
 error_functions code.  Plain numpy, one agent, no batch axis.  The project's NNController
 (numpy backend) is then compared against it, step by step, for both update orders.
 """
@@ -113,7 +113,7 @@ class Psi:
         return np.concatenate([unskew(0.5 * (C - C.T)), R.T @ self.K @ p])
 
     def H(self, g):
-        """Left-translated Hessian D^L((d^L psi)^T); rotational block per SPEC erratum."""
+        """Left-translated Hessian D^L((d^L psi)^T); rotational block per the erratum (docs/DESIGN.md 2.3)."""
         R, p = g[:3, :3], g[:3, 3]
         C = self.chi @ R
         H = np.zeros((6, 6))

@@ -1,4 +1,4 @@
-"""The plant: on the group, convergent integrator, the SPEC section 4 scenario terms."""
+"""The plant: on the group, convergent integrator, the scenario terms (docs/DESIGN.md section 5)."""
 import numpy as np
 
 from geonn_ros.groups import SE3

@@ -1,7 +1,7 @@
 """SE(3): g = [[R, p], [0, 1]], body velocity xi = [omega; v] (angular first).
 
 xi^ = [[omega^, v], [0, 0]], Ad_g = [[R, 0], [p^ R, R]], ad_xi = [[omega^, 0], [v^, omega^]]
-(SPEC section 1; paper appendix SE(3)).
+(docs/DESIGN.md section 1; paper appendix SE(3)).
 """
 from __future__ import annotations
 
@@ -114,7 +114,7 @@ class SE3Group(MatrixLieGroup):
         return ad_se3(xi)
 
     def nn_features(self, g):
-        """Top 3x4 block of g, column-major (SPEC section 1): 12 entries."""
+        """Top 3x4 block of g, column-major (docs/DESIGN.md section 1): 12 entries."""
         return np.swapaxes(g[..., :3, :], -1, -2).reshape(g.shape[:-2] + (12,))
 
 

@@ -52,7 +52,7 @@ HEADER, CLOCK, ARRAY_T, LATEST_CLOCK = 'header', 'clock', 'array_t', 'latest_clo
 
 
 def known_topics(agent_ids) -> dict[str, str]:
-    """The graph's topics (SPEC section 6) for these agents: ``{topic: pkg/msg/Type}``."""
+    """The graph's topics (docs/DESIGN.md section 7.1) for these agents: ``{topic: pkg/msg/Type}``."""
     topics = {'/clock': 'rosgraph_msgs/msg/Clock', '/leader/pose': 'geometry_msgs/msg/PoseStamped',
               '/leader/twist': 'geometry_msgs/msg/TwistStamped', '/leader/accel': 'geometry_msgs/msg/AccelStamped',
               '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
