@@ -1,12 +1,17 @@
-"""Write/read throughput of geonn_ros.bag for PoseStamped-sized messages.
+"""Write/read throughput of geonn_ros.bag for PoseStamped-sized messages, against the mcap library.
 
-Usage: ``.venv/bin/python bench/bench_bag.py [--messages N] [--compression none|lz4]``.
-Prints msgs/s written (best of 3, to a file in a temp dir), bytes per message on disk, and
-msgs/s read back (raw bytes and decoded with rclpy).
+Usage: ``.venv/bin/python bench/bench_bag.py [--messages N] [--compression none|lz4] [--min-write-rate R]``.
+Prints msgs/s written (best of 3, to a file in a temp dir), bytes per message on disk, msgs/s
+read back by our BagReader (raw bytes; decoded with rclpy), and, for comparison, by the mcap
+library's own readers on the same file: ``make_reader(...).iter_messages(log_time_order=True)``
+(the seeking reader, which needs the summary) and ``StreamReader(validate_crcs=True)`` (the
+sequential reader, file order). Exits 1 when the write rate is below ``--min-write-rate``
+(default 20,000 msgs/s, the recorder's budget: 6 topics x 3 agents at 1 kHz is ~16,000 msgs/s).
 """
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,39 +32,74 @@ def pose_cdr() -> bytes:
     return serialize_message(msg)
 
 
-def main() -> None:
+def best_of(n: int, fn) -> tuple[float, int]:
+    best, out = float('inf'), 0
+    for _ in range(n):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--messages', type=int, default=200_000)
     parser.add_argument('--compression', default='none', choices=['none', 'lz4'])
+    parser.add_argument('--repeat', type=int, default=3, help='best of this many runs per figure')
+    parser.add_argument('--min-write-rate', type=float, default=20_000.0,
+                        help='exit 1 when writing is slower than this [msgs/s]')
     args = parser.parse_args()
     data = pose_cdr()
     n = args.messages
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / 'bench.mcap'
-        best = float('inf')
-        for _ in range(3):
-            t0 = time.perf_counter()
+
+        def write() -> int:
             with BagWriter(path, {'bench': 'bag'}, compression=args.compression) as bag:
                 bag.add_topic('/agent_1/pose', 'geometry_msgs/msg/PoseStamped')
                 for k in range(n):
                     bag.write('/agent_1/pose', data, 1_000_000 * k)
-            best = min(best, time.perf_counter() - t0)
+            return n
+
+        write_s, _ = best_of(args.repeat, write)
         size = path.stat().st_size
-        t0 = time.perf_counter()
-        with BagReader(path) as reader:
-            n_read = sum(1 for _ in reader.messages())
-        read_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        with BagReader(path) as reader:
-            n_dec = sum(1 for _ in reader.decoded(end_ns=1_000_000 * min(n, 50_000)))
-        dec_s = time.perf_counter() - t0
-    assert n_read == n
+
+        def read_ours() -> int:
+            with BagReader(path) as reader:
+                return sum(1 for _ in reader.messages())
+
+        def read_decoded() -> int:
+            with BagReader(path) as reader:
+                return sum(1 for _ in reader.decoded(end_ns=1_000_000 * min(n, 50_000)))
+
+        def read_mcap_seeking() -> int:
+            from mcap.reader import make_reader
+            with open(path, 'rb') as f:
+                return sum(1 for _ in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True))
+
+        def read_mcap_stream() -> int:
+            from mcap.records import Message
+            from mcap.stream_reader import StreamReader
+            with open(path, 'rb') as f:
+                return sum(1 for r in StreamReader(f, validate_crcs=True).records if isinstance(r, Message))
+
+        rows = [('ours (BagReader.messages)', read_ours), ('ours, decoded (rclpy)', read_decoded),
+                ('mcap make_reader, log-time order', read_mcap_seeking),
+                ('mcap StreamReader, file order', read_mcap_stream)]
+        results = [(name, *best_of(args.repeat, fn)) for name, fn in rows]
     print(f'payload            {len(data)} B CDR, compression {args.compression}, {n} messages')
-    print(f'write              {n / best:,.0f} msgs/s ({best:.3f} s, best of 3)')
+    print(f'write              {n / write_s:,.0f} msgs/s ({write_s:.3f} s, best of {args.repeat})')
     print(f'file               {size / n:.1f} B/msg ({size / 1e6:.2f} MB)')
-    print(f'read (raw)         {n_read / read_s:,.0f} msgs/s')
-    print(f'read (decoded)     {n_dec / dec_s:,.0f} msgs/s')
+    for name, secs, count in results:
+        print(f'read {name:<34} {count / secs:>10,.0f} msgs/s ({count} in {secs:.3f} s)')
+    if results[0][2] != n:
+        print(f'bench_bag: error: read back {results[0][2]} of {n} messages', file=sys.stderr)
+        return 1
+    if n / write_s < args.min_write_rate:
+        print(f'bench_bag: FAIL: write {n / write_s:,.0f} msgs/s < {args.min_write_rate:,.0f}', file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
