@@ -77,7 +77,7 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
            domain_id: int | None = None, log=None) -> int:
     """Publish the bag's messages; returns the number published."""
     from .bag import BagError, open_bag
-    from .bag import _message_class as message_class
+    from .bag import message_class
     from .ros.launcher import ros_env
     log = log or (lambda line: print(line, file=sys.stderr))
     if not rate > 0 or rate == float('inf'):

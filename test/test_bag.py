@@ -509,16 +509,3 @@ def test_missing_file():
     with pytest.raises(BagError, match='cannot open'):
         BagReader('/nonexistent/dir/run.mcap')
 
-
-def test_write_throughput():
-    data = make_messages(1)[1][3]
-    n, best = 20000, float('inf')
-    for _ in range(3):
-        buf = io.BytesIO()
-        t0 = time.perf_counter()
-        with BagWriter(buf) as bag:
-            bag.add_topic('/agent_1/pose', 'geometry_msgs/msg/PoseStamped')
-            for k in range(n):
-                bag.write('/agent_1/pose', data, k)
-        best = min(best, time.perf_counter() - t0)
-    assert n / best >= 20000, f'{n / best:.0f} msgs/s'

@@ -40,7 +40,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..bag import BagError, BagWriter, Qos, normalize_type_name
-from ..bag import _message_class as message_class
+from ..bag import message_class
 from ..scenario import read_params_file
 from .common import NodeConfigError, declare, declare_scenario, default_config_path, run_node
 

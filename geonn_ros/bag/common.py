@@ -1,0 +1,22 @@
+"""What every part of the bag package shares: errors, the ros2 profile's names and constants."""
+from __future__ import annotations
+
+PROFILE = 'ros2'
+SCHEMA_ENCODING = 'ros2msg'
+MESSAGE_ENCODING = 'cdr'
+METADATA_NAME = 'geonn_ros'
+ROSBAG2_METADATA_NAME = 'rosbag2'
+ROSBAG2_METADATA_VERSION = 9  # Jazzy: QoS policies serialized by name
+ROS_DISTRO = 'jazzy'
+DEFAULT_CHUNK_SIZE = 1024 * 1024  # rosbag2_storage_mcap's order of magnitude (mcap default 768 KiB)
+
+MAGIC = b'\x89MCAP0\r\n'
+
+
+class BagError(ValueError):
+    """A bag cannot be read or written; the message is one line naming the file."""
+
+
+class BagTruncatedWarning(UserWarning):
+    """The bag ends before its summary (e.g. the recorder was killed); data up to the cut is read."""
+
