@@ -23,7 +23,9 @@ from hypothesis import strategies as st
 from geonn_ros.bag import (
     BagError,
     BagReader,
+    BagSummaryWarning,
     BagTruncatedWarning,
+    BagWarning,
     BagWriter,
     Qos,
     message_definition,
@@ -509,3 +511,51 @@ def test_missing_file():
     with pytest.raises(BagError, match='cannot open'):
         BagReader('/nonexistent/dir/run.mcap')
 
+
+
+def summary_section(data: bytes) -> tuple[int, int]:
+    """(summary start, end of the footer's CRC-covered fields) from a finished file's footer."""
+    footer_at = len(data) - 8 - 29
+    assert data[footer_at] == 0x02
+    start = int.from_bytes(data[footer_at + 9:footer_at + 17], 'little')
+    assert 0 < start < footer_at
+    return start, len(data) - 8 - 4
+
+
+def test_summary_crc_flip_every_byte_falls_back_to_the_data(msgs):
+    """A flipped byte anywhere in the summary (statistics, channels, indexes, footer) never loses messages."""
+    buf = io.BytesIO()
+    write_bag(buf, msgs, chunk_size=3000)
+    data = buf.getvalue()
+    start, crc_end = summary_section(data)
+    expected_counts = {t: sum(1 for m in msgs if m[0] == t) for t in TYPES}
+    expected = [(topic, raw, t) for topic, _, t, raw in msgs]
+    flagged = 0
+    for at in range(start, len(data) - 8):                     # every byte but the closing magic
+        bad = bytearray(data)
+        bad[at] ^= 0x10
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter('always')
+            reader = BagReader(io.BytesIO(bytes(bad)))
+            counts = reader.message_counts()
+        assert counts == expected_counts, (at, counts)
+        assert reader.topics() == TYPES, at
+        if at < crc_end:                                       # the CRC covers it: always noticed
+            assert any(issubclass(w.category, BagWarning) for w in caught), at
+            flagged += 1
+        if at % 97 == 0:
+            assert [(m.topic, m.data, m.log_time_ns) for m in reader.messages()] == expected, at
+    assert flagged == crc_end - start > 100
+
+
+def test_summary_crc_warning_names_the_problem(tmp_path, bag_file):
+    data = bytearray(bag_file.read_bytes())
+    start, _ = summary_section(bytes(data))
+    stats_at = data.index(bytes([0x0B]), start)                # the statistics record opens the summary here
+    data[stats_at + 9 + 8 + 2 + 4 + 4 + 4 + 4 + 8 + 8 + 4] ^= 0x01   # first channel id of the per-channel counts
+    path = tmp_path / 'flipped_summary.mcap'
+    path.write_bytes(bytes(data))
+    with pytest.warns(BagSummaryWarning, match='summary section fails its CRC check'):
+        reader = BagReader(path)
+    assert reader.summary_problem and not reader.truncated
+    assert all(n > 0 for n in reader.message_counts().values())

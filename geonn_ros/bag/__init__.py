@@ -36,7 +36,9 @@ from .common import (
     ROSBAG2_METADATA_VERSION,
     SCHEMA_ENCODING,
     BagError,
+    BagSummaryWarning,
     BagTruncatedWarning,
+    BagWarning,
 )
 from .definitions import message_class, message_definition, normalize_type_name, type_description_hash
 from .qos import DURATION_INFINITE, Qos, serialize_qos_profiles
@@ -58,7 +60,9 @@ __all__ = [
     'BagError',
     'BagMessage',
     'BagReader',
+    'BagSummaryWarning',
     'BagTruncatedWarning',
+    'BagWarning',
     'BagWriter',
     'DecodedMessage',
     'Qos',

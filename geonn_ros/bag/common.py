@@ -17,6 +17,14 @@ class BagError(ValueError):
     """A bag cannot be read or written; the message is one line naming the file."""
 
 
-class BagTruncatedWarning(UserWarning):
+class BagWarning(UserWarning):
+    """A bag that can be read, with a problem worth a line on stderr."""
+
+
+class BagSummaryWarning(BagWarning):
+    """The summary section is damaged (e.g. fails its CRC); counts come from scanning the data."""
+
+
+class BagTruncatedWarning(BagWarning):
     """The bag ends before its summary (e.g. the recorder was killed); data up to the cut is read."""
 

@@ -33,7 +33,15 @@ from typing import IO, TYPE_CHECKING, Any, NamedTuple
 import yaml
 
 from .common import MAGIC as _MAGIC
-from .common import MESSAGE_ENCODING, METADATA_NAME, ROSBAG2_METADATA_NAME, BagError, BagTruncatedWarning
+from .common import (
+    MESSAGE_ENCODING,
+    METADATA_NAME,
+    ROSBAG2_METADATA_NAME,
+    BagError,
+    BagSummaryWarning,
+    BagTruncatedWarning,
+    BagWarning,
+)
 from .definitions import message_class, normalize_type_name
 
 if TYPE_CHECKING:  # typing.Self is Python >= 3.11; the package supports 3.10
@@ -102,6 +110,8 @@ _REC_HEAD = struct.Struct('<BQ')
 _MSG_HEAD = struct.Struct('<HIQQ')
 _CHUNK_HEAD = struct.Struct('<QQQI')
 _U16, _U32, _U64 = struct.Struct('<H'), struct.Struct('<I'), struct.Struct('<Q')
+_FOOTER = struct.Struct('<BQQQI')  # opcode, length, summary_start, summary_offset_start, summary_crc
+_FOOTER_SIZE = _FOOTER.size
 
 
 class _Buf:
@@ -183,7 +193,7 @@ def open_bag(path) -> tuple['BagReader', list]:
     """BagReader(path) with the warnings it raised while opening (a truncated file's
     BagTruncatedWarning among them) returned instead of printed; BagError as BagReader raises it."""
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter('always', BagTruncatedWarning)
+        warnings.simplefilter('always', BagWarning)
         reader = BagReader(path)
     return reader, list(caught)
 
@@ -215,6 +225,7 @@ class BagReader:
             self._owns = False
         self.truncated = False
         self.problem: str | None = None
+        self.summary_problem: str | None = None
         self.profile = ''
         self.library = ''
         self._schemas: dict[int, _Schema] = {}
@@ -240,6 +251,8 @@ class BagReader:
             raise BagError(f'{self._name}: cannot read: {err.strerror or err}') from None
         if self.truncated:
             warnings.warn(f'{self._name}: {self.problem}', BagTruncatedWarning, stacklevel=2)
+        elif self.summary_problem is not None:
+            warnings.warn(f'{self._name}: {self.summary_problem}', BagSummaryWarning, stacklevel=2)
 
     # -- structure scan ---------------------------------------------------------------------
 
@@ -252,8 +265,39 @@ class BagReader:
         extra = f'; {self._discarded}' if self._discarded else ''
         self.problem = f'file is truncated ({what}); read up to the last complete record{extra}'
 
+    def _trusted_summary(self) -> str | None:
+        """Check the footer and the summary CRC; ``None`` when the summary can be used, else why not.
+
+        The summary CRC covers the bytes from the summary's start up to the footer's
+        ``summary_offset_start`` field (MCAP spec, Footer). A file without a footer is handled by
+        the scan (truncation); a CRC of 0 means none was written.
+        """
+        size = self._size
+        tail_at = size - _FOOTER_SIZE - len(_MAGIC)
+        if tail_at < 8:
+            return None
+        tail = self._read_at(tail_at, _FOOTER_SIZE + len(_MAGIC))
+        if tail[_FOOTER_SIZE:] != _MAGIC:
+            return None
+        opcode, length, summary_start, _offsets_start, crc = _FOOTER.unpack_from(tail)
+        if opcode != _OP_FOOTER or length != _FOOTER_SIZE - 9 or summary_start == 0:
+            return None
+        if not 8 < summary_start <= tail_at:
+            return f'the footer points outside the file (summary start {summary_start})'
+        if crc and zlib.crc32(self._read_at(summary_start, size - len(_MAGIC) - 4 - summary_start)) != crc:
+            return 'the summary section fails its CRC check'
+        return None
+
+    def _summary_unusable(self, why: str) -> None:
+        self.summary_problem = f'{why}; message counts, channels and schemas come from scanning the data instead'
+
     def _scan(self) -> None:
-        """Walk the top-level records: schemas, channels, segments, metadata, statistics."""
+        """Walk the top-level records: schemas, channels, segments, metadata, statistics.
+
+        Records after ``DataEnd`` form the summary. Its schemas, channels and statistics are used
+        only when the summary is intact (CRC, every record parses, footer and closing magic);
+        otherwise :attr:`summary_problem` says why and :meth:`_full_scan` counts the data.
+        """
         size = self._size
         if size == 0:
             raise BagError(f'{self._name}: empty file, not an MCAP bag')
@@ -262,10 +306,14 @@ class BagReader:
             if _MAGIC.startswith(magic):
                 raise BagError(f'{self._name}: truncated before the MCAP header ({size} bytes)')
             raise BagError(f'{self._name}: not an MCAP file (bad magic bytes)')
+        distrust = self._trusted_summary()
         pos = 8
         first = True
         statistics: dict[int, int] | None = None
         footer = False
+        in_summary = False
+        summary_schemas: dict[int, _Schema] = {}
+        summary_channels: dict[int, _Channel] = {}
         loose: _Segment | None = None  # current run of top-level messages
         while True:
             head = self._read_at(pos, 9)
@@ -276,6 +324,9 @@ class BagReader:
                 break
             opcode, length = _REC_HEAD.unpack(head)
             if opcode == 0 or 0x10 <= opcode < 0x80:
+                if in_summary:
+                    self._summary_unusable(f'invalid record opcode 0x{opcode:02x} in the summary at byte {pos}')
+                    break
                 raise _Corrupt(f'invalid record opcode 0x{opcode:02x} at byte {pos}')
             if first and opcode != _OP_HEADER:
                 raise _Corrupt('first record is not an MCAP header')
@@ -287,9 +338,15 @@ class BagReader:
             if not complete:
                 if first:
                     raise BagError(f'{self._name}: truncated inside the MCAP header')
+                if in_summary and distrust is None and self._read_at(size - 8, 8) == _MAGIC:
+                    self._summary_unusable(f'a summary record at byte {pos} runs past the end of the file')
+                    break
                 if opcode == _OP_CHUNK:
                     self._partial_chunk(body_at, size)
                 self._cut(f'last record, at byte {pos}, is incomplete')
+                break
+            if in_summary and opcode in (_OP_CHUNK, _OP_MESSAGE, _OP_METADATA, _OP_HEADER):
+                self._summary_unusable(f'a data record (opcode 0x{opcode:02x}) in the summary at byte {pos}')
                 break
             if opcode == _OP_CHUNK:
                 self._add_chunk(body_at, length)
@@ -303,19 +360,30 @@ class BagReader:
                 loose.start_ns, loose.end_ns = min(loose.start_ns, t), max(loose.end_ns, t)
             elif opcode in (_OP_HEADER, _OP_SCHEMA, _OP_CHANNEL, _OP_METADATA, _OP_STATISTICS):
                 body = _Buf(self._read_at(body_at, length))
-                if opcode == _OP_HEADER:
-                    self.profile, self.library = body.string(), body.string()
-                elif opcode == _OP_SCHEMA:
-                    s = _parse_schema(body)
-                    self._schemas[s.id] = s
-                elif opcode == _OP_CHANNEL:
-                    c = _parse_channel(body)
-                    self._channels[c.id] = c
-                elif opcode == _OP_METADATA:
-                    name = body.string()
-                    self._metadata.append((name, body.str_map()))
-                else:
-                    statistics = self._parse_statistics(body)
+                try:
+                    if opcode == _OP_HEADER:
+                        self.profile, self.library = body.string(), body.string()
+                    elif opcode == _OP_SCHEMA:
+                        sch = _parse_schema(body)
+                        (summary_schemas if in_summary else self._schemas)[sch.id] = sch
+                    elif opcode == _OP_CHANNEL:
+                        c = _parse_channel(body)
+                        (summary_channels if in_summary else self._channels)[c.id] = c
+                    elif opcode == _OP_METADATA:
+                        name = body.string()
+                        self._metadata.append((name, body.str_map()))
+                    else:
+                        statistics = self._parse_statistics(body)
+                except _Corrupt as err:
+                    if not in_summary:
+                        raise
+                    self._summary_unusable(f'a summary record at byte {pos} does not parse ({err})')
+                    break
+            elif opcode == _OP_DATA_END:
+                if distrust is not None:
+                    self._summary_unusable(distrust)
+                    break
+                in_summary = True
             elif opcode == _OP_FOOTER:
                 footer = True
                 if self._read_at(end, 8) != _MAGIC:
@@ -325,6 +393,10 @@ class BagReader:
             pos = end
         if loose is not None:
             self._segments.append(loose)
+        if self.summary_problem is not None or self.truncated:
+            return
+        self._schemas.update(summary_schemas)
+        self._channels.update(summary_channels)
         schemas_known = all(c.schema_id == 0 or c.schema_id in self._schemas for c in self._channels.values())
         if footer and statistics is not None and set(statistics) <= set(self._channels) and schemas_known:
             self._counts = statistics
