@@ -76,8 +76,7 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
            start_offset: float = 0.0, wait_for_subscribers: float = 0.0, qos_depth: int = 1000,
            domain_id: int | None = None, log=None) -> int:
     """Publish the bag's messages; returns the number published."""
-    from .bag import BagError, open_bag
-    from .bag import message_class
+    from .bag import BagError, message_class, open_bag
     from .ros.launcher import ros_env
     log = log or (lambda line: print(line, file=sys.stderr))
     if not rate > 0 or rate == float('inf'):

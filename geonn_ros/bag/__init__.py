@@ -39,6 +39,7 @@ from .common import (
     BagSummaryWarning,
     BagTruncatedWarning,
     BagWarning,
+    cdr_leading_stamp_ns,
 )
 from .definitions import message_class, message_definition, normalize_type_name, type_description_hash
 from .qos import DURATION_INFINITE, Qos, serialize_qos_profiles
@@ -65,6 +66,7 @@ __all__ = [
     'BagWarning',
     'BagWriter',
     'DecodedMessage',
+    'cdr_leading_stamp_ns',
     'Qos',
     'message_class',
     'message_definition',

@@ -1,6 +1,8 @@
 """What every part of the bag package shares: errors, the ros2 profile's names and constants."""
 from __future__ import annotations
 
+import struct
+
 PROFILE = 'ros2'
 SCHEMA_ENCODING = 'ros2msg'
 MESSAGE_ENCODING = 'cdr'
@@ -28,3 +30,19 @@ class BagSummaryWarning(BagWarning):
 class BagTruncatedWarning(BagWarning):
     """The bag ends before its summary (e.g. the recorder was killed); data up to the cut is read."""
 
+
+
+_STAMP_LE, _STAMP_BE = struct.Struct('<iI'), struct.Struct('>iI')
+
+
+def cdr_leading_stamp_ns(data: bytes | memoryview) -> int | None:
+    """builtin_interfaces/Time at the start of a CDR payload (a header stamp, ``Clock.clock``) [ns].
+
+    ``None`` when the payload is too short or the nanoseconds are out of range.
+    """
+    if len(data) < 12:
+        return None
+    sec, nanosec = (_STAMP_LE if data[1] & 1 else _STAMP_BE).unpack_from(data, 4)
+    if nanosec >= 1_000_000_000:
+        return None
+    return sec * 1_000_000_000 + nanosec

@@ -7,9 +7,11 @@
   polls the graph every ``discovery_period`` [s] for anything else. Raw (``raw=True``): the bytes
   go to the file unchanged. Reliable, volatile, KEEP_LAST ``qos_depth`` (>= 100), so a recorder
   that falls behind for a while loses nothing in lockstep.
-- Time: ``log_time`` is sim time: the header stamp for types with a ``std_msgs/Header`` first,
-  the ``/clock`` value for ``rosgraph_msgs/Clock``, ``data[0]`` (t [s]) for the monitor and truth
-  arrays, and the latest ``/clock`` for any other headerless type. ``publish_time`` is the
+- Time: ``log_time`` comes from the recorder's own clock, never from a message: in lockstep the
+  latest ``/clock`` value received (sim time, what rosbag2 records with ``--use-sim-time``; 0
+  before the first ``/clock``), with ``realtime:=true`` the wall-clock receive time [ns since the
+  epoch]. A header stamp is data: one message stamped far in the future (or in the past, or
+  invalid) is recorded as it came and does not move the file's timeline. ``publish_time`` is the
   wall-clock receive time [ns since the epoch].
 - Metadata (``geonn_ros`` record, written when the file opens): the config YAML text, the
   effective scenario parameters (JSON, after ``-p`` overrides), the recorder's parameters,
@@ -28,9 +30,7 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
-import struct
 import sys
 import time
 from datetime import datetime, timezone
@@ -39,16 +39,11 @@ from pathlib import Path
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ..bag import BagError, BagWriter, Qos, normalize_type_name
-from ..bag import message_class
+from ..bag import BagError, BagWriter, Qos, cdr_leading_stamp_ns, message_class, normalize_type_name
 from ..scenario import read_params_file
 from .common import NodeConfigError, declare, declare_scenario, default_config_path, run_node
 
-_STAMP_LE, _STAMP_BE = struct.Struct('<iI'), struct.Struct('>iI')
-_ARRAY_T_TOPIC = re.compile(r'^/(agent_\d+/monitor|plant/agent_\d+/truth)$')
-
-# How a message's log time is found (see the module docstring).
-HEADER, CLOCK, ARRAY_T, LATEST_CLOCK = 'header', 'clock', 'array_t', 'latest_clock'
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 
 
 def known_topics(agent_ids) -> dict[str, str]:
@@ -63,28 +58,6 @@ def known_topics(agent_ids) -> dict[str, str]:
                        f'/agent_{i}/monitor': 'std_msgs/msg/Float64MultiArray',
                        f'/plant/agent_{i}/truth': 'std_msgs/msg/Float64MultiArray'})
     return topics
-
-
-def time_source(topic: str, type_name: str, cls) -> str:
-    """Which of HEADER, CLOCK, ARRAY_T, LATEST_CLOCK gives this topic's log time."""
-    if type_name == 'rosgraph_msgs/msg/Clock':
-        return CLOCK
-    fields = list(cls.get_fields_and_field_types().items())
-    if fields and fields[0] == ('header', 'std_msgs/Header'):
-        return HEADER
-    if type_name == 'std_msgs/msg/Float64MultiArray' and _ARRAY_T_TOPIC.match(topic):
-        return ARRAY_T
-    return LATEST_CLOCK
-
-
-def cdr_leading_stamp_ns(data: bytes) -> int | None:
-    """builtin_interfaces/Time at the start of a CDR payload (header stamp, Clock.clock) [ns]."""
-    if len(data) < 12:
-        return None
-    sec, nanosec = (_STAMP_LE if data[1] & 1 else _STAMP_BE).unpack_from(data, 4)
-    if nanosec >= 1_000_000_000:
-        return None
-    return sec * 1_000_000_000 + nanosec
 
 
 class _StopRequest:
@@ -110,7 +83,8 @@ class RecorderNode(Node):
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
         self.controller = declare(self, 'controller', '', 'controller the agents run (nn | pd), for the metadata',
                                   read_only=True)
-        realtime = declare(self, 'realtime', False, 'the run steps on wall time (metadata only)', read_only=True)
+        self.realtime = realtime = declare(self, 'realtime', False,
+                                           'the run steps on wall time: log times are receive times', read_only=True)
         run_info = declare(self, 'run_info', '{}', 'JSON object from the orchestrator, kept in the metadata',
                            read_only=True)
         self.ready_file = declare(self, 'ready_file', '', 'write this file (JSON) once subscribed', read_only=True)
@@ -141,7 +115,8 @@ class RecorderNode(Node):
             'config_yaml': config_text, 'config_path': str(Path(config).resolve()),
             'parameters': json.dumps(params), 'controller': self.controller,
             'realtime': 'true' if realtime else 'false', 'run_info': json.dumps(info),
-            'agent_ids': json.dumps(list(sc.agent_ids)), 'time_source': 'sim',
+            'agent_ids': json.dumps(list(sc.agent_ids)),
+            'time_source': 'receive' if realtime else 'sim',
             'recorder_parameters': json.dumps({'output': self.output, 'qos_depth': self.qos_depth,
                                                'discovery_period': period, 'flush_period': flush_period,
                                                'compression': compression}),
@@ -183,10 +158,9 @@ class RecorderNode(Node):
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.qos_depth,
                          reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-        source = time_source(topic, type_name, cls)
         self.counts[topic] = 0
-        sub = self.create_subscription(cls, topic, self._callback(topic, source), qos, raw=True)
-        self.subs[topic] = (sub, source)
+        sub = self.create_subscription(cls, topic, self._callback(topic, type_name == CLOCK_TYPE), qos, raw=True)
+        self.subs[topic] = (sub, type_name)
 
     def _write_status(self) -> None:
         """Rewrite ``status_file`` when the number of matched publishers of a topic changes."""
@@ -214,36 +188,23 @@ class RecorderNode(Node):
             self._subscribe(topic, types[0], offered, best_effort)
             self.get_logger().info(f'discovered {topic} ({types[0]})')
 
-    def _callback(self, topic: str, source: str):
+    def _callback(self, topic: str, is_clock: bool):
+        """The subscription callback: log time from the recorder's clock (see the module docstring)."""
         write = self.bag.write
         counts = self.counts
         time_ns = time.time_ns
 
-        if source == HEADER:
+        if self.realtime:
             def cb(data):
-                stamp = cdr_leading_stamp_ns(data)
-                write(topic, data, self.latest_clock if stamp is None or stamp < 0 else stamp, time_ns())
+                now = time_ns()
+                write(topic, data, now, now)
                 counts[topic] += 1
-        elif source == CLOCK:
+        elif is_clock:
             def cb(data):
                 stamp = cdr_leading_stamp_ns(data)
                 if stamp is not None and stamp >= 0:
                     self.latest_clock = stamp
                 write(topic, data, self.latest_clock, time_ns())
-                counts[topic] += 1
-        elif source == ARRAY_T:
-            from rclpy.serialization import deserialize_message
-            from std_msgs.msg import Float64MultiArray
-
-            def cb(data):
-                stamp = self.latest_clock
-                try:
-                    values = deserialize_message(data, Float64MultiArray).data
-                    if len(values) and 0.0 <= values[0] < 9e9:
-                        stamp = int(round(values[0] * 1e9))
-                except Exception:                         # noqa: BLE001 - any undecodable array: latest /clock
-                    pass
-                write(topic, data, stamp, time_ns())
                 counts[topic] += 1
         else:
             def cb(data):
@@ -258,7 +219,7 @@ class RecorderNode(Node):
     def drain(self) -> int:
         """Take and write what is still queued in the subscriptions (works after the context is shut down)."""
         n = 0
-        for topic, (sub, _source) in self.subs.items():
+        for topic, (sub, _type_name) in self.subs.items():
             cb = sub.callback
             try:
                 with sub.handle:
