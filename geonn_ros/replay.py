@@ -13,22 +13,37 @@ Publishers are reliable, volatile, KEEP_LAST ``--qos-depth``; before exiting the
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``; the caller's ``ROS_DOMAIN_ID`` or ``--domain-id``).
 
 Exit status: 0 when done (also after SIGINT/SIGTERM), 2 for a file or option that cannot be
-used (one line on stderr).
+used (one line on stderr): ``--rate`` outside [0.001, 1000], a ``--start-offset`` that is not a
+finite number >= 0 or lies past the last message, ``--qos-depth`` outside [1, 1000000], a
+``--remap`` whose names are not valid ROS topic names.
 """
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sys
 import time
 
-EXIT_BAD_INPUT = 2
-CLOCK_TOPIC = '/clock'
+from .recording import CLOCK_TOPIC, EXIT_BAD_INPUT, RecordingError, open_bag_or_fail
+
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+RATE_RANGE = (1e-3, 1e3)                 # --rate: slower would never end, faster is no longer paced
+QOS_DEPTH_RANGE = (1, 1_000_000)         # --qos-depth: the recorder's own upper bound
 
 
 class ReplayError(Exception):
     """Unusable bag or options; one line."""
+
+
+def check_topic_name(name: str, what: str) -> None:
+    """ReplayError unless ``name`` is a valid fully qualified ROS topic name (rcl's rules)."""
+    from rclpy.validate_full_topic_name import InvalidTopicNameException, validate_full_topic_name
+    try:
+        validate_full_topic_name(name)
+    except InvalidTopicNameException as exc:
+        why = str(exc).splitlines()[0].removeprefix('Invalid topic name: ').rstrip(':')
+        raise ReplayError(f'{what}: {name!r} is not a valid ROS topic name ({why})') from None
 
 
 def parse_remaps(items) -> dict[str, str]:
@@ -37,8 +52,20 @@ def parse_remaps(items) -> dict[str, str]:
         old, sep, new = item.partition(':=')
         if not sep or not old.startswith('/') or not new.startswith('/'):
             raise ReplayError(f'--remap {item!r}: expected /old:=/new (absolute topic names)')
+        check_topic_name(old, f'--remap {item!r}')
+        check_topic_name(new, f'--remap {item!r}')
         out[old] = new
     return out
+
+
+def check_options(rate: float, start_offset: float, qos_depth: int) -> None:
+    """ReplayError (one line) for an option replay cannot honour."""
+    if not RATE_RANGE[0] <= rate <= RATE_RANGE[1]:
+        raise ReplayError(f'--rate must be in [{RATE_RANGE[0]:g}, {RATE_RANGE[1]:g}], got {rate:g}')
+    if not (math.isfinite(start_offset) and start_offset >= 0):
+        raise ReplayError(f'--start-offset must be a finite number of seconds >= 0, got {start_offset:g}')
+    if not QOS_DEPTH_RANGE[0] <= qos_depth <= QOS_DEPTH_RANGE[1]:
+        raise ReplayError(f'--qos-depth must be in [{QOS_DEPTH_RANGE[0]}, {QOS_DEPTH_RANGE[1]}], got {qos_depth}')
 
 
 def plan(reader, topics=None, clock=False, remaps=None) -> tuple[dict[str, str], dict[str, str]]:
@@ -76,19 +103,14 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
            start_offset: float = 0.0, wait_for_subscribers: float = 0.0, qos_depth: int = 1000,
            domain_id: int | None = None, log=None) -> int:
     """Publish the bag's messages; returns the number published."""
-    from .bag import BagError, message_class, open_bag
+    from .bag import BagError, message_class
     from .ros.launcher import ros_env
     log = log or (lambda line: print(line, file=sys.stderr))
-    if not rate > 0 or rate == float('inf'):
-        raise ReplayError(f'--rate must be a positive number, got {rate}')
-    if not start_offset >= 0:
-        raise ReplayError(f'--start-offset must be >= 0, got {start_offset}')
+    check_options(rate, start_offset, qos_depth)
     try:
-        reader, caught = open_bag(path)
-    except BagError as exc:
+        reader, _warnings = open_bag_or_fail(path, lambda line: log(f'replay: {line}'))
+    except RecordingError as exc:
         raise ReplayError(str(exc)) from None
-    for w in caught:
-        log(f'replay: warning: {w.message}')
     try:
         selected, names = plan(reader, topics, clock, remaps)
         synth_clock = clock and CLOCK_TOPIC not in selected
@@ -103,6 +125,10 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
         starts = [m.log_time_ns for m in _first(reader)]
         t_first = min(starts) if starts else 0
         t_start = t_first + int(round(start_offset * 1e9))
+        span = reader.time_range()
+        if span is not None and t_start > span[1]:
+            raise ReplayError(f'--start-offset {start_offset:g} s is past the last message '
+                              f'({(span[1] - t_first) / 1e9:.6g} s after the first)')
 
         if domain_id is None and not os.environ.get('ROS_DOMAIN_ID', '').strip():
             log(f'replay: ROS_DOMAIN_ID is not set; publishing in domain {ros_env()["ROS_DOMAIN_ID"]}')
@@ -202,8 +228,7 @@ def add_arguments(sub):
 
 def cmd_replay(args):
     try:
-        if args.qos_depth < 1:
-            raise ReplayError(f'--qos-depth must be >= 1, got {args.qos_depth}')
+        check_options(args.rate, args.start_offset, args.qos_depth)
         if args.domain_id is not None and not 0 <= args.domain_id <= 232:
             raise ReplayError(f'--domain-id must be in 0..232, got {args.domain_id}')
         replay(args.bag, args.rate, args.loop, args.topics, parse_remaps(args.remap), args.clock, args.start_offset,

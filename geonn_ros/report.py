@@ -14,22 +14,33 @@ green, red):
 
 ``metrics.json`` (SPEC section 5 schema) is computed from the recorded topics with
 :class:`geonn_ros.metrics.MetricsAccumulator` on exactly the numbers the agents used, so it equals
-the run's own metrics. ``--json`` prints it on stdout.
+the run's own metrics. ``--json`` prints it on stdout. Its ``duration`` is what the data covers
+(first to last stamp with a complete set of inputs, plus one step), not the configured duration:
+a run cut short says so (and a warning on stderr names both).
+
+The files are written into a temporary directory beside ``--out`` and moved into place at the
+end, so a failure (unwritable directory, full disk) leaves no half-written report; the error is
+one line on stderr, exit 2.
 """
 from __future__ import annotations
 
+import errno
 import json
+import os
+import shutil
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .verify import (
+from .recording import (
     EXIT_BAD_INPUT,
     LEADER_TOPICS,
     RecordingError,
     bad_inputs,
+    clock_span,
     complete_inputs,
     iter_steps,
     open_recording,
@@ -90,8 +101,11 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     leader_t, leader_theta = [], []
     k = 0
     missing: dict[int, int] = {}                    # agent id -> steps with inputs but no recorded wrench
+    span: list[int] = []                            # first and last stamp with a complete set of inputs [ns]
     for step in iter_steps(rec, ids, extra):
         t = step.stamp / 1e9
+        if any(complete_inputs(step, i) is not None for i in ids):
+            span[:] = [min(span[0], step.stamp), max(span[1], step.stamp)] if span else [step.stamp, step.stamp]
         plot = k % plot_every == 0
         lead = step.leader
         if plot and isinstance(lead.get('pose'), np.ndarray):
@@ -137,29 +151,19 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     if missing and warn is not None:
         warn(f'warning: {rec.path}: steps with inputs but no recorded wrench (agent: steps) {missing}; '
              'the metrics leave them out')
-    summary = {'controller': rec.controller or None, 'duration': float(sc.duration), 'dt': float(sc.dt),
+    duration = (span[1] - span[0] + sc.dt_ns) / 1e9 if span else 0.0
+    if warn is not None and abs(duration - sc.duration) > 0.5 * sc.dt:
+        warn(f'warning: {rec.path}: the data covers {duration:.6g} s of inputs; the run was configured for '
+             f'{sc.duration:.6g} s')
+    summary = {'controller': rec.controller or None, 'duration': duration, 'dt': float(sc.dt),
                'seed': int(sc.seed), 'wall_s': None, 'realtime_factor': None, 'agents': agents}
-    wall = _wall_span(rec)
+    wall = clock_span(rec)
     if wall is not None:
         sim_s, wall_s = wall
         summary['wall_s'] = round(wall_s, 4)
         summary['realtime_factor'] = round(sim_s / wall_s, 3) if wall_s > 0 else None
     return RunData(rec.path, rec.controller, summary, series, leader_t, leader_theta,
                    {i: sc.agent(i).offset[:3, 3].copy() for i in ids})
-
-
-def _wall_span(rec):
-    """(sim seconds, wall seconds) between the first and last recorded /clock (publish time = wall receive)."""
-    if not rec.counts.get('/clock'):
-        return None
-    first = last = None
-    for m in rec.reader.messages('/clock'):
-        if first is None:
-            first = m
-        last = m
-    if first is None or last is first:
-        return None
-    return (last.log_time_ns - first.log_time_ns) / 1e9, (last.publish_time_ns - first.publish_time_ns) / 1e9
 
 
 # --------------------------------------------------------------------------------------------
@@ -341,31 +345,62 @@ def _load(path: str, plot_every: int) -> RunData:
         rec.close()
 
 
+def _check_out(text: str) -> Path:
+    """The --out directory: refuse '' (it would mean the current directory) and a non-directory."""
+    if not text.strip():
+        raise RecordingError('--out must name a directory (got an empty string)')
+    out = Path(text)
+    if out.exists() and not out.is_dir():
+        raise RecordingError(f'--out {text}: exists and is not a directory')
+    return out
+
+
+def _write_report(out: Path, run: RunData, other: RunData | None, focus: int | None, doc: dict) -> list[str]:
+    """Write the figures and metrics.json into a temporary directory beside ``out``, then move
+    them into place; on any OSError nothing is left behind (RecordingError, one line)."""
+    parent = out.parent if str(out.parent) else Path('.')
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f'.{out.name}.', suffix='.tmp', dir=parent))
+    except OSError as exc:
+        raise RecordingError(f'cannot write --out {out}: {exc.strerror or exc}') from None
+    try:
+        written = figures(run, tmp, other, focus)
+        (tmp / 'metrics.json').write_text(json.dumps(doc, indent=2) + '\n')
+        names = [Path(w).name for w in written] + ['metrics.json']
+        if not out.exists():
+            os.rename(tmp, out)
+        else:                                       # an existing directory: replace our files one by one
+            for name in names:
+                os.replace(tmp / name, out / name)
+            tmp.rmdir()
+        return [str(out / n) for n in names]
+    except OSError as exc:
+        why = 'the disk is full' if exc.errno in (errno.ENOSPC, errno.EDQUOT) else (exc.strerror or str(exc))
+        raise RecordingError(f'cannot write --out {out}: {why}') from None
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def cmd_report(args):
     try:
         if args.plot_every < 1:
             raise RecordingError(f'--plot-every must be >= 1, got {args.plot_every}')
+        out = _check_out(args.out)
         run = _load(args.bag, args.plot_every)
         other = _load(args.compare, args.plot_every) if args.compare else None
         if args.agent is not None and args.agent not in run.agents:
             raise RecordingError(f'{args.bag}: agent {args.agent} is not in the recording '
                                  f'(agents: {sorted(run.agents)})')
-        out = Path(args.out)
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise RecordingError(f'cannot create --out {args.out}: {exc.strerror}') from None
+        doc = dict(run.summary)
+        if other is not None:
+            doc['compare'] = other.summary
+        written = _write_report(out, run, other, args.agent, doc)
     except RecordingError as exc:
         print(f'geonn-ros report: error: {exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
-    written = figures(run, out, other, args.agent)
-    doc = dict(run.summary)
-    if other is not None:
-        doc['compare'] = other.summary
-    (out / 'metrics.json').write_text(json.dumps(doc, indent=2) + '\n')
     if args.json:
         print(json.dumps(doc))
     else:
-        print(f'report: {len(written) + 1} files in {out}: ' + ', '.join(Path(w).name for w in written)
-              + ', metrics.json')
+        print(f'report: {len(written)} files in {out}: ' + ', '.join(Path(w).name for w in written))
     return 0

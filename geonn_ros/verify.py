@@ -8,173 +8,42 @@ does. Every recomputed output is compared with the recorded ``/agent_<id>/wrench
 
 Exit status: 0 when all match to ``--tolerance`` (default 1e-9), 1 naming the first mismatch
 (topic, time, difference), 2 for a file that cannot be used (not MCAP, corrupt, no metadata or
-missing topics), with one line on stderr. Wrenches missing only at the end of a recording (a run
-stopped early, or a recorder killed) are reported, not failed.
+missing topics, an undecodable payload), with one line on stderr. Wrenches missing only in the
+last steps of a recording (a run stopped early, or a recorder killed) are reported, not failed.
 
-This module also holds what ``report`` shares: :func:`open_recording` and :func:`iter_steps`.
+Wrenches missing at the end for more than a few steps (:data:`TAIL_STEPS_ALLOWED`) are what
+an agent that died or stopped answering leaves: verify fails (exit 1) and says which agent's
+wrenches stop at which step while its inputs go on.
+
+Recording access (opening, the steps of a run) is :mod:`geonn_ros.recording`, shared with
+``report`` and ``replay``.
 """
 from __future__ import annotations
 
-import itertools
-import json
 import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 
-EXIT_OK, EXIT_MISMATCH, EXIT_BAD_INPUT = 0, 1, 2
-LEADER_TOPICS = ('/leader/pose', '/leader/twist', '/leader/accel')
+from .recording import (  # noqa: F401 - bad_inputs, iter_steps, open_recording, Step: re-exported
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_OK,
+    LEADER_TOPICS,
+    Recording,
+    RecordingError,
+    Step,
+    bad_inputs,
+    complete_inputs,
+    iter_steps,
+    open_recording,
+)
 
-
-class RecordingError(Exception):
-    """A recording that cannot be used; the message is one line naming the file and the problem."""
-
-
-@dataclass
-class Recording:
-    """An opened recording with the run's parameters rebuilt from its metadata."""
-
-    path: str
-    reader: object
-    metadata: dict
-    scenario: object
-    controller: str
-    realtime: bool
-    counts: dict = field(default_factory=dict)
-    warning: str | None = None
-
-    @property
-    def agent_ids(self) -> list[int]:
-        return list(self.scenario.agent_ids)
-
-    def need(self, topics, what: str) -> None:
-        """RecordingError unless every topic has messages."""
-        missing = [t for t in topics if not self.counts.get(t)]
-        if missing:
-            raise RecordingError(f'{self.path}: no {missing[0]} messages in the recording (needed by {what})')
-
-    def close(self) -> None:
-        self.reader.close()
-
-
-def open_recording(path: str, warn=None) -> Recording:
-    """Open ``path`` and rebuild the scenario; RecordingError (one line) for anything unusable.
-
-    A truncated file (recorder killed) opens with its warning passed to ``warn(line)``.
-    """
-    from .bag import BagError, BagTruncatedWarning, open_bag
-    from .scenario import ConfigError, flatten, scenario_from_params
-    try:
-        reader, caught = open_bag(path)
-    except BagError as exc:
-        raise RecordingError(str(exc)) from None
-    warning = next((str(w.message) for w in caught if issubclass(w.category, BagTruncatedWarning)), None)
-    if warning and warn is not None:
-        warn(f'warning: {warning}')
-    meta = reader.metadata()
-    try:
-        if 'parameters' in meta:
-            params = json.loads(meta['parameters'])
-        elif 'config_yaml' in meta:
-            import yaml
-            doc = yaml.safe_load(meta['config_yaml'])
-            section = doc.get('/**', doc) if isinstance(doc, dict) else None
-            section = section.get('ros__parameters', section) if isinstance(section, dict) else None
-            if not isinstance(section, dict):
-                raise ValueError('config_yaml is not a ROS params mapping')
-            params = flatten(section)
-        else:
-            reader.close()
-            raise RecordingError(f'{path}: no run parameters in the metadata (not recorded by the geonn_ros recorder)')
-        scenario = scenario_from_params(params, source=f'{path} (recorded parameters)')
-    except (ValueError, ConfigError, AttributeError) as exc:
-        reader.close()
-        raise RecordingError(f'{path}: recorded parameters are unusable: {str(exc).splitlines()[0]}') from None
-    try:
-        counts = reader.message_counts()
-    except BagError as exc:
-        reader.close()
-        raise RecordingError(str(exc)) from None
-    return Recording(path, reader, meta, scenario, meta.get('controller', ''),
-                     meta.get('realtime', 'false') == 'true', counts, warning)
-
-
-# --------------------------------------------------------------------------------------------
-# The recorded inputs, as the agent nodes saw them
-# --------------------------------------------------------------------------------------------
-
-@dataclass
-class Step:
-    """One stamp: each agent's inputs and recorded wrench; values are arrays or an error string."""
-
-    stamp: int                      # [ns]
-    leader: dict                    # 'pose' (4, 4), 'twist' (6,), 'accel' (6,), or str on bad input
-    own: dict                       # agent id -> {'pose', 'twist'}
-    wrench: dict                    # agent id -> u (6,) recorded
-    extra: dict                     # other requested topics -> decoded message
-
-
-def _decoders():
-    import msg_adapters as ma
-    return {'pose': ma.pose_to_matrix, 'twist': ma.twist_to_xi, 'accel': ma.accel_to_dxi, 'wrench': ma.wrench_to_u}
-
-
-def _convert(conv, msg):
-    """What agent.py's ``_decode`` keeps: the array, or a one-line error string."""
-    import msg_adapters as ma
-    try:
-        return conv(msg)
-    except (ma.AdapterError, ValueError) as exc:
-        return f'{type(msg).__name__}: {exc}'
-
-
-def iter_steps(rec: Recording, ids=None, extra_topics=()):
-    """Yield a :class:`Step` per recorded stamp (log time), in time order.
-
-    Decodes the leader's and agents' topics with rclpy and msg_adapters; ``extra_topics`` come
-    decoded, unconverted, in ``Step.extra`` (topic -> message, the first of that stamp).
-    """
-    from .bag import BagError
-    ids = rec.agent_ids if ids is None else list(ids)
-    dec = _decoders()
-    route = {'/leader/pose': ('leader', None, 'pose'), '/leader/twist': ('leader', None, 'twist'),
-             '/leader/accel': ('leader', None, 'accel')}
-    for i in ids:
-        route[f'/agent_{i}/pose'] = ('own', i, 'pose')
-        route[f'/agent_{i}/twist'] = ('own', i, 'twist')
-        route[f'/agent_{i}/wrench'] = ('wrench', i, 'wrench')
-    topics = [t for t in (*route, *extra_topics) if t in rec.counts]
-    try:
-        for stamp, group in itertools.groupby(rec.reader.decoded(topics, backend='rclpy'), key=lambda m: m.log_time_ns):
-            step = Step(stamp, {}, {}, {}, {})
-            for m in group:
-                r = route.get(m.topic)
-                if r is None:
-                    step.extra.setdefault(m.topic, m.msg)
-                    continue
-                kind, i, what = r
-                value = _convert(dec[what], m.msg)
-                if kind == 'leader':
-                    step.leader.setdefault(what, value)
-                elif kind == 'own':
-                    step.own.setdefault(i, {}).setdefault(what, value)
-                else:
-                    step.wrench.setdefault(i, value)
-            yield step
-    except BagError as exc:
-        raise RecordingError(str(exc)) from None
-
-
-def complete_inputs(step: Step, agent_id: int):
-    """(own, leader) when the agent node would act at this stamp (lockstep), else None."""
-    own = step.own.get(agent_id)
-    if own is None or len(own) != 2 or len(step.leader) != 3:
-        return None
-    return own, step.leader
-
-
-def bad_inputs(own: dict, leader: dict) -> list[str]:
-    return [v for v in (*own.values(), *leader.values()) if isinstance(v, str)]
+EXIT_MISMATCH = EXIT_FAILED
+#: Steps at the very end without a wrench that are put down to the recording ending (a recorder
+#: stopped or killed between an agent's inputs and its answer); more than this is an agent that
+#: stopped answering, and verify fails.
+TAIL_STEPS_ALLOWED = 3
 
 
 # --------------------------------------------------------------------------------------------
@@ -199,7 +68,22 @@ class VerifyResult:
     max_difference: float
     mismatch: Mismatch | None
     tail_missing: dict              # agent id -> stamps at the end with inputs but no wrench
-    t_end: float
+    t_end: float                    # last stamp with a complete set of inputs [s]
+    last_wrench: dict = field(default_factory=dict)   # agent id -> stamp of its last compared wrench [ns]
+
+    def stopped_agents(self, dt_ns: int) -> list[str]:
+        """What the data shows for agents whose wrenches stop before their inputs do (one line each)."""
+        lines = []
+        for i, stamps in sorted(self.tail_missing.items()):
+            if len(stamps) <= TAIL_STEPS_ALLOWED:
+                continue
+            others = {j: t for j, t in self.last_wrench.items() if j != i and t > stamps[0]}
+            answered = (f'; agents {sorted(others)} answered until t={max(others.values()) / 1e9:.6f} s'
+                        if others else '; no other agent answered after it either')
+            lines.append(f'agent {i}\'s wrenches stop at step {stamps[0] // dt_ns} (t={stamps[0] / 1e9:.6f} s): '
+                         f'no /agent_{i}/wrench for its inputs of the last {len(stamps)} steps '
+                         f'(to t={stamps[-1] / 1e9:.6f} s){answered}')
+        return lines
 
 
 def verify_recording(rec: Recording, controller: str | None = None, tolerance: float = 1e-9) -> VerifyResult:
@@ -223,9 +107,11 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
     missing = {i: [] for i in ids}                 # inputs without a wrench, not yet followed by one
     max_diff = 0.0
     t_end = 0.0
+    last_wrench: dict[int, int] = {}
     for step in iter_steps(rec, ids):
         t = step.stamp / 1e9
-        t_end = t
+        if any(complete_inputs(step, i) is not None for i in ids):
+            t_end = max(t_end, t)
         for i in ids:
             topic = f'/agent_{i}/wrench'
             recorded = step.wrench.get(i)
@@ -257,13 +143,14 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
             diff = np.abs(np.asarray(recorded) - u)
             d = float(np.max(diff))
             compared[i] += 1
+            last_wrench[i] = step.stamp
             if not d <= tolerance:
                 k = int(np.argmax(diff))
                 return VerifyResult(compared, max(max_diff, d), Mismatch(
                     topic, step.stamp, d, f'component {k}: recorded {recorded[k]!r}, recomputed {u[k]!r}'),
                     missing, t_end)
             max_diff = max(max_diff, d)
-    return VerifyResult(compared, max_diff, None, missing, t_end)
+    return VerifyResult(compared, max_diff, None, missing, t_end, last_wrench)
 
 
 def add_arguments(sub):
@@ -291,9 +178,17 @@ def cmd_verify(args):
     if res.mismatch is not None:
         print(res.mismatch.line())
         return EXIT_MISMATCH
+    stopped = res.stopped_agents(rec.scenario.dt_ns)
+    if stopped:
+        for line in stopped:
+            print(f'verify: FAILED: {line}')
+        print(f'verify: FAILED: {len(stopped)} agent(s) stopped answering; '
+              f'{sum(res.compared.values())} wrenches compared before that matched to {args.tolerance:g}')
+        return EXIT_FAILED
     tail = {i: len(v) for i, v in res.tail_missing.items() if v}
     if tail:
-        warn(f'warning: the recording ends before the wrenches of the last steps (agents: {tail}); not compared')
+        warn(f'warning: the recording ends before the wrenches of the last steps (agent: steps {tail}); '
+             'not compared')
     total = sum(res.compared.values())
     if total == 0:
         print(f'geonn-ros verify: error: {args.bag}: no wrench could be compared', file=sys.stderr)

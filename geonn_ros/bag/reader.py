@@ -525,6 +525,13 @@ class BagReader:
                 out[self._channels[cid].topic] += n
         return out
 
+    def time_range(self) -> tuple[int, int] | None:
+        """(earliest, latest) log time [ns] of the stored messages, from the chunk headers; None if none."""
+        segs = [s for s in self._segments if s.records_length]
+        if not segs:
+            return None
+        return min(s.start_ns for s in segs), max(s.end_ns for s in segs)
+
     @property
     def message_count(self) -> int:
         """Total number of readable messages."""

@@ -1,0 +1,258 @@
+"""Recording access for ``verify``, ``report`` and ``replay``: open a run's MCAP file, rebuild its
+scenario from the metadata, and walk its lockstep steps as the agent nodes saw them.
+
+- :func:`open_recording` opens the file (warnings for a truncated file or a damaged summary go to
+  ``warn``) and rebuilds the scenario from the recorded parameters; anything unusable raises
+  :class:`RecordingError` with one line naming the file.
+- :func:`iter_steps` yields one :class:`Step` per **header stamp** (what each agent's
+  synchroniser pairs inputs by), decoded with rclpy and converted by msg_adapters. The file's
+  log times are the recorder's clock (see ``nodes/recorder.py``), so messages of one stamp can sit
+  under neighbouring log times: a stamp's step is emitted once the log time has moved
+  :data:`REORDER_WINDOW_NS` past the stamp's first message. A message whose stamp is far off (in
+  the future, or long past) is data: it forms a step of its own with incomplete inputs, which no
+  agent acted on, and does not disturb the steps around it.
+- A payload that cannot be decoded raises :class:`RecordingError` naming the topic and the
+  message's index on it.
+"""
+from __future__ import annotations
+
+import heapq
+import json
+from dataclasses import dataclass, field
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+LEADER_TOPICS = ('/leader/pose', '/leader/twist', '/leader/accel')
+CLOCK_TOPIC = '/clock'
+#: How far [ns of log time] the recorder's clock may run ahead of a stamp's messages. In lockstep
+#: the log time of a stamp's messages lies within a step or two of it (the leader publishes one
+#: step ahead); in real time it is the receive time.
+REORDER_WINDOW_NS = 1_000_000_000
+
+
+class RecordingError(Exception):
+    """A recording that cannot be used; the message is one line naming the file and the problem."""
+
+
+@dataclass
+class Recording:
+    """An opened recording with the run's parameters rebuilt from its metadata."""
+
+    path: str
+    reader: object
+    metadata: dict
+    scenario: object
+    controller: str
+    realtime: bool
+    counts: dict = field(default_factory=dict)
+    warning: str | None = None
+
+    @property
+    def agent_ids(self) -> list[int]:
+        return list(self.scenario.agent_ids)
+
+    def need(self, topics, what: str) -> None:
+        """RecordingError unless every topic has messages."""
+        missing = [t for t in topics if not self.counts.get(t)]
+        if missing:
+            raise RecordingError(f'{self.path}: no {missing[0]} messages in the recording (needed by {what})')
+
+    def close(self) -> None:
+        self.reader.close()
+
+
+def open_bag_or_fail(path: str, warn=None):
+    """A :class:`geonn_ros.bag.BagReader` for ``path``; its warnings (truncated file, damaged
+    summary) go to ``warn('warning: ...')``; RecordingError (one line) if it cannot be read."""
+    from .bag import BagError, BagWarning, open_bag
+    try:
+        reader, caught = open_bag(path)
+    except BagError as exc:
+        raise RecordingError(str(exc)) from None
+    warnings = [str(w.message) for w in caught if issubclass(w.category, BagWarning)]
+    if warn is not None:
+        for line in warnings:
+            warn(f'warning: {line}')
+    return reader, warnings
+
+
+def open_recording(path: str, warn=None) -> Recording:
+    """Open ``path`` and rebuild the scenario; RecordingError (one line) for anything unusable.
+
+    A truncated file (recorder killed) or a damaged summary opens with its warning passed to
+    ``warn(line)``.
+    """
+    from .bag import BagError
+    from .scenario import ConfigError, flatten, scenario_from_params
+    reader, warnings = open_bag_or_fail(path, warn)
+    meta = reader.metadata()
+    try:
+        if 'parameters' in meta:
+            params = json.loads(meta['parameters'])
+        elif 'config_yaml' in meta:
+            import yaml
+            doc = yaml.safe_load(meta['config_yaml'])
+            section = doc.get('/**', doc) if isinstance(doc, dict) else None
+            section = section.get('ros__parameters', section) if isinstance(section, dict) else None
+            if not isinstance(section, dict):
+                raise ValueError('config_yaml is not a ROS params mapping')
+            params = flatten(section)
+        else:
+            reader.close()
+            raise RecordingError(f'{path}: no run parameters in the metadata (not recorded by the geonn_ros recorder)')
+        scenario = scenario_from_params(params, source=f'{path} (recorded parameters)')
+    except (ValueError, ConfigError, AttributeError) as exc:
+        reader.close()
+        raise RecordingError(f'{path}: recorded parameters are unusable: {str(exc).splitlines()[0]}') from None
+    try:
+        counts = reader.message_counts()
+    except BagError as exc:
+        reader.close()
+        raise RecordingError(str(exc)) from None
+    return Recording(path, reader, meta, scenario, meta.get('controller', ''),
+                     meta.get('realtime', 'false') == 'true', counts, warnings[0] if warnings else None)
+
+
+# --------------------------------------------------------------------------------------------
+# The recorded inputs, as the agent nodes saw them
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Step:
+    """One stamp: each agent's inputs and recorded wrench; values are arrays or an error string."""
+
+    stamp: int                      # header stamp [ns]
+    leader: dict                    # 'pose' (4, 4), 'twist' (6,), 'accel' (6,), or str on bad input
+    own: dict                       # agent id -> {'pose', 'twist'}
+    wrench: dict                    # agent id -> u (6,) recorded
+    extra: dict                     # other requested topics -> decoded message
+    log_time: int = 0               # log time of the stamp's first message [ns]
+
+
+def _decoders():
+    import msg_adapters as ma
+    return {'pose': ma.pose_to_matrix, 'twist': ma.twist_to_xi, 'accel': ma.accel_to_dxi, 'wrench': ma.wrench_to_u}
+
+
+def _convert(conv, msg):
+    """What agent.py's ``_decode`` keeps: the array, or a one-line error string."""
+    import msg_adapters as ma
+    try:
+        return conv(msg)
+    except (ma.AdapterError, ValueError) as exc:
+        return f'{type(msg).__name__}: {exc}'
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return (text.splitlines()[0] if text else type(exc).__name__)[:200]
+
+
+def decode_messages(rec: Recording, topics):
+    """(BagMessage, decoded rclpy message) in log-time order; RecordingError naming topic and index
+    for a payload rclpy cannot decode (e.g. a Fast CDR ``NotEnoughMemoryException``)."""
+    from rclpy.serialization import deserialize_message
+
+    from .bag import BagError, message_class
+    types = rec.reader.topics()
+    classes = {}
+    for t in topics:
+        try:
+            classes[t] = message_class(types[t])
+        except (ImportError, AttributeError, BagError, KeyError):
+            raise RecordingError(f'{rec.path}: no message class for {types.get(t)!r} (topic {t})') from None
+    index = dict.fromkeys(topics, 0)
+    try:
+        for m in rec.reader.messages(topics):
+            k = index[m.topic]
+            index[m.topic] = k + 1
+            try:
+                msg = deserialize_message(m.data, classes[m.topic])
+            except Exception as exc:                   # noqa: BLE001 - rclpy raises whatever Fast CDR threw
+                raise RecordingError(f'{rec.path}: {m.topic} message #{k} (log time {m.log_time_ns / 1e9:.6f} s) '
+                                     f'cannot be decoded as {types[m.topic]}: {_first_line(exc)}') from None
+            yield m, msg
+    except BagError as exc:
+        raise RecordingError(str(exc)) from None
+
+
+def iter_steps(rec: Recording, ids=None, extra_topics=(), window_ns: int = REORDER_WINDOW_NS):
+    """Yield a :class:`Step` per header stamp (see the module docstring).
+
+    Decodes the leader's and agents' topics with rclpy and msg_adapters; ``extra_topics`` come
+    decoded, unconverted, in ``Step.extra`` (topic -> message, the first of that stamp; a
+    message without a header is filed under its log time).
+    """
+    ids = rec.agent_ids if ids is None else list(ids)
+    dec = _decoders()
+    route = {'/leader/pose': ('leader', None, 'pose'), '/leader/twist': ('leader', None, 'twist'),
+             '/leader/accel': ('leader', None, 'accel')}
+    for i in ids:
+        route[f'/agent_{i}/pose'] = ('own', i, 'pose')
+        route[f'/agent_{i}/twist'] = ('own', i, 'twist')
+        route[f'/agent_{i}/wrench'] = ('wrench', i, 'wrench')
+    topics = [t for t in (*route, *extra_topics) if rec.counts.get(t)]
+    pending: dict[int, Step] = {}
+    opened: list[tuple[int, int]] = []               # heap of (first log time, stamp) of pending steps
+
+    def due(now: int | None):
+        ready = []
+        while opened and (now is None or opened[0][0] < now - window_ns):
+            ready.append(heapq.heappop(opened)[1])
+        for stamp in sorted(ready):
+            yield pending.pop(stamp)
+
+    for m, msg in decode_messages(rec, topics):
+        yield from due(m.log_time_ns)
+        header = getattr(msg, 'header', None)
+        stamp = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec if header is not None else m.log_time_ns
+        step = pending.get(stamp)
+        if step is None:
+            step = pending[stamp] = Step(stamp, {}, {}, {}, {}, m.log_time_ns)
+            heapq.heappush(opened, (m.log_time_ns, stamp))
+        r = route.get(m.topic)
+        if r is None:
+            step.extra.setdefault(m.topic, msg)
+            continue
+        kind, i, what = r
+        value = _convert(dec[what], msg)
+        if kind == 'leader':
+            step.leader.setdefault(what, value)
+        elif kind == 'own':
+            step.own.setdefault(i, {}).setdefault(what, value)
+        else:
+            step.wrench.setdefault(i, value)
+    yield from due(None)
+
+
+def complete_inputs(step: Step, agent_id: int):
+    """(own, leader) when the agent node would act at this stamp (lockstep), else None."""
+    own = step.own.get(agent_id)
+    if own is None or len(own) != 2 or len(step.leader) != 3:
+        return None
+    return own, step.leader
+
+
+def bad_inputs(own: dict, leader: dict) -> list[str]:
+    return [v for v in (*own.values(), *leader.values()) if isinstance(v, str)]
+
+
+def clock_span(rec: Recording):
+    """(sim seconds, wall seconds) between the first and last recorded ``/clock``: sim time from
+    the clock payloads, wall time from the publish (wall receive) times; None without two."""
+    from .bag import BagError, cdr_leading_stamp_ns
+    if not rec.counts.get(CLOCK_TOPIC):
+        return None
+    first = last = None
+    try:
+        for m in rec.reader.messages(CLOCK_TOPIC):
+            t = cdr_leading_stamp_ns(m.data)
+            if t is None:
+                continue
+            if first is None:
+                first = (t, m.publish_time_ns)
+            last = (t, m.publish_time_ns)
+    except BagError as exc:
+        raise RecordingError(str(exc)) from None
+    if first is None or last == first:
+        return None
+    return (last[0] - first[0]) / 1e9, (last[1] - first[1]) / 1e9
