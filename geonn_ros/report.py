@@ -352,6 +352,11 @@ def _check_out(text: str) -> Path:
     out = Path(text)
     if out.exists() and not out.is_dir():
         raise RecordingError(f'--out {text}: exists and is not a directory')
+    for parent in out.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise RecordingError(f'cannot write --out {text}: {parent} is not a directory')
+            break
     return out
 
 

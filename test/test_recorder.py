@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
+from geonn_ros.recording import REORDER_WINDOW_NS
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
 from geonn_ros.run import graph_topics, node_argv, run_graph, wait_recorder_matched
 from geonn_ros.scenario import load_scenario
@@ -40,6 +41,11 @@ def recorded(tmp_path_factory):
     return bag, summary, sc
 
 
+def header_stamp(data: bytes) -> int:
+    """std_msgs/Header stamp at the start of a little-endian CDR payload [ns]."""
+    return int.from_bytes(data[4:8], 'little', signed=True) * 1_000_000_000 + int.from_bytes(data[8:12], 'little')
+
+
 def test_lockstep_records_every_message(recorded):
     bag, summary, sc = recorded
     n = round(DURATION / sc.dt)
@@ -52,11 +58,19 @@ def test_lockstep_records_every_message(recorded):
     for i in sc.agent_ids:
         for topic in (f'/agent_{i}/pose', f'/agent_{i}/twist', f'/agent_{i}/wrench'):
             assert counts[topic] == n, topic
-            stamps = [m.log_time_ns for m in reader.messages(topic)]
-            assert stamps == [k * sc.dt_ns for k in range(n)], topic
+            msgs = list(reader.messages(topic))
+            assert [header_stamp(m.data) for m in msgs] == [k * sc.dt_ns for k in range(n)], topic
+            # log time: the recorder's /clock when the message came; near its stamp (what the
+            # steps of geonn_ros.recording rely on), not equal to it
+            assert all(abs(m.log_time_ns - header_stamp(m.data)) < REORDER_WINDOW_NS for m in msgs), topic
+            assert [m.log_time_ns for m in msgs] == sorted(m.log_time_ns for m in msgs)
         assert counts[f'/agent_{i}/monitor'] == every
         assert counts[f'/plant/agent_{i}/truth'] == every
     assert counts['/clock'] == n
+    clock = [m.log_time_ns for m in reader.messages('/clock')]
+    assert clock == [k * sc.dt_ns for k in range(n)]
+    span = reader.time_range()
+    assert span[0] >= 0 and span[1] <= clock[-1]
     for topic in ('/leader/pose', '/leader/twist', '/leader/accel'):
         assert counts[topic] == n + 1, topic                   # the leader publishes one step ahead
     assert counts['/diagnostics'] == every * len(sc.agent_ids)
@@ -168,6 +182,10 @@ def test_recorder_standalone_fields_and_discovery(tmp_path):
                 for t, m in msgs.items():
                     pubs[t].publish(m)
                     sent[t].append((stamp, m))
+            # a header stamp 1e9 s in the future is data: logged at the recorder's clock
+            rogue = ma.matrix_to_pose_stamped(np.eye(4), 1_000_000_000 * 1_000_000_000 + 1_049_000_000)
+            rogue.header.frame_id = 'rogue'
+            pubs['/agent_1/pose'].publish(rogue)
             for p in pubs.values():
                 p.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
             node.destroy_node()
@@ -177,12 +195,23 @@ def test_recorder_standalone_fields_and_discovery(tmp_path):
         codes = group.stop()
     assert codes['recorder'] == 0
     reader = BagReader(bag)
+    clock = {s for s, _ in sent['/clock']}
     for t, items in sent.items():
         got = [(m.log_time_ns, deserialize_message(m.data, type(items[0][1]))) for m in reader.messages(t)]
+        if t == '/agent_1/pose':
+            assert got[-1][1] == rogue and got[-1][0] in clock             # the rogue stamp: data, not time
+            got = got[:-1]
         assert [d for _, d in got] == [d for _, d in items], t      # every field of every message
-        if t != '/extra/chatter':
-            assert [s for s, _ in got] == [s for s, _ in items], t     # sim-time log times
+        # log times are the recorder's clock: the latest /clock when the message came (0 before one)
+        assert all(s in clock or s == 0 for s, _ in got), t
+        if t == '/clock':
+            assert [s for s, _ in got] == [s for s, _ in items]
+    span = reader.time_range()
+    assert span[1] <= max(clock), span                                # the file's time stays the run's
     assert reader.topics()['/extra/chatter'] == 'std_msgs/msg/String'
+    r = subprocess.run(CLI + ['replay', str(bag), '--rate', '1', '--topics', '/agent_1/pose'], capture_output=True,
+                       text=True, env=ros_env(), timeout=60)
+    assert r.returncode == 0 and 'published 51 messages' in r.stderr, r.stderr
 
 
 def test_sigkill_leaves_a_readable_file(tmp_path):

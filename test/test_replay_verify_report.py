@@ -183,3 +183,180 @@ def test_bad_options_exit_2(recorded):
                  ['verify', bag, '--tolerance', 'nan'], ['report', bag, '--out', '/proc/forbidden/x']):
         r = cli(*argv)
         assert r.returncode == 2 and r.stderr.count('\n') == 1 and 'Traceback' not in r.stderr, (argv, r.stderr)
+
+
+# ------------------------------------------------------------------------------------- what the data shows
+
+def stamp_of(m) -> int:
+    """Header stamp [ns] of a recorded message with a std_msgs/Header first (CDR, little endian)."""
+    sec, nanosec = int.from_bytes(m.data[4:8], 'little', signed=True), int.from_bytes(m.data[8:12], 'little')
+    return sec * 1_000_000_000 + nanosec
+
+
+def test_future_header_stamp_is_data(recorded, tmp_path):
+    """One pose stamped 1e9 s in the future, logged at the recorder's clock as the recorder now
+    does: verify, report and replay see the run's own time span."""
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.serialization import deserialize_message, serialize_message
+    bag, _ = recorded
+    reader = BagReader(bag)
+    rogue = None
+    for m in reader.messages('/agent_1/pose'):
+        if stamp_of(m) == 150_000_000:
+            msg = deserialize_message(m.data, PoseStamped)
+            msg.header.stamp.sec += 1_000_000_000
+            rogue = (m.log_time_ns, serialize_message(msg))
+            break
+    out = tmp_path / 'rogue.mcap'
+    with BagWriter(out, reader.metadata()) as w:
+        for topic, type_name in reader.topics().items():
+            w.add_topic(topic, type_name)
+        for m in reader.messages():
+            w.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+            if rogue and m.topic == '/agent_1/pose' and m.log_time_ns == rogue[0]:
+                w.write('/agent_1/pose', rogue[1], rogue[0], m.publish_time_ns)
+                rogue = None
+    assert rogue is None
+    span = BagReader(out).time_range()
+    assert (span[1] - span[0]) / 1e9 < 0.31
+    r = cli('verify', out)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert 'OK: 900 wrenches' in r.stdout and 'over 0.299 s' in r.stdout, r.stdout
+    r = cli('report', out, '--out', tmp_path / 'rep', '--json')
+    assert r.returncode == 0 and json.loads(r.stdout)['duration'] == DURATION, r.stdout + r.stderr
+    t0 = time.monotonic()
+    r = cli('replay', out, '--topics', '/agent_1/pose', timeout=60)
+    assert r.returncode == 0 and 'published 301 messages' in r.stderr, r.stderr
+    assert time.monotonic() - t0 < 30
+
+
+def drop(recorded, tmp_path, name, keep) -> Path:
+    bag, _ = recorded
+    reader = BagReader(bag)
+    out = tmp_path / name
+    with BagWriter(out, reader.metadata()) as w:
+        for topic, type_name in reader.topics().items():
+            w.add_topic(topic, type_name)
+        for m in reader.messages():
+            if keep(m):
+                w.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+    return out
+
+
+def test_verify_fails_when_an_agent_stops_answering(recorded, tmp_path):
+    """Agent 2's wrenches stop at t = 0.15 s while its inputs go on (an agent that died)."""
+    died = drop(recorded, tmp_path, 'died.mcap',
+                lambda m: not (m.topic == '/agent_2/wrench' and stamp_of(m) >= 150_000_000))
+    r = cli('verify', died)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "agent 2's wrenches stop at step 150 (t=0.150000 s)" in r.stdout, r.stdout
+    assert 'last 150 steps' in r.stdout and 'agents [1, 3] answered until t=0.299000 s' in r.stdout, r.stdout
+    assert 'Traceback' not in r.stderr
+
+
+def test_report_duration_is_what_the_data_covers(recorded, tmp_path):
+    """A recording whose data ends at 0.2 s of a 0.3 s run: report says 0.2 s (and warns), verify passes."""
+    short = drop(recorded, tmp_path, 'short.mcap', lambda m: m.log_time_ns < 200_000_000)
+    r = cli('report', short, '--out', tmp_path / 'rep', '--json')
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)['duration'] == pytest.approx(0.2, abs=2e-3)
+    assert 'the data covers' in r.stderr and 'configured for 0.3 s' in r.stderr, r.stderr
+    r = cli('verify', short)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+# ------------------------------------------------------------------------------------- bad-input table
+
+@pytest.fixture(scope='module')
+def undecodable(recorded, tmp_path_factory):
+    """Copies of the recording with one pose / one wrench payload cut to 10 bytes (Fast CDR throws)."""
+    bag, _ = recorded
+    out = tmp_path_factory.mktemp('undecodable')
+    files = {}
+    for topic in ('/agent_1/pose', '/agent_3/wrench'):
+        seen = [0]
+
+        def edit(m, topic=topic, seen=seen):
+            if m.topic == topic:
+                seen[0] += 1
+                if seen[0] == 43:                        # message #42 on that topic
+                    return m.data[:10]
+            return None
+        files[topic] = out / f'{topic.strip("/").replace("/", "_")}.mcap'
+        rewrite(bag, files[topic], edit)
+    return files
+
+
+BAD_INPUT = [
+    # (id, argv after the command's bag, what the one line must say); '{pose}' / '{wrench}': undecodable bags
+    ('verify-pose-undecodable', ['verify', '{pose}'], '/agent_1/pose message #42'),
+    ('verify-wrench-undecodable', ['verify', '{wrench}'], '/agent_3/wrench message #42'),
+    ('report-pose-undecodable', ['report', '{pose}', '--out', '{tmp}/rep'], '/agent_1/pose message #42'),
+    ('report-wrench-undecodable', ['report', '{wrench}', '--out', '{tmp}/rep'], '/agent_3/wrench message #42'),
+    ('report-out-empty', ['report', '{bag}', '--out', ''], '--out must name a directory'),
+    ('report-out-under-a-file', ['report', '{bag}', '--out', '{tmp}/a_file/rep'], 'cannot write --out'),
+    ('report-out-is-a-file', ['report', '{bag}', '--out', '{tmp}/a_file'], 'is not a directory'),
+    ('replay-start-offset-inf', ['replay', '{bag}', '--start-offset', 'inf'], '--start-offset must be a finite'),
+    ('replay-start-offset-nan', ['replay', '{bag}', '--start-offset', 'nan'], '--start-offset must be a finite'),
+    ('replay-start-offset-past-end', ['replay', '{bag}', '--start-offset', '5'], 'past the last message'),
+    ('replay-qos-depth-huge', ['replay', '{bag}', '--qos-depth', '100000000000'], '--qos-depth must be in'),
+    ('replay-qos-depth-zero', ['replay', '{bag}', '--qos-depth', '0'], '--qos-depth must be in'),
+    ('replay-remap-bad-name', ['replay', '{bag}', '--remap', '/agent_1/pose:=/bad name!'],
+     "'/bad name!' is not a valid ROS topic name"),
+    ('replay-remap-token-digit', ['replay', '{bag}', '--remap', '/agent_1/pose:=/1pose'],
+     'is not a valid ROS topic name'),
+    ('replay-rate-tiny', ['replay', '{bag}', '--rate', '1e-300'], '--rate must be in [0.001, 1000]'),
+    ('replay-rate-huge', ['replay', '{bag}', '--rate', '1e300'], '--rate must be in [0.001, 1000]'),
+    ('replay-rate-nan', ['replay', '{bag}', '--rate', 'nan'], '--rate must be in'),
+]
+
+
+@pytest.mark.parametrize('argv, says', [c[1:] for c in BAD_INPUT], ids=[c[0] for c in BAD_INPUT])
+def test_bad_input_table(recorded, undecodable, tmp_path, argv, says):
+    bag, _ = recorded
+    (tmp_path / 'a_file').write_text('not a directory\n')
+    subs = {'{bag}': str(bag), '{pose}': str(undecodable['/agent_1/pose']),
+            '{wrench}': str(undecodable['/agent_3/wrench']), '{tmp}': str(tmp_path)}
+    args = []
+    for a in argv:
+        for k, v in subs.items():
+            a = a.replace(k, v)
+        args.append(a)
+    r = cli(*args, timeout=60)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert len(lines) == 1 and 'Traceback' not in r.stderr, r.stderr
+    assert lines[0].startswith(f'geonn-ros {args[0]}: error:') and says in lines[0], lines
+    assert not (tmp_path / 'rep').exists()
+    assert [p.name for p in tmp_path.iterdir()] == ['a_file']          # no temporary directory left
+
+
+def test_report_full_disk_leaves_nothing(recorded, tmp_path, monkeypatch, capsys):
+    """ENOSPC while writing the figures: one line, exit 2, no --out directory, no temporary directory."""
+    import errno
+    import types
+
+    from geonn_ros import report
+    bag, _ = recorded
+    real_save = report._save
+    calls = [0]
+
+    def save(fig, out, name, written):
+        calls[0] += 1
+        if calls[0] == 3:
+            raise OSError(errno.ENOSPC, 'No space left on device')
+        real_save(fig, out, name, written)
+    monkeypatch.setattr(report, '_save', save)
+    args = types.SimpleNamespace(bag=str(bag), out=str(tmp_path / 'rep'), json=False, compare=None, agent=None,
+                                 plot_every=10)
+    assert report.cmd_report(args) == 2
+    err = capsys.readouterr().err
+    assert err.count('\n') == 1 and 'the disk is full' in err, err
+    assert calls[0] == 3 and list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(report, '_save', real_save)
+    (tmp_path / 'rep').mkdir()
+    (tmp_path / 'rep' / 'keep.txt').write_text('x')
+    assert report.cmd_report(args) == 0                              # into an existing directory: files replaced
+    names = sorted(p.name for p in (tmp_path / 'rep').iterdir())
+    assert 'keep.txt' in names and 'metrics.json' in names and 'rotation_angles.png' in names
+    assert [p.name for p in tmp_path.iterdir()] == ['rep']
