@@ -1,6 +1,7 @@
 """Write/read throughput of geonn_ros.bag for PoseStamped-sized messages, against the mcap library.
 
-Usage: ``.venv/bin/python bench/bench_bag.py [--messages N] [--compression none|lz4] [--min-write-rate R]``.
+Usage: ``.venv/bin/python bench/bench_bag.py [--messages N] [--compression none|lz4] [--min-write-rate R]
+[--cpu-time]``.
 Prints msgs/s written (best of 3, to a file in a temp dir), bytes per message on disk, msgs/s
 read back by our BagReader (raw bytes; decoded with rclpy), and, for comparison, by the mcap
 library's own readers on the same file: ``make_reader(...).iter_messages(log_time_order=True)``
@@ -32,12 +33,15 @@ def pose_cdr() -> bytes:
     return serialize_message(msg)
 
 
+CLOCK = time.perf_counter
+
+
 def best_of(n: int, fn) -> tuple[float, int]:
     best, out = float('inf'), 0
     for _ in range(n):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, CLOCK() - t0)
     return best, out
 
 
@@ -48,7 +52,12 @@ def main() -> int:
     parser.add_argument('--repeat', type=int, default=3, help='best of this many runs per figure')
     parser.add_argument('--min-write-rate', type=float, default=20_000.0,
                         help='exit 1 when writing is slower than this [msgs/s]')
+    parser.add_argument('--cpu-time', action='store_true',
+                        help='time with this process\'s CPU time instead of wall time (steadier on a loaded host)')
     args = parser.parse_args()
+    global CLOCK
+    if args.cpu_time:
+        CLOCK = time.process_time
     data = pose_cdr()
     n = args.messages
     with tempfile.TemporaryDirectory() as tmp:
@@ -87,7 +96,8 @@ def main() -> int:
                 ('mcap make_reader, log-time order', read_mcap_seeking),
                 ('mcap StreamReader, file order', read_mcap_stream)]
         results = [(name, *best_of(args.repeat, fn)) for name, fn in rows]
-    print(f'payload            {len(data)} B CDR, compression {args.compression}, {n} messages')
+    print(f'payload            {len(data)} B CDR, compression {args.compression}, {n} messages, '
+          f'{"CPU" if args.cpu_time else "wall"} time')
     print(f'write              {n / write_s:,.0f} msgs/s ({write_s:.3f} s, best of {args.repeat})')
     print(f'file               {size / n:.1f} B/msg ({size / 1e6:.2f} MB)')
     for name, secs, count in results:

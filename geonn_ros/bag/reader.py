@@ -1,15 +1,16 @@
 """BagReader: a crash-tolerant reader of ros2-profile MCAP files (no ROS needed to read bytes).
 
-Why not the ``mcap`` library's readers (measured with ``bench/bench_bag.py``, 100,000 PoseStamped):
+Why not the ``mcap`` library's readers (mcap 1.6; measured with ``bench/bench_bag.py --messages
+100000 --cpu-time``, 84-byte PoseStamped payloads, CPU time):
 
 - ``make_reader`` (the seeking reader) needs the summary section: on a file cut before its
   footer (a recorder killed with SIGKILL) it reads garbage as a footer and fails (a
   ``UnicodeDecodeError``); it never checks the summary CRC; and it is ~6x slower
-  (142,000 against 821,000 msgs/s in log-time order).
+  (~132,000 against ~770,000 msgs/s, both in log-time order).
 - ``StreamReader`` (sequential, CRC-validating) stops with ``EndOfFile`` at a cut and so loses the
   complete messages of a chunk that was being written (the salvage below keeps them); it yields
-  records in file order (log-time order is left to the caller) and is ~2.7x slower
-  (302,000 msgs/s).
+  records in file order (log-time order is left to the caller) and is ~2.5x slower
+  (~305,000 msgs/s).
 
 What this module does itself, then: one pass over the top-level records (skipping chunk bodies),
 chunk CRC checks, the summary CRC check (a bad summary falls back to counting the data, with a
