@@ -559,3 +559,23 @@ def test_summary_crc_warning_names_the_problem(tmp_path, bag_file):
         reader = BagReader(path)
     assert reader.summary_problem and not reader.truncated
     assert all(n > 0 for n in reader.message_counts().values())
+
+
+def test_time_range_and_package_names(bag_file, msgs):
+    import geonn_ros.bag as bag
+    from geonn_ros.bag import cdr_leading_stamp_ns
+    assert BagReader(bag_file).time_range() == (msgs[0][2], msgs[-1][2])
+    assert BagReader(io.BytesIO(_empty_bag())).time_range() is None
+    assert bag._message_class is bag.message_class                   # the name callers used before the split
+    assert set(bag.__all__) <= set(dir(bag))
+    raw = serialize(Clock(clock=stamp(1_234_567_890_123)))
+    assert cdr_leading_stamp_ns(raw) == 1_234_567_890_123
+    assert cdr_leading_stamp_ns(raw[:11]) is None
+    assert cdr_leading_stamp_ns(raw[:8] + (1_000_000_000).to_bytes(4, 'little')) is None
+
+
+def _empty_bag() -> bytes:
+    buf = io.BytesIO()
+    with BagWriter(buf) as w:
+        w.add_topic('/clock', 'rosgraph_msgs/msg/Clock')
+    return buf.getvalue()
