@@ -1,551 +1,53 @@
-"""rosbag2-compatible MCAP recording: :class:`BagWriter` and a crash-tolerant :class:`BagReader`.
+"""BagReader: a crash-tolerant reader of ros2-profile MCAP files (no ROS needed to read bytes).
 
-Files follow the MCAP ``ros2`` profile as ``rosbag2_storage_mcap`` (ROS 2 Jazzy) writes it:
+Why not the ``mcap`` library's readers (mcap 1.6; measured with ``bench/bench_bag.py --messages
+100000 --cpu-time``, 84-byte PoseStamped payloads, CPU time):
 
-- schema encoding ``ros2msg``; the schema text is the ``.msg`` definition with every nested
-  definition appended after a ``=====...`` / ``MSG: pkg/Type`` delimiter, resolved depth-first
-  from the installed ``share/<pkg>/msg/*.msg`` files exactly as ``LocalMessageDefinitionSource``
-  does (rosbag2_cpp);
-- message encoding ``cdr``, bytes stored unchanged;
-- channel metadata ``offered_qos_profiles`` (YAML, metadata version 9: policy names as strings)
-  and ``topic_type_hash`` (``RIHS01_...`` from ``share/<pkg>/msg/<Type>.json``);
-- a ``rosbag2`` metadata record holding ``serialized_metadata`` (the bag info YAML that
-  ``ros2 bag info`` decodes), written on :meth:`BagWriter.close`.
+- ``make_reader`` (the seeking reader) needs the summary section: on a file cut before its
+  footer (a recorder killed with SIGKILL) it reads garbage as a footer and fails (a
+  ``UnicodeDecodeError``); it never checks the summary CRC; and it is ~6x slower
+  (~132,000 against ~770,000 msgs/s, both in log-time order).
+- ``StreamReader`` (sequential, CRC-validating) stops with ``EndOfFile`` at a cut and so loses the
+  complete messages of a chunk that was being written (the salvage below keeps them); it yields
+  records in file order (log-time order is left to the caller) and is ~2.5x slower
+  (~305,000 msgs/s).
 
-Our own ``geonn_ros`` metadata record (str -> str: run config, parameters) is written when the
-writer opens, so even a recording whose process was killed describes itself.
-
-The reader needs no ROS: it scans the records itself, tolerates a file cut anywhere after the
-MCAP header (it reads up to the last complete record, salvaging the complete messages of a
-partially written uncompressed chunk, and warns), and raises :class:`BagError` with one line
-naming the file for anything that is not a readable MCAP file. ``rclpy`` is imported lazily and
-only to serialize or decode message objects.
+What this module does itself, then: one pass over the top-level records (skipping chunk bodies),
+chunk CRC checks, the summary CRC check (a bad summary falls back to counting the data, with a
+warning), salvage of a truncated file, and a log-time merge of overlapping chunks. The library is
+used for writing (:mod:`.writer`) and for decoding with a stored schema (``mcap_ros2``).
 """
 from __future__ import annotations
 
 import functools
 import heapq
-import importlib
 import io
-import json
 import os
-import re
 import struct
-import sys
-import time
 import warnings
 import zlib
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
-from functools import cache
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, NamedTuple
 
 import yaml
 
+from .common import MAGIC as _MAGIC
+from .common import (
+    MESSAGE_ENCODING,
+    METADATA_NAME,
+    ROSBAG2_METADATA_NAME,
+    BagError,
+    BagSummaryWarning,
+    BagTruncatedWarning,
+    BagWarning,
+)
+from .definitions import message_class, normalize_type_name
+
 if TYPE_CHECKING:  # typing.Self is Python >= 3.11; the package supports 3.10
     from typing import Self
 
-__all__ = [
-    'BagError',
-    'BagMessage',
-    'BagReader',
-    'BagTruncatedWarning',
-    'BagWriter',
-    'DecodedMessage',
-    'Qos',
-    'message_definition',
-    'normalize_type_name',
-    'serialize_qos_profiles',
-    'type_description_hash',
-]
-
-PROFILE = 'ros2'
-SCHEMA_ENCODING = 'ros2msg'
-MESSAGE_ENCODING = 'cdr'
-METADATA_NAME = 'geonn_ros'
-ROSBAG2_METADATA_NAME = 'rosbag2'
-ROSBAG2_METADATA_VERSION = 9  # Jazzy: QoS policies serialized by name
-ROS_DISTRO = 'jazzy'
-DEFAULT_CHUNK_SIZE = 1024 * 1024  # rosbag2_storage_mcap's order of magnitude (mcap default 768 KiB)
-
-_MAGIC = b'\x89MCAP0\r\n'
-_DEFINITION_DELIMITER = '=' * 80 + '\n'
-
-
-class BagError(ValueError):
-    """A bag cannot be read or written; the message is one line naming the file."""
-
-
-class BagTruncatedWarning(UserWarning):
-    """The bag ends before its summary (e.g. the recorder was killed); data up to the cut is read."""
-
-
-# --------------------------------------------------------------------------------------------
-# QoS
-# --------------------------------------------------------------------------------------------
-
-#: RMW_DURATION_INFINITE as (sec, nsec), what Jazzy's rmw reports for an unbounded duration.
-DURATION_INFINITE = (9223372036, 854775807)
-
-
-@dataclass(frozen=True)
-class Qos:
-    """An offered QoS profile as rosbag2 records it (policy names as in ``rmw_qos_*_to_str``).
-
-    The defaults are what a recorder sees for an rclpy publisher with a depth-10 reliable,
-    volatile profile: DDS does not report history (``unknown``, depth 0) and reports unbounded
-    durations as :data:`DURATION_INFINITE`. Durations are ``(sec, nsec)``.
-    """
-
-    history: str = 'unknown'
-    depth: int = 0
-    reliability: str = 'reliable'
-    durability: str = 'volatile'
-    deadline: tuple[int, int] = DURATION_INFINITE
-    lifespan: tuple[int, int] = DURATION_INFINITE
-    liveliness: str = 'automatic'
-    liveliness_lease_duration: tuple[int, int] = DURATION_INFINITE
-    avoid_ros_namespace_conventions: bool = False
-
-    @classmethod
-    def from_rclpy(cls, profile: Any) -> Qos:
-        """Convert an ``rclpy.qos.QoSProfile`` (duck-typed; rclpy is not imported)."""
-
-        def duration(d: Any) -> tuple[int, int]:
-            ns = int(d.nanoseconds)
-            return (ns // 1_000_000_000, ns % 1_000_000_000)
-
-        return cls(
-            history=profile.history.name.lower(),
-            depth=int(profile.depth),
-            reliability=profile.reliability.name.lower(),
-            durability=profile.durability.name.lower(),
-            deadline=duration(profile.deadline),
-            lifespan=duration(profile.lifespan),
-            liveliness=profile.liveliness.name.lower(),
-            liveliness_lease_duration=duration(profile.liveliness_lease_duration),
-            avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        """The profile as rosbag2 encodes it (``convert<Rosbag2QoS>::encode``, key order kept)."""
-
-        def duration(d: tuple[int, int]) -> dict[str, int]:
-            return {'sec': int(d[0]), 'nsec': int(d[1])}
-
-        return {
-            'history': self.history,
-            'depth': int(self.depth),
-            'reliability': self.reliability,
-            'durability': self.durability,
-            'deadline': duration(self.deadline),
-            'lifespan': duration(self.lifespan),
-            'liveliness': self.liveliness,
-            'liveliness_lease_duration': duration(self.liveliness_lease_duration),
-            'avoid_ros_namespace_conventions': bool(self.avoid_ros_namespace_conventions),
-        }
-
-
-def _as_qos_list(qos: Any) -> list[Qos]:
-    if qos is None:
-        return [Qos()]
-    if isinstance(qos, (list, tuple)):
-        return [q for item in qos for q in _as_qos_list(item)]
-    if isinstance(qos, Qos):
-        return [qos]
-    if hasattr(qos, 'reliability') and hasattr(qos, 'liveliness_lease_duration'):
-        return [Qos.from_rclpy(qos)]
-    raise TypeError(f'qos must be a Qos, an rclpy QoSProfile or a list of them, not {type(qos).__name__}')
-
-
-def _dump_yaml(data: Any) -> str:
-    return yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
-
-
-def serialize_qos_profiles(profiles: Sequence[Qos]) -> str:
-    """Channel metadata ``offered_qos_profiles`` (``serialize_rclcpp_qos_vector``, version 9)."""
-    if not profiles:
-        return ''
-    return _dump_yaml([p.to_dict() for p in profiles])
-
-
-# --------------------------------------------------------------------------------------------
-# Message definitions (rosbag2_cpp LocalMessageDefinitionSource, in Python)
-# --------------------------------------------------------------------------------------------
-
-# Field types in .msg text ("foo_msgs/Bar" in "foo_msgs/Bar[] bar"); same regex as rosbag2_cpp.
-_MSG_FIELD_TYPE = re.compile(r'(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+')
-_PRIMITIVE_TYPES = frozenset({
-    'bool', 'byte', 'char', 'float32', 'float64', 'int8', 'uint8', 'int16', 'uint16',
-    'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring',
-})
-_ROS_NAME = r'[a-zA-Z][a-zA-Z0-9_]*'
-_TYPE_NAME = re.compile(rf'^({_ROS_NAME})/(?:({_ROS_NAME})/)?({_ROS_NAME})$')
-
-
-def normalize_type_name(type_name: str) -> str:
-    """``pkg/Type`` or ``pkg/msg/Type`` -> ``pkg/msg/Type``; raise :class:`BagError` otherwise."""
-    m = _TYPE_NAME.match(type_name)
-    if not m:
-        raise BagError(f'message type {type_name!r} is not of the form pkg/msg/Type')
-    pkg, ns, name = m.groups()
-    return f'{pkg}/{ns or "msg"}/{name}'
-
-
-def _prefixes(extra: Sequence[str | os.PathLike] = ()) -> tuple[Path, ...]:
-    """Install prefixes to search for ``share/<pkg>``: extra, AMENT_PREFIX_PATH, this Python's."""
-    out: list[Path] = [Path(p) for p in extra]
-    out += [Path(p) for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
-    out += [Path(sys.prefix), Path(sys.base_prefix)]
-    seen: list[Path] = []
-    for p in out:
-        if p not in seen:
-            seen.append(p)
-    return tuple(seen)
-
-
-def _find_interface_file(type_name: str, suffix: str, prefixes: tuple[Path, ...]) -> Path | None:
-    pkg, ns, name = normalize_type_name(type_name).split('/')
-    for prefix in prefixes:
-        for share in (prefix / 'share' / pkg, prefix):  # a prefix may itself be a share dir
-            candidate = share / ns / f'{name}{suffix}'
-            if share.name == pkg and candidate.is_file():
-                return candidate
-    return None
-
-
-@cache
-def _load_msg_spec(type_name: str, prefixes: tuple[Path, ...]) -> tuple[str, tuple[str, ...]]:
-    """Text of ``pkg/[msg/]Type``'s .msg file and its sorted non-primitive dependencies."""
-    path = _find_interface_file(type_name, '.msg', prefixes)
-    if path is None:
-        searched = ', '.join(str(p / 'share') for p in prefixes)
-        raise BagError(f'no .msg definition for {type_name} (searched {searched})')
-    text = path.read_text(encoding='utf-8')
-    package = type_name.split('/')[0]
-    deps: set[str] = set()
-    for m in _MSG_FIELD_TYPE.finditer(text):
-        field_type = m.group(1)
-        if field_type in _PRIMITIVE_TYPES:
-            continue
-        deps.add(field_type if '/' in field_type else f'{package}/{field_type}')
-    return text, tuple(sorted(deps))  # std::set order, as rosbag2_cpp iterates
-
-
-def message_definition(type_name: str, search_prefixes: Sequence[str | os.PathLike] = ()) -> str:
-    """Full ``ros2msg`` schema text of ``type_name`` with every nested definition, rosbag2 style.
-
-    ``search_prefixes`` are install prefixes (holding ``share/<pkg>/msg``) tried before
-    ``AMENT_PREFIX_PATH`` and this interpreter's prefix. Raises :class:`BagError` when a
-    definition is missing.
-    """
-    prefixes = _prefixes(search_prefixes)
-    root = normalize_type_name(type_name)
-    seen: set[str] = set()
-
-    def append_recursive(name: str, depth: int) -> str:
-        if depth <= 0:
-            raise BagError(f'reached max recursion depth resolving the definition of {root}')
-        try:
-            text, deps = _load_msg_spec(name, prefixes)
-        except BagError as err:
-            if name == root:
-                raise
-            raise BagError(f'definition of {root}: {err}') from None
-        out = text
-        for dep in deps:
-            if dep not in seen:
-                seen.add(dep)
-                out += '\n' + _DEFINITION_DELIMITER + f'MSG: {dep}\n' + append_recursive(dep, depth - 1)
-        return out
-
-    return append_recursive(root, 50)
-
-
-def type_description_hash(type_name: str, search_prefixes: Sequence[str | os.PathLike] = ()) -> str:
-    """``RIHS01_...`` type hash from the installed ``<Type>.json``, or ``''`` if unavailable."""
-    full = normalize_type_name(type_name)
-    path = _find_interface_file(full, '.json', _prefixes(search_prefixes))
-    if path is None:
-        return ''
-    try:
-        doc = json.loads(path.read_text(encoding='utf-8'))
-        for entry in doc.get('type_hashes', []):
-            if entry.get('type_name') == full:
-                return str(entry.get('hash_string', ''))
-    except (OSError, ValueError, AttributeError):
-        pass
-    return ''
-
-
-def _message_class(type_name: str) -> Any:
-    """The generated Python class of ``pkg/msg/Type`` (what rosidl_runtime_py's get_message does)."""
-    pkg, ns, name = normalize_type_name(type_name).split('/')
-    module = importlib.import_module(f'{pkg}.{ns}')
-    return getattr(module, name)
-
-
-# --------------------------------------------------------------------------------------------
-# Writer
-# --------------------------------------------------------------------------------------------
-
-def _library_string() -> str:
-    try:
-        from importlib.metadata import version
-        mcap_version = version('mcap')
-    except Exception:  # noqa: BLE001 - only cosmetic
-        mcap_version = 'unknown'
-    return f'geonn_ros bag.py; mcap-python {mcap_version}'
-
-
-def _check_metadata(entries: dict[str, str] | None) -> dict[str, str]:
-    entries = dict(entries or {})
-    for k, v in entries.items():
-        if not isinstance(k, str) or not isinstance(v, str):
-            raise TypeError(f'metadata must map str to str; got {k!r}: {type(v).__name__}')
-    return entries
-
-
-@dataclass
-class _Topic:
-    name: str
-    type_name: str
-    channel_id: int
-    qos: list[Qos]
-    type_hash: str
-    count: int = 0
-
-
-class BagWriter:
-    """Write a rosbag2-compatible MCAP file (one file, no ``metadata.yaml`` needed).
-
-    Args:
-        path_or_stream: file path (created or truncated; parent directories are created) or a
-            seekable binary stream (e.g. ``io.BytesIO``), which is left open on :meth:`close`.
-        metadata: str -> str entries for the ``geonn_ros`` metadata record, written right away.
-        chunk_size: uncompressed bytes per chunk before it is written out [bytes].
-        compression: ``'none'`` (rosbag2's default) or ``'lz4'``; ``'zstd'`` if ``zstandard`` is
-            installed.
-        flush_period_s: finish the open chunk and flush the file at least this often [s] of wall
-            time (checked on each write), bounding what a SIGKILL loses; ``None`` disables it.
-        search_prefixes: extra install prefixes for ``.msg`` lookup (see
-            :func:`message_definition`).
-
-    Usage::
-
-        with BagWriter('run.mcap', {'config': cfg_yaml}) as bag:
-            bag.add_topic('/agent_1/pose', 'geometry_msgs/msg/PoseStamped')
-            bag.write('/agent_1/pose', cdr_bytes, log_time_ns)
-    """
-
-    def __init__(
-        self,
-        path_or_stream: str | os.PathLike | IO[bytes],
-        metadata: dict[str, str] | None = None,
-        *,
-        chunk_size: int = DEFAULT_CHUNK_SIZE,
-        compression: str = 'none',
-        flush_period_s: float | None = 1.0,
-        search_prefixes: Sequence[str | os.PathLike] = (),
-    ) -> None:
-        from mcap.exceptions import McapError
-        from mcap.writer import CompressionType, Writer
-
-        compressions = {'none': CompressionType.NONE, 'lz4': CompressionType.LZ4,
-                        'zstd': CompressionType.ZSTD}
-        if compression not in compressions:
-            raise BagError(f'unknown compression {compression!r} (use one of {sorted(compressions)})')
-        entries = _check_metadata(metadata)
-        if isinstance(path_or_stream, (str, os.PathLike)):
-            self.path: Path | None = Path(path_or_stream)
-            self._name = str(self.path)
-            try:
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-                self._stream: IO[bytes] = open(self.path, 'wb')  # noqa: SIM115 - closed in close()
-            except OSError as err:
-                raise BagError(f'{self._name}: cannot open for writing: {err.strerror or err}') from None
-            self._owns_stream = True
-        else:
-            self.path = None
-            self._name = getattr(path_or_stream, 'name', '<stream>')
-            self._stream = path_or_stream
-            self._owns_stream = False
-        try:
-            self._writer = Writer(self._stream, chunk_size=int(chunk_size),
-                                  compression=compressions[compression])
-        except McapError as err:  # e.g. UnsupportedCompressionError
-            self._close_stream()
-            raise BagError(f'{self._name}: {err}') from None
-        self._writer.start(profile=PROFILE, library=_library_string())
-        self._search_prefixes = tuple(search_prefixes)
-        self._schemas: dict[str, int] = {}
-        self._topics: dict[str, _Topic] = {}
-        self._message_count = 0
-        self._start_ns: int | None = None
-        self._end_ns = 0
-        self._flush_period_s = flush_period_s
-        self._last_flush = time.monotonic()
-        self._closed = False
-        if entries:
-            self._writer.add_metadata(METADATA_NAME, entries)
-            self._stream.flush()
-
-    # -- topics and metadata ----------------------------------------------------------------
-
-    def add_topic(self, name: str, type_name: str, qos: Any = None) -> None:
-        """Register ``name`` with message type ``type_name`` (``pkg/msg/Type`` or ``pkg/Type``).
-
-        ``qos`` is a :class:`Qos`, an ``rclpy.qos.QoSProfile`` or a list of them (the offered
-        profiles; default ``[Qos()]``). Registering the same topic and type again is a no-op;
-        another type raises :class:`BagError`.
-        """
-        self._check_open()
-        type_name = normalize_type_name(type_name)
-        if name in self._topics:
-            if self._topics[name].type_name != type_name:
-                raise BagError(f'{self._name}: topic {name} already has type '
-                               f'{self._topics[name].type_name}, not {type_name}')
-            return
-        if not name.startswith('/'):
-            raise BagError(f'{self._name}: topic name {name!r} must be absolute (start with /)')
-        profiles = _as_qos_list(qos)
-        if type_name not in self._schemas:
-            text = message_definition(type_name, self._search_prefixes)
-            self._schemas[type_name] = self._writer.register_schema(
-                name=type_name, encoding=SCHEMA_ENCODING, data=text.encode('utf-8'))
-        type_hash = type_description_hash(type_name, self._search_prefixes)
-        channel_id = self._writer.register_channel(
-            topic=name, message_encoding=MESSAGE_ENCODING, schema_id=self._schemas[type_name],
-            metadata={'offered_qos_profiles': serialize_qos_profiles(profiles),
-                      'topic_type_hash': type_hash})
-        self._topics[name] = _Topic(name, type_name, channel_id, profiles, type_hash)
-
-    def add_metadata(self, entries: dict[str, str], name: str = METADATA_NAME) -> None:
-        """Write one more metadata record (str -> str); the reader merges records of a name."""
-        self._check_open()
-        self._writer.add_metadata(name, _check_metadata(entries))
-
-    # -- messages ---------------------------------------------------------------------------
-
-    def write(self, topic: str, data: bytes | bytearray | memoryview, log_time_ns: int,
-              publish_time_ns: int | None = None) -> None:
-        """Append one CDR-serialized message, stored unchanged.
-
-        ``log_time_ns`` is the receive time [ns] (rosbag2's ``recv_timestamp``; ``/clock`` time
-        when recording sim time), ``publish_time_ns`` the send time [ns], default log time.
-        """
-        t = self._topics.get(topic)
-        if t is None:
-            self._check_open()
-            raise BagError(f'{self._name}: topic {topic} was not added (call add_topic first)')
-        if self._closed:
-            self._check_open()
-        log_time_ns = int(log_time_ns)
-        publish_time_ns = log_time_ns if publish_time_ns is None else int(publish_time_ns)
-        if log_time_ns < 0 or publish_time_ns < 0:
-            raise BagError(f'{self._name}: negative timestamp on {topic}')
-        self._writer.add_message(channel_id=t.channel_id, log_time=log_time_ns, data=data,
-                                 publish_time=publish_time_ns, sequence=t.count & 0xFFFFFFFF)
-        t.count += 1
-        self._message_count += 1
-        if self._start_ns is None or log_time_ns < self._start_ns:
-            self._start_ns = log_time_ns
-        self._end_ns = max(self._end_ns, log_time_ns)
-        if self._flush_period_s is not None:
-            now = time.monotonic()
-            if now - self._last_flush >= self._flush_period_s:
-                self.flush()
-
-    def write_msg(self, topic: str, msg: Any, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        """Serialize an rclpy message object with ``rclpy.serialization`` and :meth:`write` it."""
-        from rclpy.serialization import serialize_message
-
-        self.write(topic, serialize_message(msg), log_time_ns, publish_time_ns)
-
-    def flush(self) -> None:
-        """Write out the open chunk and flush the file (not fsync)."""
-        self._check_open()
-        self._writer.flush()
-        self._last_flush = time.monotonic()
-
-    # -- finishing --------------------------------------------------------------------------
-
-    @property
-    def message_count(self) -> int:
-        """Messages written so far."""
-        return self._message_count
-
-    def rosbag2_metadata(self) -> dict[str, Any]:
-        """The ``BagMetadata`` rosbag2 (version 9) would write for this file, as a dict."""
-        start = self._start_ns or 0
-        duration = self._end_ns - start if self._message_count else 0
-        file_name = self.path.name if self.path is not None else 'stream.mcap'
-        return {
-            'version': ROSBAG2_METADATA_VERSION,
-            'storage_identifier': 'mcap',
-            'duration': {'nanoseconds': duration},
-            'starting_time': {'nanoseconds_since_epoch': start},
-            'message_count': self._message_count,
-            'topics_with_message_count': [
-                {
-                    'topic_metadata': {
-                        'name': t.name,
-                        'type': t.type_name,
-                        'serialization_format': MESSAGE_ENCODING,
-                        'offered_qos_profiles': [q.to_dict() for q in t.qos],
-                        'type_description_hash': t.type_hash,
-                    },
-                    'message_count': t.count,
-                }
-                for t in self._topics.values()
-            ],
-            'compression_format': '',
-            'compression_mode': '',
-            'relative_file_paths': [file_name],
-            'files': [{
-                'path': file_name,
-                'starting_time': {'nanoseconds_since_epoch': start},
-                'duration': {'nanoseconds': duration},
-                'message_count': self._message_count,
-            }],
-            'custom_data': None,
-            'ros_distro': ROS_DISTRO,
-        }
-
-    def close(self) -> None:
-        """Write the ``rosbag2`` metadata, summary, statistics and indexes; close an owned file."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self._writer.add_metadata(ROSBAG2_METADATA_NAME, {
-                'serialized_metadata': _dump_yaml(self.rosbag2_metadata()),
-                'ROS_DISTRO': ROS_DISTRO,
-            })
-            self._writer.finish()
-            self._stream.flush()
-        finally:
-            self._close_stream()
-
-    def _close_stream(self) -> None:
-        if self._owns_stream:
-            self._stream.close()
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise BagError(f'{self._name}: writer is closed')
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-# --------------------------------------------------------------------------------------------
-# Reader
-# --------------------------------------------------------------------------------------------
 
 class BagMessage(NamedTuple):
     """One stored message: CDR bytes and times [ns]."""
@@ -609,6 +111,8 @@ _REC_HEAD = struct.Struct('<BQ')
 _MSG_HEAD = struct.Struct('<HIQQ')
 _CHUNK_HEAD = struct.Struct('<QQQI')
 _U16, _U32, _U64 = struct.Struct('<H'), struct.Struct('<I'), struct.Struct('<Q')
+_FOOTER = struct.Struct('<BQQQI')  # opcode, length, summary_start, summary_offset_start, summary_crc
+_FOOTER_SIZE = _FOOTER.size
 
 
 class _Buf:
@@ -690,7 +194,7 @@ def open_bag(path) -> tuple['BagReader', list]:
     """BagReader(path) with the warnings it raised while opening (a truncated file's
     BagTruncatedWarning among them) returned instead of printed; BagError as BagReader raises it."""
     with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter('always', BagTruncatedWarning)
+        warnings.simplefilter('always', BagWarning)
         reader = BagReader(path)
     return reader, list(caught)
 
@@ -722,6 +226,7 @@ class BagReader:
             self._owns = False
         self.truncated = False
         self.problem: str | None = None
+        self.summary_problem: str | None = None
         self.profile = ''
         self.library = ''
         self._schemas: dict[int, _Schema] = {}
@@ -747,6 +252,8 @@ class BagReader:
             raise BagError(f'{self._name}: cannot read: {err.strerror or err}') from None
         if self.truncated:
             warnings.warn(f'{self._name}: {self.problem}', BagTruncatedWarning, stacklevel=2)
+        elif self.summary_problem is not None:
+            warnings.warn(f'{self._name}: {self.summary_problem}', BagSummaryWarning, stacklevel=2)
 
     # -- structure scan ---------------------------------------------------------------------
 
@@ -759,8 +266,39 @@ class BagReader:
         extra = f'; {self._discarded}' if self._discarded else ''
         self.problem = f'file is truncated ({what}); read up to the last complete record{extra}'
 
+    def _trusted_summary(self) -> str | None:
+        """Check the footer and the summary CRC; ``None`` when the summary can be used, else why not.
+
+        The summary CRC covers the bytes from the summary's start up to the footer's
+        ``summary_offset_start`` field (MCAP spec, Footer). A file without a footer is handled by
+        the scan (truncation); a CRC of 0 means none was written.
+        """
+        size = self._size
+        tail_at = size - _FOOTER_SIZE - len(_MAGIC)
+        if tail_at < 8:
+            return None
+        tail = self._read_at(tail_at, _FOOTER_SIZE + len(_MAGIC))
+        if tail[_FOOTER_SIZE:] != _MAGIC:
+            return None
+        opcode, length, summary_start, _offsets_start, crc = _FOOTER.unpack_from(tail)
+        if opcode != _OP_FOOTER or length != _FOOTER_SIZE - 9 or summary_start == 0:
+            return None
+        if not 8 < summary_start <= tail_at:
+            return f'the footer points outside the file (summary start {summary_start})'
+        if crc and zlib.crc32(self._read_at(summary_start, size - len(_MAGIC) - 4 - summary_start)) != crc:
+            return 'the summary section fails its CRC check'
+        return None
+
+    def _summary_unusable(self, why: str) -> None:
+        self.summary_problem = f'{why}; message counts, channels and schemas come from scanning the data instead'
+
     def _scan(self) -> None:
-        """Walk the top-level records: schemas, channels, segments, metadata, statistics."""
+        """Walk the top-level records: schemas, channels, segments, metadata, statistics.
+
+        Records after ``DataEnd`` form the summary. Its schemas, channels and statistics are used
+        only when the summary is intact (CRC, every record parses, footer and closing magic);
+        otherwise :attr:`summary_problem` says why and :meth:`_full_scan` counts the data.
+        """
         size = self._size
         if size == 0:
             raise BagError(f'{self._name}: empty file, not an MCAP bag')
@@ -769,10 +307,14 @@ class BagReader:
             if _MAGIC.startswith(magic):
                 raise BagError(f'{self._name}: truncated before the MCAP header ({size} bytes)')
             raise BagError(f'{self._name}: not an MCAP file (bad magic bytes)')
+        distrust = self._trusted_summary()
         pos = 8
         first = True
         statistics: dict[int, int] | None = None
         footer = False
+        in_summary = False
+        summary_schemas: dict[int, _Schema] = {}
+        summary_channels: dict[int, _Channel] = {}
         loose: _Segment | None = None  # current run of top-level messages
         while True:
             head = self._read_at(pos, 9)
@@ -783,6 +325,9 @@ class BagReader:
                 break
             opcode, length = _REC_HEAD.unpack(head)
             if opcode == 0 or 0x10 <= opcode < 0x80:
+                if in_summary:
+                    self._summary_unusable(f'invalid record opcode 0x{opcode:02x} in the summary at byte {pos}')
+                    break
                 raise _Corrupt(f'invalid record opcode 0x{opcode:02x} at byte {pos}')
             if first and opcode != _OP_HEADER:
                 raise _Corrupt('first record is not an MCAP header')
@@ -794,9 +339,15 @@ class BagReader:
             if not complete:
                 if first:
                     raise BagError(f'{self._name}: truncated inside the MCAP header')
+                if in_summary and distrust is None and self._read_at(size - 8, 8) == _MAGIC:
+                    self._summary_unusable(f'a summary record at byte {pos} runs past the end of the file')
+                    break
                 if opcode == _OP_CHUNK:
                     self._partial_chunk(body_at, size)
                 self._cut(f'last record, at byte {pos}, is incomplete')
+                break
+            if in_summary and opcode in (_OP_CHUNK, _OP_MESSAGE, _OP_METADATA, _OP_HEADER):
+                self._summary_unusable(f'a data record (opcode 0x{opcode:02x}) in the summary at byte {pos}')
                 break
             if opcode == _OP_CHUNK:
                 self._add_chunk(body_at, length)
@@ -810,19 +361,30 @@ class BagReader:
                 loose.start_ns, loose.end_ns = min(loose.start_ns, t), max(loose.end_ns, t)
             elif opcode in (_OP_HEADER, _OP_SCHEMA, _OP_CHANNEL, _OP_METADATA, _OP_STATISTICS):
                 body = _Buf(self._read_at(body_at, length))
-                if opcode == _OP_HEADER:
-                    self.profile, self.library = body.string(), body.string()
-                elif opcode == _OP_SCHEMA:
-                    s = _parse_schema(body)
-                    self._schemas[s.id] = s
-                elif opcode == _OP_CHANNEL:
-                    c = _parse_channel(body)
-                    self._channels[c.id] = c
-                elif opcode == _OP_METADATA:
-                    name = body.string()
-                    self._metadata.append((name, body.str_map()))
-                else:
-                    statistics = self._parse_statistics(body)
+                try:
+                    if opcode == _OP_HEADER:
+                        self.profile, self.library = body.string(), body.string()
+                    elif opcode == _OP_SCHEMA:
+                        sch = _parse_schema(body)
+                        (summary_schemas if in_summary else self._schemas)[sch.id] = sch
+                    elif opcode == _OP_CHANNEL:
+                        c = _parse_channel(body)
+                        (summary_channels if in_summary else self._channels)[c.id] = c
+                    elif opcode == _OP_METADATA:
+                        name = body.string()
+                        self._metadata.append((name, body.str_map()))
+                    else:
+                        statistics = self._parse_statistics(body)
+                except _Corrupt as err:
+                    if not in_summary:
+                        raise
+                    self._summary_unusable(f'a summary record at byte {pos} does not parse ({err})')
+                    break
+            elif opcode == _OP_DATA_END:
+                if distrust is not None:
+                    self._summary_unusable(distrust)
+                    break
+                in_summary = True
             elif opcode == _OP_FOOTER:
                 footer = True
                 if self._read_at(end, 8) != _MAGIC:
@@ -832,6 +394,10 @@ class BagReader:
             pos = end
         if loose is not None:
             self._segments.append(loose)
+        if self.summary_problem is not None or self.truncated:
+            return
+        self._schemas.update(summary_schemas)
+        self._channels.update(summary_channels)
         schemas_known = all(c.schema_id == 0 or c.schema_id in self._schemas for c in self._channels.values())
         if footer and statistics is not None and set(statistics) <= set(self._channels) and schemas_known:
             self._counts = statistics
@@ -960,6 +526,13 @@ class BagReader:
                 out[self._channels[cid].topic] += n
         return out
 
+    def time_range(self) -> tuple[int, int] | None:
+        """(earliest, latest) log time [ns] of the stored messages, from the chunk headers; None if none."""
+        segs = [s for s in self._segments if s.records_length]
+        if not segs:
+            return None
+        return min(s.start_ns for s in segs), max(s.end_ns for s in segs)
+
     @property
     def message_count(self) -> int:
         """Total number of readable messages."""
@@ -1071,7 +644,7 @@ class BagReader:
             if backend in ('auto', 'rclpy'):
                 try:
                     from rclpy.serialization import deserialize_message
-                    cls = _message_class(type_name)
+                    cls = message_class(type_name)
                     dec = functools.partial(_deserialize_as, deserialize_message, cls)
                 except (ImportError, AttributeError, BagError):
                     if backend == 'rclpy':
