@@ -29,7 +29,6 @@ from .verify import (
     EXIT_BAD_INPUT,
     LEADER_TOPICS,
     RecordingError,
-    bad_inputs,
     complete_inputs,
     iter_steps,
     open_recording,
@@ -78,14 +77,15 @@ def _rotation_angle(R) -> float:
 
 def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     """One pass over the recording: metrics on every step, plotted series every ``plot_every`` steps."""
-    from .metrics import Formation, MetricsAccumulator, error_norms
+    from .lockstep import AgentCore
+    from .metrics import error_norms
     sc = rec.scenario
     ids = rec.agent_ids
     rec.need(LEADER_TOPICS, 'report')
     rec.need([f'/agent_{i}/{k}' for i in ids for k in ('pose', 'twist', 'wrench')], 'report')
     extra = [f'/agent_{i}/monitor' for i in ids] + [f'/plant/agent_{i}/truth' for i in ids]
-    formation = {i: Formation(sc.agent(i).offset[None]) for i in ids}
-    metrics = {i: MetricsAccumulator([i], sc.settle_time, sc.diverge_pos_err) for i in ids}
+    # the metrics part of the agent node's step, on the recorded wrenches (controller not re-run)
+    core = {i: AgentCore(sc, None, i) for i in ids}
     series = {i: AgentSeries() for i in ids}
     leader_t, leader_theta = [], []
     k = 0
@@ -115,15 +115,12 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
                 missing[i] = missing.get(i, 0) + 1
             if inputs is None or u is None or isinstance(u, str):
                 continue
-            own, lead_i = inputs
-            if bad_inputs(own, lead_i):
+            obs = core[i].observe(step.stamp, *inputs, u)
+            if obs is None:
                 continue                            # the agent took no step (zero wrench), no metrics
-            g, xi = own['pose'][None], own['twist'][None]
-            g_d, xi_d, _ = formation[i].desired(lead_i['pose'], lead_i['twist'], lead_i['accel'])
-            if np.all(np.isfinite(u)):
-                metrics[i].update(t, g, xi, g_d, xi_d, np.asarray(u)[None])   # as agent.py _act does
+            g, xi, g_d, xi_d = obs.g, obs.xi, obs.g_d, obs.xi_d
             if plot:
-                g0 = lead_i['pose']
+                g0 = inputs[1]['pose']
                 pos, rot, _vel = error_norms(g, xi, g_d, xi_d)
                 s.t.append(t)
                 s.p.append(g[0, :3, 3].copy())
@@ -133,7 +130,7 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
                 s.rot_err.append(float(rot[0]))
                 s.u.append(np.array(u))
         k += 1
-    agents = [metrics[i].agents()[0] for i in ids]
+    agents = [core[i].metrics.agents()[0] for i in ids]
     if missing and warn is not None:
         warn(f'warning: {rec.path}: steps with inputs but no recorded wrench (agent: steps) {missing}; '
              'the metrics leave them out')

@@ -3,8 +3,8 @@
 Each agent's controller is rebuilt from the recording's own parameters (the ``geonn_ros``
 metadata: effective scenario parameters and controller name), then fed, stamp by stamp, what the
 agent node received (its own pose and twist, the leader's pose, twist and accel), converted by
-msg_adapters and :class:`geonn_ros.metrics.Formation` exactly as ``geonn_ros/nodes/agent.py``
-does. Every recomputed output is compared with the recorded ``/agent_<id>/wrench``.
+msg_adapters and stepped by :class:`geonn_ros.lockstep.AgentCore`, the class the agent node
+acts with. Every recomputed output is compared with the recorded ``/agent_<id>/wrench``.
 
 Exit status: 0 when all match to ``--tolerance`` (default 1e-9), 1 naming the first mismatch
 (topic, time, difference), 2 for a file that cannot be used (not MCAP, corrupt, no metadata or
@@ -173,10 +173,6 @@ def complete_inputs(step: Step, agent_id: int):
     return own, step.leader
 
 
-def bad_inputs(own: dict, leader: dict) -> list[str]:
-    return [v for v in (*own.values(), *leader.values()) if isinstance(v, str)]
-
-
 # --------------------------------------------------------------------------------------------
 # verify
 # --------------------------------------------------------------------------------------------
@@ -204,8 +200,7 @@ class VerifyResult:
 
 def verify_recording(rec: Recording, controller: str | None = None, tolerance: float = 1e-9) -> VerifyResult:
     """Recompute every wrench; stops at the first mismatch."""
-    from .metrics import Formation
-    from .sim import make_controller
+    from .lockstep import AgentCore
     name = controller or rec.controller
     if name not in ('nn', 'pd', 'oracle'):
         raise RecordingError(f'{rec.path}: no controller name in the metadata (give --controller nn|pd)'
@@ -217,8 +212,7 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
     rec.need(LEADER_TOPICS, 'verify')
     rec.need([f'/agent_{i}/{k}' for i in ids for k in ('pose', 'twist', 'wrench')], 'verify')
     sc = rec.scenario
-    ctrl = {i: make_controller(name, sc, [i]) for i in ids}
-    formation = {i: Formation(sc.agent(i).offset[None]) for i in ids}
+    core = {i: AgentCore(sc, name, i, metrics=False) for i in ids}      # the agent node's step, no metrics
     compared = {i: 0 for i in ids}
     missing = {i: [] for i in ids}                 # inputs without a wrench, not yet followed by one
     max_diff = 0.0
@@ -240,14 +234,7 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
                                         'wrench recorded without a complete set of inputs of that stamp'),
                                         missing, t_end)
                 continue
-            own, lead = inputs
-            # agent.py _act: zero wrench and no learning step on bad input
-            u = np.zeros(6)
-            if not bad_inputs(own, lead):
-                g_d, xi_d, dxi_d = formation[i].desired(lead['pose'], lead['twist'], lead['accel'])
-                u_try = ctrl[i].step(t, own['pose'][None], own['twist'][None], g_d, xi_d, dxi_d)
-                if np.all(np.isfinite(u_try)):
-                    u = u_try[0]
+            u = core[i].step(step.stamp, *inputs).u          # zero wrench, no learning step on bad input
             if recorded is None:
                 missing[i].append(step.stamp)
                 continue

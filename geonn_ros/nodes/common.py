@@ -14,7 +14,7 @@ from pathlib import Path
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy._rclpy_pybind11 import RCLError
+from rclpy._rclpy_pybind11 import RCLError, RCLInvalidROSArgsError, UnknownROSArgsError
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -114,6 +114,55 @@ def make_executor():
     return EventsExecutor()
 
 
+class _stderr_kept_on_success:
+    """Hold what is written to fd 2 in the block; pass it on unless the block raises.
+
+    rcl logs its own ``[ERROR] [rcl]: Failed to parse ...`` line before rclpy raises; on bad
+    arguments the caller prints one line of its own instead.
+    """
+
+    def __enter__(self):
+        import tempfile
+        sys.stderr.flush()
+        self.tmp = tempfile.TemporaryFile()
+        self.saved = os.dup(2)
+        os.dup2(self.tmp.fileno(), 2)
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        sys.stderr.flush()
+        os.dup2(self.saved, 2)
+        os.close(self.saved)
+        if exc_type is None:
+            self.tmp.seek(0)
+            held = self.tmp.read()
+            if held:
+                os.write(2, held)
+        self.tmp.close()
+        return False
+
+
+def _arg_list(exc) -> list[str]:
+    """The arguments an UnknownROSArgsError names (its text is a Python list literal)."""
+    import ast
+    try:
+        args = ast.literal_eval(str(exc))
+        return [str(a) for a in args] if isinstance(args, (list, tuple)) else [str(exc)]
+    except (ValueError, SyntaxError):
+        return [str(exc)]
+
+
+def duplicate_publishers(node, topics, seen: list) -> list:
+    """Topics of ``topics`` with more than one publisher now that are not in ``seen`` yet (appended).
+
+    A topic this node subscribes to has exactly one publisher in a clean graph; a second one is
+    another graph in the same domain or a rogue node (one graph query per topic: cheap).
+    """
+    new = [t for t in topics if t not in seen and node.count_publishers(t) > 1]
+    seen.extend(new)
+    return new
+
+
 def run_node(node_factory, args=None, prog='node'):
     """The STYLE.md main(): init, build, spin until done or signalled, clean up.
 
@@ -121,9 +170,13 @@ def run_node(node_factory, args=None, prog='node'):
     completes) and ``finish()`` (called on every exit path). Bad parameters: one line, exit 2.
     """
     try:
-        rclpy.init(args=args)
-    except RCLError as exc:                               # e.g. a malformed --params-file or --ros-args
-        msg = str(exc).split(', at /')[0]
+        with _stderr_kept_on_success():
+            rclpy.init(args=args)
+    except UnknownROSArgsError as exc:                    # e.g. `--ros-args -x` (not an RCLError)
+        print(f'{prog}: error: unknown ROS arguments: {" ".join(_arg_list(exc))}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (RCLError, RCLInvalidROSArgsError) as exc:     # e.g. a malformed --params-file or --ros-args
+        msg = str(exc).split(', at /')[0].splitlines()[0] if str(exc) else type(exc).__name__
         print(f'{prog}: error: {msg}', file=sys.stderr)
         return EXIT_BAD_INPUT
     node = None

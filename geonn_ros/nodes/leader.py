@@ -2,11 +2,13 @@
 
 Publishes /leader/pose, /leader/twist, /leader/accel (AccelStamped, the body acceleration dxi0).
 Its trajectory does not depend on the agents, so on /clock(t_k) it publishes its state up to
-t_{k + lead_steps}: the leader stays off the lockstep's critical path.
+t_{k + lead_steps}: the leader stays off the lockstep's critical path. Which steps a /clock asks
+for (and which /clock readings are rejected as input) is :class:`geonn_ros.lockstep.LeaderSchedule`.
 """
 from __future__ import annotations
 
 import sys
+import time
 
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped
 from rclpy.node import Node
@@ -14,6 +16,7 @@ from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
 
+from ..lockstep import LeaderSchedule
 from ..sim import Leader, step_time
 from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, run_node
 
@@ -29,7 +32,8 @@ class LeaderNode(Node):
         warm.control(0.0)
         warm.advance(0.0, self.scenario.dt)
         self.dt_ns = self.scenario.dt_ns
-        self.next_k = 0                                   # next step whose state is not yet published
+        self.schedule = LeaderSchedule(self.dt_ns, self.lead_steps, max_jump=LOCKSTEP_QOS.depth)
+        self._last_log = -float('inf')
         self.pub_pose = self.create_publisher(PoseStamped, '/leader/pose', LOCKSTEP_QOS)
         self.pub_twist = self.create_publisher(TwistStamped, '/leader/twist', LOCKSTEP_QOS)
         self.pub_accel = self.create_publisher(AccelStamped, '/leader/accel', LOCKSTEP_QOS)
@@ -37,10 +41,11 @@ class LeaderNode(Node):
         self.create_subscription(Clock, '/clock', self.on_clock, LOCKSTEP_QOS)
 
     def on_clock(self, msg: Clock):
-        k = ma.clock_to_ns(msg) // self.dt_ns
-        while self.next_k <= k + self.lead_steps:
-            self.publish_step(self.next_k)
-            self.next_k += 1
+        for k in self.schedule.due(ma.clock_to_ns(msg)):
+            self.publish_step(k)
+        if self.schedule.rejection is not None and time.monotonic() - self._last_log >= 1.0:
+            self._last_log = time.monotonic()
+            self.get_logger().warning(f'{self.schedule.rejection} ({self.schedule.rejected} so far)')
 
     def publish_step(self, k: int):
         """Control at t_k, publish the state at t_k, integrate to t_{k+1} (the simulator's order)."""

@@ -11,6 +11,9 @@ a missed step each step) until a wrench of it arrives again, so a dead agent cos
 ``lost_after * wrench_timeout`` once, not ``wrench_timeout`` every step.
 ``realtime:=true``: steps on a wall-clock timer, applies the latest wrench of each agent (zero-
 order hold) and counts a missed deadline when an agent's wrench for the previous step is late.
+The barrier, the timeouts and the lost-agent logic are :class:`geonn_ros.lockstep.WrenchBarrier`
+(real time: :class:`~geonn_ros.lockstep.RealtimeHold`); this node wires topics and timers to them.
+The summary's ``degraded`` section counts what makes a run not a clean lockstep run.
 """
 from __future__ import annotations
 
@@ -21,6 +24,8 @@ import time
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped, TwistStamped, WrenchStamped
+from rclpy.clock import Clock as RclClock
+from rclpy.clock import ClockType
 from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
@@ -28,8 +33,9 @@ from std_msgs.msg import Float64MultiArray
 
 import msg_adapters as ma
 
+from ..lockstep import OK, RealtimeHold, WrenchBarrier
 from ..sim import Plant, step_count, step_time
-from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, run_node
+from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, duplicate_publishers, run_node
 
 TRUTH_LAYOUT = ('t', 'disturbance[6]', 'efficiency[6]', 'inertia[6]')
 
@@ -55,15 +61,12 @@ class PlantNode(Node):
         self.dt_ns = sc.dt_ns
         self.n_steps = step_count(sc.duration, sc.dt_ns)
         self.k = 0
-        self.u = np.zeros((len(self.ids), 6))
-        self.got = np.zeros(len(self.ids), bool)
-        self.late = np.zeros(len(self.ids), int)         # wrench timeouts in a row
-        self.lost = np.zeros(len(self.ids), bool)        # not waited for (until it answers again)
-        self.missed = {i: 0 for i in self.ids}
-        self.bad = {i: 0 for i in self.ids}
+        self.barrier = RealtimeHold(self.ids) if self.realtime else \
+            WrenchBarrier(self.ids, self.wrench_timeout, self.lost_after)
+        self.duplicate_publishers = []
+        self._last_log = {}
         self.done_future = Future()
         self.started = None
-        self.step_published = None
         self.pub_clock = self.create_publisher(Clock, '/clock', LOCKSTEP_QOS)
         self.pub_pose, self.pub_twist, self.pub_truth = [], [], []
         for i in self.ids:
@@ -76,6 +79,8 @@ class PlantNode(Node):
         self._t_created = time.monotonic()
         self._ready_since = None
         self._wait_timer = self.create_timer(0.05, self._wait_for_graph)
+        self._wrench_topics = [f'/agent_{i}/wrench' for i in self.ids]
+        self.create_timer(0.5, self._check_publishers, clock=RclClock(clock_type=ClockType.STEADY_TIME))
         self._timeout_timer = None
         self._rt_timer = None
 
@@ -99,6 +104,7 @@ class PlantNode(Node):
                 self.get_logger().info(f'graph up: leader and agents {self.ids}; {self.n_steps} steps of '
                                        f'{self.dt_ns / 1e6:g} ms{" in real time" if self.realtime else " in lockstep"}')
                 self.started = time.perf_counter()
+                self._check_publishers()
                 if self.realtime:
                     self._rt_timer = self.create_timer(self.dt_ns / 1e9, self._realtime_tick)
                 else:
@@ -122,8 +128,7 @@ class PlantNode(Node):
                                                                msg=self._twist))
         if k % self.truth_every == 0:
             self._publish_truth(step_time(k, self.dt_ns))
-        self.got[:] = False
-        self.step_published = time.monotonic()
+        self.barrier.open(stamp, time.monotonic())
 
     def _publish_truth(self, t):
         m = self.plant.model
@@ -132,56 +137,55 @@ class PlantNode(Node):
             self.pub_truth[idx].publish(Float64MultiArray(data=[t, *d[idx], *E[idx], *inertia[idx]]))
 
     def _wrench_cb(self, idx):
+        barrier = self.barrier
+
         def cb(msg):
             try:
                 stamp, u = ma.header_ns(msg), ma.wrench_to_u(msg)
             except (ma.AdapterError, ValueError) as exc:
-                self.bad[self.ids[idx]] += 1
-                self.get_logger().warning(f'agent_{self.ids[idx]}: rejected wrench ({exc}); applying zero',
-                                          throttle_duration_sec=1.0)
-                stamp, u = ma.header_ns(msg), np.zeros(6)
-            if self.realtime:
-                self.u[idx] = u
-                self.got[idx] = True
-                return
-            if self.started is None:
-                return
-            if self.lost[idx]:
-                self.lost[idx] = False
-                self.late[idx] = 0
-                self.get_logger().info(f'agent_{self.ids[idx]} answers again; waiting for it from now on')
-            if stamp != self.k * self.dt_ns or self.got[idx]:
-                return                                   # stale (after a timeout) or duplicate
-            self.u[idx] = u
-            self.got[idx] = True
-            self.late[idx] = 0
-            if (self.got | self.lost).all():
+                self._log('rejected', f'agent_{self.ids[idx]}: rejected wrench ({exc}); applying zero')
+                stamp, u = ma.header_ns(msg), None
+            complete = barrier.offer(idx, stamp, u)
+            if barrier.events:
+                self._flush_events()
+            if complete:
                 self._advance()
         return cb
 
+    def _log(self, key, text, level=1):
+        """Throttled per key (1 s); rclpy's throttle_duration_sec inspects the caller's frame (~2 ms a call)."""
+        now = time.monotonic()
+        if now - self._last_log.get(key, -float('inf')) >= 1.0:
+            self._last_log[key] = now
+            (self.get_logger().info if level == OK else self.get_logger().warning)(text)
+
+    def _flush_events(self):
+        for level, key, text in self.barrier.events:
+            if key is None:                               # rare (lost / answers again): always logged
+                (self.get_logger().info if level == OK else self.get_logger().warning)(text)
+            else:
+                self._log(key, text, level)
+        self.barrier.events.clear()
+
+    def _check_publishers(self):
+        for topic in duplicate_publishers(self, self._wrench_topics, self.duplicate_publishers):
+            self.get_logger().error(f'{topic} has {self.count_publishers(topic)} publishers (expected 1): '
+                                    'another graph or a rogue node in this domain; the run is degraded')
+
     def _check_timeout(self):
-        if self.step_published is None or self.done_future.done():
+        if self.done_future.done():
             return
-        if time.monotonic() - self.step_published > self.wrench_timeout:
-            late = [i for idx, i in enumerate(self.ids) if not self.got[idx]]
-            self.get_logger().warning(f't={self.k * self.dt_ns / 1e9:.6f} s: no wrench from agents {late} within '
-                                      f'{self.wrench_timeout} s; applying zero and going on', throttle_duration_sec=2.0)
-            for idx, i in enumerate(self.ids):
-                if not self.got[idx] and not self.lost[idx]:
-                    self.late[idx] += 1
-                    if self.late[idx] >= self.lost_after:
-                        self.lost[idx] = True
-                        self.get_logger().warning(f'agent_{i}: {self.late[idx]} wrench timeouts in a row; no longer '
-                                                  'waiting for it (zero wrench) until it answers again')
+        if self.barrier.timed_out(time.monotonic()):
+            self.get_logger().warning(f't={self.k * self.dt_ns / 1e9:.6f} s: no wrench from agents '
+                                      f'{self.barrier.missing()} within {self.wrench_timeout} s; applying zero '
+                                      'and going on', throttle_duration_sec=2.0)
+            self._flush_events()
             self._advance()
 
     def _advance(self):
-        for idx, i in enumerate(self.ids):
-            if not self.got[idx]:                        # timed out or lost: zero wrench, one missed step
-                self.missed[i] += 1
-                self.u[idx] = 0.0
+        u = self.barrier.close()
         t = step_time(self.k, self.dt_ns)
-        self.plant.advance(t, self.scenario.dt, self.u)
+        self.plant.advance(t, self.scenario.dt, u)
         self.k += 1
         if self._diverged():
             return
@@ -192,10 +196,8 @@ class PlantNode(Node):
 
     def _realtime_tick(self):
         if self.k > 0:
-            for idx, i in enumerate(self.ids):
-                if not self.got[idx]:
-                    self.missed[i] += 1                   # deadline missed: hold the last wrench
-            self.plant.advance(step_time(self.k - 1, self.dt_ns), self.scenario.dt, self.u)
+            u = self.barrier.close()                      # deadline missed: the last wrench is held
+            self.plant.advance(step_time(self.k - 1, self.dt_ns), self.scenario.dt, u)
             if self._diverged():
                 return
         if self.k >= self.n_steps:
@@ -225,15 +227,20 @@ class PlantNode(Node):
             self.done_future.set_result(True)
 
     def summary(self) -> dict:
+        """Run figures; ``degraded`` holds the counts that make a run not a clean lockstep run."""
         wall = time.perf_counter() - self.started if self.started is not None else 0.0
         steps = self.k
         sim_s = steps * self.dt_ns / 1e9
+        b = self.barrier
+        counts = b.counts()
+        missed = b.missed_deadlines if self.realtime else b.zero_wrench_steps
         return {'mode': 'realtime' if self.realtime else 'lockstep', 'steps': steps, 'steps_planned': self.n_steps,
                 'sim_s': sim_s, 'wall_s': wall, 'realtime_factor': sim_s / wall if wall > 0 else None,
                 'achieved_rate_hz': steps / wall if wall > 0 else None,
-                'missed_steps': {str(i): n for i, n in self.missed.items()},
+                'missed_steps': {str(i): int(n) for i, n in zip(self.ids, missed)},
                 'diverged': [int(i) for i in getattr(self, 'diverged', [])],
-                'rejected_wrenches': {str(i): n for i, n in self.bad.items()}}
+                'rejected_wrenches': counts['rejected_wrenches'],
+                'degraded': {**counts, 'duplicate_publishers': list(self.duplicate_publishers)}}
 
     def finish(self):
         if self.summary_out:

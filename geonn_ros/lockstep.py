@@ -1,0 +1,507 @@
+"""What the graph's nodes decide, without ROS: testable with plain numbers, shared by nodes and tools.
+
+- :class:`AgentCore`: one agent's law on the inputs of one stamp -> wrench, monitor row and
+  metrics, with the bad-input policy (zero wrench, no learning step, counted). The agent node,
+  ``verify`` (re-run on a recording) and ``report`` (metrics of a recording) all use it.
+- :class:`AgentSync`: the agent's per-stamp synchroniser of its five inputs (own pose and twist,
+  the leader's pose, twist and accel) and the bounds on their stamps: stamps from the network
+  are input (too far ahead of the node's clock, at or before the last step, far behind the
+  newest, or a second copy are rejected and counted; a run of consecutive stale stamps means
+  the stream went back and resynchronises it, so no single message can stop the controller).
+- :class:`WrenchBarrier`: the plant's lockstep barrier (every agent's wrench of step k, or zero
+  after a timeout; an agent late ``lost_after`` times in a row is not waited for until it
+  answers again) and :class:`RealtimeHold` (real time: the latest wrench of each agent).
+
+Stamps are integer nanoseconds; times ``t`` are seconds (``stamp / 1e9``, the number the
+simulator's ``step_time`` gives). Inputs are arrays, or a one-line error string for a message
+that could not be decoded (the decoders in ``msg_adapters`` check finiteness and unit
+quaternions); arrays are checked again here.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .controller import tracking_errors
+from .groups import SE3
+from .metrics import Formation, MetricsAccumulator
+from .sim import make_controller
+
+OK, WARN, ERROR = 0, 1, 2                    # diagnostic levels (diagnostic_msgs/DiagnosticStatus)
+OWN_KINDS = ('pose', 'twist')                # /agent_<id>/pose (4, 4), /agent_<id>/twist (6,)
+LEADER_KINDS = ('pose', 'twist', 'accel')    # /leader/pose (4, 4), /leader/twist (6,), /leader/accel (6,)
+#: /agent_<id>/monitor Float64MultiArray layout (xi~ and xi* in [omega; v] order)
+MONITOR_LAYOUT = ('t', 'xi_tilde[6]', 'xi_star[6]', 'W_norm', 'V_norm', 'psi', 'xi_dev_norm', 'r1')
+MONITOR_KEYS = ('W_norm', 'V_norm', 'psi', 'xi_dev_norm', 'r1')
+
+
+# ============================================================================================
+# The agent's law at one stamp
+# ============================================================================================
+
+def input_problem(own: dict, lead: dict, check_finite: bool = True) -> str | None:
+    """The first problem of one stamp's inputs (an error string or a non-finite array), else None."""
+    for src, values in (('own', own), ('leader', lead)):
+        for kind, v in values.items():
+            if isinstance(v, str):
+                return v
+            if check_finite and not math.isfinite(float(v.sum())):   # any NaN/inf makes the sum non-finite
+                return f'{src} {kind} is not finite'
+    return None
+
+
+@dataclass
+class AgentStep:
+    """The outcome of one stamp: the wrench published (zero on bad input) and what it was made from."""
+
+    stamp: int                          # [ns]
+    u: np.ndarray                       # (6,) [torque; force], [N m; N]
+    bad: str | None = None              # the problem that made it a zero-wrench step, None if good
+    g: np.ndarray | None = None         # (1, 4, 4) own pose
+    xi: np.ndarray | None = None        # (1, 6) own body twist [omega; v]
+    g_d: np.ndarray | None = None       # (1, 4, 4) formation reference
+    xi_d: np.ndarray | None = None      # (1, 6)
+
+
+class AgentCore:
+    """One agent: inputs of a stamp -> wrench (+ metrics), exactly as the agent node acts.
+
+    Good inputs: reference from the leader (:class:`Formation`), one controller step, metrics.
+    Bad inputs (error string or non-finite array) or a non-finite controller output: zero
+    wrench, ``bad_input_steps`` counted; bad inputs take no learning step. ``controller`` None:
+    metrics only (:meth:`observe`, on wrenches computed elsewhere).
+    """
+
+    def __init__(self, scenario, controller: str, agent_id: int, metrics: bool = True, check_finite: bool = True):
+        self.id = int(agent_id)
+        self.check_finite = check_finite     # False: the caller's decoders checked every value already
+        self.ctrl = make_controller(controller, scenario, [self.id]) if controller is not None else None
+        self.formation = Formation(scenario.agent(self.id).offset[None])
+        self.metrics = MetricsAccumulator([self.id], scenario.settle_time, scenario.diverge_pos_err) \
+            if metrics else None
+        self.steps = 0
+        self.bad_input_steps = 0
+
+    @classmethod
+    def warm_up(cls, scenario, controller: str, agent_id: int) -> None:
+        """Run every compiled kernel of a step once on a throwaway copy (the first call loads them)."""
+        core = cls(scenario, controller, agent_id)
+        a = scenario.agent(agent_id)
+        s = core.step(0, {'pose': a.g0, 'twist': a.xi0}, {'pose': np.eye(4), 'twist': np.zeros(6),
+                                                         'accel': np.zeros(6)})
+        if s.bad is None:
+            core.monitor(s)
+
+    def step(self, stamp: int, own: dict, lead: dict) -> AgentStep:
+        """Act on one stamp's inputs (``own``: pose, twist; ``lead``: pose, twist, accel)."""
+        self.steps += 1
+        t = stamp / 1e9
+        bad = input_problem(own, lead, self.check_finite)
+        if bad is None:
+            g, xi = own['pose'][None], own['twist'][None]
+            g_d, xi_d, dxi_d = self.formation.desired(lead['pose'], lead['twist'], lead['accel'])
+            u = self.ctrl.step(t, g, xi, g_d, xi_d, dxi_d)
+            if np.all(np.isfinite(u)):
+                if self.metrics is not None:
+                    self.metrics.update(t, g, xi, g_d, xi_d, u)
+                return AgentStep(stamp, u[0], None, g, xi, g_d, xi_d)
+            bad = 'controller output is not finite'
+        self.bad_input_steps += 1
+        return AgentStep(stamp, np.zeros(6), bad)
+
+    def observe(self, stamp: int, own: dict, lead: dict, u) -> AgentStep | None:
+        """The metrics part of :meth:`step` for a wrench computed elsewhere (a recorded one).
+
+        None when the inputs are bad (the agent took no step); metrics only for a finite ``u``.
+        """
+        if input_problem(own, lead) is not None:
+            return None
+        t = stamp / 1e9
+        g, xi = own['pose'][None], own['twist'][None]
+        g_d, xi_d, _ = self.formation.desired(lead['pose'], lead['twist'], lead['accel'])
+        u = np.asarray(u, dtype=float)
+        if self.metrics is not None and np.all(np.isfinite(u)):
+            self.metrics.update(t, g, xi, g_d, xi_d, u[None])
+        return AgentStep(stamp, u, None, g, xi, g_d, xi_d)
+
+    def monitor(self, step: AgentStep):
+        """(monitor row per MONITOR_LAYOUT or None if not finite, diagnostic level, message, values)."""
+        mon = self.ctrl.monitor()
+        _, xi_tilde = tracking_errors(SE3, step.g, step.xi, step.g_d, step.xi_d)
+        xi_star = getattr(self.ctrl, 'xi_star', None)
+        xi_star = np.zeros(6) if xi_star is None else xi_star[0]
+        vals = {k: float(np.asarray(v)[0]) for k, v in mon.items()}
+        row = [step.stamp / 1e9, *xi_tilde[0], *xi_star, *(vals.get(k, float('nan')) for k in MONITOR_KEYS)]
+        row = [float(x) if math.isfinite(x) else 0.0 for x in row] if all(map(math.isfinite, row[:13])) else None
+        level = OK if vals.get('W_norm', 0.0) <= vals.get('r1', float('inf')) else WARN
+        return row, level, 'ok' if level == OK else '||W_hat|| above the Theorem 1 bound r1', \
+            {k: v for k, v in vals.items() if math.isfinite(v)}
+
+    def summary(self) -> dict:
+        """SPEC section 5 metrics of this agent plus its step counts."""
+        out = self.metrics.agents()[0] if self.metrics is not None else {'id': self.id}
+        out.update(steps=self.steps, bad_input_steps=self.bad_input_steps)
+        return out
+
+
+# ============================================================================================
+# The agent's per-stamp synchroniser and stamp bounds
+# ============================================================================================
+
+REJECT_REASONS = ('ahead', 'behind', 'stale', 'duplicate')
+
+
+class AgentSync:
+    """Collects the agent's inputs by stamp and says when to act.
+
+    Lockstep: act on stamp s when its own pose and twist and the leader's pose, twist and accel
+    of s are all there, in stamp order. Real time: act on each complete own state with the
+    latest complete leader state (zero-order hold).
+
+    Stamps are bounded (``rejected`` counts by reason, ``rejection`` is the text of the last
+    one for the caller's throttled log): *ahead* more than ``tolerance_ns`` past the node's
+    clock (``clock() -> ns``; a clock <= 0 means not known yet: no bound); *behind* more than
+    ``tolerance_ns`` before the newest accepted stamp of the same stream; *stale* at or before
+    the last step (own state; leader in lockstep) or the held leader state (real time);
+    *duplicate* a second message of one kind and stamp (the first is kept). When
+    ``resync_after`` distinct stamps in a row of one stream are behind/stale, the stream went
+    back (the accepted stamps were the outliers): it is reset (``resyncs``) and goes on from
+    there. Own states that can no longer be answered (their leader state was overwritten in
+    the queue, or more than ``max_pending`` are waiting) are dropped (``dropped``).
+    """
+
+    def __init__(self, realtime: bool = False, tolerance_ns: int = 1_000_000_000, clock=None,
+                 resync_after: int = 10, max_pending: int = 1000):
+        self.realtime = realtime
+        self.tolerance_ns = int(tolerance_ns)
+        self.clock = clock
+        self.resync_after = int(resync_after)
+        self.max_pending = int(max_pending)
+        self.own: dict = {}                  # stamp -> {'pose', 'twist'}
+        self.lead: dict = {}                 # stamp -> {'pose', 'twist', 'accel'}
+        self.latest_lead = None              # real time: (stamp, entry) of the newest complete leader state
+        self.last_stamp = -1                 # the last stamp acted on
+        self.newest = {False: None, True: None}     # newest accepted stamp per stream (own, leader)
+        self._back = {False: set(), True: set()}    # distinct behind/stale stamps in a row per stream
+        self._now = 0                        # the clock's last reading [ns] (0: not known)
+        self._read_at = -tolerance_ns - 1    # the stamp that made us read it
+        self.rejected = dict.fromkeys(REJECT_REASONS, 0)
+        self.dropped = 0
+        self.resyncs = 0
+        self.rejection: str | None = None    # why the last offer was rejected (None: accepted)
+
+    # --- input --------------------------------------------------------------------------------
+    def offer(self, from_leader: bool, kind: str, stamp: int, value) -> list:
+        """Store one decoded input; returns the steps now due: [(stamp, own, lead)], usually 0 or 1."""
+        self.rejection = None
+        reason = self._check(from_leader, stamp)
+        if reason is None:
+            store = self.lead if from_leader else self.own
+            entry = store.get(stamp)
+            if entry is None:
+                entry = store[stamp] = {}
+            elif kind in entry:
+                reason = 'duplicate'
+            if reason is None:
+                entry[kind] = value
+                self._back[from_leader].clear()
+                newest = self.newest[from_leader]
+                if newest is None or stamp > newest:
+                    self.newest[from_leader] = stamp
+                if from_leader and self.realtime and len(entry) == 3:
+                    self._hold_leader(stamp, entry)
+                return self._due()
+        self.rejected[reason] += 1
+        src = 'leader' if from_leader else 'own'
+        self.rejection = f'rejected {src} {kind} stamped t={stamp / 1e9:.9g} s ({reason}'
+        tol = self.tolerance_ns / 1e9
+        self.rejection += {'ahead': f': more than {tol:g} s past the clock t={self._now / 1e9:.9g} s)',
+                           'behind': f': more than {tol:g} s before the newest)',
+                           'stale': ': at or before the last step)',
+                           'duplicate': ': a second copy; kept the first)'}[reason]
+        if reason in ('behind', 'stale'):
+            back = self._back[from_leader]
+            back.add(stamp)
+            if len(back) >= self.resync_after:
+                self._resync(from_leader)
+                self.rejection += f'; {self.resync_after} in a row: the stream went back, resynchronised'
+        return []
+
+    def _check(self, from_leader: bool, stamp: int) -> str | None:
+        tol = self.tolerance_ns
+        # the clock is read only for a stamp past the last reading + tol; while it is not known
+        # (no /clock yet) at most once per tol of stamp progress (a read costs microseconds)
+        if stamp > self._now + tol and self.clock is not None and (self._now > 0 or stamp > self._read_at + tol):
+            self._read_at = stamp
+            self._now = max(self._now, int(self.clock() or 0))
+            if self._now > 0 and stamp > self._now + tol:
+                return 'ahead'
+        newest = self.newest[from_leader]
+        if newest is not None and stamp < newest - tol:
+            return 'behind'
+        if from_leader and self.realtime:
+            if self.latest_lead is not None and stamp < self.latest_lead[0]:
+                return 'stale'
+        elif stamp <= self.last_stamp:
+            return 'stale'
+        return None
+
+    def _resync(self, from_leader: bool) -> None:
+        self.resyncs += 1
+        self._back[from_leader].clear()
+        self.newest[from_leader] = None
+        if from_leader:
+            self.lead.clear()
+            self.latest_lead = None
+        else:
+            self.own.clear()
+            self.last_stamp = -1
+
+    def _hold_leader(self, stamp: int, entry: dict) -> None:
+        if self.latest_lead is None or stamp > self.latest_lead[0]:
+            self.latest_lead = (stamp, entry)
+            for s in [s for s in self.lead if s < stamp]:
+                del self.lead[s]
+
+    # --- stepping -----------------------------------------------------------------------------
+    def _due(self) -> list:
+        due = []
+        if len(self.own) > self.max_pending:
+            for s in sorted(self.own)[:len(self.own) - self.max_pending]:
+                del self.own[s]
+                self.dropped += 1
+        if len(self.lead) > self.max_pending:
+            for s in sorted(self.lead)[:len(self.lead) - self.max_pending]:
+                del self.lead[s]
+        for stamp in sorted(s for s, e in self.own.items() if len(e) == 2):
+            if self.realtime:
+                lead = self.latest_lead[1] if self.latest_lead is not None else None
+            else:
+                lead = self.lead.get(stamp)
+                lead = lead if lead is not None and len(lead) == 3 else None
+            if lead is None:
+                if not self.realtime and any(s > stamp and len(e) == 3 for s, e in self.lead.items()):
+                    del self.own[stamp]                  # its leader state was overwritten in the queue
+                    self.dropped += 1                    # (KEEP_LAST, after a stall): it will not come
+                    continue
+                break                                    # wait for the leader
+            due.append((stamp, self.own.pop(stamp), lead))
+            self.last_stamp = stamp
+            if not self.realtime:
+                for s in [s for s in self.lead if s < stamp]:
+                    del self.lead[s]
+            for s in [s for s in self.own if s < stamp]:
+                del self.own[s]                          # half-received older steps: too late now
+                self.dropped += 1
+        return due
+
+    def waiting(self) -> int | None:
+        """The oldest own stamp that is complete but has no leader state yet (None: not waiting)."""
+        return min((s for s, e in self.own.items() if len(e) == 2), default=None)
+
+    def counts(self) -> dict:
+        return {'rejected_stamps': dict(self.rejected), 'dropped_steps': self.dropped, 'resyncs': self.resyncs}
+
+
+# ============================================================================================
+# The plant's barrier
+# ============================================================================================
+
+def _ahead_event(agent_id: int, idx: int, stamp: int, step_stamp: int):
+    return (WARN, ('ahead', idx), f'agent_{agent_id}: wrench stamped t={stamp / 1e9:.9g} s, ahead of the step '
+                                  f't={step_stamp / 1e9:.9g} s; ignored')
+
+
+class WrenchBarrier:
+    """Lockstep: the wrenches of the open step, a timeout, lost agents.
+
+    ``open(stamp, now)`` after publishing the states of a step; ``offer(idx, stamp, u)`` per
+    received wrench (``u`` None: content rejected, applied as zero) returns True when every agent
+    that is waited for has answered; ``timed_out(now)`` True once ``timeout`` [s] passed (it
+    counts the lateness and marks agents lost); ``close()`` returns the (n, 6) wrenches to apply:
+    zero for an agent not heard from (``zero_wrench_steps``). ``events`` collects (level, throttle
+    key or None, text) for the caller's log. ``now`` is any monotonic wall clock [s].
+    """
+
+    def __init__(self, ids, timeout: float, lost_after: int):
+        self.ids = list(ids)
+        n = len(self.ids)
+        self.timeout = float(timeout)
+        self.lost_after = int(lost_after)
+        self.u = np.zeros((n, 6))
+        self.got = np.zeros(n, bool)
+        self.late = np.zeros(n, int)                 # timeouts in a row
+        self.lost = np.zeros(n, bool)                # not waited for (until it answers again)
+        self.zero_wrench_steps = [0] * n             # steps applied with zero: timed out or lost
+        self.rejected_wrenches = [0] * n             # content unusable (non-finite): applied as zero
+        self.duplicate_wrenches = [0] * n            # a second wrench of the open step
+        self.late_wrenches = [0] * n                 # stamped before the open step (after a timeout)
+        self.ahead_wrenches = [0] * n                # stamped after the open step: cannot be an answer
+        self.ever_lost: list = []
+        self.stamp = None
+        self.opened = None
+        self.events: list = []
+
+    def open(self, stamp: int, now: float) -> None:
+        self.stamp, self.opened = int(stamp), now
+        self.got[:] = False
+
+    def offer(self, idx: int, stamp: int, u) -> bool:
+        if self.stamp is None:
+            return False                             # not started
+        if self.lost[idx]:
+            self.lost[idx] = False
+            self.late[idx] = 0
+            self.events.append((OK, None, f'agent_{self.ids[idx]} answers again; waiting for it from now on'))
+        if stamp != self.stamp:
+            if stamp > self.stamp:
+                self.ahead_wrenches[idx] += 1
+                self.events.append(_ahead_event(self.ids[idx], idx, stamp, self.stamp))
+            else:
+                self.late_wrenches[idx] += 1         # after a timeout: that step went on without it
+            return False
+        if self.got[idx]:
+            self.duplicate_wrenches[idx] += 1
+            self.events.append((WARN, ('duplicate', idx), f'agent_{self.ids[idx]}: a second wrench for '
+                                                          f't={stamp / 1e9:.9g} s (two publishers?); kept the first'))
+            return False
+        if u is None:
+            self.rejected_wrenches[idx] += 1
+            u = 0.0
+        self.u[idx] = u
+        self.got[idx] = True
+        self.late[idx] = 0
+        return bool((self.got | self.lost).all())
+
+    def timed_out(self, now: float) -> bool:
+        if self.opened is None or now - self.opened <= self.timeout:
+            return False
+        for idx, i in enumerate(self.ids):
+            if not self.got[idx] and not self.lost[idx]:
+                self.late[idx] += 1
+                if self.late[idx] >= self.lost_after:
+                    self.lost[idx] = True
+                    if i not in self.ever_lost:
+                        self.ever_lost.append(i)
+                    self.events.append((WARN, None, f'agent_{i}: {self.late[idx]} wrench timeouts in a row; no longer '
+                                              'waiting for it (zero wrench) until it answers again'))
+        return True
+
+    def missing(self) -> list:
+        return [i for idx, i in enumerate(self.ids) if not self.got[idx]]
+
+    def close(self) -> np.ndarray:
+        for idx in range(len(self.ids)):
+            if not self.got[idx]:                    # timed out or lost: zero wrench, one missed step
+                self.zero_wrench_steps[idx] += 1
+                self.u[idx] = 0.0
+        self.opened = None
+        return self.u
+
+    def counts(self) -> dict:
+        per = lambda xs: {str(i): int(n) for i, n in zip(self.ids, xs)}  # noqa: E731
+        return {'zero_wrench_steps': per(self.zero_wrench_steps), 'rejected_wrenches': per(self.rejected_wrenches),
+                'duplicate_wrenches': per(self.duplicate_wrenches), 'ahead_wrenches': per(self.ahead_wrenches),
+                'late_wrenches': per(self.late_wrenches), 'lost_agents': list(self.ever_lost)}
+
+
+class RealtimeHold:
+    """Real time: the latest wrench of each agent, held until a newer one (zero before the first).
+
+    ``open(stamp)`` when a step's states are published; ``offer(idx, stamp, u)`` keeps ``u`` if
+    its stamp is not after the published step and not before the held one; ``close()`` at the
+    tick: counts a missed deadline for each agent without a wrench since ``open`` (and a zero
+    wrench step while it has never answered) and returns the wrenches to apply.
+    """
+
+    def __init__(self, ids):
+        self.ids = list(ids)
+        n = len(self.ids)
+        self.u = np.zeros((n, 6))
+        self.got = np.zeros(n, bool)
+        self.held = [None] * n                       # stamp of the held wrench
+        self.missed_deadlines = [0] * n
+        self.zero_wrench_steps = [0] * n
+        self.rejected_wrenches = [0] * n
+        self.duplicate_wrenches = [0] * n
+        self.late_wrenches = [0] * n
+        self.ahead_wrenches = [0] * n
+        self.stamp = None
+        self.events: list = []
+
+    def open(self, stamp: int, now: float | None = None) -> None:
+        self.stamp = int(stamp)
+        self.got[:] = False
+
+    def offer(self, idx: int, stamp: int, u) -> bool:
+        if self.stamp is None:
+            return False
+        held = self.held[idx]
+        if stamp > self.stamp:
+            self.ahead_wrenches[idx] += 1
+            self.events.append(_ahead_event(self.ids[idx], idx, stamp, self.stamp))
+            return False
+        if held is not None and stamp <= held:
+            if stamp == held:
+                self.duplicate_wrenches[idx] += 1
+            else:
+                self.late_wrenches[idx] += 1         # overtaken by a newer one
+            return False
+        if u is None:
+            self.rejected_wrenches[idx] += 1
+            u = 0.0
+        self.u[idx] = u
+        self.held[idx] = stamp
+        self.got[idx] = True
+        return False
+
+    def close(self) -> np.ndarray:
+        for idx in range(len(self.ids)):
+            if not self.got[idx]:
+                self.missed_deadlines[idx] += 1      # deadline missed: hold the last wrench
+            if self.held[idx] is None:
+                self.zero_wrench_steps[idx] += 1
+        return self.u
+
+    def counts(self) -> dict:
+        per = lambda xs: {str(i): int(n) for i, n in zip(self.ids, xs)}  # noqa: E731
+        return {'zero_wrench_steps': per(self.zero_wrench_steps), 'rejected_wrenches': per(self.rejected_wrenches),
+                'duplicate_wrenches': per(self.duplicate_wrenches), 'ahead_wrenches': per(self.ahead_wrenches),
+                'late_wrenches': per(self.late_wrenches), 'lost_agents': []}
+
+
+# ============================================================================================
+# The leader's schedule
+# ============================================================================================
+
+class LeaderSchedule:
+    """Which leader steps a /clock reading asks for: every step through ``k + lead_steps``.
+
+    The leader's trajectory does not depend on the agents, so it may run ahead; but /clock is
+    input too: a reading that would take it more than ``max_jump`` steps past what it has
+    published (a rogue or corrupt stamp; a legitimate jump is at most the queue depth) or a
+    negative one is rejected (``rejected``, ``rejection`` for the caller's throttled log) and
+    asks for nothing. Older readings ask for nothing (their steps are out already).
+    """
+
+    def __init__(self, dt_ns: int, lead_steps: int = 1, max_jump: int = 1000):
+        self.dt_ns = int(dt_ns)
+        self.lead_steps = int(lead_steps)
+        self.max_jump = int(max_jump)
+        self.next_k = 0                                  # next step whose state is not yet published
+        self.rejected = 0
+        self.rejection: str | None = None
+
+    def due(self, clock_ns: int) -> range:
+        self.rejection = None
+        last = clock_ns // self.dt_ns + self.lead_steps
+        if clock_ns < 0 or last - self.next_k >= self.max_jump:
+            self.rejected += 1
+            self.rejection = (f'rejected /clock t={clock_ns / 1e9:.9g} s: {"negative" if clock_ns < 0 else ""}'
+                              f'{"" if clock_ns < 0 else f"more than {self.max_jump} steps past step {self.next_k}"}')
+            return range(0)
+        steps = range(self.next_k, last + 1)
+        self.next_k = max(self.next_k, last + 1)
+        return steps
