@@ -499,8 +499,8 @@ class LeaderSchedule:
         last = clock_ns // self.dt_ns + self.lead_steps
         if clock_ns < 0 or last - self.next_k >= self.max_jump:
             self.rejected += 1
-            self.rejection = (f'rejected /clock t={clock_ns / 1e9:.9g} s: {"negative" if clock_ns < 0 else ""}'
-                              f'{"" if clock_ns < 0 else f"more than {self.max_jump} steps past step {self.next_k}"}')
+            what = 'negative' if clock_ns < 0 else f'more than {self.max_jump} steps past step {self.next_k}'
+            self.rejection = f'rejected /clock t={clock_ns / 1e9:.9g} s: {what}'
             return range(0)
         steps = range(self.next_k, last + 1)
         self.next_k = max(self.next_k, last + 1)
