@@ -6,7 +6,11 @@
   probe that plays plant and leader step by step);
 - a silent leader: the agent waits, warns on stderr, publishes no wrench;
 - an agent SIGKILLed mid-run: the plant goes on after its wrench_timeout, the other agents
-  finish unaffected, the plant's summary counts the killed agent's missed steps.
+  finish unaffected, the plant's summary counts the killed agent's missed steps;
+- stamps are input (issue 9.4): in real time a rogue pose + twist stamped far in the future is
+  rejected, counted and logged, and the agent answers every later step; a second publisher on
+  a topic a node subscribes to is flagged in its summary (``degraded.duplicate_publishers``);
+- a bad ROS argument (``--ros-args -x``): one line, exit 2, for every node.
 """
 from __future__ import annotations
 
@@ -24,11 +28,11 @@ from rosgraph_msgs.msg import Clock
 from test_graph import CONFIG, IDS, METRICS, ROOT, UP_TIMEOUT, Probe, log_of, start_graph, wait_stepping, write_config
 
 import msg_adapters as ma
-from geonn_ros.metrics import Formation
+from geonn_ros.lockstep import AgentCore
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
 from geonn_ros.run import node_argv
 from geonn_ros.scenario import load_scenario
-from geonn_ros.sim import Leader, make_controller
+from geonn_ros.sim import Leader
 
 DT_NS = 1_000_000
 
@@ -81,8 +85,7 @@ class AgentDriver:
         self.leader = Leader(sc)
         self.dt = sc.dt
         self.g = sc.agent(aid).g0.copy()
-        self.reference = make_controller('nn', sc, [aid])       # the agent's law, in this process
-        self.formation = Formation(sc.agent(aid).offset[None])
+        self.reference = AgentCore(sc, 'nn', aid)              # the agent's step, in this process
         self.pubs = {
             'pose': probe.publisher(PoseStamped, f'/agent_{aid}/pose'),
             'twist': probe.publisher(TwistStamped, f'/agent_{aid}/twist'),
@@ -113,10 +116,12 @@ class AgentDriver:
 
     def reference_u(self, k: int, msgs: dict) -> np.ndarray:
         """The wrench the agent must answer good inputs ``msgs`` of step k with (same decoding, same law)."""
-        g, xi = ma.pose_to_matrix(msgs['pose'])[None], ma.twist_to_xi(msgs['twist'])[None]
-        g_d, xi_d, dxi_d = self.formation.desired(ma.pose_to_matrix(msgs['lpose']), ma.twist_to_xi(msgs['ltwist']),
-                                                  ma.accel_to_dxi(msgs['laccel']))
-        return self.reference.step(k * self.dt, g, xi, g_d, xi_d, dxi_d)[0]
+        own = {'pose': ma.pose_to_matrix(msgs['pose']), 'twist': ma.twist_to_xi(msgs['twist'])}
+        lead = {'pose': ma.pose_to_matrix(msgs['lpose']), 'twist': ma.twist_to_xi(msgs['ltwist']),
+                'accel': ma.accel_to_dxi(msgs['laccel'])}
+        step = self.reference.step(k * DT_NS, own, lead)
+        assert step.bad is None, step.bad
+        return step.u
 
     def publish(self, msgs: dict, only=None) -> None:
         for key, msg in msgs.items():
@@ -230,6 +235,7 @@ def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
     killed = 2
     with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
         clock = probe.collect(Clock, '/clock')
+        probe.publisher(WrenchStamped, '/agent_3/wrench')      # a second (silent) publisher: flagged, harmless
         start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.2})
         wait_stepping(probe, clock, group, min_t=0.2)
         group.children[f'agent_{killed}'].signal_group(signal.SIGKILL)
@@ -246,12 +252,19 @@ def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
     # every step after the kill is missed (the probe had seen /clock up to t_kill; it may lag the plant a little)
     assert 1000 - round(t_kill * 1000) - 50 <= missed[str(killed)] <= 1000 - round(t_kill * 1000), (missed, t_kill)
     assert 'no wrench from agents [2]' in log_of(group, 'plant')
+    degraded = summary['degraded']                   # what `geonn-ros run` reports a degraded run by
+    assert degraded['zero_wrench_steps'] == missed and degraded['lost_agents'] == [killed], degraded
+    assert degraded['duplicate_publishers'] == ['/agent_3/wrench'], degraded      # the probe's, below
+    assert all(not any(degraded[k].values()) for k in ('rejected_wrenches', 'duplicate_wrenches', 'ahead_wrenches'))
     assert not (tmp_path / f'agent_{killed}.json').exists()
     for i in IDS:
         if i == killed:
             continue
         got = json.loads((tmp_path / f'agent_{i}.json').read_text())
         assert got['steps'] == 1000 and got['bad_input_steps'] == 0
+        assert got['degraded'] == {'bad_input_steps': 0, 'rejected_stamps': dict.fromkeys(
+            ('ahead', 'behind', 'stale', 'duplicate'), 0), 'dropped_steps': 0, 'resyncs': 0,
+            'duplicate_publishers': []}, got['degraded']
         for key in METRICS:              # decentralized: the others' closed loops are the simulator's
             assert got[key] is not None and math.isfinite(got[key])
             assert got[key] == pytest.approx(ref[i][key], rel=0, abs=1e-9), (i, key)
@@ -286,5 +299,52 @@ def test_stalled_agent_is_dropped_then_readmitted(tmp_path):
     assert 50 <= missed['2'] < 1000 - round(t_stop / DT_NS) - 10, (missed, t_stop)   # back well before the end
     plant_log = log_of(group, 'plant')
     assert 'agent_2: 3 wrench timeouts in a row' in plant_log and 'agent_2 answers again' in plant_log
+    assert summary['degraded']['lost_agents'] == [2] and summary['degraded']['zero_wrench_steps'] == missed
     answered = json.loads((tmp_path / 'agent_2.json').read_text())['steps']
     assert answered >= 1000 - missed['2'], (answered, missed)
+
+
+# ----------------------------------------------------------------------------------------------
+# (f) issue 9.4: in real time one future-stamped pose + twist must not silence the agent
+
+def test_realtime_future_stamp_is_rejected_and_the_agent_goes_on(tmp_path):
+    future = 10 ** 6 * 10 ** 9                                  # 1e6 s
+    with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
+        drv = AgentDriver(probe)
+        clock_pub = probe.publisher(Clock, '/clock')
+        rogue_pose = probe.publisher(PoseStamped, '/agent_1/pose')        # a second publisher: flagged
+        rogue_twist = probe.publisher(TwistStamped, '/agent_1/twist')
+        group.start('agent_1', node_argv('agent', {'config': str(CONFIG), 'id': 1, 'realtime': True,
+                                                   'metrics_out': str(tmp_path / 'agent_1.json')},
+                                         remap_name='agent_1'))
+        drv.wait_matched()
+        for k in range(30):
+            msgs = drv.messages(k)
+            clock_pub.publish(ma.ns_to_clock(k * DT_NS))
+            drv.publish(msgs, only=('lpose', 'ltwist', 'laccel'))
+            drv.publish(msgs, only=('twist', 'pose'))
+            u = drv.wrench_at(k)                                  # every step answered (main: silent after 5)
+            assert np.all(np.isfinite(u)), (k, u)
+            if k == 5:
+                rogue_twist.publish(ma.xi_to_twist_stamped(np.zeros(6), future))
+                rogue_pose.publish(ma.matrix_to_pose_stamped(np.eye(4), future))
+        probe.spin_for(1.2)                                       # the duplicate-publisher check runs every 0.5 s
+        assert not any(ma.header_ns(m) == future for _, m in drv.wrench), 'acted on the future stamp'
+        codes = group.stop()
+    assert codes == {'agent_1': 0}
+    err = log_of(group, 'agent_1')
+    assert 'Traceback' not in err and 'rejected own' in err and 'ahead' in err, err
+    degraded = json.loads((tmp_path / 'agent_1.json').read_text())['degraded']
+    assert degraded['rejected_stamps']['ahead'] == 2, degraded
+    assert set(degraded['duplicate_publishers']) == {'/agent_1/pose', '/agent_1/twist'}, degraded
+
+
+# ----------------------------------------------------------------------------------------------
+# (g) a bad ROS argument: one line, exit 2 (no traceback), for every node
+
+@pytest.mark.parametrize('kind', ['agent', 'plant', 'leader', 'recorder'])
+def test_bad_ros_argument_is_one_line_and_exit_2(kind):
+    r = subprocess.run([sys.executable, '-m', f'geonn_ros.nodes.{kind}', '--ros-args', '-x'], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT, env=ros_env())
+    assert r.returncode == 2, r.stderr
+    assert _one_clear_line(r.stderr) == f'{kind}: error: unknown ROS arguments: -x'
