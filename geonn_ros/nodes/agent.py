@@ -145,7 +145,10 @@ class AgentNode(Node):
         now = time.monotonic()
         if now - self._last_log.get(key, -float('inf')) >= 1.0:   # throttled here: rclpy's throttle_duration_sec
             self._last_log[key] = now                               # inspects the caller's frame (~2 ms a call)
-            (self.get_logger().warning if warn else self.get_logger().error)(text)
+            if warn:                                                # one call site per severity (rclpy requires it)
+                self.get_logger().warning(text)
+            else:
+                self.get_logger().error(text)
 
     def _diagnose(self, stamp, level, message, values):
         status = ma.monitor_to_diagnostic_status(f'geonn_ros/{self.frame}', self.frame, level, message, values)

@@ -157,12 +157,17 @@ class PlantNode(Node):
         now = time.monotonic()
         if now - self._last_log.get(key, -float('inf')) >= 1.0:
             self._last_log[key] = now
-            (self.get_logger().info if level == OK else self.get_logger().warning)(text)
+            if level == OK:                               # one call site per severity (rclpy requires it)
+                self.get_logger().info(text)
+            else:
+                self.get_logger().warning(text)
 
     def _flush_events(self):
         for level, key, text in self.barrier.events:
-            if key is None:                               # rare (lost / answers again): always logged
-                (self.get_logger().info if level == OK else self.get_logger().warning)(text)
+            if key is None and level == OK:               # rare (lost / answers again): always logged
+                self.get_logger().info(text)
+            elif key is None:
+                self.get_logger().warning(text)
             else:
                 self._log(key, text, level)
         self.barrier.events.clear()
