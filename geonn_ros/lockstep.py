@@ -52,7 +52,7 @@ def input_problem(own: dict, lead: dict, check_finite: bool = True) -> str | Non
     return None
 
 
-@dataclass
+@dataclass(slots=True)
 class AgentStep:
     """The outcome of one stamp: the wrench published (zero on bad input) and what it was made from."""
 
@@ -183,8 +183,8 @@ class AgentSync:
         self.lead: dict = {}                 # stamp -> {'pose', 'twist', 'accel'}
         self.latest_lead = None              # real time: (stamp, entry) of the newest complete leader state
         self.last_stamp = -1                 # the last stamp acted on
-        self.newest = {False: None, True: None}     # newest accepted stamp per stream (own, leader)
-        self._back = {False: set(), True: set()}    # distinct behind/stale stamps in a row per stream
+        self.newest = [None, None]           # newest accepted stamp per stream [own, leader] (index: from_leader)
+        self._back = (set(), set())          # distinct behind/stale stamps in a row per stream
         self._now = 0                        # the clock's last reading [ns] (0: not known)
         self._read_at = -tolerance_ns - 1    # the stamp that made us read it
         self.rejected = dict.fromkeys(REJECT_REASONS, 0)
@@ -193,24 +193,31 @@ class AgentSync:
         self.rejection: str | None = None    # why the last offer was rejected (None: accepted)
 
     # --- input --------------------------------------------------------------------------------
-    def offer(self, from_leader: bool, kind: str, stamp: int, value) -> list:
-        """Store one decoded input; returns the steps now due: [(stamp, own, lead)], usually 0 or 1."""
+    def offer(self, from_leader: bool, kind: str, stamp: int, value) -> list | tuple:
+        """Store one decoded input; returns the steps now due, (stamp, own, lead) each: usually 0 or 1."""
         self.rejection = None
         reason = self._check(from_leader, stamp)
         if reason is None:
             store = self.lead if from_leader else self.own
             entry = store.get(stamp)
             if entry is None:
-                entry = store[stamp] = {}
+                entry = store[stamp] = {kind: value}
+                if len(store) > self.max_pending:
+                    self._trim(store)
             elif kind in entry:
                 reason = 'duplicate'
-            if reason is None:
+            else:
                 entry[kind] = value
-                self._back[from_leader].clear()
+            if reason is None:
+                back = self._back[from_leader]
+                if back:
+                    back.clear()
                 newest = self.newest[from_leader]
                 if newest is None or stamp > newest:
                     self.newest[from_leader] = stamp
-                if from_leader and self.realtime and len(entry) == 3:
+                if len(entry) < (3 if from_leader else 2):
+                    return ()                        # only a completed entry can make a step due
+                if from_leader and self.realtime:
                     self._hold_leader(stamp, entry)
                 return self._due()
         self.rejected[reason] += 1
@@ -227,7 +234,14 @@ class AgentSync:
             if len(back) >= self.resync_after:
                 self._resync(from_leader)
                 self.rejection += f'; {self.resync_after} in a row: the stream went back, resynchronised'
-        return []
+        return ()
+
+    def _trim(self, store: dict) -> None:
+        """Keep the newest ``max_pending`` entries (a silent leader must not grow memory without bound)."""
+        for s in sorted(store)[:len(store) - self.max_pending]:
+            del store[s]
+            if store is self.own:
+                self.dropped += 1
 
     def _check(self, from_leader: bool, stamp: int) -> str | None:
         tol = self.tolerance_ns
@@ -268,13 +282,6 @@ class AgentSync:
     # --- stepping -----------------------------------------------------------------------------
     def _due(self) -> list:
         due = []
-        if len(self.own) > self.max_pending:
-            for s in sorted(self.own)[:len(self.own) - self.max_pending]:
-                del self.own[s]
-                self.dropped += 1
-        if len(self.lead) > self.max_pending:
-            for s in sorted(self.lead)[:len(self.lead) - self.max_pending]:
-                del self.lead[s]
         for stamp in sorted(s for s, e in self.own.items() if len(e) == 2):
             if self.realtime:
                 lead = self.latest_lead[1] if self.latest_lead is not None else None

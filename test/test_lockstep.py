@@ -42,9 +42,9 @@ def feed(sync: AgentSync, stamp: int, own: dict, lead: dict, order=('lpose', 'lt
     due = []
     for key in order:
         if key.startswith('l'):
-            due += sync.offer(True, key[1:], stamp, lead[key[1:]])
+            due += list(sync.offer(True, key[1:], stamp, lead[key[1:]]))
         else:
-            due += sync.offer(False, key, stamp, own[key])
+            due += list(sync.offer(False, key, stamp, own[key]))
     return due
 
 
@@ -104,12 +104,12 @@ def test_duplicates_are_rejected_and_the_first_kept():
     sync = AgentSync()
     own, lead = tokens(0)
     sync.offer(False, 'pose', 0, own['pose'])
-    assert sync.offer(False, 'pose', 0, 'second copy') == []
+    assert sync.offer(False, 'pose', 0, 'second copy') == ()
     assert sync.rejected['duplicate'] == 1 and 'duplicate' in sync.rejection
     due = feed(sync, 0, own, lead, order=('twist', 'lpose', 'ltwist', 'laccel'))
     assert due == [(0, own, lead)]                               # the first pose
-    assert sync.offer(False, 'pose', 0, own['pose']) == [] and sync.rejected['stale'] == 1
-    assert sync.offer(True, 'accel', 0, lead['accel']) == [] and sync.rejected['stale'] == 2
+    assert sync.offer(False, 'pose', 0, own['pose']) == () and sync.rejected['stale'] == 1
+    assert sync.offer(True, 'accel', 0, lead['accel']) == () and sync.rejected['stale'] == 2
 
 
 def test_stamp_ahead_of_the_clock_is_rejected():
@@ -121,9 +121,9 @@ def test_stamp_ahead_of_the_clock_is_rejected():
     sync = AgentSync(tolerance_ns=S // 10, clock=lambda: now['t'])
     now['t'] = 2 * S
     for kind in ('pose', 'twist'):
-        assert sync.offer(False, kind, 50 * S, 'x') == []
+        assert sync.offer(False, kind, 50 * S, 'x') == ()
     assert sync.rejected['ahead'] == 2 and sync.own == {} and 'ahead' in sync.rejection
-    assert sync.offer(True, 'pose', 50 * S, 'x') == [] and sync.rejected['ahead'] == 3
+    assert sync.offer(True, 'pose', 50 * S, 'x') == () and sync.rejected['ahead'] == 3
     own, lead = tokens(2 * S + S // 20)                          # within the tolerance
     assert feed(sync, 2 * S + S // 20, own, lead) == [(2 * S + S // 20, own, lead)]
 
@@ -132,8 +132,8 @@ def test_stamp_far_behind_the_newest_is_rejected():
     sync = AgentSync(tolerance_ns=S)
     own, lead = tokens(5 * S)
     assert feed(sync, 5 * S, own, lead, order=('pose',)) == []
-    assert sync.offer(False, 'twist', 3 * S, 'x') == [] and sync.rejected['behind'] == 1
-    assert sync.offer(False, 'twist', 4 * S + 1, 'x') == [] and sync.rejected['behind'] == 1   # within: pending
+    assert sync.offer(False, 'twist', 3 * S, 'x') == () and sync.rejected['behind'] == 1
+    assert sync.offer(False, 'twist', 4 * S + 1, 'x') == () and sync.rejected['behind'] == 1   # within: pending
 
 
 def test_memory_is_bounded_without_a_leader():
@@ -163,8 +163,8 @@ def test_realtime_future_stamp_is_rejected_against_the_clock():
     sync = AgentSync(realtime=True, tolerance_ns=S // 10, clock=lambda: clock['t'])
     assert _realtime_run(sync, [k * DT for k in range(1, 11)], clock) == [k * DT for k in range(1, 11)]
     own, lead = tokens(10 ** 6 * S)
-    assert sync.offer(False, 'pose', 10 ** 6 * S, own['pose']) == []
-    assert sync.offer(False, 'twist', 10 ** 6 * S, own['twist']) == []
+    assert sync.offer(False, 'pose', 10 ** 6 * S, own['pose']) == ()
+    assert sync.offer(False, 'twist', 10 ** 6 * S, own['twist']) == ()
     assert sync.rejected['ahead'] == 2
     later = [k * DT for k in range(11, 100)]
     assert _realtime_run(sync, later, clock) == later          # not silenced
