@@ -87,6 +87,7 @@ class AgentNode(Node):
                 (True, '/leader/accel', 'accel', AccelStamped, cdr.accel_stamped_cdr)):
             self.create_subscription(typ, topic, self._input_cb(from_leader, kind, conv), LOCKSTEP_QOS, raw=True)
             self.input_topics.append(topic)
+        self.input_topics.append('/clock')                # use_sim_time subscribes to it
         # wall (steady) clock: on sim time the watchdog would stop with the /clock it watches for
         self.create_timer(0.5, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
 

@@ -114,12 +114,15 @@ def make_executor():
     return EventsExecutor()
 
 
-class _stderr_kept_on_success:
-    """Hold what is written to fd 2 in the block; pass it on unless the block raises.
+class _stderr_held:
+    """Hold what is written to fd 2 in the block; pass it on unless the block raises one of ``drop_on``.
 
     rcl logs its own ``[ERROR] [rcl]: Failed to parse ...`` line before rclpy raises; on bad
     arguments the caller prints one line of its own instead.
     """
+
+    def __init__(self, drop_on=()):
+        self.drop_on = drop_on
 
     def __enter__(self):
         import tempfile
@@ -133,7 +136,7 @@ class _stderr_kept_on_success:
         sys.stderr.flush()
         os.dup2(self.saved, 2)
         os.close(self.saved)
-        if exc_type is None:
+        if exc_type is None or not issubclass(exc_type, self.drop_on):
             self.tmp.seek(0)
             held = self.tmp.read()
             if held:
@@ -170,7 +173,7 @@ def run_node(node_factory, args=None, prog='node'):
     completes) and ``finish()`` (called on every exit path). Bad parameters: one line, exit 2.
     """
     try:
-        with _stderr_kept_on_success():
+        with _stderr_held(drop_on=(UnknownROSArgsError, RCLError, RCLInvalidROSArgsError)):
             rclpy.init(args=args)
     except UnknownROSArgsError as exc:                    # e.g. `--ros-args -x` (not an RCLError)
         print(f'{prog}: error: unknown ROS arguments: {" ".join(_arg_list(exc))}', file=sys.stderr)
