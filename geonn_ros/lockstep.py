@@ -116,7 +116,7 @@ class AgentCore:
 
         None when the inputs are bad (the agent took no step); metrics only for a finite ``u``.
         """
-        if input_problem(own, lead) is not None:
+        if input_problem(own, lead, self.check_finite) is not None:
             return None
         t = stamp / 1e9
         g, xi = own['pose'][None], own['twist'][None]

@@ -85,7 +85,7 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     rec.need([f'/agent_{i}/{k}' for i in ids for k in ('pose', 'twist', 'wrench')], 'report')
     extra = [f'/agent_{i}/monitor' for i in ids] + [f'/plant/agent_{i}/truth' for i in ids]
     # the metrics part of the agent node's step, on the recorded wrenches (controller not re-run)
-    core = {i: AgentCore(sc, None, i) for i in ids}
+    core = {i: AgentCore(sc, None, i, check_finite=False) for i in ids}   # values decoded by msg_adapters
     series = {i: AgentSeries() for i in ids}
     leader_t, leader_theta = [], []
     k = 0

@@ -212,7 +212,8 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
     rec.need(LEADER_TOPICS, 'verify')
     rec.need([f'/agent_{i}/{k}' for i in ids for k in ('pose', 'twist', 'wrench')], 'verify')
     sc = rec.scenario
-    core = {i: AgentCore(sc, name, i, metrics=False) for i in ids}      # the agent node's step, no metrics
+    # the agent node's step (no metrics); check_finite=False as there: msg_adapters decoded every value
+    core = {i: AgentCore(sc, name, i, metrics=False, check_finite=False) for i in ids}
     compared = {i: 0 for i in ids}
     missing = {i: [] for i in ids}                 # inputs without a wrench, not yet followed by one
     max_diff = 0.0
