@@ -263,15 +263,20 @@ class AgentSync:
         return None
 
     def _resync(self, from_leader: bool) -> None:
+        """The stream is at ``hi`` now: forget what was accepted beyond it (the outliers)."""
+        back = self._back[from_leader]
+        hi = max(back)
+        back.clear()
         self.resyncs += 1
-        self._back[from_leader].clear()
         self.newest[from_leader] = None
+        store = self.lead if from_leader else self.own
+        for s in [s for s in store if s > hi]:
+            del store[s]
         if from_leader:
-            self.lead.clear()
-            self.latest_lead = None
-        else:
-            self.own.clear()
-            self.last_stamp = -1
+            if self.latest_lead is not None and self.latest_lead[0] > hi:
+                self.latest_lead = None
+        elif self.last_stamp > hi:
+            self.last_stamp = hi - 1                 # the rest of stamp hi is still taken
 
     def _hold_leader(self, stamp: int, entry: dict) -> None:
         if self.latest_lead is None or stamp > self.latest_lead[0]:

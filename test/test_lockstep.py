@@ -184,6 +184,22 @@ def test_realtime_future_stamp_without_a_clock_costs_a_few_steps_then_resyncs():
     assert sync.rejected['behind'] + sync.rejected['stale'] == 19 and sync.dropped == 1
 
 
+def test_lockstep_rogue_future_step_without_a_clock_resyncs():
+    """A complete rogue step stamped far ahead (no /clock to bound it) is acted on; the real stream,
+    now stale on both own and leader side, is taken again after ``resync_after`` stamps."""
+    sync = AgentSync(resync_after=10)
+    acted = []
+    for k in range(40):
+        own, lead = tokens(k * DT)
+        acted += [st for st, _, _ in feed(sync, k * DT, own, lead)]
+        if k == 5:
+            own, lead = tokens(10 ** 6 * S)
+            acted += [st for st, _, _ in feed(sync, 10 ** 6 * S, own, lead)]
+    real = [k * DT for k in range(40)]
+    assert acted[:7] == real[:6] + [10 ** 6 * S]
+    assert acted[7:] == real[16:] and sync.resyncs == 2 and sync.lead.keys() <= {39 * DT}, acted
+
+
 def test_realtime_holds_the_newest_leader_state():
     sync = AgentSync(realtime=True)
     (_, lead1), (_, lead2) = tokens(DT), tokens(2 * DT)
