@@ -367,7 +367,7 @@ class WrenchBarrier:
             self.lost[idx] = False
             self.late[idx] = 0
             self.events.append((OK, None, f'agent_{self.ids[idx]} answers again; waiting for it from now on'))
-        if stamp != self.stamp:
+        if stamp != self.stamp or self.opened is None:       # closed: its answers are late now
             if stamp > self.stamp:
                 self.ahead_wrenches[idx] += 1
                 self.events.append(_ahead_event(self.ids[idx], idx, stamp, self.stamp))

@@ -343,8 +343,12 @@ def test_barrier_timeout_lost_agent_and_rejoin():
     assert b.offer(0, 4 * DT, U1) is False
     assert b.offer(1, 4 * DT, U2) is True
     b.close()
+    b.open(5 * DT, now=t)
+    assert b.offer(0, 5 * DT, U1) is False and b.timed_out(t + 1.0)
+    b.close()                                                    # the last step, closed after a timeout:
+    assert b.offer(1, 5 * DT, U2) is False                       # its late answer completes nothing
     c = b.counts()
-    assert c['zero_wrench_steps'] == {'1': 0, '2': 4} and c['lost_agents'] == [2]
+    assert c['zero_wrench_steps'] == {'1': 0, '2': 5} and c['lost_agents'] == [2] and c['late_wrenches']['2'] == 2
     assert any('answers again' in text for _, _, text in b.events)
     assert any('3 wrench timeouts in a row' in text for _, _, text in b.events)
 
