@@ -232,10 +232,6 @@ def complete_inputs(step: Step, agent_id: int):
     return own, step.leader
 
 
-def bad_inputs(own: dict, leader: dict) -> list[str]:
-    return [v for v in (*own.values(), *leader.values()) if isinstance(v, str)]
-
-
 def clock_span(rec: Recording):
     """(sim seconds, wall seconds) between the first and last recorded ``/clock``: sim time from
     the clock payloads, wall time from the publish (wall receive) times; None without two."""
