@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import fast
+from .backend import compiled
 from .error_functions import SE3ErrorFunction
 from .groups.se3 import SE3Group
 
@@ -57,6 +58,22 @@ class NNParams:
         return float(beta + self.varpi)
 
 
+def nn_input_size(group) -> int:
+    """M = len(x) for x = [breve(g~), xi~, breve(g_d), xi_d, dxi_d] (eq. xx): 42 on SE(3)."""
+    return 2 * group.nn_feature_count() + 3 * group.n
+
+
+def _se3_paper_law(group, err_fn) -> bool:
+    """The compiled kernels cover SE(3) with the eq. phi_mlt error function."""
+    return isinstance(group, SE3Group) and isinstance(err_fn, SE3ErrorFunction)
+
+
+def nominal_law(gains: NominalGains, err_fn, A_inv=None) -> fast.NominalLaw:
+    """The record of the nominal gains and psi's chi, K that the compiled kernels take."""
+    A_inv = np.linalg.inv(gains.A) if A_inv is None else A_inv
+    return fast.NominalLaw(float(gains.kp), gains.A, A_inv, err_fn.chi, err_fn.K)
+
+
 def tracking_errors(group, g, xi, g_d, xi_d):
     """g_tilde = g_d^-1 g (eq. conferr), xi_tilde = xi - Ad_{g_tilde^-1} xi_d (eq. velerr)."""
     g_tilde = group.inv(g_d) @ g
@@ -80,12 +97,12 @@ def model_based_control(model, group, err_fn, gains: NominalGains, t, g, xi, g_d
     Serves the virtual leader (its own known model) and the ``oracle`` baseline (true model).
     ``with_accel`` also returns xi'(t) under that u.
     """
-    if backend != 'numpy' and fast.HAVE_NUMBA and isinstance(group, SE3Group) and isinstance(err_fn, SE3ErrorFunction):
+    if compiled(backend) and _se3_paper_law(group, err_fn):
         f64 = np.ascontiguousarray
+        fast.announce_compile()
         u, acc = np.empty((model.batch, 6)), np.empty((model.batch, 6))
         fast.model_control_se3(float(t), f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float),
-                               f64(dxi_d, float), *model.kernel_args(), err_fn.chi, err_fn.K, gains.A,
-                               float(gains.kp), u, acc)
+                               f64(dxi_d, float), model.params(), nominal_law(gains, err_fn), u, acc)
         return (u, acc) if with_accel else u
     g_tilde, xi_tilde = tracking_errors(group, g, xi, g_d, xi_d)
     tau = model.drift(t, g, xi) + error_feedforward(group, g_tilde, xi_tilde, xi_d, dxi_d)
@@ -162,15 +179,16 @@ class NNController:
 
     def __init__(self, group, err_fn, gains: NominalGains, params: NNParams, dt: float, V0, backend='auto'):
         self.group, self.err_fn, self.gains, self.p, self.dt = group, err_fn, gains, params, dt
-        if backend not in ('auto', 'numpy', 'numba'):
-            raise ValueError(f'unknown backend {backend!r}')
-        eligible = isinstance(group, SE3Group) and isinstance(err_fn, SE3ErrorFunction) and V0.shape[-1] == 42
-        if backend == 'numba' and not (fast.HAVE_NUMBA and eligible):
-            raise ValueError('numba backend needs numba installed and the SE(3) paper input layout')
-        self.backend = 'numba' if (backend != 'numpy' and fast.HAVE_NUMBA and eligible) else 'numpy'
+        eligible = _se3_paper_law(group, err_fn) and np.shape(V0)[-1] == fast.NN_INPUT_SIZE_SE3
+        use_kernels = compiled(backend)                # checks the name (BackendError is a ValueError)
+        if backend == 'numba' and not eligible:
+            raise ValueError('numba backend needs the SE(3) paper input layout')
+        self.backend = 'numba' if (use_kernels and eligible) else 'numpy'
         V0 = np.asarray(V0, dtype=float)
         self.batch, self.m, self.M = V0.shape
         self.n = group.n
+        if self.M != nn_input_size(group):
+            raise ValueError(f'V0 has {self.M} inputs, the NN input on this group has {nn_input_size(group)} (eq. xx)')
         self.V0 = V0.copy()
         self.A_inv = np.linalg.inv(gains.A)
         self.reset()
@@ -187,12 +205,13 @@ class NNController:
         if self.backend == 'numba':
             self.g_star = np.tile(np.eye(4), (B, 1, 1))
             self.xi_star = np.zeros((B, n))
-            self._first = np.ones(B, dtype=np.bool_)
+            p = self.p
+            self._state = fast.NNState(self.W, self.V, self.grad_W_g, self.g_star, self.xi_star, np.ones(B, np.bool_))
+            self._law = nominal_law(self.gains, self.err_fn, self.A_inv)
+            self._rates = fast.NNRates(p.varsigma, p.rho1, p.rho2, p.gamma1, p.gamma2, p.alpha1, p.alpha2,
+                                       float(self.dt), p.update_order == 'learn_first')
             self._mon = np.zeros((B, 4))
             self._u = np.zeros((B, n))
-            p = self.p
-            self._sp = np.array([self.gains.kp, p.varsigma, p.rho1, p.rho2, p.gamma1, p.gamma2, p.alpha1, p.alpha2,
-                                 self.dt, 1.0 if p.update_order == 'learn_first' else 0.0], dtype=float)
 
     def features(self, g_tilde, xi_tilde, g_d, xi_d, dxi_d):
         """NN input x = [breve(g~), xi~, breve(g_d), xi_d, dxi_d] (eq. xx), (B, M)."""
@@ -255,10 +274,9 @@ class NNController:
 
     def _step_numba(self, g, xi, g_d, xi_d, dxi_d):
         f64 = np.ascontiguousarray
-        kernel = fast.nn_step_se3_parallel if self.batch >= fast.PARALLEL_MIN_AGENTS else fast.nn_step_se3
-        kernel(self.W, self.V, self.grad_W_g, self.g_star, self.xi_star, self._first,
-                    f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float), f64(dxi_d, float),
-                    self.err_fn.chi, self.err_fn.K, self.gains.A, self.A_inv, self._sp, self._u, self._mon)
+        fast.announce_compile()
+        fast.nn_step_se3(self._state, f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float),
+                         f64(dxi_d, float), self._law, self._rates, self._u, self._mon)
         self.k += 1
         self._last = None                              # built from self._mon on demand
         return self._u.copy()

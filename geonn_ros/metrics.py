@@ -9,9 +9,11 @@ import math
 import numpy as np
 
 from . import fast
+from .backend import compiled
 from .controller import tracking_errors
 from .groups import SE3
 from .groups.se3 import Ad_se3, inv_se3
+from .groups.so3 import rotation_angle
 
 
 class Formation:
@@ -22,11 +24,11 @@ class Formation:
         self.offsets = np.asarray(offsets, dtype=float)
         self.Ad_inv = Ad_se3(inv_se3(self.offsets))
 
-    def desired(self, g0, xi0, dxi0):
+    def desired(self, g0, xi0, dxi0, backend='auto'):
         """g0 (4, 4) or (1, 4, 4), xi0 and dxi0 (6,) or (1, 6) -> per-agent g_d, xi_d, dxi_d."""
         g0 = np.reshape(np.asarray(g0, dtype=float), (4, 4))
         xi0, dxi0 = np.reshape(np.asarray(xi0, dtype=float), 6), np.reshape(np.asarray(dxi0, dtype=float), 6)
-        if fast.HAVE_NUMBA:
+        if compiled(backend):
             B = self.offsets.shape[0]
             g_d, xi_d, dxi_d = np.empty((B, 4, 4)), np.empty((B, 6)), np.empty((B, 6))
             fast.formation_desired(np.ascontiguousarray(g0), np.ascontiguousarray(xi0), np.ascontiguousarray(dxi0),
@@ -35,14 +37,9 @@ class Formation:
         return g0 @ self.offsets, self.Ad_inv @ xi0, self.Ad_inv @ dxi0
 
 
-def rotation_angle(R):
-    """theta = arccos((tr R - 1)/2) [rad]."""
-    return np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
-
-
 def error_norms(g, xi, g_d, xi_d, backend='auto'):
     """Per-agent |p~| [m], rotation angle of R~ [rad], |v~| [m/s] of (g~, xi~)."""
-    if backend != 'numpy' and fast.HAVE_NUMBA:
+    if compiled(backend):
         out = np.empty((g.shape[0], 3))
         c = np.ascontiguousarray
         fast.error_norms_into(c(g, float), c(xi, float), c(g_d, float), c(xi_d, float), out)
@@ -69,8 +66,9 @@ class MetricsAccumulator:
         self.n = 0
         self.diverged = np.zeros(B, bool)
 
-    def update(self, t, g, xi, g_d, xi_d, u):
-        if fast.HAVE_NUMBA:
+    def update(self, t, g, xi, g_d, xi_d, u, backend='auto'):
+        """Add one sample from the poses and twists the controllers saw; True while none diverged."""
+        if compiled(backend):
             c = np.ascontiguousarray
             norms = np.empty((len(self.ids), 3))
             fast.error_norms_into(c(g, float), c(xi, float), c(g_d, float), c(xi_d, float), norms)
@@ -79,7 +77,7 @@ class MetricsAccumulator:
                 float(t), self.settle_time, self.diverge_pos_err, norms, c(u, float), self.pos_max, self.pos_sq,
                 self.rot_max, self.vel_sq, self.u_max, self.diverged)
             return not bool(self.diverged.any())
-        pos, rot, vel = error_norms(g, xi, g_d, xi_d)
+        pos, rot, vel = error_norms(g, xi, g_d, xi_d, backend='numpy')
         return self.update_norms(t, pos, rot, vel, u)
 
     def update_norms(self, t, pos, rot, vel, u):

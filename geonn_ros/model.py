@@ -8,21 +8,38 @@ an additive disturbance d(t) [acceleration units]. Leading axis = agent.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from . import fast
-from .groups.se3 import exp_se3
+from .backend import compiled
+from .groups.se3 import ad_apply_se3, exp_se3
+from .groups.se3 import ad_transpose_apply_se3 as ad_transpose_apply
 from .groups.so3 import cross3
 
 TWO_PI = 2.0 * np.pi
 
 
-def ad_transpose_apply(xi, mu):
-    """ad_xi^T mu for xi = [omega; v], mu = [mu_w; mu_v]: [mu_w x omega + mu_v x v ; mu_v x omega]."""
-    w, v = xi[..., :3], xi[..., 3:]
-    mw, mv = mu[..., :3], mu[..., 3:]
-    return np.concatenate([cross3(mw, w) + cross3(mv, v), cross3(mv, w)], axis=-1)
+class PlantParams(NamedTuple):
+    """The plant's parameters as one record (what the compiled kernels take), leading axis B.
+
+    Field meanings and units: see :class:`RigidBodyModel`.
+    """
+
+    inertia_diag: np.ndarray      # (B, 6)
+    inertia_osc: np.ndarray       # (B,)
+    inertia_period: float
+    gravity: np.ndarray           # (3,)
+    com: np.ndarray               # (B, 3)
+    drag: np.ndarray              # (B,)
+    dist_amp: np.ndarray          # (B, 6)
+    dist_period: float
+    fault_mask: np.ndarray        # (B, 6) bool
+    fault_start: np.ndarray       # (B,)
+    fault_base: np.ndarray        # (B,)
+    fault_amp: np.ndarray         # (B,)
+    fault_period: float
 
 
 @dataclass
@@ -70,11 +87,11 @@ class RigidBodyModel:
         self.fault_base = np.ones(B) if self.fault_base is None else arr(self.fault_base, (B,))
         self.fault_amp = arr(self.fault_amp, (B,))
 
-    def kernel_args(self):
-        """The parameter arrays in the order the compiled kernels (fast.py) take them."""
-        return (self.inertia_diag, self.inertia_osc, float(self.inertia_period), self.gravity, self.com, self.drag,
-                self.dist_amp, float(self.dist_period), self.fault_mask, self.fault_start, self.fault_base,
-                self.fault_amp, float(self.fault_period))
+    def params(self) -> PlantParams:
+        """The parameters as the record the compiled kernels (fast.py) take."""
+        return PlantParams(self.inertia_diag, self.inertia_osc, float(self.inertia_period), self.gravity, self.com,
+                           self.drag, self.dist_amp, float(self.dist_period), self.fault_mask, self.fault_start,
+                           self.fault_base, self.fault_amp, float(self.fault_period))
 
     @property
     def batch(self) -> int:
@@ -82,11 +99,12 @@ class RigidBodyModel:
 
     # --- time-varying parameters -------------------------------------------------------
     def inertia(self, t):
-        """diag I(t), (B, 6)."""
+        """diag I(t) = I_0 + a sin(2 pi t / T_I) I6, (B, 6) (compiled twin: fast._inertia_shift)."""
         return self.inertia_diag + (self.inertia_osc * np.sin(TWO_PI * t / self.inertia_period))[:, None]
 
     def efficiency(self, t):
-        """diag E(t) in (0, 1], (B, 6); identity until fault_start (strictly after it faults)."""
+        """diag E(t) in (0, 1], (B, 6); identity until fault_start (strictly after it faults)
+        (compiled twin: fast._fault_level / fast._efficiency)."""
         e = self.fault_base + self.fault_amp * np.sin(TWO_PI * t / self.fault_period) ** 2
         active = self.fault_mask & (t > self.fault_start)[:, None]
         return np.where(active, e[:, None], 1.0)
@@ -120,27 +138,19 @@ class RigidBodyModel:
 def dexpinv_se3_apply(theta, eta):
     """Theta' for g = g0 exp(Theta), g^-1 g' = eta^: dexp^-1_{-Theta} eta to 4th order,
     eta + 1/2 ad_Theta eta + 1/12 ad_Theta^2 eta (RKMK4 on the right-multiplied group)."""
-    a1 = _ad_apply(theta, eta)
-    return eta + 0.5 * a1 + _ad_apply(theta, a1) / 12.0
-
-
-def _ad_apply(xi, eta):
-    """ad_xi eta = [w x w' ; w x v' + v x w'] for xi = [w; v], eta = [w'; v']."""
-    w, v = xi[..., :3], xi[..., 3:]
-    we, ve = eta[..., :3], eta[..., 3:]
-    return np.concatenate([cross3(w, we), cross3(w, ve) + cross3(v, we)], axis=-1)
+    a1 = ad_apply_se3(theta, eta)
+    return eta + 0.5 * a1 + ad_apply_se3(theta, a1) / 12.0
 
 
 def step_rkmk4(model: RigidBodyModel, t, h, g, xi, u, substeps: int = 1, backend: str = 'auto'):
     """Advance (g, xi) over [t, t+h] with u held (zero-order hold) by Runge-Kutta-Munthe-Kaas 4.
 
     The configuration stays on SE(3) (g is only ever multiplied by exp of se(3) elements).
-    With numba installed the compiled twin in fast.py runs instead (``backend='numpy'`` forces this code).
+    The compiled twin fast.rkmk4_se3 runs unless the backend is numpy (see backend.py).
     """
-    if backend != 'numpy' and fast.HAVE_NUMBA:
+    if compiled(backend):
         g, xi = np.array(g, dtype=float), np.array(xi, dtype=float)
-        kernel = fast.rkmk4_se3_parallel if g.shape[0] >= fast.PARALLEL_MIN_AGENTS else fast.rkmk4_se3
-        kernel(float(t), float(h), int(substeps), g, xi, np.ascontiguousarray(u, dtype=float), *model.kernel_args())
+        fast.rkmk4_se3(float(t), float(h), int(substeps), g, xi, np.ascontiguousarray(u, dtype=float), model.params())
         return g, xi
     hs = h / substeps
     for s in range(substeps):

@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from . import fast
-from .controller import UPDATE_ORDERS, NNParams, NominalGains
+from .backend import compiled
+from .controller import UPDATE_ORDERS, NNParams, NominalGains, nn_input_size
 from .error_functions import SE3ErrorFunction
-from .groups.se3 import exp_se3, inv_se3, make_pose
+from .groups import SE3
+from .groups.se3 import exp_se3, exp_se3_into, inv_se3, make_pose
 from .model import RigidBodyModel
 
 NS_PER_S = 1_000_000_000
@@ -40,10 +41,10 @@ class AgentSpec:
 
 def _exp_one(xi):
     """exp of one se(3) element, compiled when numba is there (called every step by the leader)."""
-    if fast.HAVE_NUMBA:
+    if compiled():
         g = np.zeros((4, 4))
         g[3, 3] = 1.0
-        fast.exp_se3_into(xi, g)
+        exp_se3_into(xi, g)
         return g
     return exp_se3(xi)
 
@@ -137,7 +138,7 @@ class Scenario:
 
     def initial_V(self, agent_id: int) -> np.ndarray:
         """V_hat(0) ~ N(0, 1/M) (SPEC section 3) from generator (seed, id, 1), shape (m, M)."""
-        M = 2 * 12 + 3 * 6
+        M = nn_input_size(SE3)
         rng = np.random.default_rng([self.seed, agent_id, 1])
         return rng.normal(0.0, 1.0 / math.sqrt(M), size=(self.nn.hidden, M))
 

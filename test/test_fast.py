@@ -2,14 +2,14 @@
 import numpy as np
 import pytest
 
-from geonn_ros import fast
+from geonn_ros import backend, fast
 from geonn_ros.controller import NNController, model_based_control
 from geonn_ros.groups import SE3, so3
 from geonn_ros.metrics import Formation, error_norms
 from geonn_ros.model import step_rkmk4
 from geonn_ros.scenario import load_scenario
 
-pytestmark = pytest.mark.skipif(not fast.HAVE_NUMBA, reason='numba not installed')
+pytestmark = pytest.mark.skipif(not backend.HAVE_NUMBA, reason='numba not installed')
 
 
 @pytest.fixture(scope='module')
@@ -74,7 +74,7 @@ def test_wire_roundtrip_is_bit_identical(monkeypatch):
     g[:10, :3, :3] = np.eye(3)                       # exact identity and other ties of Shepperd's branches
     g[10, :3, :3] = np.diag([1.0, -1.0, -1.0])
     fast_out = so3.wire_roundtrip_pose(g)
-    monkeypatch.setattr(fast, 'HAVE_NUMBA', False)
+    monkeypatch.setattr(backend, 'DEFAULT', 'numpy')
     assert np.array_equal(fast_out, so3.wire_roundtrip_pose(g))
 
 
@@ -86,7 +86,7 @@ def test_formation_and_error_norms_match_numpy(sc, monkeypatch):
     fast_d = F.desired(g0, xi0, dxi0)
     g, xi = SE3.exp(rng.normal(size=(3, 6))), rng.normal(size=(3, 6))
     fast_e = error_norms(g, xi, fast_d[0], fast_d[1])
-    monkeypatch.setattr(fast, 'HAVE_NUMBA', False)
+    monkeypatch.setattr(backend, 'DEFAULT', 'numpy')
     for x, y in zip(fast_d, F.desired(g0, xi0, dxi0)):
         assert np.allclose(x, y, rtol=1e-13, atol=1e-13)
     for x, y in zip(fast_e, error_norms(g, xi, fast_d[0], fast_d[1], backend='numpy')):
@@ -98,7 +98,7 @@ def test_closed_loop_short_horizon_matches_numpy(sc, monkeypatch):
     from geonn_ros.sim import simulate
     short = sc.with_overrides(duration=0.15)
     a = simulate(short, 'nn', history_every=1)
-    monkeypatch.setattr(fast, 'HAVE_NUMBA', False)
+    monkeypatch.setattr(backend, 'DEFAULT', 'numpy')
     b = simulate(short, 'nn', history_every=1)
     scale = np.abs(b.history['u']).max()
     assert np.abs(a.history['u'] - b.history['u']).max() <= 1e-9 * scale
@@ -112,22 +112,21 @@ def test_parallel_kernels_give_the_serial_numbers(sc):
     V0 = np.stack([big.initial_V(i) for i in ids])
     rng = np.random.default_rng(9)
     states = []
-    for kernel in (fast.nn_step_se3, fast.nn_step_se3_parallel):
+    for kernel in (fast.nn_step_serial, fast.nn_step_parallel):
         c = NNController(SE3, big.error_function(), big.gains, big.nn, big.dt, V0, backend='numba')
         r = np.random.default_rng(9)
         for _ in range(5):
             args = [np.ascontiguousarray(a) for a in near_identity_inputs(r, len(ids))]
-            kernel(c.W, c.V, c.grad_W_g, c.g_star, c.xi_star, c._first, *args, c.err_fn.chi, c.err_fn.K,
-                   c.gains.A, c.A_inv, c._sp, c._u, c._mon)
+            kernel(c._state, *args, c._law, c._rates, c._u, c._mon)
         states.append((c.W.copy(), c.V.copy(), c.grad_W_g.copy(), c._u.copy()))
     for x, y in zip(*states):
         assert np.array_equal(x, y)
     m = big.agent_model()
     g, xi, u = SE3.exp(rng.normal(size=(20, 6))), rng.normal(size=(20, 6)), rng.normal(size=(20, 6))
     outs = []
-    for kernel in (fast.rkmk4_se3, fast.rkmk4_se3_parallel):
+    for kernel in (fast.rkmk4_serial, fast.rkmk4_parallel):
         gg, xx = g.copy(), xi.copy()
-        kernel(5.0, 1e-3, 1, gg, xx, u, *m.kernel_args())
+        kernel(5.0, 1e-3, 1, gg, xx, u, m.params())
         outs.append((gg, xx))
     assert np.array_equal(outs[0][0], outs[1][0]) and np.array_equal(outs[0][1], outs[1][1])
 
@@ -144,6 +143,6 @@ def test_single_quaternion_paths_are_bit_identical(monkeypatch):
         so3.rot_from_quat_checked(qa[0] * 2)
     with pytest.raises(so3.QuaternionError):
         so3.rot_from_quat_checked(np.array([np.nan, 0, 0, 1.0]))
-    monkeypatch.setattr(fast, 'HAVE_NUMBA', False)
+    monkeypatch.setattr(backend, 'DEFAULT', 'numpy')
     assert np.array_equal(qa, so3.quat_from_rot(Rs))
     assert np.array_equal(Ra, so3.rot_from_quat_checked(qa * (1 + 3e-4)))

@@ -4,9 +4,11 @@ Closed forms follow Sophus (so3.hpp) with Taylor branches near zero angle.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from .. import fast
+from .. import backend
 from .base import MatrixLieGroup
 
 _SMALL = 1e-4   # [rad] below this angle use Taylor series
@@ -59,10 +61,20 @@ def exp_so3(w):
     return np.eye(3) + A[..., None, None] * S + B[..., None, None] * (S @ S)
 
 
+def cos_rotation_angle(R):
+    """cos(theta) = (tr R - 1)/2, clipped to [-1, 1] against roundoff."""
+    return np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+
+
+def rotation_angle(R):
+    """theta = arccos((tr R - 1)/2) [rad], the angle of R in [0, pi]."""
+    return np.arccos(cos_rotation_angle(R))
+
+
 def log_so3(R):
     """omega with exp(omega^) = R, |omega| <= pi, (..., 3, 3) -> (..., 3)."""
     R = np.asarray(R, dtype=float)
-    cos_t = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
+    cos_t = cos_rotation_angle(R)
     theta = np.arccos(cos_t)
     v = unskew(R)                                  # = sin(theta) * axis
     sin_t = np.sin(theta)
@@ -95,12 +107,12 @@ def left_jacobian_so3(w):
 def quat_from_rot(R):
     """Unit quaternion (x, y, z, w), w >= 0, from a rotation matrix (Shepperd's method).
 
-    Written elementwise (no reductions) so that fast.quat_from_rot_into gives the same bits.
+    Written elementwise (no reductions) so that its compiled twin quat_from_rot_into gives the same bits.
     """
     R = np.asarray(R, dtype=float)
-    if R.shape == (3, 3) and fast.HAVE_NUMBA:     # one matrix (a message): the compiled twin, same bits
+    if R.shape == (3, 3) and backend.compiled():  # one matrix (a message): the compiled twin, same bits
         q = np.empty(4)
-        fast.quat_from_rot_into(np.ascontiguousarray(R), q)
+        quat_from_rot_into(np.ascontiguousarray(R), q)
         return q
     r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
@@ -188,9 +200,9 @@ def rot_from_quat_checked(q, tol=QUAT_NORM_TOL):
     :func:`wire_roundtrip_pose`) so that it sees the numbers a ROS node sees.
     """
     q = np.asarray(q, dtype=float)
-    if q.shape == (4,) and fast.HAVE_NUMBA:       # one quaternion (a message): the compiled twin, same bits
+    if q.shape == (4,) and backend.compiled():    # one quaternion (a message): the compiled twin, same bits
         R = np.empty((3, 3))
-        status = fast.rot_from_quat_checked_into(q, float(tol), R)
+        status = rot_from_quat_checked_into(q, float(tol), R)
         if status == 0:
             return R                                 # else fall through for the error message
     if not np.all(np.isfinite(q)):
@@ -204,10 +216,96 @@ def rot_from_quat_checked(q, tol=QUAT_NORM_TOL):
 
 def wire_roundtrip_pose(g):
     """g -> (p, quaternion) -> g, exactly as a PoseStamped on the wire transforms it."""
-    if fast.HAVE_NUMBA:
+    if backend.compiled():
         out = np.array(g, dtype=float)
-        fast.wire_roundtrip_into(out.reshape(-1, 4, 4))
+        wire_roundtrip_into(out.reshape(-1, 4, 4))
         return out
     out = np.array(g, dtype=float)
     out[..., :3, :3] = rot_from_quat_checked(quat_from_rot(out[..., :3, :3]))
     return out
+
+
+# --- compiled twins of the quaternion formulas above (one matrix / quaternion at a time) -------
+# The same operations in the same order as the numpy code, so both give the same bits.
+
+@backend.njit
+def rotation_angle_elems(r00, r11, r22):
+    """rotation_angle from the diagonal of one R."""
+    return math.acos(min(1.0, max(-1.0, ((r00 + r11 + r22) - 1.0) / 2.0)))
+
+
+@backend.njit
+def quat_norm_elems(q0, q1, q2, q3):
+    """quat_norm for one quaternion."""
+    return math.sqrt(((q0 * q0 + q1 * q1) + q2 * q2) + q3 * q3)
+
+
+@backend.njit
+def quat_from_rot_elems(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+    """quat_from_rot for one matrix (Shepperd's method), returns (x, y, z, w)."""
+    tr = r00 + r11 + r22
+    k = 0
+    best = r00
+    if r11 > best:
+        k, best = 1, r11
+    if r22 > best:
+        k, best = 2, r22
+    if tr > best:
+        k = 3
+    if k == 0:
+        q0, q1, q2, q3 = 1 + 2 * r00 - tr, r01 + r10, r02 + r20, r21 - r12
+    elif k == 1:
+        q0, q1, q2, q3 = r01 + r10, 1 + 2 * r11 - tr, r12 + r21, r02 - r20
+    elif k == 2:
+        q0, q1, q2, q3 = r02 + r20, r12 + r21, 1 + 2 * r22 - tr, r10 - r01
+    else:
+        q0, q1, q2, q3 = r21 - r12, r02 - r20, r10 - r01, 1 + tr
+    n = quat_norm_elems(q0, q1, q2, q3)
+    q0, q1, q2, q3 = q0 / n, q1 / n, q2 / n, q3 / n
+    if q3 < 0:
+        q0, q1, q2, q3 = -q0, -q1, -q2, -q3
+    return q0, q1, q2, q3
+
+
+@backend.njit
+def rot_from_quat_elems_into(x, y, z, w, R):
+    """rot_from_quat for one unit quaternion, written into R (3, 3)."""
+    R[0, 0] = 1 - 2 * (y * y + z * z)
+    R[0, 1] = 2 * (x * y - z * w)
+    R[0, 2] = 2 * (x * z + y * w)
+    R[1, 0] = 2 * (x * y + z * w)
+    R[1, 1] = 1 - 2 * (x * x + z * z)
+    R[1, 2] = 2 * (y * z - x * w)
+    R[2, 0] = 2 * (x * z - y * w)
+    R[2, 1] = 2 * (y * z + x * w)
+    R[2, 2] = 1 - 2 * (x * x + y * y)
+
+
+@backend.njit
+def quat_from_rot_into(R, q):
+    q[0], q[1], q[2], q[3] = quat_from_rot_elems(R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2],
+                                                 R[2, 0], R[2, 1], R[2, 2])
+
+
+@backend.njit
+def rot_from_quat_checked_into(q, tol, R):
+    """rot_from_quat_checked for one quaternion: 0 ok, 1 non-finite, 2 not unit (R untouched)."""
+    for i in range(4):
+        if not math.isfinite(q[i]):
+            return 1
+    n = quat_norm_elems(q[0], q[1], q[2], q[3])
+    if abs(n - 1.0) > tol:
+        return 2
+    rot_from_quat_elems_into(q[0] / n, q[1] / n, q[2] / n, q[3] / n, R)
+    return 0
+
+
+@backend.njit
+def wire_roundtrip_into(g):
+    """wire_roundtrip_pose in place on g (B, 4, 4): quat_from_rot, then the receiver's renormalization
+    and rot_from_quat, elementwise in the same order (bit for bit the numpy numbers)."""
+    for b in range(g.shape[0]):
+        q0, q1, q2, q3 = quat_from_rot_elems(g[b, 0, 0], g[b, 0, 1], g[b, 0, 2], g[b, 1, 0], g[b, 1, 1],
+                                             g[b, 1, 2], g[b, 2, 0], g[b, 2, 1], g[b, 2, 2])
+        n = quat_norm_elems(q0, q1, q2, q3)
+        rot_from_quat_elems_into(q0 / n, q1 / n, q2 / n, q3 / n, g[b, :3, :3])
