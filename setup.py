@@ -22,6 +22,7 @@ setup(
         'pyyaml>=6',
         'mcap>=1.1',
         'mcap-ros2-support>=0.5',
+        'numba>=0.59',           # the compiled kernels; GEONN_ROS_BACKEND=numpy selects the numpy reference
     ],
     extras_require={
         # ROS 2 Jazzy from PyPI wheels; leave out on a machine with a system ROS install.
@@ -33,8 +34,8 @@ setup(
             'ros-jazzy-std-msgs',
         ],
         'plot': ['matplotlib>=3.7'],
-        # compiled kernels (geonn_ros/fast.py); the numpy code stays the reference without it
-        'fast': ['numba>=0.59'],
+        # numba is a regular dependency now; the extra stays as an empty alias for old install lines
+        'fast': [],
         'test': [
             'pytest>=7',
             'hypothesis>=6',

@@ -81,14 +81,14 @@ def main():
     ap.add_argument('--quick', action='store_true', help='shorter runs (scaling at 3 s of sim time)')
     ap.add_argument('--json', help='also write the figures here')
     args = ap.parse_args()
-    from geonn_ros import fast
+    from geonn_ros import backend as be
     res = {'machine': {'cpu': cpu_model(), 'cores': os.cpu_count(), 'python': platform.python_version(),
-                       'numba': fast.HAVE_NUMBA}}
+                       'numba': be.compiled()}}
     print(f"machine: {res['machine']['cpu']}, {res['machine']['cores']} cores, Python {res['machine']['python']}, "
-          f"compiled kernels: {'yes' if fast.HAVE_NUMBA else 'no (numpy reference)'}")
+          f"compiled kernels: {'yes' if be.compiled() else 'no (numpy reference)'}")
     print('\n1. controller step, one agent, 42-50-6 [us]       median      p99')
     for name, backend in (('nn', 'auto'), ('nn', 'numpy'), ('pd', 'auto')):
-        if name == 'nn' and backend == 'auto' and not fast.HAVE_NUMBA:
+        if name == 'nn' and backend == 'auto' and not be.compiled():
             continue
         med, p99 = step_times(name, backend=backend)
         label = f'{name} ({"compiled" if name == "nn" and backend == "auto" else "numpy"})'
