@@ -22,8 +22,9 @@ except ImportError:                    # pragma: no cover
 ENV = 'GEONN_ROS_BACKEND'
 BACKENDS = ('auto', 'numpy', 'numba')
 HAVE_NUMBA = numba is not None
+ENV_VALUE = os.environ.get(ENV, 'auto')   # read once: the choice is made per process
 #: the process-wide choice for backend='auto' ('numba' or 'numpy'); tests may monkeypatch it
-DEFAULT = 'numpy' if (os.environ.get(ENV, 'auto') == 'numpy' or not HAVE_NUMBA) else 'numba'
+DEFAULT = 'numpy' if (ENV_VALUE == 'numpy' or not HAVE_NUMBA) else 'numba'
 
 
 class BackendError(ValueError):
@@ -32,26 +33,32 @@ class BackendError(ValueError):
 
 def resolve(backend: str = 'auto') -> str:
     """'auto' -> the process default; checks the name and that numba is there when asked for."""
-    env = os.environ.get(ENV, 'auto')
-    if env not in BACKENDS:
-        raise BackendError(f'{ENV}={env!r} is not one of {", ".join(BACKENDS)}')
-    if backend not in BACKENDS:
-        raise BackendError(f'unknown backend {backend!r} (choose from {", ".join(BACKENDS)})')
+    if ENV_VALUE not in BACKENDS:
+        raise BackendError(f'{ENV}={ENV_VALUE!r} is not one of {", ".join(BACKENDS)}')
     if backend == 'auto':
         return DEFAULT
+    if backend not in BACKENDS:
+        raise BackendError(f'unknown backend {backend!r} (choose from {", ".join(BACKENDS)})')
     if backend == 'numba' and not HAVE_NUMBA:
         raise BackendError('backend numba asked for but numba is not installed')
     return backend
 
 
 def compiled(backend: str = 'auto') -> bool:
-    """True when this call should use the compiled kernels."""
+    """True when this call should use the compiled kernels (called on every step: keep it cheap)."""
+    if backend == 'auto' and ENV_VALUE in BACKENDS:
+        return DEFAULT == 'numba'
     return resolve(backend) == 'numba'
 
 
 def njit(f):
     """The decorator of every compiled kernel (serial; a no-op without numba)."""
     return numba.njit(cache=True, fastmath=False, nogil=True)(f) if HAVE_NUMBA else f
+
+
+def njit_inline(f):
+    """njit inlined into its callers at the numba IR level (small helpers called per element)."""
+    return numba.njit(cache=True, fastmath=False, nogil=True, inline='always')(f) if HAVE_NUMBA else f
 
 
 def njit_parallel(f):

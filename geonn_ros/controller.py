@@ -68,10 +68,19 @@ def _se3_paper_law(group, err_fn) -> bool:
     return isinstance(group, SE3Group) and isinstance(err_fn, SE3ErrorFunction)
 
 
-def nominal_law(gains: NominalGains, err_fn, A_inv=None) -> fast.NominalLaw:
-    """The record of the nominal gains and psi's chi, K that the compiled kernels take."""
-    A_inv = np.linalg.inv(gains.A) if A_inv is None else A_inv
-    return fast.NominalLaw(float(gains.kp), gains.A, A_inv, err_fn.chi, err_fn.K)
+_LAWS: dict = {}          # (id(gains), id(err_fn)) -> (gains, err_fn, record): built once, not per step
+
+
+def nominal_law(gains: NominalGains, err_fn) -> fast.NominalLaw:
+    """The record of the nominal gains (kp, A, A^-1) and psi's chi, K that the compiled kernels take."""
+    key = (id(gains), id(err_fn))
+    hit = _LAWS.get(key)
+    if hit is None or hit[0] is not gains or hit[1] is not err_fn:
+        if len(_LAWS) > 64:
+            _LAWS.clear()
+        law = fast.NominalLaw(float(gains.kp), gains.A, np.linalg.inv(gains.A), err_fn.chi, err_fn.K)
+        hit = _LAWS[key] = (gains, err_fn, law)
+    return hit[2]
 
 
 def tracking_errors(group, g, xi, g_d, xi_d):
@@ -207,7 +216,7 @@ class NNController:
             self.xi_star = np.zeros((B, n))
             p = self.p
             self._state = fast.NNState(self.W, self.V, self.grad_W_g, self.g_star, self.xi_star, np.ones(B, np.bool_))
-            self._law = nominal_law(self.gains, self.err_fn, self.A_inv)
+            self._law = nominal_law(self.gains, self.err_fn)
             self._rates = fast.NNRates(p.varsigma, p.rho1, p.rho2, p.gamma1, p.gamma2, p.alpha1, p.alpha2,
                                        float(self.dt), p.update_order == 'learn_first')
             self._mon = np.zeros((B, 4))

@@ -17,9 +17,14 @@ def chi_from_gamma(Gamma):
     return 0.5 * np.trace(Gamma) * np.eye(3) - Gamma
 
 
+def _psi_rot(chi, chiR):
+    """1/2 tr(chi (I - R)) from chi and chi R (eq. phi_mlt, rotation part)."""
+    return 0.5 * np.trace(chi - chiR, axis1=-2, axis2=-1)
+
+
 def _rot_parts(chi, R):
     chiR = chi @ R
-    psi_rot = 0.5 * np.trace(chi - chiR, axis1=-2, axis2=-1)          # 1/2 tr(chi (I - R))
+    psi_rot = _psi_rot(chi, chiR)
     d_rot = unskew(chiR)                                                # sk(chi R)^vee
     tr = np.trace(chiR, axis1=-2, axis2=-1)
     # SPEC section 2 erratum: 1/2 (tr(chi R) I - (chi R)^T), not (chi R) as printed.
@@ -47,8 +52,7 @@ class SE3ErrorFunction:
 
     def psi(self, g):
         R, p = g[..., :3, :3], g[..., :3, 3]
-        psi_rot = 0.5 * np.trace(self.chi - self.chi @ R, axis1=-2, axis2=-1)
-        return psi_rot + 0.5 * np.einsum('...i,ij,...j->...', p, self.K, p)
+        return _psi_rot(self.chi, self.chi @ R) + 0.5 * np.einsum('...i,ij,...j->...', p, self.K, p)
 
     def dpsi(self, g):
         """d^L psi = [sk(chi R)^vee ; R^T K p], shape (..., 6)."""
@@ -80,7 +84,7 @@ class SO3ErrorFunction:
         self.chi = chi_from_gamma(self.Gamma)
 
     def psi(self, R):
-        return _rot_parts(self.chi, R)[0]
+        return _psi_rot(self.chi, self.chi @ R)
 
     def dpsi(self, R):
         return _rot_parts(self.chi, R)[1]

@@ -7,11 +7,15 @@ test/test_fast.py checks they give the same numbers. Whether they run is decided
 Group formulas (exp, pose products, Ad, ad, quaternions) are the compiled twins that sit next to
 their numpy formulas in groups/; this module only imports them (the layers point one way).
 
-Records (numba accepts NamedTuples of arrays and scalars):
-  PlantParams (model.py)  the plant's parameters, leading axis B
-  NominalLaw              kp, A, A^-1 and the error function's chi, K
-  NNRates                 the learning rates of eqs. w3 / v3 / gradwg1 and the control period dt
-  NNState                 W, V, grad_W_g, g_star, xi_star, first: the controller's state, axis B
+Records (NamedTuples; the kernels read them by field name):
+  PlantParams   the plant's parameters, leading axis B (model.RigidBodyModel.params())
+  NominalLaw    kp, A, A^-1 and the error function's chi, K
+  NNRates       the learning rates of eqs. w3 / v3 / gradwg1 and the control period dt
+  NNState       W, V, grad_W_g, g_star, xi_star, first: the controller's state, axis B
+The compiled entry points take the records' fields splatted (``*P``) and rebuild the records
+inside: numba types a NamedTuple argument in Python on every call (~10 us each, measured).
+Call them through the Python wrappers (nn_step_se3, rkmk4_se3, model_control_se3), which take
+the records.
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .backend import PARALLEL_MIN_AGENTS, njit, njit_parallel, prange
+from .backend import PARALLEL_MIN_AGENTS, njit, njit_inline, njit_parallel, prange
 from .backend import announce_compile as _announce
 from .groups.se3 import (
     Ad_inv_apply_into,
@@ -37,6 +41,24 @@ TWO_PI = 2.0 * np.pi
 _NF = 12                       # SE3.nn_feature_count(): the top 3x4 block, column-major
 _X_XT, _X_GD, _X_XID, _X_DXID = _NF, _NF + 6, 2 * _NF + 6, 2 * _NF + 12
 NN_INPUT_SIZE_SE3 = 2 * _NF + 18
+
+
+class PlantParams(NamedTuple):
+    """The plant's parameters as one record, leading axis B (field meanings: model.RigidBodyModel)."""
+
+    inertia_diag: np.ndarray      # (B, 6)
+    inertia_osc: np.ndarray       # (B,)
+    inertia_period: float
+    gravity: np.ndarray           # (3,)
+    com: np.ndarray               # (B, 3)
+    drag: np.ndarray              # (B,)
+    dist_amp: np.ndarray          # (B, 6)
+    dist_period: float
+    fault_mask: np.ndarray        # (B, 6) bool
+    fault_start: np.ndarray       # (B,)
+    fault_base: np.ndarray        # (B,)
+    fault_amp: np.ndarray         # (B,)
+    fault_period: float
 
 
 class NominalLaw(NamedTuple):
@@ -285,53 +307,82 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
 
 
 @njit
-def nn_step_serial(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
-    """One NNController.step for every agent b (arrays with a leading agent axis, see _nn_agent)."""
+def nn_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+    """One NNController.step for every agent b (arrays with a leading agent axis, see _nn_agent);
+    rec = (*NNState, *NominalLaw, *NNRates)."""
+    S, law, rates = NNState(*rec[0:6]), NominalLaw(*rec[6:11]), NNRates(*rec[11:20])
     for b in range(S.W.shape[0]):
         _nn_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
 
 
 @njit_parallel
-def nn_step_parallel(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
+def nn_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
     """nn_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
+    S, law, rates = NNState(*rec[0:6]), NominalLaw(*rec[6:11]), NNRates(*rec[11:20])
     for b in prange(S.W.shape[0]):
         _nn_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
 
 
-def nn_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
-    """The NN step for every agent; large teams take the threaded driver."""
-    kernel = nn_step_parallel if S.W.shape[0] >= PARALLEL_MIN_AGENTS else nn_step_serial
-    kernel(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out)
+def nn_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, parallel=None):
+    """The NN step for every agent; large teams take the threaded driver (``parallel`` forces it)."""
+    parallel = S.W.shape[0] >= PARALLEL_MIN_AGENTS if parallel is None else parallel
+    (nn_step_parallel if parallel else nn_step_serial)(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *S, *law, *rates)
 
 
 # --- the plant (model.RigidBodyModel, model.step_rkmk4) -----------------------------------------
 
-@njit
-def _inertia_shift(P, b, t):
+class BodyParams(NamedTuple):
+    """PlantParams of one body b (row views and scalars), taken once per body in the kernels."""
+
+    inertia_diag: np.ndarray      # (6,)
+    inertia_osc: float
+    inertia_period: float
+    gravity: np.ndarray           # (3,)
+    com: np.ndarray               # (3,)
+    drag: float
+    dist_amp: np.ndarray          # (6,)
+    dist_period: float
+    fault_mask: np.ndarray        # (6,) bool
+    fault_start: float
+    fault_base: float
+    fault_amp: float
+    fault_period: float
+
+
+@njit_inline
+def _body(P, b):
+    """The PlantParams record of body b."""
+    return BodyParams(P.inertia_diag[b], P.inertia_osc[b], P.inertia_period, P.gravity, P.com[b], P.drag[b],
+                      P.dist_amp[b], P.dist_period, P.fault_mask[b], P.fault_start[b], P.fault_base[b],
+                      P.fault_amp[b], P.fault_period)
+
+
+@njit_inline
+def _inertia_shift(pb, t):
     """a sin(2 pi t / T_I): I(t) = I_0 + this (RigidBodyModel.inertia)."""
-    return P.inertia_osc[b] * math.sin(TWO_PI * t / P.inertia_period)
+    return pb.inertia_osc * math.sin(TWO_PI * t / pb.inertia_period)
 
 
-@njit
-def _fault_level(P, b, t):
+@njit_inline
+def _fault_level(pb, t):
     """e(t) = fault_base + fault_amp sin^2(2 pi t / T_f) (RigidBodyModel.efficiency)."""
-    return P.fault_base[b] + P.fault_amp[b] * math.sin(TWO_PI * t / P.fault_period) ** 2
+    return pb.fault_base + pb.fault_amp * math.sin(TWO_PI * t / pb.fault_period) ** 2
 
 
-@njit
-def _efficiency(P, b, t, e, i):
+@njit_inline
+def _efficiency(pb, t, e, i):
     """diag E(t)[i]: e on a faulted axis strictly after fault_start, else 1 (RigidBodyModel.efficiency)."""
-    return e if (P.fault_mask[b, i] and t > P.fault_start[b]) else 1.0
+    return e if (pb.fault_mask[i] and t > pb.fault_start) else 1.0
 
 
 @njit
-def _accel(t, R, xi, u, P, b, out):
-    """RigidBodyModel.accel for body b (eq. agentdynamics)."""
-    s = _inertia_shift(P, b, t)
+def _accel(t, R, xi, u, pb, out):
+    """RigidBodyModel.accel for one body (eq. agentdynamics); pb its BodyParams."""
+    s = _inertia_shift(pb, t)
     Id = np.empty(6)
     for i in range(6):
-        Id[i] = P.inertia_diag[b, i] + s
-    gravity, com = P.gravity, P.com[b]
+        Id[i] = pb.inertia_diag[i] + s
+    gravity, com = pb.gravity, pb.com
     fg = np.empty(3)                                                # f_g = m R^T gravity
     for i in range(3):
         fg[i] = Id[3] * (R[0, i] * gravity[0] + R[1, i] * gravity[1] + R[2, i] * gravity[2])
@@ -351,12 +402,12 @@ def _accel(t, R, xi, u, P, b, out):
     wext[1] = com[2] * fg[0] - com[0] * fg[2]
     wext[2] = com[0] * fg[1] - com[1] * fg[0]
     wext[3:] = fg
-    e = _fault_level(P, b, t)
-    ds = math.sin(TWO_PI * t / P.dist_period)
-    drag = P.drag[b]
+    e = _fault_level(pb, t)
+    ds = math.sin(TWO_PI * t / pb.dist_period)
+    drag = pb.drag
     for i in range(6):
-        E = _efficiency(P, b, t, e, i)
-        out[i] = (adT[i] + (wext[i] - drag * xi[i])) / Id[i] + P.dist_amp[b, i] * ds + (E / Id[i]) * u[i]
+        E = _efficiency(pb, t, e, i)
+        out[i] = (adT[i] + (wext[i] - drag * xi[i])) / Id[i] + pb.dist_amp[i] * ds + (E / Id[i]) * u[i]
 
 
 @njit
@@ -371,8 +422,8 @@ def _dexpinv(th, eta, out):
 
 
 @njit
-def _rkmk4_body(t, h, substeps, g, xi, u, P, b):
-    """model.step_rkmk4 for body b, in place on g (4, 4) and xi (6,)."""
+def _rkmk4_body(t, h, substeps, g, xi, u, pb):
+    """model.step_rkmk4 for one body (BodyParams pb), in place on g (4, 4) and xi (6,)."""
     hs = h / substeps
     a = np.empty((4, 6))
     k = np.empty((4, 6))
@@ -383,7 +434,7 @@ def _rkmk4_body(t, h, substeps, g, xi, u, P, b):
     for s in range(substeps):
         ts = t + s * hs
         gb = g[:3, :]
-        _accel(ts, gb[:, :3], xi, u, P, b, a[0])
+        _accel(ts, gb[:, :3], xi, u, pb, a[0])
         k[0] = xi
         for st in range(3):
             c_k = 1.0 if st == 2 else 0.5
@@ -392,7 +443,7 @@ def _rkmk4_body(t, h, substeps, g, xi, u, P, b):
                 xs[i] = xi[i] + c_k * hs * a[st, i]
             exp_se3_elems_into(th[0], th[1], th[2], th[3], th[4], th[5], ex)
             mul_pose_into(gb, ex, gst)
-            _accel(ts + c_k * hs, gst[:, :3], xs, u, P, b, a[st + 1])
+            _accel(ts + c_k * hs, gst[:, :3], xs, u, pb, a[st + 1])
             _dexpinv(th, xs, k[st + 1])
         for i in range(6):
             th[i] = hs / 6.0 * (k[0, i] + 2 * k[1, i] + 2 * k[2, i] + k[3, i])
@@ -402,32 +453,51 @@ def _rkmk4_body(t, h, substeps, g, xi, u, P, b):
             xi[i] = xi[i] + hs / 6.0 * (a[0, i] + 2 * a[1, i] + 2 * a[2, i] + a[3, i])
 
 
+# The plant entry points spell PlantParams' fields as parameters: a star-args tuple costs ~10 us per
+# call more on this path (measured), the parameters are packed back into the record at once.
+
 @njit
-def rkmk4_serial(t, h, substeps, g, xi, u, P):
-    """model.step_rkmk4 for every body, in place on g (B, 4, 4) and xi (B, 6); P a PlantParams."""
+def rkmk4_serial(t, h, substeps, g, xi, u, inertia_diag, inertia_osc, inertia_period, gravity, com, drag, dist_amp,
+                 dist_period, fault_mask, fault_start, fault_base, fault_amp, fault_period):
+    """model.step_rkmk4 for every body, in place on g (B, 4, 4) and xi (B, 6); then *PlantParams."""
+    P = PlantParams(inertia_diag, inertia_osc, inertia_period, gravity, com, drag, dist_amp, dist_period, fault_mask,
+                    fault_start, fault_base, fault_amp, fault_period)
     for b in range(g.shape[0]):
-        _rkmk4_body(t, h, substeps, g[b], xi[b], u[b], P, b)
+        _rkmk4_body(t, h, substeps, g[b], xi[b], u[b], _body(P, b))
 
 
 @njit_parallel
-def rkmk4_parallel(t, h, substeps, g, xi, u, P):
+def rkmk4_parallel(t, h, substeps, g, xi, u, inertia_diag, inertia_osc, inertia_period, gravity, com, drag,
+                   dist_amp, dist_period, fault_mask, fault_start, fault_base, fault_amp, fault_period):
     """rkmk4_serial with the bodies spread over threads (same per-body code, same numbers)."""
+    P = PlantParams(inertia_diag, inertia_osc, inertia_period, gravity, com, drag, dist_amp, dist_period, fault_mask,
+                    fault_start, fault_base, fault_amp, fault_period)
     for b in prange(g.shape[0]):
-        _rkmk4_body(t, h, substeps, g[b], xi[b], u[b], P, b)
+        _rkmk4_body(t, h, substeps, g[b], xi[b], u[b], _body(P, b))
 
 
-def rkmk4_se3(t, h, substeps, g, xi, u, P):
-    """The RKMK4 step for every body; large teams take the threaded driver."""
-    kernel = rkmk4_parallel if g.shape[0] >= PARALLEL_MIN_AGENTS else rkmk4_serial
-    kernel(t, h, substeps, g, xi, u, P)
+def rkmk4_se3(t, h, substeps, g, xi, u, P, parallel=None):
+    """The RKMK4 step for every body; large teams take the threaded driver (``parallel`` forces it)."""
+    parallel = g.shape[0] >= PARALLEL_MIN_AGENTS if parallel is None else parallel
+    (rkmk4_parallel if parallel else rkmk4_serial)(t, h, substeps, g, xi, u, *P)
 
 
 # --- the model-based law (controller.model_based_control) ----------------------------------------
 
-@njit
 def model_control_se3(t, g, xi, g_d, xi_d, dxi_d, P, law, u_out, accel_out):
     """controller.model_based_control (eq. ustar1 with a known model) for every body, and the
     resulting acceleration xi'(t) under that u (the leader publishes it as /leader/accel)."""
+    _model_control(t, g, xi, g_d, xi_d, dxi_d, u_out, accel_out, *P, *law)
+
+
+@njit
+def _model_control(t, g, xi, g_d, xi_d, dxi_d, u_out, accel_out, inertia_diag, inertia_osc, inertia_period, gravity,
+                   com, drag, dist_amp, dist_period, fault_mask, fault_start, fault_base, fault_amp, fault_period,
+                   kp, A, A_inv, chi, K):
+    """model_control_se3 with the fields of PlantParams and NominalLaw spelled out (see rkmk4_serial)."""
+    P = PlantParams(inertia_diag, inertia_osc, inertia_period, gravity, com, drag, dist_amp, dist_period, fault_mask,
+                    fault_start, fault_base, fault_amp, fault_period)
+    law = NominalLaw(kp, A, A_inv, chi, K)
     g_tilde = np.empty((3, 4))
     xi_tilde = np.empty(6)
     drift = np.empty(6)
@@ -438,19 +508,20 @@ def model_control_se3(t, g, xi, g_d, xi_d, dxi_d, P, law, u_out, accel_out):
     dxd = np.empty(6)
     for b in range(g.shape[0]):
         _tracking_error(g[b, :3, :], xi[b], g_d[b, :3, :], xi_d[b], g_tilde, xi_tilde)   # eqs. conferr, velerr
-        _accel(t, g[b, :3, :3], xi[b], zero, P, b, drift)           # model drift: xi' at u = 0
+        pb = _body(P, b)
+        _accel(t, g[b, :3, :3], xi[b], zero, pb, drift)             # model drift: xi' at u = 0
         Ad_inv_apply_into(g_tilde, xi_d[b], xd)                     # Ad_{g~^-1} xi_d
         Ad_inv_apply_into(g_tilde, dxi_d[b], dxd)                   # Ad_{g~^-1} dxi_d
         ad_apply_into(xi_tilde, xd, ad_x)                           # ad_{xi~} Ad_{g~^-1} xi_d
         _dpsi(g_tilde, law.chi, law.K, dps)
         Ax = law.A @ xi_tilde
-        s = _inertia_shift(P, b, t)
-        e = _fault_level(P, b, t)
+        s = _inertia_shift(pb, t)
+        e = _fault_level(pb, t)
         for i in range(6):
             tau = drift[i] + (ad_x[i] - dxd[i])
             v = -tau - Ax[i] - law.kp * dps[i]
-            u_out[b, i] = v / (_efficiency(P, b, t, e, i) / (P.inertia_diag[b, i] + s))   # u = B^-1 v, B = I^-1 E
-        _accel(t, g[b, :3, :3], xi[b], u_out[b], P, b, accel_out[b])
+            u_out[b, i] = v / (_efficiency(pb, t, e, i) / (pb.inertia_diag[i] + s))   # u = B^-1 v, B = I^-1 E
+        _accel(t, g[b, :3, :3], xi[b], u_out[b], pb, accel_out[b])
 
 
 # --- metrics (metrics.Formation, metrics.error_norms, metrics.MetricsAccumulator) ----------------
@@ -514,4 +585,8 @@ def accumulate_metrics(t, settle_time, diverge_pos_err, norms, u, pos_max, pos_s
 
 def announce_compile():
     """Say on stderr (once per process) when these kernels compile now rather than load from cache."""
-    _announce(nn_step_serial, rkmk4_serial, model_control_se3, error_norms_into)
+    _announce(nn_step_serial, rkmk4_serial, _model_control, error_norms_into)
+
+
+# the entry points slice the splatted records at these lengths
+assert (len(PlantParams._fields), len(NominalLaw._fields), len(NNRates._fields), len(NNState._fields)) == (13, 5, 9, 6)

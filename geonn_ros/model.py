@@ -8,38 +8,17 @@ an additive disturbance d(t) [acceleration units]. Leading axis = agent.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import numpy as np
 
 from . import fast
 from .backend import compiled
+from .fast import PlantParams
 from .groups.se3 import ad_apply_se3, exp_se3
 from .groups.se3 import ad_transpose_apply_se3 as ad_transpose_apply
 from .groups.so3 import cross3
 
 TWO_PI = 2.0 * np.pi
-
-
-class PlantParams(NamedTuple):
-    """The plant's parameters as one record (what the compiled kernels take), leading axis B.
-
-    Field meanings and units: see :class:`RigidBodyModel`.
-    """
-
-    inertia_diag: np.ndarray      # (B, 6)
-    inertia_osc: np.ndarray       # (B,)
-    inertia_period: float
-    gravity: np.ndarray           # (3,)
-    com: np.ndarray               # (B, 3)
-    drag: np.ndarray              # (B,)
-    dist_amp: np.ndarray          # (B, 6)
-    dist_period: float
-    fault_mask: np.ndarray        # (B, 6) bool
-    fault_start: np.ndarray       # (B,)
-    fault_base: np.ndarray        # (B,)
-    fault_amp: np.ndarray         # (B,)
-    fault_period: float
 
 
 @dataclass

@@ -1,7 +1,9 @@
 """The controller code is group-generic: SO(3) attitude tracking, and the generic (expm) SE(3)
 path gives the closed-form path's numbers."""
 import numpy as np
+import pytest
 
+from geonn_ros.backend import resolve
 from geonn_ros.controller import NNController, NNParams, NominalGains, PDController
 from geonn_ros.error_functions import SE3ErrorFunction, SO3ErrorFunction
 from geonn_ros.groups import SE3, SO3, GenericMatrixLieGroup
@@ -71,13 +73,15 @@ def test_generic_group_path_matches_closed_forms():
     assert np.abs(a.W).max() > 0
 
 
-def test_batch_of_one_equals_batch_of_three():
-    """One implementation serves a node (batch 1) and the simulator (batch N)."""
+@pytest.mark.parametrize('backend', ['numpy', 'auto'])
+def test_batch_of_one_equals_batch_of_three(backend):
+    """One implementation serves a node (batch 1) and the simulator (batch N), on either backend."""
     sc = load_scenario('config/paper.yaml').with_overrides(duration=0.05)
     ef = sc.error_function()
     V0 = np.stack([sc.initial_V(i) for i in sc.agent_ids])
-    team = NNController(SE3, ef, sc.gains, sc.nn, sc.dt, V0)
-    solo = NNController(SE3, ef, sc.gains, sc.nn, sc.dt, V0[1:2])
+    team = NNController(SE3, ef, sc.gains, sc.nn, sc.dt, V0, backend=backend)
+    solo = NNController(SE3, ef, sc.gains, sc.nn, sc.dt, V0[1:2], backend=backend)
+    assert team.backend == solo.backend == ('numpy' if backend == 'numpy' else resolve())
     rng = np.random.default_rng(2)
     for k in range(20):
         g, gd = SE3.exp(rng.normal(size=(3, 6))), SE3.exp(rng.normal(size=(3, 6)))

@@ -112,21 +112,21 @@ def test_parallel_kernels_give_the_serial_numbers(sc):
     V0 = np.stack([big.initial_V(i) for i in ids])
     rng = np.random.default_rng(9)
     states = []
-    for kernel in (fast.nn_step_serial, fast.nn_step_parallel):
+    for parallel in (False, True):
         c = NNController(SE3, big.error_function(), big.gains, big.nn, big.dt, V0, backend='numba')
         r = np.random.default_rng(9)
         for _ in range(5):
             args = [np.ascontiguousarray(a) for a in near_identity_inputs(r, len(ids))]
-            kernel(c._state, *args, c._law, c._rates, c._u, c._mon)
+            fast.nn_step_se3(c._state, *args, c._law, c._rates, c._u, c._mon, parallel=parallel)
         states.append((c.W.copy(), c.V.copy(), c.grad_W_g.copy(), c._u.copy()))
     for x, y in zip(*states):
         assert np.array_equal(x, y)
     m = big.agent_model()
     g, xi, u = SE3.exp(rng.normal(size=(20, 6))), rng.normal(size=(20, 6)), rng.normal(size=(20, 6))
     outs = []
-    for kernel in (fast.rkmk4_serial, fast.rkmk4_parallel):
+    for parallel in (False, True):
         gg, xx = g.copy(), xi.copy()
-        kernel(5.0, 1e-3, 1, gg, xx, u, m.params())
+        fast.rkmk4_se3(5.0, 1e-3, 1, gg, xx, u, m.params(), parallel=parallel)
         outs.append((gg, xx))
     assert np.array_equal(outs[0][0], outs[1][0]) and np.array_equal(outs[0][1], outs[1][1])
 
@@ -146,3 +146,97 @@ def test_single_quaternion_paths_are_bit_identical(monkeypatch):
     monkeypatch.setattr(backend, 'DEFAULT', 'numpy')
     assert np.array_equal(qa, so3.quat_from_rot(Rs))
     assert np.array_equal(Ra, so3.rot_from_quat_checked(qa * (1 + 3e-4)))
+
+
+# --- backend.py: the one backend decision ------------------------------------------------------
+
+def test_backend_resolves_once_and_checks_names(monkeypatch):
+    monkeypatch.setattr(backend, 'DEFAULT', 'numba')
+    assert backend.resolve() == 'numba' and backend.compiled() and not backend.compiled('numpy')
+    monkeypatch.setattr(backend, 'DEFAULT', 'numpy')
+    assert backend.resolve('auto') == 'numpy' and backend.compiled('numba')
+    with pytest.raises(backend.BackendError, match='unknown backend'):
+        backend.resolve('cuda')
+    monkeypatch.setattr(backend, 'ENV_VALUE', 'fortran')
+    with pytest.raises(backend.BackendError, match='GEONN_ROS_BACKEND'):
+        backend.compiled()
+    monkeypatch.setattr(backend, 'ENV_VALUE', 'auto')
+    monkeypatch.setattr(backend, 'HAVE_NUMBA', False)
+    with pytest.raises(backend.BackendError, match='not installed'):
+        backend.resolve('numba')
+
+
+def test_env_numpy_reaches_every_dispatch(sc):
+    """GEONN_ROS_BACKEND=numpy in a fresh process: every module takes the numpy path (no kernel runs)."""
+    import subprocess
+    import sys
+    code = ('import numpy as np\n'
+            'from geonn_ros import backend, fast\n'
+            'from geonn_ros.sim import make_controller, simulate\n'
+            'from geonn_ros.scenario import load_scenario\n'
+            'def boom(*a, **k):\n'
+            '    raise AssertionError("compiled kernel called")\n'
+            'for name in ("nn_step_se3", "rkmk4_se3", "model_control_se3", "formation_desired", "error_norms_into",\n'
+            '             "accumulate_metrics"):\n'
+            '    setattr(fast, name, boom)\n'
+            'from geonn_ros.groups import so3, se3\n'
+            'so3.wire_roundtrip_into = so3.quat_from_rot_into = so3.rot_from_quat_checked_into = boom\n'
+            'se3.exp_se3_into = boom\n'
+            'import geonn_ros.scenario as S\n'
+            'S.exp_se3_into = boom\n'
+            'sc = load_scenario("config/paper.yaml").with_overrides(duration=0.01)\n'
+            'assert backend.DEFAULT == "numpy" and make_controller("nn", sc).backend == "numpy"\n'
+            'simulate(sc, "nn"); simulate(sc, "oracle")\n'
+            'so3.quat_from_rot(np.eye(3)); so3.rot_from_quat_checked(np.array([0, 0, 0, 1.0]))\n'
+            'print("ok")\n')
+    import os
+    env = dict(os.environ, GEONN_ROS_BACKEND='numpy')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == 'ok', out.stderr[-2000:]
+
+
+def test_compile_notice_once_and_only_without_cache(monkeypatch, capsys):
+    class Kernel:                      # what announce_compile reads from a numba dispatcher
+        def __init__(self, index):
+            self._cache = type('C', (), {'_cache_file': type('F', (), {'_load_index': lambda self: index})()})()
+    monkeypatch.setattr(backend, '_announced', False)
+    backend.announce_compile(Kernel({'sig': 1}), Kernel({'sig': 1}))
+    assert capsys.readouterr().err == ''
+    monkeypatch.setattr(backend, '_announced', False)
+    backend.announce_compile(Kernel({'sig': 1}), Kernel({}))
+    backend.announce_compile(Kernel({}))
+    assert capsys.readouterr().err.count('compiling kernels (first run only)') == 1
+    from geonn_ros.sim import simulate
+    simulate(load_scenario('config/paper.yaml').with_overrides(duration=0.002), 'nn')   # compiled and cached now
+    capsys.readouterr()
+    monkeypatch.setattr(backend, '_announced', False)
+    fast.announce_compile()            # the real dispatchers have their on-disk cache: no notice
+    assert capsys.readouterr().err == ''
+
+
+def test_layers_point_one_way():
+    """groups/ and scenario.py do not import fast; backend.py imports nothing of the project."""
+    import ast
+    from pathlib import Path
+    pkg = Path(fast.__file__).parent
+
+    def imported(path):
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                names.add((node.level, node.module or '', tuple(a.name for a in node.names)))
+        return names
+    for path in [*sorted((pkg / 'groups').glob('*.py')), pkg / 'scenario.py']:
+        for level, module, names in imported(path):
+            assert 'fast' not in module.split('.') and 'fast' not in names, path
+    assert all(level == 0 for level, _, _ in imported(pkg / 'backend.py'))
+
+
+def test_nn_input_size_from_one_place(sc):
+    from geonn_ros.controller import nn_input_size
+    from geonn_ros.groups import SO3
+    assert nn_input_size(SE3) == fast.NN_INPUT_SIZE_SE3 == sc.initial_V(1).shape[1] == 42
+    assert nn_input_size(SO3) == 27
+    V0 = np.stack([sc.initial_V(i) for i in sc.agent_ids])
+    with pytest.raises(ValueError, match='inputs'):
+        NNController(SE3, sc.error_function(), sc.gains, sc.nn, sc.dt, V0[..., :41])
