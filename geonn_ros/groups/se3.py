@@ -200,14 +200,15 @@ def Ad_inv_apply_into(g, src, dst):
     """dst = Ad_{g^-1} src for g a (3, 4) top block: [R^T w ; (-R^T p) x (R^T w) + R^T v]."""
     R = g[:, :3]
     p = g[:, 3]
-    ph = np.empty(3)
     for i in range(3):
         dst[i] = R[0, i] * src[0] + R[1, i] * src[1] + R[2, i] * src[2]
         dst[3 + i] = R[0, i] * src[3] + R[1, i] * src[4] + R[2, i] * src[5]
-        ph[i] = -(R[0, i] * p[0] + R[1, i] * p[1] + R[2, i] * p[2])
-    c0 = ph[1] * dst[2] - ph[2] * dst[1]
-    c1 = ph[2] * dst[0] - ph[0] * dst[2]
-    c2 = ph[0] * dst[1] - ph[1] * dst[0]
+    ph0 = -(R[0, 0] * p[0] + R[1, 0] * p[1] + R[2, 0] * p[2])      # -R^T p, without a heap temporary
+    ph1 = -(R[0, 1] * p[0] + R[1, 1] * p[1] + R[2, 1] * p[2])
+    ph2 = -(R[0, 2] * p[0] + R[1, 2] * p[1] + R[2, 2] * p[2])
+    c0 = ph1 * dst[2] - ph2 * dst[1]
+    c1 = ph2 * dst[0] - ph0 * dst[2]
+    c2 = ph0 * dst[1] - ph1 * dst[0]
     dst[3] += c0
     dst[4] += c1
     dst[5] += c2
