@@ -56,11 +56,6 @@ def njit(f):
     return numba.njit(cache=True, fastmath=False, nogil=True)(f) if HAVE_NUMBA else f
 
 
-def njit_inline(f):
-    """njit inlined into its callers at the numba IR level (small helpers called per element)."""
-    return numba.njit(cache=True, fastmath=False, nogil=True, inline='always')(f) if HAVE_NUMBA else f
-
-
 def njit_parallel(f):
     """njit with numba.prange spread over threads (a no-op without numba: prange is range)."""
     return numba.njit(cache=True, parallel=True, nogil=True)(f) if HAVE_NUMBA else f

@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .backend import PARALLEL_MIN_AGENTS, njit, njit_inline, njit_parallel, prange
+from .backend import PARALLEL_MIN_AGENTS, njit, njit_parallel, prange
 from .backend import announce_compile as _announce
 from .groups.se3 import (
     Ad_inv_apply_into,
@@ -349,7 +349,7 @@ class BodyParams(NamedTuple):
     fault_period: float
 
 
-@njit_inline
+@njit
 def _body(P, b):
     """The PlantParams record of body b."""
     return BodyParams(P.inertia_diag[b], P.inertia_osc[b], P.inertia_period, P.gravity, P.com[b], P.drag[b],
@@ -357,19 +357,19 @@ def _body(P, b):
                       P.fault_amp[b], P.fault_period)
 
 
-@njit_inline
+@njit
 def _inertia_shift(pb, t):
     """a sin(2 pi t / T_I): I(t) = I_0 + this (RigidBodyModel.inertia)."""
     return pb.inertia_osc * math.sin(TWO_PI * t / pb.inertia_period)
 
 
-@njit_inline
+@njit
 def _fault_level(pb, t):
     """e(t) = fault_base + fault_amp sin^2(2 pi t / T_f) (RigidBodyModel.efficiency)."""
     return pb.fault_base + pb.fault_amp * math.sin(TWO_PI * t / pb.fault_period) ** 2
 
 
-@njit_inline
+@njit
 def _efficiency(pb, t, e, i):
     """diag E(t)[i]: e on a faulted axis strictly after fault_start, else 1 (RigidBodyModel.efficiency)."""
     return e if (pb.fault_mask[i] and t > pb.fault_start) else 1.0
