@@ -108,6 +108,7 @@ def format_table(summary: dict) -> str:
 
 
 def main(argv=None):
+    from .backend import BackendError
     from .scenario import ConfigError
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv and argv[0] in NODE_COMMANDS and not {'-h', '--help'} & set(argv[1:2]):
@@ -116,7 +117,7 @@ def main(argv=None):
     try:
         args = parser.parse_args(argv)
         return int(args.func(args) or 0)
-    except (UsageError, ConfigError) as exc:
+    except (UsageError, ConfigError, BackendError) as exc:
         print(f'geonn-ros: error: {exc}' if not str(exc).startswith('geonn-ros') else f'{exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

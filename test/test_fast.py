@@ -240,3 +240,14 @@ def test_nn_input_size_from_one_place(sc):
     V0 = np.stack([sc.initial_V(i) for i in sc.agent_ids])
     with pytest.raises(ValueError, match='inputs'):
         NNController(SE3, sc.error_function(), sc.gains, sc.nn, sc.dt, V0[..., :41])
+
+
+def test_bad_backend_env_is_one_line_exit_2():
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, GEONN_ROS_BACKEND='fortran')
+    out = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', 'config/paper.yaml',
+                          '--duration', '0.01', '--quiet'], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 2 and 'Traceback' not in out.stderr
+    assert out.stderr.strip().count('\n') == 0 and 'GEONN_ROS_BACKEND' in out.stderr
