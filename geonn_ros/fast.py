@@ -357,28 +357,31 @@ def _body(P, b):
                       P.fault_amp[b], P.fault_period)
 
 
+# The time laws take scalars, not the record: they are called per axis, and a record passed by
+# value on every call costs (measured).
+
 @njit
-def _inertia_shift(pb, t):
+def _inertia_shift(inertia_osc, inertia_period, t):
     """a sin(2 pi t / T_I): I(t) = I_0 + this (RigidBodyModel.inertia)."""
-    return pb.inertia_osc * math.sin(TWO_PI * t / pb.inertia_period)
+    return inertia_osc * math.sin(TWO_PI * t / inertia_period)
 
 
 @njit
-def _fault_level(pb, t):
+def _fault_level(fault_base, fault_amp, fault_period, t):
     """e(t) = fault_base + fault_amp sin^2(2 pi t / T_f) (RigidBodyModel.efficiency)."""
-    return pb.fault_base + pb.fault_amp * math.sin(TWO_PI * t / pb.fault_period) ** 2
+    return fault_base + fault_amp * math.sin(TWO_PI * t / fault_period) ** 2
 
 
 @njit
-def _efficiency(pb, t, e, i):
+def _efficiency(faulted_axis, fault_start, t, e):
     """diag E(t)[i]: e on a faulted axis strictly after fault_start, else 1 (RigidBodyModel.efficiency)."""
-    return e if (pb.fault_mask[i] and t > pb.fault_start) else 1.0
+    return e if (faulted_axis and t > fault_start) else 1.0
 
 
 @njit
 def _accel(t, R, xi, u, pb, out):
     """RigidBodyModel.accel for one body (eq. agentdynamics); pb its BodyParams."""
-    s = _inertia_shift(pb, t)
+    s = _inertia_shift(pb.inertia_osc, pb.inertia_period, t)
     Id = np.empty(6)
     for i in range(6):
         Id[i] = pb.inertia_diag[i] + s
@@ -402,11 +405,11 @@ def _accel(t, R, xi, u, pb, out):
     wext[1] = com[2] * fg[0] - com[0] * fg[2]
     wext[2] = com[0] * fg[1] - com[1] * fg[0]
     wext[3:] = fg
-    e = _fault_level(pb, t)
+    e = _fault_level(pb.fault_base, pb.fault_amp, pb.fault_period, t)
     ds = math.sin(TWO_PI * t / pb.dist_period)
     drag = pb.drag
     for i in range(6):
-        E = _efficiency(pb, t, e, i)
+        E = _efficiency(pb.fault_mask[i], pb.fault_start, t, e)
         out[i] = (adT[i] + (wext[i] - drag * xi[i])) / Id[i] + pb.dist_amp[i] * ds + (E / Id[i]) * u[i]
 
 
@@ -515,12 +518,13 @@ def _model_control(t, g, xi, g_d, xi_d, dxi_d, u_out, accel_out, inertia_diag, i
         ad_apply_into(xi_tilde, xd, ad_x)                           # ad_{xi~} Ad_{g~^-1} xi_d
         _dpsi(g_tilde, law.chi, law.K, dps)
         Ax = law.A @ xi_tilde
-        s = _inertia_shift(pb, t)
-        e = _fault_level(pb, t)
+        s = _inertia_shift(pb.inertia_osc, pb.inertia_period, t)
+        e = _fault_level(pb.fault_base, pb.fault_amp, pb.fault_period, t)
         for i in range(6):
             tau = drift[i] + (ad_x[i] - dxd[i])
             v = -tau - Ax[i] - law.kp * dps[i]
-            u_out[b, i] = v / (_efficiency(pb, t, e, i) / (pb.inertia_diag[i] + s))   # u = B^-1 v, B = I^-1 E
+            E = _efficiency(pb.fault_mask[i], pb.fault_start, t, e)
+            u_out[b, i] = v / (E / (pb.inertia_diag[i] + s))            # u = B^-1 v, B = I^-1 E
         _accel(t, g[b, :3, :3], xi[b], u_out[b], pb, accel_out[b])
 
 
