@@ -12,6 +12,7 @@ Records (NamedTuples; the kernels read them by field name):
   NominalLaw    kp, A, A^-1 and the error function's chi, K
   NNRates       the learning rates of eqs. w3 / v3 / gradwg1 and the control period dt
   NNState       W, V, grad_W_g, g_star, xi_star, first: the controller's state, axis B
+  BodyParams    PlantParams of one body (row views and scalars), built once per body
 The compiled entry points take the records' fields splatted (``*P``) and rebuild the records
 inside: numba types a NamedTuple argument in Python on every call (~10 us each, measured).
 Call them through the Python wrappers (nn_step_se3, rkmk4_se3, model_control_se3), which take
@@ -456,8 +457,8 @@ def _rkmk4_body(t, h, substeps, g, xi, u, pb):
             xi[i] = xi[i] + hs / 6.0 * (a[0, i] + 2 * a[1, i] + 2 * a[2, i] + a[3, i])
 
 
-# The plant entry points spell PlantParams' fields as parameters: a star-args tuple costs ~10 us per
-# call more on this path (measured), the parameters are packed back into the record at once.
+# The plant entry points spell PlantParams' fields as parameters (star-args typing costs ~2 us a call
+# more than plain parameters, measured on 13 arguments); they are packed back into the record at once.
 
 @njit
 def rkmk4_serial(t, h, substeps, g, xi, u, inertia_diag, inertia_osc, inertia_period, gravity, com, drag, dist_amp,
