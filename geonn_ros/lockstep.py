@@ -140,7 +140,7 @@ class AgentCore:
             {k: v for k, v in vals.items() if math.isfinite(v)}
 
     def summary(self) -> dict:
-        """SPEC section 5 metrics of this agent plus its step counts."""
+        """docs/DESIGN.md section 8 metrics of this agent plus its step counts."""
         out = self.metrics.agents()[0] if self.metrics is not None else {'id': self.id}
         out.update(steps=self.steps, bad_input_steps=self.bad_input_steps)
         return out
