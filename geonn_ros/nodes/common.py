@@ -9,15 +9,19 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import sys
+import time
 from pathlib import Path
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy._rclpy_pybind11 import RCLError, RCLInvalidROSArgsError, UnknownROSArgsError
+from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from ..scenario import ConfigError, read_params_file, scenario_from_params
 
@@ -166,6 +170,34 @@ def duplicate_publishers(node, topics, seen: list) -> list:
     return new
 
 
+#: [s] at exit, how long a node waits for its reliable subscribers (the recorder above all) to
+#: acknowledge what it published: a process that exits with samples in flight loses them.
+FLUSH_TIMEOUT = 5.0
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM end the spin loop but leave the context up, so the node can still flush."""
+
+    def __init__(self):
+        self.requested = False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._set)
+
+    def _set(self, signum, frame) -> None:
+        self.requested = True
+
+
+def flush_publishers(node, timeout: float = FLUSH_TIMEOUT) -> bool:
+    """Wait until every matched reliable subscriber has acknowledged every sample; False on timeout."""
+    deadline = time.monotonic() + timeout
+    ok = True
+    for pub in list(node.publishers):
+        left = deadline - time.monotonic()
+        if left <= 0 or not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+            ok = False
+    return ok
+
+
 def run_node(node_factory, args=None, prog='node'):
     """The STYLE.md main(): init, build, spin until done or signalled, clean up.
 
@@ -174,7 +206,7 @@ def run_node(node_factory, args=None, prog='node'):
     """
     try:
         with _stderr_held(drop_on=(UnknownROSArgsError, RCLError, RCLInvalidROSArgsError)):
-            rclpy.init(args=args)
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except UnknownROSArgsError as exc:                    # e.g. `--ros-args -x` (not an RCLError)
         print(f'{prog}: error: unknown ROS arguments: {" ".join(_arg_list(exc))}', file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -184,6 +216,7 @@ def run_node(node_factory, args=None, prog='node'):
         return EXIT_BAD_INPUT
     node = None
     code = 0
+    stop = _StopFlag()                                    # a node may install its own handlers after this
     try:
         executor = make_executor()
         node = node_factory(executor)
@@ -191,9 +224,12 @@ def run_node(node_factory, args=None, prog='node'):
         done = getattr(node, 'done_future', None)
         # spin_once in a loop: EventsExecutor.spin() in these wheels never returns to Python, so
         # it would ignore SIGINT/SIGTERM; between spin_once calls the shutdown is seen at once.
-        while node.context.ok() and not (done is not None and done.done()):
+        while node.context.ok() and not stop.requested and not (done is not None and done.done()):
             executor.spin_once(timeout_sec=0.1)
         code = getattr(node, 'exit_code', 0)
+        if node.context.ok() and not flush_publishers(node):
+            node.get_logger().warning('exit: a subscriber did not acknowledge every sample '
+                                      f'within {FLUSH_TIMEOUT:.0f} s')
     except (ConfigError, ValueError) as exc:
         if not isinstance(exc, ConfigError) and 'parameter' not in str(exc):
             raise
