@@ -13,6 +13,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/config/stress', glob('config/stress/*.yaml')),   # `extends: ../paper.yaml`
     ],
     package_data={PACKAGE: ['data/*.yaml']},
     python_requires='>=3.10',

@@ -202,9 +202,23 @@ def flatten(d: dict, prefix: str = '') -> dict:
     return out
 
 
-def read_params_file(path) -> dict:
-    """The flat parameters of a ROS 2 params file: the `/**` section, then any other node sections
-    are ignored here (nodes read their own). A plain mapping without `ros__parameters` also works.
+def _deep_merge(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``: mappings merge key by key (recursively), anything else
+    (scalars, lists) in ``over`` replaces the value in ``base``."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_yaml_document(path, _chain=()) -> dict:
+    """The YAML mapping of a scenario file with its ``extends`` resolved.
+
+    A top-level key ``extends: <path>`` (relative to the directory of the file that names it)
+    makes the file a set of changes over another scenario file: the named file is read first
+    (its own ``extends`` too, cycles rejected) and this file's mapping is deep-merged over it
+    (mappings merge key by key, lists and scalars are replaced). ``extends`` is a file
+    directive, not a parameter: it is removed here and never reaches the parameters.
     """
     p = Path(path)
     if not p.is_file():
@@ -217,6 +231,26 @@ def read_params_file(path) -> dict:
         raise ConfigError(f'{path}: malformed YAML{line}') from None
     if not isinstance(doc, dict):
         raise ConfigError(f'{path}: expected a mapping at top level')
+    if 'extends' not in doc:
+        return doc
+    ext = doc.pop('extends')
+    if not isinstance(ext, str) or not ext.strip():
+        raise ConfigError(f'{path}: `extends` must be the path of a scenario file, got {ext!r}')
+    base_path = p.parent / ext
+    chain = (*_chain, p.resolve())
+    if base_path.resolve() in chain:
+        raise ConfigError(f'{path}: `extends: {ext}` makes a cycle')
+    if not base_path.is_file():
+        raise ConfigError(f'{path}: `extends` file not found: {ext} (looked for {base_path})')
+    return _deep_merge(read_yaml_document(base_path, chain), doc)
+
+
+def read_params_file(path) -> dict:
+    """The flat parameters of a ROS 2 params file: the `/**` section, then any other node sections
+    are ignored here (nodes read their own). A plain mapping without `ros__parameters` also works.
+    A top-level ``extends: <relative path>`` is resolved first (see :func:`read_yaml_document`).
+    """
+    doc = read_yaml_document(path)
     section = doc.get('/**', doc)
     if isinstance(section, dict) and 'ros__parameters' in section:
         section = section['ros__parameters']

@@ -19,6 +19,7 @@ from rclpy.parameter_client import AsyncParameterClient
 from test_graph import UP_TIMEOUT, Probe, expected_subscriptions
 
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
+from geonn_ros.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 COLCON = Path(sys.executable).parent / 'colcon'
@@ -68,6 +69,9 @@ def test_colcon_install_layout(workspace):
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'geonn_ros').is_file()
     assert (prefix / 'share' / 'geonn_ros' / 'package.xml').is_file()
     assert (prefix / 'share' / 'geonn_ros' / 'config' / 'paper.yaml').is_file()
+    stress = sorted(p.name for p in (prefix / 'share' / 'geonn_ros' / 'config' / 'stress').glob('*.yaml'))
+    assert stress and stress == sorted(p.name for p in (ROOT / 'config' / 'stress').glob('*.yaml'))
+    assert load_scenario(prefix / 'share' / 'geonn_ros' / 'config' / 'stress' / 'heavy.yaml').kp > 0  # extends resolves
     site = prefix / 'lib' / PYVER / 'site-packages'
     assert (site / 'geonn_ros' / 'nodes' / 'agent.py').is_file() and (site / 'msg_adapters').is_dir()
 
