@@ -123,11 +123,16 @@ def fmt_range(vals, digits=3):
 
 
 def bound_cell(ratios):
-    """'ok' if every ratio (value / bound) is <= 1, else the worst factor by which it is missed."""
+    """'ok' if every ratio (value / bound) is <= 1, else the worst factor by which it is missed.
+
+    A ratio None is a diverged seed, NaN a seed without figures (no settled window).
+    """
     if not ratios:
         return '—'
-    if any(r is None or not math.isfinite(r) for r in ratios):
+    if any(r is None for r in ratios):
         return 'miss (div)'
+    if any(math.isnan(r) for r in ratios):
+        return 'n/a'                                      # no settled window (duration <= settle_time)
     worst = max(ratios)
     return 'ok' if worst <= 1.0 else (f'{worst:.2g}x' if worst < 10 else f'{worst:.0f}x')
 
@@ -146,7 +151,7 @@ def acceptance(rows, key, oracle):
 
     def ratio(r, k, bound):
         w = r['worst']
-        return None if w['diverged'] or w[k] is None else w[k] / bound
+        return None if w['diverged'] else math.nan if w[k] is None else w[k] / bound
     mx = [ratio(r, 'pos_err_max_settled', BOUND_MAX) for r in runs]
     rms = [ratio(r, 'pos_err_rms_settled', BOUND_RMS) for r in runs]
     u = []
@@ -162,7 +167,8 @@ def case_order(case):
     return (case != 'paper', case)
 
 
-def print_table(runs, controllers, out=sys.stdout):
+def print_table(runs, controllers, out=None):
+    out = out or sys.stdout
     rows = group_rows(runs)
     oracle = {(r['case'], r['dt'], r['seed']): r for r in runs if r['bench_controller'] == 'oracle'}
     rank = {c: i for i, c in enumerate(controllers)}
