@@ -134,7 +134,7 @@ def bound_cell(ratios):
     if any(math.isnan(r) for r in ratios):
         return 'n/a'                                      # no settled window (duration <= settle_time)
     worst = max(ratios)
-    return 'ok' if worst <= 1.0 else (f'{worst:.2g}x' if worst < 10 else f'{worst:.0f}x')
+    return 'ok' if worst <= 1.0 else (f'{worst:.3g}x' if worst < 10 else f'{worst:.0f}x')
 
 
 def group_rows(runs):
