@@ -1,7 +1,9 @@
 """Scenarios are data: a YAML file in the ROS 2 params-file format (see config/paper.yaml).
 
 ``load_scenario(path)`` validates it into a :class:`Scenario`; every error is a
-:class:`ConfigError` whose message names the file and the parameter.
+:class:`ConfigError` whose message names the file and the parameter. A file may start with
+``extends: <relative path>`` and then hold only its changes over that file (config/stress/ does
+this over config/paper.yaml; see :func:`read_yaml_document`).
 """
 from __future__ import annotations
 
