@@ -243,7 +243,7 @@ def plot(runs, path):
                     else:
                         xs.append(key[2] * 1e3)
                         ys.append(max(r['worst'][k] for r in rs))
-                line, = axes[i].plot(xs, ys, 'o-', label=f'{ctrl} · {case}')
+                line, = axes[i].plot(xs, ys, 'o-', label=f'{ctrl} ({case} scenario)')
                 diverged[i] += [(x, line.get_color()) for x in xd]
     if not dts:
         print('bench_robust: no case with two or more control periods for paper/robust: no plot', file=sys.stderr)
