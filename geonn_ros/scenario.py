@@ -1,9 +1,9 @@
 """Scenarios are data: a YAML file in the ROS 2 params-file format (see config/paper.yaml).
 
 ``load_scenario(path)`` validates it into a :class:`Scenario`; every error is a
-:class:`ConfigError` whose message names the file and the parameter. A file may start with
-``extends: <relative path>`` and then hold only its changes over that file (config/stress/ does
-this over config/paper.yaml; see :func:`read_yaml_document`).
+:class:`ConfigError` whose message names the file and the parameter. A file may hold only its
+changes over another one, named by ``extends`` (config/stress/ does this over config/paper.yaml;
+see :func:`read_params_file`).
 """
 from __future__ import annotations
 
@@ -204,23 +204,15 @@ def flatten(d: dict, prefix: str = '') -> dict:
     return out
 
 
-def _deep_merge(base: dict, over: dict) -> dict:
-    """``over`` on top of ``base``: mappings merge key by key (recursively), anything else
-    (scalars, lists) in ``over`` replaces the value in ``base``."""
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
+def read_params_file(path, _chain=()) -> dict:
+    """The flat parameters of a ROS 2 params file: the `/**` section, then any other node sections
+    are ignored here (nodes read their own). A plain mapping without `ros__parameters` also works.
 
-
-def read_yaml_document(path, _chain=()) -> dict:
-    """The YAML mapping of a scenario file with its ``extends`` resolved.
-
-    A top-level key ``extends: <path>`` (relative to the directory of the file that names it)
-    makes the file a set of changes over another scenario file: the named file is read first
-    (its own ``extends`` too, cycles rejected) and this file's mapping is deep-merged over it
-    (mappings merge key by key, lists and scalars are replaced). ``extends`` is a file
-    directive, not a parameter: it is removed here and never reaches the parameters.
+    ``extends: <path>`` in that section (relative to the directory of the file that names it)
+    makes the file a set of changes over another scenario file: the named file's parameters are
+    read first (its own ``extends`` too; a cycle is an error) and this file's are merged over them
+    key by key, as a deep merge of the mappings (a list or scalar replaces the base's value whole).
+    ``extends`` names a file, not a parameter: it is not in the result.
     """
     p = Path(path)
     if not p.is_file():
@@ -233,32 +225,30 @@ def read_yaml_document(path, _chain=()) -> dict:
         raise ConfigError(f'{path}: malformed YAML{line}') from None
     if not isinstance(doc, dict):
         raise ConfigError(f'{path}: expected a mapping at top level')
-    if 'extends' not in doc:
-        return doc
-    ext = doc.pop('extends')
-    if not isinstance(ext, str) or not ext.strip():
-        raise ConfigError(f'{path}: `extends` must be the path of a scenario file, got {ext!r}')
-    base_path = p.parent / ext
-    chain = (*_chain, p.resolve())
-    if base_path.resolve() in chain:
-        raise ConfigError(f'{path}: `extends: {ext}` makes a cycle')
-    if not base_path.is_file():
-        raise ConfigError(f'{path}: `extends` file not found: {ext} (looked for {base_path})')
-    return _deep_merge(read_yaml_document(base_path, chain), doc)
-
-
-def read_params_file(path) -> dict:
-    """The flat parameters of a ROS 2 params file: the `/**` section, then any other node sections
-    are ignored here (nodes read their own). A plain mapping without `ros__parameters` also works.
-    A top-level ``extends: <relative path>`` is resolved first (see :func:`read_yaml_document`).
-    """
-    doc = read_yaml_document(path)
     section = doc.get('/**', doc)
     if isinstance(section, dict) and 'ros__parameters' in section:
         section = section['ros__parameters']
     if not isinstance(section, dict):
         raise ConfigError(f'{path}: `/**: ros__parameters:` must be a mapping')
-    return flatten(section)
+    flat = flatten(section)
+    return _extend(flat, p, _chain) if 'extends' in flat else flat
+
+
+def _extend(flat: dict, p: Path, chain) -> dict:
+    """``flat`` (the parameters of file p, with its `extends`) merged over the file it extends."""
+    ext = flat.pop('extends')
+    if not isinstance(ext, str) or not ext.strip():
+        raise ConfigError(f'{p}: `extends` must be the path of a scenario file, got {ext!r}')
+    base_path, chain = p.parent / ext, (*chain, p.resolve())
+    if base_path.resolve() in chain:
+        raise ConfigError(f'{p}: `extends: {ext}` makes a cycle')
+    if not base_path.is_file():
+        raise ConfigError(f'{p}: `extends` file not found: {ext} (looked for {base_path})')
+    base = read_params_file(base_path, chain)
+    for k in flat:                 # a key set here replaces the base's whole subtree and its parents' values
+        for b in [b for b in base if b.startswith(k + '.') or k.startswith(b + '.')]:
+            del base[b]
+    return {**base, **flat}
 
 
 def load_scenario(path) -> Scenario:

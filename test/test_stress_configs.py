@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geonn_ros.scenario import ConfigError, load_scenario, read_params_file, read_yaml_document
+from geonn_ros.scenario import ConfigError, load_scenario, read_params_file
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / 'config' / 'paper.yaml'
@@ -68,9 +68,6 @@ def test_stress_file_differs_from_paper_exactly_as_claimed(name):
     for k, v in claims.items():
         assert not _differs(flat[k], v), f'{name}: {k} = {flat[k]}, claimed {v}'
     assert changed or name == 'dt_1ms.yaml', f'{name} is paper.yaml'
-    # the node sections of paper.yaml come along through `extends`
-    doc, base = read_yaml_document(STRESS / name), read_yaml_document(PAPER)
-    assert {k: v for k, v in doc.items() if k != '/**'} == {k: v for k, v in base.items() if k != '/**'}
     sc = load_scenario(STRESS / name)                              # and it validates as a Scenario
     assert sc.agent_ids == list(AGENTS)
     assert sc.dt / sc.substeps <= 0.001 + 1e-15                    # plant step kept at <= 1 ms
@@ -99,6 +96,17 @@ def test_rotated_slots_are_rotations_of_the_paper_slots():
             np.testing.assert_array_equal(a.g0, b.g0)
 
 
+@pytest.mark.parametrize('name', sorted(CLAIMS))
+def test_stress_file_is_a_ros_params_file(name):
+    """rcl's own parser (rclpy.init parses --params-file) takes it: `extends` is a string parameter
+    there, and a node given the file gets its changes as overrides of the declared paper values."""
+    import rclpy
+    from rclpy.context import Context
+    ctx = Context()
+    rclpy.init(args=['stress', '--ros-args', '--params-file', str(STRESS / name)], context=ctx)
+    rclpy.shutdown(context=ctx)
+
+
 # --- the `extends` key ----------------------------------------------------------------------
 
 def _write(path: Path, text: str) -> Path:
@@ -109,13 +117,11 @@ def _write(path: Path, text: str) -> Path:
 
 def test_extends_deep_merges_mappings_and_replaces_lists(tmp_path):
     _write(tmp_path / 'base.yaml', '/**:\n  ros__parameters:\n    a: {x: 1, y: [1, 2, 3], z: {p: 1, q: 2}}\n'
-                                   '    b: 5\n/node:\n  ros__parameters:\n    n: 1\n')
-    _write(tmp_path / 'sub' / 'mid.yaml', 'extends: ../base.yaml\n/**:\n  ros__parameters:\n'
-                                          '    a: {y: [9], z: {q: 7}}\n')
-    top = _write(tmp_path / 'sub' / 'top.yaml', 'extends: mid.yaml\n/**:\n  ros__parameters:\n    b: 6\n')
-    assert read_params_file(top) == {'a.x': 1, 'a.y': [9], 'a.z.p': 1, 'a.z.q': 7, 'b': 6}
-    doc = read_yaml_document(top)
-    assert 'extends' not in doc and doc['/node'] == {'ros__parameters': {'n': 1}}
+                                   '    b: 5\n    c: {d: 1}\n    e: 2\n')
+    _write(tmp_path / 'sub' / 'mid.yaml', '/**:\n  ros__parameters:\n    extends: ../base.yaml\n'
+                                          '    a: {y: [9], z: {q: 7}}\n    c: 3\n')
+    top = _write(tmp_path / 'sub' / 'top.yaml', 'extends: mid.yaml\nb: 6\ne: {f: 4}\n')     # plain mapping too
+    assert read_params_file(top) == {'a.x': 1, 'a.y': [9], 'a.z.p': 1, 'a.z.q': 7, 'b': 6, 'c': 3, 'e.f': 4}
 
 
 @pytest.mark.parametrize('text, message', [
@@ -124,21 +130,21 @@ def test_extends_deep_merges_mappings_and_replaces_lists(tmp_path):
     ('extends: self.yaml\n', 'makes a cycle'),
 ])
 def test_extends_errors_name_the_file(tmp_path, text, message):
-    p = _write(tmp_path / 'self.yaml', text + '/**:\n  ros__parameters:\n    seed: 0\n')
+    p = _write(tmp_path / 'self.yaml', '/**:\n  ros__parameters:\n    seed: 0\n    ' + text)
     with pytest.raises(ConfigError) as exc:
         read_params_file(p)
     assert message in str(exc.value) and str(p) in str(exc.value) and '\n' not in str(exc.value)
 
 
 def test_extends_cycle_through_two_files(tmp_path):
-    _write(tmp_path / 'a.yaml', 'extends: b.yaml\n')
-    b = _write(tmp_path / 'b.yaml', 'extends: a.yaml\n')
+    _write(tmp_path / 'a.yaml', 'extends: b.yaml\nseed: 1\n')
+    b = _write(tmp_path / 'b.yaml', '/**:\n  ros__parameters:\n    extends: a.yaml\n')
     with pytest.raises(ConfigError, match='makes a cycle'):
         read_params_file(b)
 
 
 def test_cli_bad_extends_is_one_line_exit_2(tmp_path):
-    p = _write(tmp_path / 'bad.yaml', 'extends: missing.yaml\n')
+    p = _write(tmp_path / 'bad.yaml', '/**:\n  ros__parameters:\n    extends: missing.yaml\n')
     r = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', str(p), '--quiet'],
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and r.stderr.count('\n') == 1 and 'missing.yaml' in r.stderr, r.stderr
