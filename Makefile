@@ -4,9 +4,9 @@ VENV    ?= .venv
 VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
 OUT     ?= out
-# DDS stays on this host; every run gets its own domain unless the caller chose one.
+# DDS stays on this host. ROS_DOMAIN_ID: the caller's if set; else `geonn-ros run` and the test
+# session each lease a free one (domain_coordinator) and hold it while they run.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
-export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 90 + 10 )))
 
 .PHONY: setup run test bench clean
 

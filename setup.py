@@ -31,6 +31,7 @@ setup(
             'ros-jazzy-rosgraph-msgs',
             'ros-jazzy-diagnostic-msgs',
             'ros-jazzy-std-msgs',
+            'ros-jazzy-domain-coordinator',   # free ROS_DOMAIN_IDs, as the ROS 2 test tools take them
         ],
         'plot': ['matplotlib>=3.7'],
         # compiled kernels (geonn_ros/fast.py); the numpy code stays the reference without it

@@ -1,36 +1,91 @@
 """`geonn-ros run`: the node suite as separate processes (leader, plant, one agent per id).
 
-DDS stays on this host (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, a per-run ROS_DOMAIN_ID unless
-the caller set one). Runs ``--duration`` of sim time in lockstep on /clock (or ``--realtime``),
-then stops every process with SIGINT (SIGTERM, SIGKILL on deadlines) and, with ``--json``,
-prints the metrics in the `geonn-ros sim` schema, computed by the same code inside each agent.
+Runs ``--duration`` of sim time in lockstep on /clock (or ``--realtime``), then stops every
+process with SIGINT (SIGTERM, SIGKILL on deadlines) and, with ``--json``, prints the metrics in
+the `geonn-ros sim` schema, computed by the same code inside each agent. In order:
+
+1. Validate every input before any node starts: ``--timeout``, the node parameters (declared by
+   the run's own hidden node exactly as the nodes declare them: one table of ranges), ``--record``
+   (writable, not an existing file unless ``--overwrite``), ``--log-dir``.
+2. The domain: DDS stays on this host (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST). Without a
+   ROS_DOMAIN_ID from the caller, a free domain is leased with ``domain_coordinator`` (as the ROS 2
+   test tools do) and held for the whole run; the caller's ROS_DOMAIN_ID is leased too (refused if
+   another run holds it). Either way the domain must have no node that is not this run's: checked
+   before the first node starts and again, by name, once the graph is up and before the plant takes
+   step 0 (a domain with foreign nodes is refused; an automatic one is skipped for the next).
+3. Run. SIGTERM (and SIGHUP) stop the run like SIGINT: the nodes in order, the recorder last, so the
+   recording is finalized; exit status 130. Every node gets SIGTERM from the kernel if this process
+   dies, even by SIGKILL (launcher), so no node outlives its run. Progress (sim time, real-time
+   factor) goes to stderr.
+4. Judge. A lockstep run with any zero (timed-out) wrench, bad-input step, rejected wrench, lost
+   agent or duplicate publisher on the graph's topics is *degraded*: its metrics are not those of
+   `geonn-ros sim`. It says so on stderr with the counts, keeps its logs and exits with 3.
+
+Exit statuses: 0 clean, 1 failed (a node failed, the loop diverged, ``--timeout``), 2 bad input
+or a shared domain (nothing run), 3 degraded, 130 interrupted. Logs are deleted after a clean run
+unless ``--log-dir`` is given; whenever a message names a log directory, it is kept.
 """
 from __future__ import annotations
 
 import json
+import math
+import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
-from .ros.launcher import ProcessGroup, ros_env
+from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_env
 
 NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.agent',
                 'plant': 'geonn_ros.nodes.plant', 'recorder': 'geonn_ros.nodes.recorder'}
+
+
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
+AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped before giving up
+GRAPH_UP_TIMEOUT_S = 60.0         # [s] every node of the run discovered by name
+PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
+CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt'}
+
+
+class RunRefused(Exception):
+    """Bad input, or a domain that is not this run's own: one line, exit 2; nothing was run."""
+
+
+class RunFailed(Exception):
+    """The run could not finish (``--timeout``, a node lost at start-up): one line, exit 1.
+    A log directory named in the message is kept."""
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """SIGINT / SIGTERM / SIGHUP: every node was stopped (the recorder last)."""
+
+    def __init__(self, recorder_rc: int | None):
+        super().__init__('interrupted')
+        self.recorder_rc = recorder_rc
+
+
+def param_args(params: dict) -> list[str]:
+    """``-p name:=value`` for each parameter, as every node of the run gets them."""
+    out = []
+    for k, v in params.items():
+        if isinstance(v, bool):
+            v = 'true' if v else 'false'
+        elif isinstance(v, (list, tuple)):
+            v = '[' + ','.join(str(x) for x in v) + ']'
+        out += ['-p', f'{k}:={v}']
+    return out
 
 
 def node_argv(kind: str, params: dict, remap_name: str | None = None) -> list[str]:
     argv = [sys.executable, '-m', NODE_MODULES[kind], '--ros-args']
     if remap_name:
         argv += ['-r', f'__node:={remap_name}']
-    for k, v in params.items():
-        if isinstance(v, bool):
-            v = 'true' if v else 'false'
-        elif isinstance(v, (list, tuple)):
-            v = '[' + ','.join(str(x) for x in v) + ']'
-        argv += ['-p', f'{k}:={v}']
-    return argv
+    return argv + param_args(params)
 
 
 def yaml_string(text: str) -> str:
@@ -51,9 +106,9 @@ def start_recorder(group, record: str, common: dict, tmp: Path, run_info: dict, 
     while not ready.exists():
         rc = group['recorder'].poll()
         if rc is not None:
-            raise RuntimeError(f'the recorder exited with status {rc} before it was ready (logs: {group.log_dir})')
+            raise RunFailed(f'the recorder exited with status {rc} before it was ready (logs in {group.log_dir})')
         if time.monotonic() > deadline:
-            raise TimeoutError(f'the recorder was not ready within {timeout:.0f} s (logs: {group.log_dir})')
+            raise RunFailed(f'the recorder was not ready within {timeout:.0f} s (logs in {group.log_dir})')
         time.sleep(0.05)
 
 
@@ -89,99 +144,429 @@ def wait_recorder_matched(group, tmp: Path, topics: dict[str, int], timeout: flo
         except (OSError, ValueError, KeyError):
             pass
         if group['recorder'].poll() is not None:
-            raise RuntimeError(f'the recorder exited with status {group["recorder"].poll()} (logs: {group.log_dir})')
+            raise RunFailed(f'the recorder exited with status {group["recorder"].poll()} (logs in {group.log_dir})')
         time.sleep(0.05)
     print(f'geonn-ros run: warning: the recorder did not see every publisher within {timeout:.0f} s; '
           'the first messages may be missing from the recording', file=sys.stderr)
 
 
+# ---------------------------------------------------------------------------------- inputs
+
+def check_timeout(timeout: float | None, duration: float, realtime: bool) -> float:
+    """``--timeout`` [s wall] (default: generous for the mode); RunRefused if it cannot be right."""
+    if timeout is None:
+        return 120.0 + duration * (2.0 if realtime else 10.0)
+    if math.isnan(timeout) or timeout <= 0:
+        raise RunRefused(f'--timeout must be a positive number of wall seconds, got {timeout:g}')
+    if realtime and timeout < duration:
+        raise RunRefused(f'--timeout {timeout:g} s is shorter than --duration {duration:g} s: a --realtime run '
+                         'takes its duration in wall time, plus the start-up')
+    return timeout
+
+
+def check_writable_dir(path: Path, what: str) -> None:
+    """Create ``path`` (and parents) if needed and write a scratch file in it; RunRefused if not possible."""
+    if path.exists() and not path.is_dir():
+        raise RunRefused(f'{what}: {path} is not a directory')
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise RunRefused(f'{what}: cannot write in {path}: {exc.strerror or exc}') from None
+
+
+def check_record(record: str, overwrite: bool) -> Path:
+    """The recording's path; RunRefused for a directory, an existing file (unless ``overwrite``), no write access."""
+    if not str(record).strip():
+        raise RunRefused('--record needs a file name (FILE.mcap)')
+    path = Path(record).expanduser().resolve()
+    if path.is_dir():
+        raise RunRefused(f'--record {record} is a directory; give a file name (FILE.mcap)')
+    if path.exists() and not overwrite:
+        raise RunRefused(f'--record {record} exists; pass --overwrite to replace it')
+    check_writable_dir(path.parent, f'--record {record}')
+    return path
+
+
+def _requested_domain(domain_id) -> int | None:
+    if domain_id is None:
+        text = os.environ.get('ROS_DOMAIN_ID', '').strip()
+        if not text:
+            return None
+        try:
+            domain_id = int(text)
+        except ValueError:
+            raise RunRefused(f'ROS_DOMAIN_ID must be an integer in 0..232, got {text!r}') from None
+    if not 0 <= int(domain_id) <= 232:
+        raise RunRefused(f'ROS_DOMAIN_ID must be in 0..232, got {domain_id}')
+    return int(domain_id)
+
+
+def _refusal_for(exc, overrides: dict) -> RunRefused:
+    """A parameter the nodes would reject, named by the option it came from."""
+    msg = str(exc)
+    for key, value in overrides.items():
+        if f'`{key}`' in msg:
+            name = CLI_OPTIONS.get(key, f'parameter `{key}`')
+            detail = msg.split(': ', 1)[1] if msg.startswith('_geonn_run_') else msg
+            return RunRefused(f'{name} {value!r} is not accepted by the nodes: {detail}')
+    return RunRefused(msg.split(': ', 1)[1] if msg.startswith('_geonn_run_') else msg)
+
+
+def open_domain(domain_id: int | None, common: dict, overrides: dict):
+    """(lease, watch): a domain held for the run, with no node in it; the node parameters validated.
+
+    ``domain_id`` None: a free domain (domain_coordinator); one with foreign nodes is skipped.
+    Otherwise that domain, refused (RunRefused) if another run holds it or it has foreign nodes.
+    """
+    from .ros.graph_watch import GraphWatch
+    from .scenario import ConfigError
+    tried: list[int] = []
+    validated = False
+    for _ in range(AUTO_DOMAIN_TRIES if domain_id is None else 1):
+        try:
+            lease = DomainLease(domain_id, skip=tried)
+        except DomainBusy as exc:
+            raise RunRefused(f'{exc}; choose another ROS_DOMAIN_ID, or unset it for a free one') from None
+        except RuntimeError as exc:
+            raise RunRefused(str(exc)) from None
+        watch = None
+        try:
+            watch = GraphWatch(lease.domain_id, ['--ros-args', *param_args(common)])
+            if not validated:
+                try:
+                    watch.validate_scenario(common['config'])
+                except ConfigError as exc:
+                    raise _refusal_for(exc, overrides) from None
+                validated = True
+            watch.spin(DISCOVERY_WINDOW_S)
+            foreign = watch.foreign_nodes(Counter())
+        except BaseException:
+            if watch is not None:
+                watch.close()
+            lease.release()
+            raise
+        if not foreign:
+            return lease, watch
+        watch.close()
+        lease.release()
+        tried.append(lease.domain_id)
+        if domain_id is not None:
+            raise RunRefused(f'ROS_DOMAIN_ID={domain_id} has nodes that are not this run\'s ({_names(foreign)}); '
+                             'refusing to share the domain: stop them, choose another ROS_DOMAIN_ID, or unset it')
+    raise RunRefused(f'no free ROS domain: domains {tried} all have nodes of others (last seen: {_names(foreign)})')
+
+
+def _names(nodes: list[str], n: int = 5) -> str:
+    return ', '.join(nodes[:n]) + (f' and {len(nodes) - n} more' if len(nodes) > n else '')
+
+
+# ---------------------------------------------------------------------------------- verdict
+
+def degradation(plant: dict, agents: list[dict], duplicate_publishers: dict, realtime: bool) -> dict:
+    """What made the run degraded (empty: clean): kind -> {agent id / topic / node: count or True}.
+
+    Read from the plant's summary (``missed_steps``: zero wrenches after a timeout, lockstep
+    only; ``rejected_wrenches``), each agent's (``bad_input_steps``), the run's own publisher
+    check, and any ``degraded`` object the plant or an agent writes (its keys taken as they are:
+    a dict of counts, a list of names, a number or a flag of that node).
+    """
+    out: dict[str, dict] = {}
+
+    def add(kind, name, n):
+        if n is True or (isinstance(n, (int, float)) and not isinstance(n, bool) and n > 0):
+            entry = out.setdefault(kind, {})
+            old = entry.get(str(name), 0)
+            entry[str(name)] = n if old is True or n is True else max(old, n)
+    if not realtime:                                       # real time holds the last wrench: not a zero
+        for i, n in (plant.get('missed_steps') or {}).items():
+            add('zero_wrench_steps', i, n)
+    for i, n in (plant.get('rejected_wrenches') or {}).items():
+        add('rejected_wrenches', i, n)
+    for a in agents:
+        add('bad_input_steps', a.get('id'), a.get('bad_input_steps') or 0)
+    for topic, n in duplicate_publishers.items():
+        add('duplicate_publishers', topic, n)
+    for source, obj in [('plant', plant.get('degraded'))] + [(a.get('id'), a.get('degraded')) for a in agents]:
+        for kind, v in (obj or {}).items() if isinstance(obj, dict) else ():
+            if isinstance(v, dict):
+                for name, n in v.items():
+                    add(kind, name, n)
+            elif isinstance(v, (list, tuple)):
+                for name in v:
+                    add(kind, name, True)
+            else:
+                add(kind, source, v)
+    return out
+
+
+def describe_degradation(degraded: dict) -> str:
+    parts = []
+    for kind, entries in degraded.items():
+        items = ', '.join(name if n is True else f'{name}: {n:g}' for name, n in entries.items())
+        parts.append(f'{kind.replace("_", " ")} {{{items}}}')
+    return '; '.join(parts)
+
+
+# ---------------------------------------------------------------------------------- the run
+
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
-              progress=None, keep_logs: bool = False) -> dict:
-    """Start the graph, run it to the end, stop it; returns the summary dict (SPEC section 5 + extras)."""
+              progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None) -> dict:
+    """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict.
+
+    Raises RunRefused (bad input, a shared domain: nothing run), RunFailed (could not finish) or
+    RunInterrupted (SIGINT...). ``progress(state)`` is called about ten times a second with
+    ``{'wall_s', 'sim_t' (None before the first step), 'duration', 'realtime_factor'}``.
+    ``domain_id`` (default: the caller's ROS_DOMAIN_ID, else a free one).
+    """
+    overrides = dict(overrides or {})
+    t0 = time.monotonic()
+    timeout = check_timeout(timeout, scenario.duration, realtime)
+    if log_dir is not None:
+        if not str(log_dir).strip():
+            raise RunRefused('--log-dir needs a directory name')
+        log_dir = Path(log_dir).expanduser().resolve()
+    record_path = check_record(record, overwrite) if record else None
+    if log_dir is not None:
+        check_writable_dir(log_dir, f'--log-dir {log_dir}')
+    common = {'config': str(Path(config_path).resolve()), **overrides}
+    lease, watch = open_domain(_requested_domain(domain_id), common, overrides)
     tmp = Path(tempfile.mkdtemp(prefix='geonn_run_'))
-    logs = Path(log_dir) if log_dir else tmp / 'logs'
-    common = {'config': str(Path(config_path).resolve()), **(overrides or {})}
-    env = ros_env()
-    env.setdefault('PYTHONUNBUFFERED', '1')
+    logs = log_dir or tmp / 'logs'
+    keep = bool(keep_logs)
+    try:
+        summary = _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides,
+                       progress, lease, watch, t0)
+        keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'])
+        summary['logs'] = str(logs) if keep or log_dir else None
+        return summary
+    except (RunRefused, RunInterrupted):
+        raise                                              # their messages name no log directory
+    except BaseException:
+        keep = True                                        # a message may name the logs: keep them
+        raise
+    finally:
+        watch.close()
+        lease.release()
+        if not keep:
+            shutil.rmtree(tmp, ignore_errors=True)
+        elif log_dir is not None:
+            shutil.rmtree(tmp, ignore_errors=True)         # the logs (and summaries) are in log_dir
+
+
+def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides, progress, lease, watch,
+         t0) -> dict:
     ids = scenario.agent_ids
-    expected = scenario.duration * (2.0 if realtime else 10.0)
-    timeout = timeout if timeout is not None else 120.0 + expected
-    t0 = time.perf_counter()
-    failed = []
+    logs.mkdir(parents=True, exist_ok=True)
+    for stale in [logs / 'plant.json', *(logs / f'agent_{i}.json' for i in ids)]:
+        stale.unlink(missing_ok=True)                      # a reused --log-dir: never read an old summary
+    env = {**ros_env(lease.domain_id), LEASE_ENV: str(lease.domain_id)}
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    expected_nodes = Counter(['/leader', '/plant', *(f'/agent_{i}' for i in ids)] + (['/recorder'] if record_path
+                                                                                      else []))
+    expected_pubs = graph_topics(ids)
+    failed: list[str] = []
+    duplicates: dict[str, int] = {}
+    state = {'wall_s': 0.0, 'sim_t': None, 'duration': scenario.duration, 'realtime_factor': None}
+
+    def report(now):
+        if progress is not None:
+            state.update(wall_s=now - t0, sim_t=watch.sim_t, realtime_factor=watch.realtime_factor())
+            progress(state)
     rec_group = ProcessGroup(env=env, log_dir=logs)      # stopped after the rest: it drains last
     try:
         with rec_group, ProcessGroup(env=env, log_dir=logs) as group:
-            plant_params = {**common, 'realtime': realtime, 'summary_out': str(tmp / 'plant.json')}
-            if record:
+            plant_params = {**common, 'realtime': realtime, 'summary_out': str(logs / 'plant.json'),
+                            'start_file': str(tmp / 'start')}
+            if record_path is not None:
                 # The recorder must know every publisher before its first message (a volatile
                 # subscription misses what comes before): the plant takes step 0 only once the
                 # recorder has matched every publisher of the graph (the start file).
-                start_recorder(rec_group, record, common, tmp, {'controller': controller, 'realtime': realtime,
-                                                                'agent_ids': list(ids), 'overrides': overrides or {}})
-                plant_params['start_file'] = str(tmp / 'start')
+                start_recorder(rec_group, str(record_path), common, tmp,
+                               {'controller': controller, 'realtime': realtime, 'agent_ids': list(ids),
+                                'overrides': overrides, 'ros_domain_id': lease.domain_id})
             group.start('leader', node_argv('leader', common))
-            start_agents(group, common, controller, realtime, ids, tmp)
+            start_agents(group, common, controller, realtime, ids, logs)
             group.start('plant', node_argv('plant', plant_params))
-            if record:
-                wait_recorder_matched(rec_group, tmp, graph_topics(ids))
-                (tmp / 'start').touch()
-            deadline = time.monotonic() + timeout
-            while group['plant'].poll() is None:
+            # The plant also waits for the start file: every node of the run discovered by name,
+            # and none that is not ours, before step 0.
+            deadline = time.monotonic() + GRAPH_UP_TIMEOUT_S
+            while watch.missing_nodes(expected_nodes):
+                dead = {n: rc for g in (group, rec_group) for n, rc in g.poll().items() if rc is not None}
+                if dead:
+                    raise RunFailed(f'nodes exited during start-up: {dead} (logs in {logs})')
                 if time.monotonic() > deadline:
-                    raise TimeoutError(f'the run did not finish within {timeout:.0f} s (logs: {logs})')
-                dead = [n for n, rc in group.poll().items() if rc not in (None, 0) and n != 'plant']
+                    raise RunFailed(f'nodes {watch.missing_nodes(expected_nodes)} not discovered within '
+                                    f'{GRAPH_UP_TIMEOUT_S:.0f} s (logs in {logs})')
+                watch.spin(0.1)
+                report(time.monotonic())
+            foreign = watch.foreign_nodes(expected_nodes)
+            excess = watch.excess_publishers(expected_pubs)
+            if foreign or excess:
+                what = _names(foreign) if foreign else ', '.join(f'{t} ({n} publishers)' for t, n in excess.items())
+                raise RunRefused(f'ROS_DOMAIN_ID={lease.domain_id} has nodes or publishers that are not this run\'s '
+                                 f'({what}); stopped before the first step, refusing to share the domain')
+            if record_path is not None:
+                wait_recorder_matched(rec_group, tmp, graph_topics(ids))
+            watch.follow_sim_time(f'/plant/agent_{ids[0]}/truth')
+            (tmp / 'start').touch()
+            deadline = t0 + timeout
+            next_check = 0.0
+            while group['plant'].poll() is None:
+                now = time.monotonic()
+                if now > deadline:
+                    at = f'sim time {watch.sim_t:.3f} s' if watch.sim_t is not None else 'before the first step'
+                    rtf = watch.realtime_factor()
+                    need = f'; at {rtf:.2f}x real time the run needs about {scenario.duration / rtf:.0f} s more' \
+                        if rtf else ''
+                    raise RunFailed(f'gave up after --timeout {timeout:g} s of wall time at {at} of '
+                                    f'{scenario.duration:g} s{need}; nodes stopped, logs in {logs}')
+                dead = [n for g in (group, rec_group) for n, rc in g.poll().items() if rc not in (None, 0)
+                        and n != 'plant']
                 for n in dead:
                     if n not in failed:
                         failed.append(n)
-                if progress is not None:
-                    progress(time.perf_counter() - t0)
-                time.sleep(0.1)
+                if now >= next_check:
+                    for topic, n in watch.excess_publishers(expected_pubs).items():
+                        duplicates[topic] = max(duplicates.get(topic, 0), n)
+                    next_check = now + PUBLISHER_CHECK_S
+                watch.spin(0.1)
+                report(time.monotonic())
+            report(time.monotonic())
             codes = group.stop()
             codes.update(rec_group.stop())
-        for name, rc in codes.items():
-            if rc != 0 and name not in failed:
-                failed.append(name)
-        plant = json.loads((tmp / 'plant.json').read_text()) if (tmp / 'plant.json').exists() else {}
-        agents = []
-        for i in ids:
-            f = tmp / f'agent_{i}.json'
-            if f.exists():
-                a = json.loads(f.read_text())
-            else:
-                a = {'id': i, 'pos_err_max_settled': None, 'pos_err_rms_settled': None, 'rot_err_max_settled': None,
-                     'vel_err_rms_settled': None, 'u_max': None, 'diverged': None, 'missing': True}
-            a['missed_steps'] = plant.get('missed_steps', {}).get(str(i))
-            if i in plant.get('diverged', []):
-                a['diverged'] = True                     # the plant stopped the run on a non-finite state
-            agents.append(a)
-        wall = plant.get('wall_s') or (time.perf_counter() - t0)
-        return {'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
-                'wall_s': round(wall, 4), 'realtime_factor': round(plant['realtime_factor'], 3)
-                if plant.get('realtime_factor') else None, 'agents': agents,
-                'mode': plant.get('mode', 'realtime' if realtime else 'lockstep'),
-                'diverged_agents': plant.get('diverged', []),
-                'steps': plant.get('steps'), 'exit_codes': codes, 'failed': failed,
-                'logs': str(logs) if (failed or keep_logs) else None}
-    finally:
-        if not failed and not keep_logs and not log_dir:
-            shutil.rmtree(tmp, ignore_errors=True)
+    except KeyboardInterrupt:
+        raise RunInterrupted(rec_group.returncodes.get('recorder')) from None
+    for name, rc in codes.items():
+        if rc != 0 and name not in failed:
+            failed.append(name)
+    plant = _read_json(logs / 'plant.json')
+    agents = []
+    for i in ids:
+        a = _read_json(logs / f'agent_{i}.json')
+        if not a:
+            a = {'id': i, 'pos_err_max_settled': None, 'pos_err_rms_settled': None, 'rot_err_max_settled': None,
+                 'vel_err_rms_settled': None, 'u_max': None, 'diverged': None, 'missing': True}
+        a['missed_steps'] = plant.get('missed_steps', {}).get(str(i))
+        if i in plant.get('diverged', []):
+            a['diverged'] = True                     # the plant stopped the run on a non-finite state
+        agents.append(a)
+    wall = plant.get('wall_s') or (time.monotonic() - t0)
+    return {'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
+            'wall_s': round(wall, 4), 'realtime_factor': round(plant['realtime_factor'], 3)
+            if plant.get('realtime_factor') else None, 'agents': agents,
+            'mode': plant.get('mode', 'realtime' if realtime else 'lockstep'),
+            'diverged_agents': plant.get('diverged', []),
+            'steps': plant.get('steps'), 'exit_codes': codes, 'failed': failed,
+            'degraded': degradation(plant, agents, duplicates, realtime),
+            'missed_deadlines': sum((plant.get('missed_steps') or {}).values()) if realtime else 0,
+            'ros_domain_id': lease.domain_id, 'logs': None}
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+# ---------------------------------------------------------------------------------- CLI
+
+RUN_EPILOG = """\
+exit status: 0 clean; 1 failed (a node failed, the closed loop diverged, --timeout);
+2 bad input or a shared ROS domain (nothing was run); 3 degraded: a lockstep run that
+applied a zero (timed-out) wrench, had a bad-input step or a rejected wrench, lost an agent
+or saw a duplicate publisher on its topics (its metrics are not those of `geonn-ros sim`;
+the counts on stderr, the logs kept); 130 interrupted (SIGINT, SIGTERM, SIGHUP: every node
+stopped, the recording finalized).
+ROS_DOMAIN_ID: unset, a free domain is leased (domain_coordinator); set, it is used if no
+other run holds it. Either way a domain with nodes that are not this run's is refused."""
 
 
 def add_arguments(sub):
-    p = sub.add_parser('run', help='the node suite, every node its own process (lockstep on /clock)')
+    import argparse
+    p = sub.add_parser('run', help='the node suite, every node its own process (lockstep on /clock)',
+                       epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--config', required=True, help='scenario YAML (ROS params format)')
     p.add_argument('--controller', default='nn', choices=['nn', 'pd'])
     p.add_argument('--duration', type=float, help='simulated time [s] (default: the config)')
     p.add_argument('--seed', type=int, help='seed (default: the config)')
     p.add_argument('--dt', type=float, help='control period [s] (default: the config)')
-    p.add_argument('--record', metavar='FILE.mcap', help='record every topic to this MCAP file')
+    p.add_argument('--record', metavar='FILE.mcap', help='record every topic to this MCAP file (not an existing '
+                   'file unless --overwrite)')
+    p.add_argument('--overwrite', action='store_true', help='let --record replace an existing file')
     p.add_argument('--realtime', action='store_true', help='step on wall-clock time, agents on the latest state')
     p.add_argument('--json', action='store_true', help='print the metrics JSON object on stdout')
-    p.add_argument('--log-dir', help='keep node logs here')
-    p.add_argument('--timeout', type=float, help='give up after this many wall seconds')
-    p.add_argument('--quiet', action='store_true')
+    p.add_argument('--log-dir', help='keep node logs (and the nodes\' summaries) here')
+    p.add_argument('--timeout', type=float, help='give up after this many wall seconds, start-up included '
+                   '(default: 120 + 10 x duration; 120 + 2 x duration with --realtime)')
+    p.add_argument('--quiet', action='store_true', help='no progress on stderr')
     p.set_defaults(func=cmd_run)
+
+
+class _StopOnSignals:
+    """SIGTERM and SIGHUP stop the run as SIGINT does (KeyboardInterrupt, once; repeats are ignored
+    while the nodes stop). A signal the caller ignores (nohup, ``trap '' INT``) stays ignored."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+    def __init__(self):
+        self.received = None
+        self.old = {}
+
+    def _handler(self, signum, frame):
+        if self.received is None:
+            self.received = signal.Signals(signum).name
+            raise KeyboardInterrupt
+
+    def __enter__(self):
+        for sig in self.SIGNALS:
+            old = signal.getsignal(sig)
+            if old is not signal.SIG_IGN:
+                self.old[sig] = old
+                signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self.old.items():
+            signal.signal(sig, old)
+
+
+class _ProgressLine:
+    """``run: t = 12.30 / 30 s sim, 0.41x real time, 31 s wall`` on stderr: rewritten twice a second
+    on a terminal, a line every 15 s otherwise."""
+
+    def __init__(self, enabled: bool, stream=None):
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = hasattr(self.stream, 'isatty') and self.stream.isatty()
+        self.period = 0.5 if self.tty else 15.0
+        self.last = None
+        self.shown = False
+
+    def __call__(self, state):
+        if not self.enabled:
+            return
+        now = state['wall_s']
+        if self.last is not None and now - self.last < self.period or (not self.tty and now < self.period):
+            return
+        self.last = now
+        if state['sim_t'] is None:
+            text = f'run: starting the graph ({now:.0f} s wall)'
+        else:
+            rtf = state['realtime_factor']
+            text = (f'run: t = {state["sim_t"]:.2f} / {state["duration"]:g} s sim, '
+                    f'{f"{rtf:.2f}x" if rtf else "-"} real time, {now:.0f} s wall')
+        self.stream.write(('\r' + text.ljust(64)) if self.tty else text + '\n')
+        self.stream.flush()
+        self.shown = True
+
+    def end(self):
+        if self.enabled and self.tty and self.shown:
+            self.stream.write('\n')
+            self.stream.flush()
 
 
 def cmd_run(args):
@@ -195,27 +580,51 @@ def cmd_run(args):
         overrides['seed'] = int(sc.seed)
     if args.dt is not None:
         overrides['dt'] = sc.dt
-    tty = sys.stderr.isatty() and not args.quiet
-
-    def progress(elapsed):
-        if tty:
-            sys.stderr.write(f'\rrun: {elapsed:6.1f} s wall ')
-            sys.stderr.flush()
-    summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir, args.timeout,
-                        overrides, progress)
-    if tty:
-        sys.stderr.write('\n')
+    progress = _ProgressLine(enabled=not args.quiet)
+    with _StopOnSignals() as signals:
+        try:
+            summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
+                                args.timeout, overrides, progress, overwrite=args.overwrite)
+        except RunRefused as exc:
+            progress.end()
+            print(f'geonn-ros run: error: {exc}', file=sys.stderr)
+            return EXIT_BAD_INPUT
+        except RunFailed as exc:
+            progress.end()
+            print(f'geonn-ros run: error: {exc}', file=sys.stderr)
+            return EXIT_FAILURE
+        except RunInterrupted as exc:
+            progress.end()
+            rec = ''
+            if args.record:
+                rec = (f'; the recording {args.record} was finalized' if exc.recorder_rc == 0 else
+                       f'; the recorder exited with status {exc.recorder_rc}')
+            print(f'geonn-ros run: interrupted by {signals.received or "SIGINT"}: every node stopped{rec}',
+                  file=sys.stderr)
+            return EXIT_INTERRUPTED
+    progress.end()
+    code = EXIT_OK
     if summary['diverged_agents']:
         print(f"geonn-ros run: the closed loop diverged (agents {summary['diverged_agents']}) after "
-              f"{summary['steps']} steps; the plant stopped the run", file=sys.stderr)
+              f"{summary['steps']} steps; the plant stopped the run (logs in {summary['logs']})", file=sys.stderr)
+        code = EXIT_FAILURE
     elif summary['failed']:
         print(f"geonn-ros run: nodes failed: {', '.join(summary['failed'])} (exit codes {summary['exit_codes']}; "
               f"logs in {summary['logs']})", file=sys.stderr)
+        code = EXIT_FAILURE
+    if summary['degraded']:
+        print(f"geonn-ros run: degraded {summary['mode']} run, its metrics are not those of `geonn-ros sim`: "
+              f"{describe_degradation(summary['degraded'])}; logs kept in {summary['logs']}", file=sys.stderr)
+        code = code or EXIT_DEGRADED
+    if summary['missed_deadlines']:
+        print(f"geonn-ros run: {summary['missed_deadlines']} missed deadlines (a wrench late for its step; "
+              "the plant held the last one)", file=sys.stderr)
     out = {k: summary[k] for k in ('controller', 'duration', 'dt', 'seed', 'wall_s', 'realtime_factor', 'agents',
                                    'mode', 'steps')}
+    if summary['degraded']:
+        out['degraded'] = summary['degraded']
     if args.json:
         print(json.dumps(out))
     else:
         print(format_table(out))
-    return 1 if summary['failed'] else 0
-
+    return code

@@ -1,4 +1,5 @@
-"""ROS 2 side of geonn_ros: process supervision here; nodes import rclpy, this package does not."""
-from .launcher import ChildFailed, ProcessGroup, install_sigterm_exit, pick_domain_id, ros_env
+"""ROS 2 side of geonn_ros: process supervision and domain leases (``launcher``, no rclpy) and the run's
+own view of its domain (``graph_watch``, rclpy; imported only where used)."""
+from .launcher import ChildFailed, DomainBusy, DomainLease, ProcessGroup, install_sigterm_exit, ros_env
 
-__all__ = ['ChildFailed', 'ProcessGroup', 'install_sigterm_exit', 'pick_domain_id', 'ros_env']
+__all__ = ['ChildFailed', 'DomainBusy', 'DomainLease', 'ProcessGroup', 'install_sigterm_exit', 'ros_env']

@@ -5,12 +5,19 @@ reaches the child and anything it forked. :meth:`ProcessGroup.stop` escalates pe
 SIGINT, then SIGTERM, then SIGKILL, each on a deadline, and returns the exit codes. Used as a
 context manager a group always stops everything, also when the body raises.
 
+Children start with default signal dispositions and an empty signal mask, whatever the caller's
+(``nohup``, ``trap '' INT``), and get SIGTERM from the kernel when the process that started them
+dies, even by SIGKILL (``PR_SET_PDEATHSIG``; Linux), so no node outlives its supervisor.
+
 DDS stays on this host: :func:`ros_env` gives ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a
-``ROS_DOMAIN_ID``, and every child inherits the group's environment.
+``ROS_DOMAIN_ID``, and every child inherits the group's environment. A domain this project picks
+for itself is reserved with ``domain_coordinator`` (the ROS 2 test tools' lock: a TCP port bound
+per domain id) for as long as the lease is held; :class:`DomainLease`.
 """
 from __future__ import annotations
 
 import atexit
+import ctypes
 import os
 import signal
 import subprocess
@@ -23,25 +30,114 @@ from typing import IO, TYPE_CHECKING
 if TYPE_CHECKING:                         # typing.Self is Python >= 3.11; setup.py allows 3.10
     from typing import Self
 
-__all__ = ['ChildFailed', 'ProcessGroup', 'install_sigterm_exit', 'pick_domain_id', 'ros_env']
+__all__ = ['ChildFailed', 'DomainBusy', 'DomainLease', 'ProcessGroup', 'install_sigterm_exit', 'ros_env']
 
-DOMAIN_MIN, DOMAIN_MAX = 10, 99           # the ids this project picks for itself
 PIPE = 'pipe'                             # stdout/stderr value: a pipe readable from the parent
+#: set in a child's environment by a process that holds the lease of the child's ROS_DOMAIN_ID
+#: (value: that domain id), so that a ``geonn-ros run`` started below it may share the domain.
+LEASE_ENV = 'GEONN_ROS_DOMAIN_LEASE'
+
+# ------------------------------------------------------------------ domains
 
 
-def pick_domain_id(seed: int | None = None) -> int:
-    """A ROS domain id in 10..99 derived from ``seed`` (default: this process id)."""
-    seed = os.getpid() if seed is None else seed
-    return DOMAIN_MIN + seed % (DOMAIN_MAX - DOMAIN_MIN + 1)
+class DomainBusy(RuntimeError):
+    """The requested ROS domain is reserved by another process on this host."""
+
+    def __init__(self, domain_id: int, port: int):
+        super().__init__(f'ROS_DOMAIN_ID={domain_id} is in use by another run on this host (its domain_coordinator '
+                         f'lock, TCP port {port}, is taken)')
+        self.domain_id, self.port = domain_id, port
+
+
+_HELD: dict[int, int] = {}                # domain id -> number of leases of this process on it
+
+
+class DomainLease:
+    """A ROS domain id reserved on this host while the lease is held (``domain_coordinator``).
+
+    ``DomainLease()`` takes the first free domain (1..100, as launch_testing does);
+    ``DomainLease(d)`` takes domain ``d`` or raises :class:`DomainBusy`. A domain this process
+    already holds, or one an ancestor holds for it (``GEONN_ROS_DOMAIN_LEASE`` = ``d`` in the
+    environment), is shared, not refused. ``skip`` excludes ids from the automatic choice.
+    Release with :meth:`release` or a ``with`` block; the kernel releases it when the process dies.
+    """
+
+    def __init__(self, domain_id: int | None = None, skip=(), environ: dict | None = None):
+        import domain_coordinator
+        from domain_coordinator import impl
+        self._cm = None
+        self.inherited = False
+        environ = os.environ if environ is None else environ
+        if domain_id is not None:
+            domain_id = int(domain_id)
+            if not 0 <= domain_id <= 232:
+                raise ValueError(f'ROS_DOMAIN_ID must be in 0..232, got {domain_id}')
+            if domain_id in _HELD or environ.get(LEASE_ENV, '').strip() == str(domain_id):
+                self.inherited = domain_id not in _HELD
+                self.domain_id = domain_id
+                _HELD[domain_id] = _HELD.get(domain_id, 0) + 1
+                return
+            selector = _only(domain_id)
+        else:
+            selector = _skipping(set(skip) | set(_HELD))
+        cm = domain_coordinator.domain_id(selector=selector)
+        try:
+            self.domain_id = cm.__enter__()               # binds impl.PORT_BASE + id; tries 100 ids
+        except RuntimeError:
+            if domain_id is not None:
+                raise DomainBusy(domain_id, impl.PORT_BASE + domain_id) from None
+            raise RuntimeError('no free ROS domain id on this host (domain_coordinator: all 100 taken)') from None
+        self._cm = cm
+        _HELD[self.domain_id] = _HELD.get(self.domain_id, 0) + 1
+
+    @property
+    def env(self) -> dict[str, str]:
+        """What a child's environment needs: the domain id and the lease marker."""
+        return {'ROS_DOMAIN_ID': str(self.domain_id), LEASE_ENV: str(self.domain_id)}
+
+    def release(self) -> None:
+        if self.domain_id not in _HELD:
+            return
+        _HELD[self.domain_id] -= 1
+        if _HELD[self.domain_id] == 0:
+            del _HELD[self.domain_id]
+        if self._cm is not None:
+            cm, self._cm = self._cm, None
+            cm.__exit__(None, None, None)                 # never throw into the generator (it retries)
+
+    def __enter__(self) -> DomainLease:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _only(domain_id: int):
+    return lambda: domain_id
+
+
+def _skipping(skip: set[int]):
+    """domain_coordinator's order (1, 2, ..., 100), without ``skip``."""
+    order = [d for d in range(1, 101) if d not in skip] or [1]
+    state = {'i': 0}
+
+    def selector():
+        d = order[state['i'] % len(order)]
+        state['i'] += 1
+        return d
+    return selector
+
+
+_PROCESS_LEASE: list[DomainLease] = []     # the domain ros_env() chose for this process, held until exit
 
 
 def ros_env(domain_id: int | None = None, base: dict | None = None) -> dict[str, str]:
     """A copy of ``base`` (default ``os.environ``) that keeps DDS discovery on this host.
 
     ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``; ``ROS_DOMAIN_ID`` is ``domain_id`` if given,
-    else the caller's ``ROS_DOMAIN_ID`` if set, else :func:`pick_domain_id`. Removes
-    ``ROS_STATIC_PEERS`` (static peers are contacted whatever the range) and the deprecated
-    ``ROS_LOCALHOST_ONLY``.
+    else the caller's ``ROS_DOMAIN_ID`` if set, else a free domain leased for the rest of this
+    process (:class:`DomainLease`, one per process). Removes ``ROS_STATIC_PEERS`` (static peers
+    are contacted whatever the range) and the deprecated ``ROS_LOCALHOST_ONLY``.
     """
     env = dict(os.environ if base is None else base)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -49,12 +145,41 @@ def ros_env(domain_id: int | None = None, base: dict | None = None) -> dict[str,
     env.pop('ROS_LOCALHOST_ONLY', None)
     if domain_id is None:
         current = env.get('ROS_DOMAIN_ID', '').strip()
-        domain_id = int(current) if current else pick_domain_id()
+        if current:
+            domain_id = int(current)
+        else:
+            if not _PROCESS_LEASE:
+                _PROCESS_LEASE.append(DomainLease())
+            env.update(_PROCESS_LEASE[0].env)
+            domain_id = _PROCESS_LEASE[0].domain_id
     domain_id = int(domain_id)
     if not 0 <= domain_id <= 232:
         raise ValueError(f'ROS_DOMAIN_ID must be in 0..232, got {domain_id}')
     env['ROS_DOMAIN_ID'] = str(domain_id)
     return env
+
+
+# ------------------------------------------------------------------ children
+
+_PR_SET_PDEATHSIG = 1
+try:
+    _LIBC = ctypes.CDLL(None, use_errno=True)            # loaded here: nothing is loaded after fork
+    _PRCTL = _LIBC.prctl
+except (OSError, AttributeError):                         # not Linux: no parent-death signal
+    _PRCTL = None
+
+
+def _child_setup(parent_pid: int, death_signal: int | None):
+    """``preexec_fn``: default dispositions, empty mask, and die with the parent (runs after fork)."""
+    def setup():
+        signal.pthread_sigmask(signal.SIG_SETMASK, [])
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
+            signal.signal(sig, signal.SIG_DFL)
+        if death_signal is not None and _PRCTL is not None:
+            _PRCTL(_PR_SET_PDEATHSIG, int(death_signal), 0, 0, 0)
+            if os.getppid() != parent_pid:                # the parent died before prctl: follow it now
+                os.kill(os.getpid(), death_signal)
+    return setup
 
 
 class ChildFailed(RuntimeError):
@@ -123,13 +248,16 @@ class ProcessGroup:
 
     ``env`` (default :func:`ros_env`) and ``cwd`` apply to every child unless ``start`` overrides
     them. With ``log_dir``, output goes to ``<log_dir>/<name>.out`` and ``.err`` by default.
+    ``death_signal`` (default SIGTERM; None: none) is what each child gets when this process dies;
+    it is tied to the thread that starts the child, so start children from a long-lived thread.
     """
 
     def __init__(self, env: dict | None = None, log_dir: str | os.PathLike | None = None,
-                 cwd: str | os.PathLike | None = None):
+                 cwd: str | os.PathLike | None = None, death_signal: int | None = signal.SIGTERM):
         self.env = ros_env() if env is None else dict(env)
         self.log_dir = None if log_dir is None else Path(log_dir)
         self.cwd = cwd
+        self.death_signal = death_signal
         self.children: dict[str, Child] = {}
         self.returncodes: dict[str, int] = {}
         _LIVE_GROUPS.add(self)
@@ -167,7 +295,8 @@ class ProcessGroup:
         try:
             popen = subprocess.Popen([str(a) for a in argv], env=self.env if env is None else env,
                                      cwd=self.cwd if cwd is None else cwd, stdin=subprocess.DEVNULL,
-                                     stdout=out, stderr=err, start_new_session=True)
+                                     stdout=out, stderr=err, start_new_session=True,
+                                     preexec_fn=_child_setup(os.getpid(), self.death_signal))
         except BaseException:
             for f in files:
                 f.close()

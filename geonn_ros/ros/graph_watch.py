@@ -1,0 +1,127 @@
+"""The ``geonn-ros run`` process's own view of its ROS domain: one hidden rclpy node.
+
+- Validates the run's node parameters before any node starts, by declaring the scenario on
+  itself exactly as every node does (:func:`geonn_ros.nodes.common.declare_scenario`, the same
+  descriptors and ranges, the same ``--ros-args -p`` parsing), so a value the nodes would reject
+  is refused once, in one line.
+- Lists the nodes and counts the publishers in the domain: ``geonn-ros run`` refuses a domain
+  that has nodes which are not its own, and reports a publisher on its graph's topics that is
+  not one of its nodes (a duplicate) as a degraded run.
+- Follows the run's sim time for the progress line: the first agent's ground truth topic
+  (published every ``truth_every`` steps), best effort, keep last 1, so the plant never waits
+  for it and only the newest sample is taken when the run loop looks (twice a second).
+
+Its context has no signal handlers (the run process owns SIGINT/SIGTERM) and no rosout,
+parameter services or /clock subscription, so the plant's readiness counts never include it.
+"""
+from __future__ import annotations
+
+import os
+import time
+from collections import Counter
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import Float64MultiArray
+
+from ..nodes.common import declare_scenario
+
+#: hidden (leading underscore) like every ros2cli daemon; passive ros2cli daemons are not foreign
+PASSIVE_PREFIXES = ('_ros2cli_daemon',)
+LATEST_ONLY = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
+                         durability=DurabilityPolicy.VOLATILE)
+
+
+class GraphWatch:
+    """One hidden node in ``domain_id`` (DDS on this host); ``ros_args`` as a node would get them."""
+
+    def __init__(self, domain_id: int, ros_args: list[str] | None = None, name: str | None = None):
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'     # this process's participant too
+        os.environ.pop('ROS_STATIC_PEERS', None)
+        os.environ.pop('ROS_LOCALHOST_ONLY', None)
+        self.name = name or f'_geonn_run_{os.getpid()}'
+        self.context = Context()
+        rclpy.init(args=['geonn-ros-run', *(ros_args or [])], context=self.context, domain_id=int(domain_id),
+                   signal_handler_options=SignalHandlerOptions.NO)
+        try:
+            self.node = rclpy.create_node(self.name, context=self.context, enable_rosout=False,
+                                          start_parameter_services=False)
+            self.executor = SingleThreadedExecutor(context=self.context)
+            self.executor.add_node(self.node)
+        except BaseException:
+            rclpy.try_shutdown(context=self.context)
+            raise
+        self.sim_t = None                     # [s] newest sim time seen on the followed topic
+        self.first_seen = None                # (wall monotonic, sim t) of the first sample
+
+    def close(self) -> None:
+        try:
+            self.executor.shutdown(timeout_sec=1.0)
+            self.node.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=self.context)
+
+    def __enter__(self) -> GraphWatch:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ parameters
+    def validate_scenario(self, config_path: str):
+        """Declare the scenario as the nodes do; NodeConfigError (a ConfigError) names a rejected value."""
+        return declare_scenario(self.node, config_path)
+
+    # ------------------------------------------------------------ graph
+    def spin(self, seconds: float = 0.0) -> None:
+        """Serve discovery and the followed topic for ``seconds`` (at least one pass)."""
+        end = time.monotonic() + seconds
+        while True:
+            self.executor.spin_once(timeout_sec=min(0.05, max(0.0, end - time.monotonic())))
+            if time.monotonic() >= end:
+                return
+
+    def nodes(self) -> Counter:
+        """Counter of '/ns/name' of every other node in the domain (a name twice: two nodes)."""
+        found = Counter()
+        for name, ns in self.node.get_node_names_and_namespaces():
+            if name == self.name or name.startswith(PASSIVE_PREFIXES):
+                continue
+            found[(ns.rstrip('/') + '/' + name)] += 1
+        return found
+
+    def foreign_nodes(self, expected: Counter) -> list[str]:
+        """Nodes beyond ``expected`` ('/ns/name' -> count), sorted; a name once per extra node."""
+        return sorted((self.nodes() - expected).elements())
+
+    def missing_nodes(self, expected: Counter) -> list[str]:
+        return sorted((expected - self.nodes()).elements())
+
+    def excess_publishers(self, expected: dict[str, int]) -> dict[str, int]:
+        """topic -> publisher count, for the topics that have more than ``expected[topic]``."""
+        out = {}
+        for topic, n in expected.items():
+            count = self.node.count_publishers(topic)
+            if count > n:
+                out[topic] = count
+        return out
+
+    # ------------------------------------------------------------ sim time
+    def follow_sim_time(self, topic: str) -> None:
+        """Track ``data[0]`` (t [s]) of a Float64MultiArray topic (the plant's ground truth)."""
+        def cb(msg):
+            if msg.data:
+                self.sim_t = float(msg.data[0])
+                if self.first_seen is None:
+                    self.first_seen = (time.monotonic(), self.sim_t)
+        self.node.create_subscription(Float64MultiArray, topic, cb, LATEST_ONLY)
+
+    def realtime_factor(self) -> float | None:
+        """Sim seconds per wall second since the first sample, None before two samples."""
+        if self.first_seen is None or self.sim_t is None:
+            return None
+        wall = time.monotonic() - self.first_seen[0]
+        return (self.sim_t - self.first_seen[1]) / wall if wall > 0.5 else None
