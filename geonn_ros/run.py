@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import sys
@@ -206,12 +207,17 @@ def _requested_domain(domain_id) -> int | None:
 def _refusal_for(exc, overrides: dict) -> RunRefused:
     """A parameter the nodes would reject, named by the option it came from."""
     msg = str(exc)
+    detail = msg.split(': ', 1)[1] if msg.startswith('_geonn_run_') else msg
     for key, value in overrides.items():
         if f'`{key}`' in msg:
             name = CLI_OPTIONS.get(key, f'parameter `{key}`')
-            detail = msg.split(': ', 1)[1] if msg.startswith('_geonn_run_') else msg
-            return RunRefused(f'{name} {value!r} is not accepted by the nodes: {detail}')
-    return RunRefused(msg.split(': ', 1)[1] if msg.startswith('_geonn_run_') else msg)
+            shown = f'{value:g}' if isinstance(value, float) else value
+            rng = re.search(r'\(allowed range (\[[^]]*\])\)', msg)
+            if rng:
+                return RunRefused(f'{name} {shown} is outside the range the nodes accept, {rng.group(1)} '
+                                  f'(parameter `{key}`)')
+            return RunRefused(f'{name} {shown} is not accepted by the nodes: {detail}')
+    return RunRefused(detail)
 
 
 def open_domain(domain_id: int | None, common: dict, overrides: dict):

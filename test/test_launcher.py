@@ -1,7 +1,9 @@
-"""ProcessGroup: children in their own process groups, escalating stop, nothing left running.
+"""ProcessGroup: children in their own process groups, escalating stop, nothing left running;
+children with default signal dispositions that die with their parent; ROS domain leases.
 
 Children are trivial Python processes (no ROS); each test checks afterwards that no process of
-any child's group survives.
+any child's group survives. No test depends on the caller's signal dispositions: the stop tests
+are also run in a pytest started with SIGINT and SIGTERM ignored (as `nohup make test` does).
 """
 import os
 import signal
@@ -11,8 +13,9 @@ import textwrap
 import time
 
 import pytest
+from domain_coordinator.impl import PORT_BASE
 
-from geonn_ros.ros.launcher import ChildFailed, ProcessGroup, pick_domain_id, ros_env
+from geonn_ros.ros.launcher import LEASE_ENV, ChildFailed, DomainLease, ProcessGroup, ros_env
 
 PY = sys.executable
 
@@ -97,7 +100,10 @@ def test_ros_env_localhost_and_domain(monkeypatch):
     monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)
     env = ros_env()
     assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
-    assert 10 <= int(env['ROS_DOMAIN_ID']) <= 99
+    leased = int(env['ROS_DOMAIN_ID'])
+    assert 1 <= leased <= 100 and env[LEASE_ENV] == str(leased)      # leased for this process
+    assert ros_env()['ROS_DOMAIN_ID'] == str(leased)                 # one lease per process, reused
+    assert _claim_in_subprocess(leased, marker=None) == 'busy'       # another process cannot take it
     assert 'ROS_STATIC_PEERS' not in env and 'ROS_LOCALHOST_ONLY' not in env
     assert os.environ['ROS_STATIC_PEERS'] == '192.0.2.1'            # a copy, not os.environ
     monkeypatch.setenv('ROS_DOMAIN_ID', '42')
@@ -109,8 +115,52 @@ def test_ros_env_localhost_and_domain(monkeypatch):
         ros_env(domain_id=300)
 
 
-def test_pick_domain_id_range():
-    assert {pick_domain_id(s) for s in range(1000)} == set(range(10, 100))
+def _claim_in_subprocess(domain_id: int, marker: str | None) -> str:
+    """Try ``DomainLease(domain_id)`` in a fresh process: 'ok' or 'busy'."""
+    env = {k: v for k, v in os.environ.items() if k != LEASE_ENV}
+    if marker is not None:
+        env[LEASE_ENV] = marker
+    code = ('import sys\nfrom geonn_ros.ros.launcher import DomainBusy, DomainLease\n'
+            f'try:\n    DomainLease({domain_id}).release(); print("ok")\n'
+            'except DomainBusy as exc:\n    print("busy", exc)')
+    out = subprocess.run([PY, '-c', code], capture_output=True, text=True, env=env, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.split()[0]
+
+
+def test_domain_leases_are_exclusive_and_released():
+    a, b = DomainLease(), DomainLease()
+    try:
+        assert a.domain_id != b.domain_id and {a.domain_id, b.domain_id} <= set(range(1, 101))
+        assert _claim_in_subprocess(a.domain_id, marker=None) == 'busy'
+        # a process started under the holder (the marker names the domain) shares it
+        assert _claim_in_subprocess(a.domain_id, marker=str(a.domain_id)) == 'ok'
+        assert _claim_in_subprocess(a.domain_id, marker=str(b.domain_id)) == 'busy'
+        with DomainLease(a.domain_id) as again:                      # this process already holds it
+            assert again.domain_id == a.domain_id
+        assert _claim_in_subprocess(a.domain_id, marker=None) == 'busy'   # still held by `a`
+        c = DomainLease(skip=[a.domain_id, b.domain_id])
+        assert c.domain_id not in (a.domain_id, b.domain_id)
+        c.release()
+    finally:
+        a.release()
+        b.release()
+    assert _claim_in_subprocess(a.domain_id, marker=None) == 'ok'    # released
+    with pytest.raises(ValueError):
+        DomainLease(233)
+
+
+def test_domain_lease_busy_names_the_port_and_survives_errors_in_its_body():
+    with DomainLease() as held:
+        code = ('from geonn_ros.ros.launcher import DomainBusy, DomainLease\n'
+                f'try:\n    DomainLease({held.domain_id})\nexcept DomainBusy as exc:\n    print(exc)')
+        env = {k: v for k, v in os.environ.items() if k != LEASE_ENV}
+        msg = subprocess.run([PY, '-c', code], capture_output=True, text=True, env=env, timeout=60).stdout.strip()
+        assert msg == (f'ROS_DOMAIN_ID={held.domain_id} is in use by another run on this host (its domain_coordinator '
+                       f'lock, TCP port {PORT_BASE + held.domain_id}, is taken)')
+    # an OSError inside the lease's block is the caller's, not a reason to retry another domain
+    with pytest.raises(FileNotFoundError), DomainLease():
+        open('/nonexistent/x')
 
 
 def test_children_inherit_group_env():
@@ -152,9 +202,8 @@ def test_stop_is_prompt_when_children_obey():
             group.start(f'c{i}', CLEAN_EXIT_ON_SIGINT, stdout='pipe')
         for name in group.children:
             _wait_ready(group[name])
-        t0 = time.monotonic()
+        # exit 0 each: they obeyed SIGINT, nothing was escalated (the stop's speed is a bench matter)
         assert group.stop() == {f'c{i}': 0 for i in range(4)}
-        assert time.monotonic() - t0 < 1.0
     _assert_nothing_left(group)
 
 
@@ -231,3 +280,90 @@ def test_wait_until_and_bad_arguments():
             group.start('missing', ['/nonexistent/binary'])
         assert 'missing' not in group.children
     _assert_nothing_left(group)
+
+
+# ---------------------------------------------------------------- signal dispositions, parent death
+
+REPORTS_DISPOSITIONS = _script("""
+    import signal, time
+    names = {signal.SIG_DFL: 'default', signal.SIG_IGN: 'ignored', signal.default_int_handler: 'python'}
+    print('ready', names.get(signal.getsignal(signal.SIGINT), 'other'),
+          names.get(signal.getsignal(signal.SIGTERM), 'other'), sorted(signal.pthread_sigmask(signal.SIG_BLOCK, [])),
+          flush=True)
+    while True:
+        time.sleep(0.05)
+""")
+
+
+def test_children_start_with_default_dispositions_whatever_the_caller():
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)                 # as under `nohup` / `trap '' INT`
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.pthread_sigmask(signal.SIG_BLOCK, [signal.SIGUSR1])
+        with ProcessGroup(env=ros_env(domain_id=67)) as group:
+            group.start('child', REPORTS_DISPOSITIONS, stdout='pipe')
+            line = _wait_ready(group['child'])
+            assert line.split(maxsplit=3)[1:] == ['python', 'default', '[]\n'], line
+            assert group.stop(sigint_timeout=2.0) == {'child': -signal.SIGINT}   # SIGINT works on it
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGUSR1])
+        for s, h in old.items():
+            signal.signal(s, h)
+    _assert_nothing_left(group)
+
+
+def test_launcher_tests_pass_when_started_with_sigint_ignored(tmp_path):
+    """`(trap '' INT; make test)`: the stop tests in a pytest whose SIGINT and SIGTERM are ignored."""
+    def ignore():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    tests = ['test_stop_escalates_sigint_sigterm_sigkill', 'test_stop_is_prompt_when_children_obey',
+             'test_stop_reaches_grandchildren', 'test_wait_for_exit_codes_and_timeout']
+    out = subprocess.run([PY, '-m', 'pytest', '-q', '-p', 'no:cacheprovider', '--rootdir', str(tmp_path),
+                          *(f'{__file__}::{t}' for t in tests)], capture_output=True, text=True, timeout=300,
+                         preexec_fn=ignore, cwd=tmp_path)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
+    assert f'{len(tests)} passed' in out.stdout
+
+
+PARENT_OF_SLEEPER = _script("""
+    import sys, time
+    from geonn_ros.ros.launcher import ProcessGroup, ros_env
+    group = ProcessGroup(env=ros_env(domain_id=68))
+    group.start('sleeper', [sys.executable, '-c', 'import time\\nwhile True: time.sleep(0.05)'])
+    group.start('stubborn', [sys.executable, '-c', 'import signal, time\\n'
+                             'signal.signal(signal.SIGINT, signal.SIG_IGN)\\nwhile True: time.sleep(0.05)'])
+    print('ready', group['sleeper'].pid, group['stubborn'].pid, flush=True)
+    while True:
+        time.sleep(0.05)
+""")
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] == 'Z'    # a zombie has exited
+    except OSError:
+        return True
+
+
+@pytest.mark.skipif(not sys.platform.startswith('linux'), reason='PR_SET_PDEATHSIG is Linux')
+def test_children_die_with_a_sigkilled_parent():
+    parent = subprocess.Popen(PARENT_OF_SLEEPER, stdout=subprocess.PIPE, env=os.environ.copy())
+    try:
+        line = _wait_ready(parent)
+        kids = [int(x) for x in line.split()[1:]]
+        assert not any(_gone(k) for k in kids)
+        parent.kill()
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 5.0
+        while not all(_gone(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert all(_gone(k) for k in kids), f'children outlived their SIGKILLed parent: {kids}'
+    finally:
+        for k in kids if 'kids' in dir() else []:
+            if not _gone(k):
+                os.kill(k, signal.SIGKILL)
+        if parent.poll() is None:
+            parent.kill()

@@ -1,0 +1,423 @@
+"""`geonn-ros run` under faults (launch_testing style: the real CLI, real node processes).
+
+- SIGTERM / SIGKILL of `run` mid-run: no node survives it, the recording is finalized.
+- ROS domains: two runs in one domain at once, a foreign node in the domain: refused (exit 2).
+- Degraded lockstep (a leader stopped past the wrench timeout, a rogue NaN pose publisher):
+  exit 3, the counts on stderr, the logs kept where the message says.
+- The one-line contract: every bad input refused in one line (exit 2) before any node starts.
+
+Every `run` here is started without a ROS_DOMAIN_ID (it leases its own) unless the test is about
+the domain; the `runs` fixture kills, by PID, whatever a test left running (the run and its nodes).
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+
+from geonn_ros.bag import BagReader, BagTruncatedWarning
+from geonn_ros.ros.launcher import LEASE_ENV, DomainLease
+from geonn_ros.run import _ProgressLine, degradation, describe_degradation
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / 'config' / 'paper.yaml'
+CLI = [sys.executable, '-m', 'geonn_ros.cli', 'run', '--config', str(CONFIG)]
+UP_TIMEOUT = 90.0                       # [s] wall: six processes importing on 2 loaded vCPUs
+
+
+def run_env(domain: int | None = None) -> dict:
+    """The test session's environment without its domain (the run leases one) or with ``domain``."""
+    env = {k: v for k, v in os.environ.items() if k not in ('ROS_DOMAIN_ID', LEASE_ENV)}
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if domain is not None:
+        env['ROS_DOMAIN_ID'] = str(domain)
+    return env
+
+
+def free_domain() -> int:
+    """A domain no one holds now (taken and given back: the runs under test lease it themselves)."""
+    with DomainLease() as lease:
+        return lease.domain_id
+
+
+class Run:
+    """One `geonn-ros run` subprocess; stdout/stderr to files; its nodes found through /proc."""
+
+    def __init__(self, tmp: Path, name: str, args, env: dict):
+        self.out, self.err = tmp / f'{name}.out', tmp / f'{name}.err'
+        with open(self.out, 'wb') as out, open(self.err, 'wb') as err:
+            self.popen = subprocess.Popen(CLI + [str(a) for a in args], stdout=out, stderr=err, env=env,
+                                          stdin=subprocess.DEVNULL, cwd=ROOT)
+        self.seen: set[int] = set()
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def children(self) -> dict[int, str]:
+        """pid -> command line of each live child of the run."""
+        kids = {}
+        try:
+            tasks = os.listdir(f'/proc/{self.pid}/task')
+        except OSError:
+            return kids
+        for t in tasks:
+            try:
+                pids = open(f'/proc/{self.pid}/task/{t}/children').read().split()
+            except OSError:
+                continue
+            for p in map(int, pids):
+                try:
+                    kids[p] = open(f'/proc/{p}/cmdline', 'rb').read().replace(b'\0', b' ').decode()
+                except OSError:
+                    pass
+        self.seen |= set(kids)
+        return kids
+
+    def wait_nodes(self, n: int, timeout: float = UP_TIMEOUT) -> dict[int, str]:
+        deadline = time.monotonic() + timeout
+        while True:
+            kids = {p: c for p, c in self.children().items() if 'geonn_ros.nodes.' in c}
+            if len(kids) >= n:
+                return kids
+            assert self.popen.poll() is None, f'run exited with {self.popen.returncode}: {self.stderr()}'
+            assert time.monotonic() < deadline, f'only {len(kids)} of {n} nodes after {timeout} s'
+            time.sleep(0.05)
+
+    def logs(self, timeout: float = UP_TIMEOUT) -> Path:
+        """The run's log directory, from the plant's command line (summary_out:=<logs>/plant.json)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for cmd in self.children().values():
+                if 'geonn_ros.nodes.plant' in cmd:
+                    arg = next(a for a in cmd.split() if a.startswith('summary_out:='))
+                    return Path(arg.split(':=', 1)[1]).parent
+            assert self.popen.poll() is None, self.stderr()
+            time.sleep(0.05)
+        raise AssertionError('no plant started')
+
+    def wait_stepping(self, timeout: float = UP_TIMEOUT) -> Path:
+        """Until the plant logged 'graph up' (it takes step 0 right after); returns the log directory."""
+        logs = self.logs()
+        deadline = time.monotonic() + timeout
+        while 'graph up' not in _read(logs / 'plant.err'):
+            assert self.popen.poll() is None, self.stderr()
+            assert time.monotonic() < deadline, f'the plant did not start stepping: {_read(logs / "plant.err")}'
+            time.sleep(0.05)
+        return logs
+
+    def domain(self) -> int:
+        kid = next(iter(self.wait_nodes(1)))
+        env = open(f'/proc/{kid}/environ', 'rb').read().split(b'\0')
+        return int(next(e for e in env if e.startswith(b'ROS_DOMAIN_ID=')).split(b'=', 1)[1])
+
+    def wait(self, timeout: float = 300.0) -> int:
+        return self.popen.wait(timeout=timeout)
+
+    def stderr(self) -> str:
+        return _read(self.err)
+
+    def stdout(self) -> str:
+        return _read(self.out)
+
+    def kill_all(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.kill()
+            self.popen.wait(10)
+        for p in self.seen:
+            if alive(p):
+                os.kill(p, signal.SIGKILL)
+
+
+def _read(path: Path) -> str:
+    try:
+        return path.read_text(errors='replace')
+    except OSError:
+        return ''
+
+
+def alive(pid: int) -> bool:
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except OSError:
+        return False
+
+
+def error_lines(text: str) -> list[str]:
+    """stderr without the progress lines."""
+    return [ln for ln in text.splitlines() if ln.strip() and not ln.startswith('run: ')]
+
+
+@pytest.fixture
+def runs(tmp_path):
+    started: list[Run] = []
+
+    def start(args, env=None, name=None):
+        r = Run(tmp_path, name or f'run{len(started)}', args, env or run_env())
+        started.append(r)
+        return r
+    yield start
+    for r in started:
+        r.kill_all()
+
+
+# ----------------------------------------------------------------------------------------------
+# 9.1: SIGTERM stops the run in order; SIGKILL leaves no node; the recording reads
+
+@pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGKILL], ids=['SIGTERM', 'SIGKILL'])
+def test_stopping_run_leaves_no_node_and_a_finalized_recording(sig, runs, tmp_path):
+    bag = tmp_path / 'stopped.mcap'
+    run = runs(['--duration', 60, '--record', bag, '--json'])
+    kids = run.wait_nodes(6)                                   # recorder, leader, 3 agents, plant
+    run.wait_stepping()
+    deadline = time.monotonic() + UP_TIMEOUT
+    while not bag.exists() or bag.stat().st_size < 200_000:    # some steps recorded (flushed each 1 s)
+        assert time.monotonic() < deadline and run.popen.poll() is None, run.stderr()
+        time.sleep(0.1)
+    run.children()
+    os.kill(run.pid, sig)
+    rc = run.wait(60)
+    deadline = time.monotonic() + 15.0
+    while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    left = {p: kids.get(p, '?') for p in run.seen if alive(p)}
+    assert not left, f'nodes outlived `run` ({sig.name}): {left}'
+    if sig == signal.SIGTERM:
+        assert rc == 130, run.stderr()
+        lines = error_lines(run.stderr())
+        assert lines == [f'geonn-ros run: interrupted by SIGTERM: every node stopped; the recording {bag} '
+                         'was finalized'], run.stderr()
+    else:
+        assert rc == -signal.SIGKILL
+    with warnings.catch_warnings():
+        warnings.simplefilter('error', BagTruncatedWarning)    # finalized: summary and footer written
+        reader = BagReader(bag)
+    counts = reader.message_counts()
+    assert counts['/clock'] > 100 and counts['/agent_1/wrench'] > 100, counts
+
+
+# ----------------------------------------------------------------------------------------------
+# 9.2: one domain, one run
+
+def test_two_runs_in_one_domain_at_once_one_is_refused(runs):
+    domain = free_domain()
+    env = run_env(domain)
+    a = runs(['--duration', 0.3, '--json', '--quiet'], env, 'a')
+    b = runs(['--duration', 0.3, '--json', '--quiet'], env, 'b')
+    codes = {'a': a.wait(), 'b': b.wait()}
+    assert sorted(codes.values()) == [0, 2], (codes, a.stderr(), b.stderr())
+    ok, refused = (a, b) if codes['a'] == 0 else (b, a)
+    lines = error_lines(refused.stderr())
+    assert len(lines) == 1 and f'ROS_DOMAIN_ID={domain}' in lines[0], refused.stderr()
+    assert 'Traceback' not in refused.stderr() and refused.stdout() == ''
+    out = json.loads(ok.stdout())
+    assert out['steps'] == 300 and 'degraded' not in out, ok.stderr()
+    assert all(x['missed_steps'] == 0 and x['bad_input_steps'] == 0 for x in out['agents'])
+    assert error_lines(ok.stderr()) == [], ok.stderr()
+
+
+class Intruder:
+    """A plain rclpy node in ``domain`` that is not part of any run (its own context)."""
+
+    def __init__(self, domain: int, name: str = 'intruder'):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.signals import SignalHandlerOptions
+        self.rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(name, context=self.context, enable_rosout=False,
+                                      start_parameter_services=False)
+
+    def close(self):
+        self.node.destroy_node()
+        self.rclpy.try_shutdown(context=self.context)
+
+
+def test_a_domain_with_a_foreign_node_is_refused(runs):
+    domain = free_domain()
+    intruder = Intruder(domain)
+    try:
+        r = runs(['--duration', 0.2, '--json', '--quiet'], run_env(domain))
+        assert r.wait() == 2, r.stderr()
+        lines = error_lines(r.stderr())
+        assert len(lines) == 1 and '/intruder' in lines[0] and f'ROS_DOMAIN_ID={domain}' in lines[0], r.stderr()
+        assert r.seen == set() or not any('geonn_ros.nodes' in c for c in r.children().values())
+    finally:
+        intruder.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# 9.3: a degraded lockstep run says so, keeps its logs, exits 3
+
+def test_a_stopped_leader_degrades_the_run(runs):
+    run = runs(['--duration', 1.5, '--json', '--quiet'])
+    kids = run.wait_nodes(5)
+    logs = run.wait_stepping()
+    leader = next(p for p, c in kids.items() if 'geonn_ros.nodes.leader' in c)
+    os.kill(leader, signal.SIGSTOP)
+    try:
+        time.sleep(3.0)                                       # > the plant's wrench_timeout (2 s)
+    finally:
+        os.kill(leader, signal.SIGCONT)
+    assert run.wait() == 3, run.stderr()
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and lines[0].startswith('geonn-ros run: degraded lockstep run'), run.stderr()
+    assert 'zero wrench steps {1: ' in lines[0] and f'logs kept in {logs}' in lines[0], lines
+    assert (logs / 'plant.err').exists() and 'no wrench from agents' in _read(logs / 'plant.err')
+    out = json.loads(run.stdout())
+    assert out['degraded']['zero_wrench_steps']['1'] >= 1
+    assert all(x['missed_steps'] >= 1 for x in out['agents'])
+
+
+def test_a_rogue_nan_pose_publisher_degrades_the_run(runs):
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
+
+    from geonn_ros.nodes.common import LOCKSTEP_QOS
+    run = runs(['--duration', 2.0, '--json', '--quiet'])
+    domain = run.domain()
+    run.wait_stepping()
+    rogue = Intruder(domain, 'rogue')
+    try:
+        pub = rogue.node.create_publisher(PoseStamped, '/agent_1/pose', LOCKSTEP_QOS)
+        msg = PoseStamped()
+        msg.pose.position.x = math.nan
+        msg.pose.orientation.w = 1.0
+
+        def on_clock(c):                                       # a NaN pose for this step and the next
+            for dt_ns in (0, 1_000_000):
+                ns = c.clock.sec * 1_000_000_000 + c.clock.nanosec + dt_ns
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
+                pub.publish(msg)
+        rogue.node.create_subscription(Clock, '/clock', on_clock, LOCKSTEP_QOS)
+        executor = SingleThreadedExecutor(context=rogue.context)
+        executor.add_node(rogue.node)
+        end = time.monotonic() + 4.0                           # > 1 s: the run checks publishers each second
+        while time.monotonic() < end and run.popen.poll() is None:
+            executor.spin_once(timeout_sec=0.05)
+        executor.shutdown(timeout_sec=1.0)
+    finally:
+        rogue.close()
+    assert run.wait() == 3, run.stderr()
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and 'degraded lockstep run' in lines[0], run.stderr()
+    assert 'duplicate publishers {/agent_1/pose: 2}' in lines[0], lines
+    assert Path(lines[0].rsplit('logs kept in ', 1)[1]).is_dir()
+    out = json.loads(run.stdout())
+    assert out['degraded']['duplicate_publishers'] == {'/agent_1/pose': 2}
+
+
+def test_gave_up_after_timeout_names_kept_logs(runs):
+    run = runs(['--duration', 5, '--timeout', 3, '--json', '--quiet'])
+    assert run.wait() == 1, run.stderr()
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: gave up after --timeout 3 s'), lines
+    logs = Path(lines[0].rsplit('logs in ', 1)[1])
+    assert logs.is_dir() and (logs / 'plant.err').exists(), lines       # named, so kept
+    deadline = time.monotonic() + 15.0
+    while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [p for p in run.seen if alive(p)]
+
+
+# ----------------------------------------------------------------------------------------------
+# one line, exit 2, before any node starts
+
+BAD_INPUT = [  # (id, argv with {tmp} {existing} {file} filled in, what the one line must say)
+    ('timeout-negative', ['--timeout', '-5'], '--timeout must be a positive number'),
+    ('timeout-nan', ['--timeout', 'nan'], '--timeout must be a positive number'),
+    ('realtime-timeout-below-duration', ['--realtime', '--duration', '5', '--timeout', '3'], 'shorter than --duration'),
+    ('record-a-directory', ['--record', '{tmp}'], 'is a directory'),
+    ('record-existing-file', ['--record', '{existing}'], 'exists; pass --overwrite'),
+    ('record-unwritable-dir', ['--record', '/proc/geonn_x.mcap'], 'cannot write in /proc'),
+    ('record-under-a-file', ['--record', '{file}/x.mcap'], '{file} is not a directory'),
+    ('log-dir-a-file', ['--log-dir', '{file}'], 'is not a directory'),
+    ('log-dir-unwritable', ['--log-dir', '/proc/geonn_logs'], 'cannot write in /proc'),
+    ('duration-above-node-range', ['--duration', '1e9'], '--duration'),
+    ('duration-below-node-range', ['--duration', '1e-9'], '--duration'),
+    ('seed-above-node-range', ['--seed', '2147483648'], '--seed'),
+]
+
+
+@pytest.mark.parametrize('argv, want', [c[1:] for c in BAD_INPUT], ids=[c[0] for c in BAD_INPUT])
+def test_bad_input_is_one_line_exit_2_before_any_node(argv, want, tmp_path):
+    existing, a_file = tmp_path / 'existing.mcap', tmp_path / 'a_file'
+    existing.write_bytes(b'keep me')
+    a_file.write_text('x')
+    fill = {'tmp': tmp_path, 'existing': existing, 'file': a_file}
+    argv = [a.format(**fill) for a in argv]
+    p = subprocess.Popen(CLI + argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=run_env(),
+                         cwd=ROOT)
+    nodes = set()
+    while p.poll() is None:                                    # no node is ever started
+        try:
+            kids = open(f'/proc/{p.pid}/task/{p.pid}/children').read().split()
+        except OSError:
+            kids = []
+        nodes |= set(kids)
+        time.sleep(0.02)
+    out, err = p.communicate(timeout=120)
+    lines = err.splitlines()
+    assert p.returncode == 2 and len(lines) == 1, (argv, p.returncode, err)
+    assert want.format(**fill) in lines[0] and 'Traceback' not in err and out == '', (argv, err)
+    assert 'geonn_run_' not in lines[0], err                    # names no log directory
+    assert not nodes, f'processes started: {nodes}'
+    assert existing.read_bytes() == b'keep me'
+    assert not Path('/proc/geonn_logs').exists()
+
+
+# ----------------------------------------------------------------------------------------------
+# pure parts: the verdict and the progress line
+
+def test_degradation_reads_todays_fields_and_the_nodes_degraded_objects():
+    clean_plant = {'missed_steps': {'1': 0, '2': 0}, 'rejected_wrenches': {'1': 0, '2': 0}}
+    clean_agents = [{'id': 1, 'bad_input_steps': 0}, {'id': 2, 'bad_input_steps': 0}]
+    assert degradation(clean_plant, clean_agents, {}, realtime=False) == {}
+    # Task N's objects with nothing in them are clean too
+    assert degradation({**clean_plant, 'degraded': {'zero_wrench_steps': {'1': 0}, 'lost_agents': []}},
+                       [{**a, 'degraded': {'bad_input_steps': 0}} for a in clean_agents], {}, False) == {}
+    plant = {'missed_steps': {'1': 3, '2': 0}, 'rejected_wrenches': {'1': 0, '2': 2},
+             'degraded': {'zero_wrench_steps': {'1': 3}, 'lost_agents': [2], 'duplicate_publishers': ['/clock']}}
+    agents = [{'id': 1, 'bad_input_steps': 5, 'degraded': {'rejected_stamps': 4}}, {'id': 2, 'bad_input_steps': 0}]
+    d = degradation(plant, agents, {'/agent_1/pose': 2}, realtime=False)
+    assert d == {'zero_wrench_steps': {'1': 3}, 'rejected_wrenches': {'2': 2}, 'bad_input_steps': {'1': 5},
+                 'duplicate_publishers': {'/agent_1/pose': 2, '/clock': True}, 'lost_agents': {'2': True},
+                 'rejected_stamps': {'1': 4}}
+    assert describe_degradation(d) == (
+        'zero wrench steps {1: 3}; rejected wrenches {2: 2}; bad input steps {1: 5}; '
+        'duplicate publishers {/agent_1/pose: 2, /clock}; lost agents {2}; rejected stamps {1: 4}')
+    # real time holds the last wrench on a missed deadline: not a zero wrench, not degraded by itself
+    assert degradation({'missed_steps': {'1': 40}}, clean_agents, {}, realtime=True) == {}
+
+
+def test_progress_line_tty_and_log():
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+    tty, log = Tty(), io.StringIO()
+    p_tty, p_log = _ProgressLine(True, tty), _ProgressLine(True, log)
+    for wall, sim in [(0.1, None), (0.7, 0.5), (1.3, 1.0), (16.0, 6.0), (31.5, 12.0)]:
+        state = {'wall_s': wall, 'sim_t': sim, 'duration': 30.0, 'realtime_factor': 0.4 if sim else None}
+        p_tty(state)
+        p_log(state)
+    p_tty.end()
+    shown = tty.getvalue().split('\r')
+    assert shown[1].startswith('run: starting the graph (0 s wall)')
+    assert shown[-1].rstrip() == 'run: t = 12.00 / 30 s sim, 0.40x real time, 32 s wall'
+    assert log.getvalue().splitlines() == ['run: t = 6.00 / 30 s sim, 0.40x real time, 16 s wall',
+                                           'run: t = 12.00 / 30 s sim, 0.40x real time, 32 s wall']
+    quiet = io.StringIO()
+    _ProgressLine(False, quiet)({'wall_s': 99.0, 'sim_t': 1.0, 'duration': 2.0, 'realtime_factor': 0.5})
+    assert quiet.getvalue() == ''
