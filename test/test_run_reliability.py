@@ -163,7 +163,8 @@ def runs(tmp_path):
     started: list[Run] = []
 
     def start(args, env=None, name=None):
-        r = Run(tmp_path, name or f'run{len(started)}', args, env or run_env())
+        env = {**(env or run_env()), 'TMPDIR': str(tmp_path)}     # the logs a run keeps land in tmp_path
+        r = Run(tmp_path, name or f'run{len(started)}', args, env)
         started.append(r)
         return r
     yield start
@@ -260,7 +261,7 @@ def test_a_domain_with_a_foreign_node_is_refused(runs):
 # ----------------------------------------------------------------------------------------------
 # 9.3: a degraded lockstep run says so, keeps its logs, exits 3
 
-def test_a_stopped_leader_degrades_the_run(runs):
+def test_a_stopped_leader_degrades_the_run(runs, tmp_path):
     run = runs(['--duration', 1.5, '--json', '--quiet'])
     kids = run.wait_nodes(5)
     logs = run.wait_stepping()
@@ -274,6 +275,7 @@ def test_a_stopped_leader_degrades_the_run(runs):
     lines = error_lines(run.stderr())
     assert len(lines) == 1 and lines[0].startswith('geonn-ros run: degraded lockstep run'), run.stderr()
     assert 'zero wrench steps {1: ' in lines[0] and f'logs kept in {logs}' in lines[0], lines
+    assert logs.is_relative_to(tmp_path)
     assert (logs / 'plant.err').exists() and 'no wrench from agents' in _read(logs / 'plant.err')
     out = json.loads(run.stdout())
     assert out['degraded']['zero_wrench_steps']['1'] >= 1
@@ -358,8 +360,8 @@ def test_bad_input_is_one_line_exit_2_before_any_node(argv, want, tmp_path):
     a_file.write_text('x')
     fill = {'tmp': tmp_path, 'existing': existing, 'file': a_file}
     argv = [a.format(**fill) for a in argv]
-    p = subprocess.Popen(CLI + argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=run_env(),
-                         cwd=ROOT)
+    p = subprocess.Popen(CLI + argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env={**run_env(), 'TMPDIR': str(tmp_path)}, cwd=ROOT)
     nodes = set()
     while p.poll() is None:                                    # no node is ever started
         try:
