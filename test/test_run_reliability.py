@@ -252,8 +252,9 @@ def test_a_domain_with_a_foreign_node_is_refused(runs):
         r = runs(['--duration', 0.2, '--json', '--quiet'], run_env(domain))
         assert r.wait() == 2, r.stderr()
         lines = error_lines(r.stderr())
+        # seen before the first node starts (or, on a slow discovery, by name before step 0)
         assert len(lines) == 1 and '/intruder' in lines[0] and f'ROS_DOMAIN_ID={domain}' in lines[0], r.stderr()
-        assert r.seen == set() or not any('geonn_ros.nodes' in c for c in r.children().values())
+        assert 'refusing to share the domain' in lines[0] and r.stdout() == ''
     finally:
         intruder.close()
 
