@@ -254,6 +254,9 @@ def open_domain(domain_id: int | None, common: dict, overrides: dict):
             lease.release()
             raise
         if not foreign:
+            if tried:
+                print(f'geonn-ros run: note: ROS domains {tried} have nodes of others; running in domain '
+                      f'{lease.domain_id}', file=sys.stderr)
             return lease, watch
         watch.close()
         lease.release()

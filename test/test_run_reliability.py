@@ -255,6 +255,12 @@ def test_a_domain_with_a_foreign_node_is_refused(runs):
         # seen before the first node starts (or, on a slow discovery, by name before step 0)
         assert len(lines) == 1 and '/intruder' in lines[0] and f'ROS_DOMAIN_ID={domain}' in lines[0], r.stderr()
         assert 'refusing to share the domain' in lines[0] and r.stdout() == ''
+        # a domain chosen automatically is skipped for the next free one instead
+        auto = runs(['--duration', 0.2, '--json', '--quiet'], run_env())
+        assert auto.wait() == 0, auto.stderr()
+        note = error_lines(auto.stderr())
+        assert len(note) == 1 and note[0].startswith(f'geonn-ros run: note: ROS domains [{domain}] have nodes'), note
+        assert json.loads(auto.stdout())['steps'] == 200
     finally:
         intruder.close()
 
