@@ -220,17 +220,18 @@ def _refusal_for(exc, overrides: dict) -> RunRefused:
     return RunRefused(detail)
 
 
-def open_domain(domain_id: int | None, common: dict, overrides: dict):
+def open_domain(domain_id: int | None, common: dict, overrides: dict, tried: list[int] | None = None):
     """(lease, watch): a domain held for the run, with no node in it; the node parameters validated.
 
     ``domain_id`` None: a free domain (domain_coordinator); one with foreign nodes is skipped.
     Otherwise that domain, refused (RunRefused) if another run holds it or it has foreign nodes.
+    ``tried``: automatic domains already skipped (appended to).
     """
     from .ros.graph_watch import GraphWatch
     from .scenario import ConfigError
-    tried: list[int] = []
+    tried = [] if tried is None else tried
     validated = False
-    for _ in range(AUTO_DOMAIN_TRIES if domain_id is None else 1):
+    while len(tried) < (AUTO_DOMAIN_TRIES if domain_id is None else 1):
         try:
             lease = DomainLease(domain_id, skip=tried)
         except DomainBusy as exc:
@@ -264,7 +265,7 @@ def open_domain(domain_id: int | None, common: dict, overrides: dict):
         if domain_id is not None:
             raise RunRefused(f'ROS_DOMAIN_ID={domain_id} has nodes that are not this run\'s ({_names(foreign)}); '
                              'refusing to share the domain: stop them, choose another ROS_DOMAIN_ID, or unset it')
-    raise RunRefused(f'no free ROS domain: domains {tried} all have nodes of others (last seen: {_names(foreign)})')
+    raise RunRefused(f'no free ROS domain: domains {tried} all have nodes of others')
 
 
 def _names(nodes: list[str], n: int = 5) -> str:
@@ -341,7 +342,26 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     if log_dir is not None:
         check_writable_dir(log_dir, f'--log-dir {log_dir}')
     common = {'config': str(Path(config_path).resolve()), **overrides}
-    lease, watch = open_domain(_requested_domain(domain_id), common, overrides)
+    requested = _requested_domain(domain_id)
+    tried: list[int] = []
+    while True:
+        lease, watch = open_domain(requested, common, overrides, tried)
+        try:
+            return _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout, overrides,
+                                  progress, keep_logs, lease, watch, t0)
+        except _LateForeign as exc:
+            if requested is not None or len(tried) + 1 >= AUTO_DOMAIN_TRIES:
+                raise RunRefused(str(exc)) from None
+            tried.append(lease.domain_id)                  # an automatic domain: start again in another
+            print(f'geonn-ros run: note: {exc}; starting again in another domain', file=sys.stderr)
+
+
+class _LateForeign(Exception):
+    """Foreign nodes seen only once the graph was up (the graph was stopped before step 0)."""
+
+
+def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout, overrides, progress,
+                   keep_logs, lease, watch, t0) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix='geonn_run_'))
     logs = log_dir or tmp / 'logs'
     keep = bool(keep_logs)
@@ -351,7 +371,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
         keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'])
         summary['logs'] = str(logs) if keep or log_dir else None
         return summary
-    except (RunRefused, RunInterrupted):
+    except (RunRefused, RunInterrupted, _LateForeign):
         raise                                              # their messages name no log directory
     except BaseException:
         keep = True                                        # a message may name the logs: keep them
@@ -415,8 +435,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             excess = watch.excess_publishers(expected_pubs)
             if foreign or excess:
                 what = _names(foreign) if foreign else ', '.join(f'{t} ({n} publishers)' for t, n in excess.items())
-                raise RunRefused(f'ROS_DOMAIN_ID={lease.domain_id} has nodes or publishers that are not this run\'s '
-                                 f'({what}); stopped before the first step, refusing to share the domain')
+                raise _LateForeign(f'ROS_DOMAIN_ID={lease.domain_id} has nodes or publishers that are not this '
+                                   f'run\'s ({what}); stopped before the first step, refusing to share the domain')
             if record_path is not None:
                 wait_recorder_matched(rec_group, tmp, graph_topics(ids))
             watch.follow_sim_time(f'/plant/agent_{ids[0]}/truth')

@@ -258,8 +258,9 @@ def test_a_domain_with_a_foreign_node_is_refused(runs):
         # a domain chosen automatically is skipped for the next free one instead
         auto = runs(['--duration', 0.2, '--json', '--quiet'], run_env())
         assert auto.wait() == 0, auto.stderr()
-        note = error_lines(auto.stderr())
-        assert len(note) == 1 and note[0].startswith(f'geonn-ros run: note: ROS domains [{domain}] have nodes'), note
+        notes = error_lines(auto.stderr())                     # seen at once, or by name before step 0
+        assert notes and all(n.startswith('geonn-ros run: note: ') for n in notes), notes
+        assert notes[-1].startswith(f'geonn-ros run: note: ROS domains [{domain}] have nodes of others'), notes
         assert json.loads(auto.stdout())['steps'] == 200
     finally:
         intruder.close()
@@ -430,3 +431,24 @@ def test_progress_line_tty_and_log():
     quiet = io.StringIO()
     _ProgressLine(False, quiet)({'wall_s': 99.0, 'sim_t': 1.0, 'duration': 2.0, 'realtime_factor': 0.5})
     assert quiet.getvalue() == ''
+
+
+def test_a_foreign_node_seen_only_once_the_graph_is_up_moves_an_automatic_run(monkeypatch, capsys):
+    """The pre-start window missed the intruder (window 0 here): the name check before step 0 sees it,
+    the graph is stopped and started again in the next free domain."""
+    import geonn_ros.run as run_mod
+    from geonn_ros.scenario import load_scenario
+    monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)
+    monkeypatch.delenv(LEASE_ENV, raising=False)
+    monkeypatch.setattr(run_mod, 'DISCOVERY_WINDOW_S', 0.0)
+    domain = free_domain()
+    intruder = Intruder(domain)
+    try:
+        sc = load_scenario(CONFIG).with_overrides(duration=0.2)
+        summary = run_mod.run_graph(sc, str(CONFIG), overrides={'duration': 0.2})
+    finally:
+        intruder.close()
+    assert summary['ros_domain_id'] != domain and summary['steps'] == 200, summary
+    assert not summary['failed'] and not summary['degraded'] and summary['logs'] is None
+    err = capsys.readouterr().err
+    assert f'ROS_DOMAIN_ID={domain} has nodes' in err or f'ROS domains [{domain}]' in err, err
