@@ -178,7 +178,8 @@ def runs(tmp_path):
 @pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGKILL], ids=['SIGTERM', 'SIGKILL'])
 def test_stopping_run_leaves_no_node_and_a_finalized_recording(sig, runs, tmp_path):
     bag = tmp_path / 'stopped.mcap'
-    run = runs(['--duration', 60, '--record', bag, '--json'])
+    bag.write_bytes(b'an older file')                          # replaced: --overwrite
+    run = runs(['--duration', 60, '--record', bag, '--overwrite', '--json'])
     kids = run.wait_nodes(6)                                   # recorder, leader, 3 agents, plant
     run.wait_stepping()
     deadline = time.monotonic() + UP_TIMEOUT
