@@ -324,7 +324,8 @@ def describe_degradation(degraded: dict) -> str:
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None) -> dict:
-    """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict.
+    """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
+    (docs/DESIGN.md section 8 + extras).
 
     Raises RunRefused (bad input, a shared domain: nothing run), RunFailed (could not finish) or
     RunInterrupted (SIGINT...). ``progress(state)`` is called about ten times a second with
