@@ -51,6 +51,7 @@ AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped
 GRAPH_UP_TIMEOUT_S = 60.0         # [s] every node of the run discovered by name
 PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
 CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt'}
+REALTIME_TIMING = ('late_wrenches', 'missed_deadlines')   # not degraded in --realtime
 
 
 class RunRefused(Exception):
@@ -280,15 +281,21 @@ def degradation(plant: dict, agents: list[dict], duplicate_publishers: dict, rea
     Read from the plant's summary (``missed_steps``: zero wrenches after a timeout, lockstep
     only; ``rejected_wrenches``), each agent's (``bad_input_steps``), the run's own publisher
     check, and any ``degraded`` object the plant or an agent writes (its keys taken as they are:
-    a dict of counts, a list of names, a number or a flag of that node).
+    a dict of counts, a list of names, a number or a flag of that node). In real time a late
+    wrench (overtaken by a newer one) or a missed deadline is timing, not a fault.
     """
     out: dict[str, dict] = {}
 
     def add(kind, name, n):
+        if realtime and kind in REALTIME_TIMING:
+            return
         if n is True or (isinstance(n, (int, float)) and not isinstance(n, bool) and n > 0):
             entry = out.setdefault(kind, {})
-            old = entry.get(str(name), 0)
-            entry[str(name)] = n if old is True or n is True else max(old, n)
+            old = entry.get(str(name))
+            if old is None or old is True:
+                entry[str(name)] = n
+            elif n is not True:
+                entry[str(name)] = max(old, n)                 # a count wins over a flag
     if not realtime:                                       # real time holds the last wrench: not a zero
         for i, n in (plant.get('missed_steps') or {}).items():
             add('zero_wrench_steps', i, n)
@@ -300,9 +307,9 @@ def degradation(plant: dict, agents: list[dict], duplicate_publishers: dict, rea
         add('duplicate_publishers', topic, n)
     for source, obj in [('plant', plant.get('degraded'))] + [(a.get('id'), a.get('degraded')) for a in agents]:
         for kind, v in (obj or {}).items() if isinstance(obj, dict) else ():
-            if isinstance(v, dict):
+            if isinstance(v, dict):                         # the plant's: by agent; an agent's: by reason
                 for name, n in v.items():
-                    add(kind, name, n)
+                    add(kind, name if source == 'plant' else f'{source} {name}', n)
             elif isinstance(v, (list, tuple)):
                 for name in v:
                     add(kind, name, True)

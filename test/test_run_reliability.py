@@ -401,16 +401,30 @@ def test_degradation_reads_todays_fields_and_the_nodes_degraded_objects():
                        [{**a, 'degraded': {'bad_input_steps': 0}} for a in clean_agents], {}, False) == {}
     plant = {'missed_steps': {'1': 3, '2': 0}, 'rejected_wrenches': {'1': 0, '2': 2},
              'degraded': {'zero_wrench_steps': {'1': 3}, 'lost_agents': [2], 'duplicate_publishers': ['/clock']}}
-    agents = [{'id': 1, 'bad_input_steps': 5, 'degraded': {'rejected_stamps': 4}}, {'id': 2, 'bad_input_steps': 0}]
+    agents = [{'id': 1, 'bad_input_steps': 5, 'degraded': {'rejected_stamps': 4}},
+              {'id': 2, 'bad_input_steps': 0, 'degraded': {'rejected_stamps': {'ahead': 2, 'behind': 0}}}]
     d = degradation(plant, agents, {'/agent_1/pose': 2}, realtime=False)
     assert d == {'zero_wrench_steps': {'1': 3}, 'rejected_wrenches': {'2': 2}, 'bad_input_steps': {'1': 5},
                  'duplicate_publishers': {'/agent_1/pose': 2, '/clock': True}, 'lost_agents': {'2': True},
-                 'rejected_stamps': {'1': 4}}
+                 'rejected_stamps': {'1': 4, '2 ahead': 2}}
     assert describe_degradation(d) == (
         'zero wrench steps {1: 3}; rejected wrenches {2: 2}; bad input steps {1: 5}; '
-        'duplicate publishers {/agent_1/pose: 2, /clock}; lost agents {2}; rejected stamps {1: 4}')
+        'duplicate publishers {/agent_1/pose: 2, /clock}; lost agents {2}; rejected stamps {1: 4, 2 ahead: 2}')
+    # the run's own count of a duplicate publisher wins over a node's flag for the same topic
+    assert degradation({'degraded': {'duplicate_publishers': ['/agent_1/pose']}}, clean_agents,
+                       {'/agent_1/pose': 2}, False) == {'duplicate_publishers': {'/agent_1/pose': 2}}
     # real time holds the last wrench on a missed deadline: not a zero wrench, not degraded by itself
-    assert degradation({'missed_steps': {'1': 40}}, clean_agents, {}, realtime=True) == {}
+    assert degradation({'missed_steps': {'1': 40}, 'degraded': {'late_wrenches': {'1': 3}}}, clean_agents, {},
+                       realtime=True) == {}
+    # today's plant summary as the nodes write it after a clean lockstep run: nothing to report
+    plant_today = {'missed_steps': {'1': 0}, 'rejected_wrenches': {'1': 0},
+                   'degraded': {'zero_wrench_steps': {'1': 0}, 'rejected_wrenches': {'1': 0},
+                                'duplicate_wrenches': {'1': 0}, 'ahead_wrenches': {'1': 0}, 'late_wrenches': {'1': 0},
+                                'lost_agents': [], 'duplicate_publishers': []}}
+    agent_today = {'id': 1, 'bad_input_steps': 0, 'degraded': {
+        'bad_input_steps': 0, 'rejected_stamps': {'ahead': 0, 'behind': 0, 'stale': 0, 'duplicate': 0},
+        'dropped_steps': 0, 'resyncs': 0, 'duplicate_publishers': []}}
+    assert degradation(plant_today, [agent_today], {}, False) == {}
 
 
 def test_progress_line_tty_and_log():
