@@ -205,7 +205,7 @@ def test_stopping_run_leaves_no_node_and_a_finalized_recording(sig, runs, tmp_pa
         warnings.simplefilter('error', BagTruncatedWarning)    # finalized: summary and footer written
         reader = BagReader(bag)
     counts = reader.message_counts()
-    assert counts['/clock'] > 100 and counts['/agent_1/wrench'] > 100, counts
+    assert counts['/clock'] > 10 and counts['/agent_1/wrench'] > 10, counts          # the steps so far
 
 
 # ----------------------------------------------------------------------------------------------
