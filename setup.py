@@ -33,6 +33,7 @@ setup(
             'ros-jazzy-rosgraph-msgs',
             'ros-jazzy-diagnostic-msgs',
             'ros-jazzy-std-msgs',
+            'ros-jazzy-domain-coordinator',   # free ROS_DOMAIN_IDs, as the ROS 2 test tools take them
         ],
         'plot': ['matplotlib>=3.7'],
         # numba is a regular dependency now; the extra stays as an empty alias for old install lines
