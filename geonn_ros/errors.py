@@ -1,0 +1,29 @@
+"""The exit statuses of every `geonn-ros` command and node process (one place for them).
+
+- ``EXIT_OK`` (0): done, and the result is what was asked for.
+- ``EXIT_FAILURE`` (1): the command ran but its result is bad: a diverged closed loop, a failed
+  node, a wrench that does not match its recording.
+- ``EXIT_BAD_INPUT`` (2): an option, parameter or file that cannot be used; one line on stderr
+  names it, nothing was run.
+- ``EXIT_INTERRUPTED`` (130): stopped by SIGINT before the end (128 + SIGINT, as shells report it).
+"""
+from __future__ import annotations
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+
+def plain(x) -> str:
+    """A number as a user reads it in a message: ``0.001``, ``1e+300``, ``[1.0, 2.0]``, never
+    ``np.float64(0.001)`` (numpy >= 2 puts its type into repr)."""
+    if isinstance(x, bool):
+        return str(x)
+    if hasattr(x, 'tolist'):                              # numpy scalar or array -> Python numbers
+        x = x.tolist()
+    if isinstance(x, (list, tuple)):
+        return '[' + ', '.join(plain(v) for v in x) + ']'
+    if isinstance(x, float):
+        return repr(x)                                    # shortest round-trip form: 0.1, 1e+300, nan
+    return str(x)

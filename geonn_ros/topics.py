@@ -1,0 +1,78 @@
+"""The graph's topic names and the layouts of its Float64MultiArray rows (one place for them).
+
+Agent ``i`` (>= 1) is the node ``agent_<i>``; every name is absolute, so a node's namespace or
+name remap does not move the topics the other nodes expect.
+"""
+from __future__ import annotations
+
+CLOCK = '/clock'                     # rosgraph_msgs/Clock, published by the plant (lockstep)
+DIAGNOSTICS = '/diagnostics'         # diagnostic_msgs/DiagnosticArray, every agent
+LEADER_POSE = '/leader/pose'         # geometry_msgs/PoseStamped
+LEADER_TWIST = '/leader/twist'       # geometry_msgs/TwistStamped
+LEADER_ACCEL = '/leader/accel'       # geometry_msgs/AccelStamped (body acceleration dxi0)
+LEADER_TOPICS = (LEADER_POSE, LEADER_TWIST, LEADER_ACCEL)
+
+#: the fields of an agent's own topics, as `agent(i, kind)` names them
+AGENT_KINDS = ('pose', 'twist', 'wrench', 'monitor')
+
+
+def agent(i: int, kind: str) -> str:
+    """``/agent_<i>/<kind>`` for kind in :data:`AGENT_KINDS`."""
+    if kind not in AGENT_KINDS:
+        raise ValueError(f'unknown agent topic kind {kind!r} (one of {", ".join(AGENT_KINDS)})')
+    return f'/agent_{int(i)}/{kind}'
+
+
+def agent_pose(i: int) -> str:
+    """geometry_msgs/PoseStamped: the agent's measured pose (published by the plant)."""
+    return agent(i, 'pose')
+
+
+def agent_twist(i: int) -> str:
+    """geometry_msgs/TwistStamped: the agent's measured body twist (published by the plant)."""
+    return agent(i, 'twist')
+
+
+def agent_wrench(i: int) -> str:
+    """geometry_msgs/WrenchStamped: the agent's control u (published by the agent)."""
+    return agent(i, 'wrench')
+
+
+def agent_monitor(i: int) -> str:
+    """std_msgs/Float64MultiArray in :data:`MONITOR_LAYOUT` (published by the agent)."""
+    return agent(i, 'monitor')
+
+
+def plant_truth(i: int) -> str:
+    """std_msgs/Float64MultiArray in :data:`TRUTH_LAYOUT` (ground truth, published by the plant)."""
+    return f'/plant/agent_{int(i)}/truth'
+
+
+def agent_topics(i: int) -> tuple:
+    """Every topic of agent ``i``: pose, twist, wrench, monitor, truth."""
+    return agent_pose(i), agent_twist(i), agent_wrench(i), agent_monitor(i), plant_truth(i)
+
+
+# --- Float64MultiArray rows: field names in order, ``name[n]`` for an n-vector --------------------
+MONITOR_LAYOUT = ('t', 'xi_tilde[6]', 'xi_star[6]', 'W_norm', 'V_norm', 'psi', 'xi_dev_norm', 'r1')
+TRUTH_LAYOUT = ('t', 'disturbance[6]', 'efficiency[6]', 'inertia[6]')
+
+
+def layout_slices(layout) -> dict:
+    """``{'t': slice(0, 1), 'disturbance': slice(1, 7), ...}``: where each field of a row is."""
+    out, k = {}, 0
+    for field in layout:
+        name, _, n = field.partition('[')
+        width = int(n.rstrip(']')) if n else 1
+        out[name] = slice(k, k + width)
+        k += width
+    return out
+
+
+def layout_width(layout) -> int:
+    """Number of values in one row of ``layout``."""
+    return max(s.stop for s in layout_slices(layout).values())
+
+
+MONITOR = layout_slices(MONITOR_LAYOUT)   # e.g. row[MONITOR['xi_star']]
+TRUTH = layout_slices(TRUTH_LAYOUT)       # e.g. row[TRUTH['disturbance']]
