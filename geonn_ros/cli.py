@@ -1,11 +1,20 @@
-"""`geonn-ros` command line (SPEC section 5). Bad input: one line on stderr, exit status 2."""
+"""`geonn-ros` command line (SPEC section 5). Bad input: one line on stderr, exit status 2.
+
+The top of the package's layers: this module owns the parser and nothing imports it (the
+subcommand modules register their options through ``add_arguments(sub)`` and take what they
+share from lower modules: :mod:`geonn_ros.scenario`, :mod:`geonn_ros.summary`, :mod:`geonn_ros.errors`).
+Exit statuses: :mod:`geonn_ros.errors`.
+"""
 from __future__ import annotations
 
 import argparse
 import json
 import sys
 
-EXIT_BAD_INPUT = 2
+from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK
+from .scenario import MAX_AGENTS, MAX_DURATION, ConfigError, scenario_from_args
+from .summary import diverged_agents, format_table
+
 NODE_COMMANDS = ('leader', 'agent', 'plant')
 
 
@@ -22,11 +31,13 @@ def _add_sim(sub):
     p = sub.add_parser('sim', help='in-process closed loop of a scenario, no ROS')
     p.add_argument('--config', required=True, help='scenario YAML (ROS params format)')
     p.add_argument('--controller', default='nn', choices=['nn', 'pd', 'oracle'])
-    p.add_argument('--duration', type=float, help='simulated time [s] (default: the config)')
+    p.add_argument('--duration', type=float,
+                   help=f'simulated time [s], at most {MAX_DURATION:g} (default: the config)')
     p.add_argument('--seed', type=int, help='seed for inertia draws and V_hat(0) (default: the config)')
     p.add_argument('--dt', type=float, help='control period [s] (default: the config)')
     p.add_argument('--agents', type=int,
-                   help='team size: the first N agents of the config, or a generated ring of N if N is larger')
+                   help='team size: the first N agents of the config, or a generated ring of N if N is larger '
+                        f'(at most {MAX_AGENTS})')
     p.add_argument('--json', action='store_true', help='print the metrics JSON object on stdout')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.set_defaults(func=cmd_sim)
@@ -56,27 +67,30 @@ def build_parser():
     return parser
 
 
-def node_environment():
-    """DDS on this host unless the user chose a discovery range; the user's ROS_DOMAIN_ID (nodes
-    started one by one must share it, so none is invented here)."""
-    import os
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+def node_arguments(name: str, args: list) -> list:
+    """The node's argv for rclpy: everything must be ROS arguments (``--ros-args ...``); anything
+    else would be ignored by rclpy, so it is refused (UsageError)."""
+    from rclpy.utilities import remove_ros_args
+    argv = [f'geonn-ros-{name}', *args]
+    try:
+        rest = remove_ros_args(argv)[1:]
+    except RuntimeError as exc:                           # rclpy's UnknownROSArgsError: ['-x']
+        bad = str(exc).strip("[]'\"").replace("', '", ' ')
+        raise UsageError(f'geonn-ros {name}: error: unknown ROS arguments after --ros-args: {bad}') from None
+    if rest:
+        raise UsageError(f'geonn-ros {name}: error: unrecognized arguments: {" ".join(rest)} (node options are '
+                         f'ROS arguments: geonn-ros {name} --ros-args -p name:=value)')
+    return argv
 
 
-def run_node_command(name, ros_args):
+def run_node_command(name, args):
     import importlib
+
+    from .dds import node_environment
     node_environment()
+    argv = node_arguments(name, args)
     mod = importlib.import_module(f'geonn_ros.nodes.{name}')
-    return mod.main([f'geonn-ros-{name}', *ros_args])
-
-
-def scenario_from_args(args):
-    from .scenario import load_scenario
-    sc = load_scenario(args.config).with_overrides(seed=args.seed, dt=getattr(args, 'dt', None),
-                                                   duration=args.duration)
-    if getattr(args, 'agents', None) is not None:
-        sc = sc.generated(args.agents)
-    return sc
+    return mod.main(argv)
 
 
 def cmd_sim(args):
@@ -89,39 +103,33 @@ def cmd_sim(args):
         print(json.dumps(summary))
     else:
         print(format_table(summary))
-    return 0
+    diverged = diverged_agents(summary)
+    if diverged:                                          # as `geonn-ros run` does for the same run
+        print(f'geonn-ros sim: the closed loop diverged (agents {diverged}) after {res.steps} steps '
+              f'({res.steps * sc.dt:g} s of {sc.duration:g} s)', file=sys.stderr)
+        return EXIT_FAILURE
+    return EXIT_OK
 
 
-def format_table(summary: dict) -> str:
-    lines = [f"controller {summary['controller']}  duration {summary['duration']} s  dt {summary['dt']} s  "
-             f"seed {summary['seed']}  wall {summary['wall_s']} s  ({summary['realtime_factor']}x real time)",
-             f"{'agent':>5} {'pos max [m]':>12} {'pos rms [m]':>12} {'rot max [rad]':>14} {'vel rms [m/s]':>14} "
-             f"{'u max':>10} diverged"]
-
-    def f(x):
-        return f'{x:.4g}' if isinstance(x, float) else str(x)
-    for a in summary['agents']:
-        lines.append(f"{a['id']:>5} {f(a['pos_err_max_settled']):>12} {f(a['pos_err_rms_settled']):>12} "
-                     f"{f(a['rot_err_max_settled']):>14} {f(a['vel_err_rms_settled']):>14} {f(a['u_max']):>10} "
-                     f"{a['diverged']}")
-    return '\n'.join(lines)
+def _print_error(exc) -> None:
+    msg = str(exc)
+    print(msg if msg.startswith('geonn-ros') else f'geonn-ros: error: {msg}', file=sys.stderr)
 
 
 def main(argv=None):
-    from .scenario import ConfigError
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv and argv[0] in NODE_COMMANDS and not {'-h', '--help'} & set(argv[1:2]):
-        return int(run_node_command(argv[0], argv[1:]) or 0)     # rclpy parses --ros-args, not argparse
-    parser = build_parser()
     try:
+        if argv and argv[0] in NODE_COMMANDS and not {'-h', '--help'} & set(argv[1:2]):
+            return int(run_node_command(argv[0], argv[1:]) or 0)     # rclpy parses --ros-args, not argparse
+        parser = build_parser()
         args = parser.parse_args(argv)
         return int(args.func(args) or 0)
     except (UsageError, ConfigError) as exc:
-        print(f'geonn-ros: error: {exc}' if not str(exc).startswith('geonn-ros') else f'{exc}', file=sys.stderr)
+        _print_error(exc)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print('geonn-ros: interrupted', file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == '__main__':

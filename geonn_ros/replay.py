@@ -22,8 +22,9 @@ import signal
 import sys
 import time
 
-EXIT_BAD_INPUT = 2
-CLOCK_TOPIC = '/clock'
+from .errors import EXIT_BAD_INPUT
+from .topics import CLOCK as CLOCK_TOPIC
+
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 
 

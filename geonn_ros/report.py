@@ -25,9 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from . import topics as topic_names
+from .errors import EXIT_BAD_INPUT
+from .topics import LEADER_TOPICS
 from .verify import (
-    EXIT_BAD_INPUT,
-    LEADER_TOPICS,
     RecordingError,
     bad_inputs,
     complete_inputs,
@@ -82,8 +83,8 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     sc = rec.scenario
     ids = rec.agent_ids
     rec.need(LEADER_TOPICS, 'report')
-    rec.need([f'/agent_{i}/{k}' for i in ids for k in ('pose', 'twist', 'wrench')], 'report')
-    extra = [f'/agent_{i}/monitor' for i in ids] + [f'/plant/agent_{i}/truth' for i in ids]
+    rec.need([topic_names.agent(i, k) for i in ids for k in ('pose', 'twist', 'wrench')], 'report')
+    extra = [topic_names.agent_monitor(i) for i in ids] + [topic_names.plant_truth(i) for i in ids]
     formation = {i: Formation(sc.agent(i).offset[None]) for i in ids}
     metrics = {i: MetricsAccumulator([i], sc.settle_time, sc.diverge_pos_err) for i in ids}
     series = {i: AgentSeries() for i in ids}
@@ -99,12 +100,12 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
             leader_theta.append(_rotation_angle(lead['pose'][:3, :3]))
         for i in ids:
             s = series[i]
-            mon = step.extra.get(f'/agent_{i}/monitor')
+            mon = step.extra.get(topic_names.agent_monitor(i))
             if mon is not None and len(mon.data) >= 13:
                 s.mon_t.append(float(mon.data[0]))
                 s.xi_tilde.append(np.array(mon.data[1:7]))
                 s.xi_star.append(np.array(mon.data[7:13]))
-            truth = step.extra.get(f'/plant/agent_{i}/truth')
+            truth = step.extra.get(topic_names.plant_truth(i))
             if truth is not None and len(truth.data) >= 13:
                 s.truth_t.append(float(truth.data[0]))
                 s.disturbance.append(np.array(truth.data[1:7]))
@@ -150,10 +151,10 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
 
 def _wall_span(rec):
     """(sim seconds, wall seconds) between the first and last recorded /clock (publish time = wall receive)."""
-    if not rec.counts.get('/clock'):
+    if not rec.counts.get(topic_names.CLOCK):
         return None
     first = last = None
-    for m in rec.reader.messages('/clock'):
+    for m in rec.reader.messages(topic_names.CLOCK):
         if first is None:
             first = m
         last = m

@@ -14,6 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from . import topics as topic_names
 from .ros.launcher import ProcessGroup, ros_env
 
 NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.agent',
@@ -57,7 +58,7 @@ def start_recorder(group, record: str, common: dict, tmp: Path, run_info: dict, 
         time.sleep(0.05)
 
 
-LEADER_TOPICS = ('/leader/pose', '/leader/twist', '/leader/accel')
+LEADER_TOPICS = topic_names.LEADER_TOPICS
 
 
 def start_agents(group, common, controller, realtime, ids, tmp: Path) -> None:
@@ -70,10 +71,9 @@ def start_agents(group, common, controller, realtime, ids, tmp: Path) -> None:
 
 def graph_topics(ids) -> dict[str, int]:
     """Topic -> publishers the recorder must have matched before the plant takes step 0."""
-    topics = {'/clock': 1, '/diagnostics': len(ids), **{t: 1 for t in LEADER_TOPICS}}
+    topics = {topic_names.CLOCK: 1, topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in LEADER_TOPICS}}
     for i in ids:
-        topics.update({f'/agent_{i}/pose': 1, f'/agent_{i}/twist': 1, f'/plant/agent_{i}/truth': 1,
-                       f'/agent_{i}/wrench': 1, f'/agent_{i}/monitor': 1})
+        topics.update({t: 1 for t in topic_names.agent_topics(i)})
     return topics
 
 
@@ -185,7 +185,8 @@ def add_arguments(sub):
 
 
 def cmd_run(args):
-    from .cli import format_table, scenario_from_args
+    from .scenario import scenario_from_args
+    from .summary import format_table
     args.agents = None
     sc = scenario_from_args(args)
     overrides = {}

@@ -1,12 +1,22 @@
 """Scenarios are data: a YAML file in the ROS 2 params-file format (see config/paper.yaml).
 
 ``load_scenario(path)`` validates it into a :class:`Scenario`; every error is a
-:class:`ConfigError` whose message names the file and the parameter.
+:class:`ConfigError` whose message names the file and the parameter (or, for a value given on
+the command line, the option). The same validation serves ``geonn-ros sim``, ``run`` (before any
+node starts), every node (:func:`geonn_ros.nodes.common.declare_scenario`) and ``verify``;
+:data:`FLOAT_RANGES` / :data:`INT_RANGES` are also the ranges of the nodes' parameter descriptors.
+
+Limits and why: a run is at most :data:`MAX_DURATION` s of simulated time and
+:data:`MAX_STEPS` control steps (1e8 steps is hours of wall time even on the compiled path); a
+team has at most :data:`MAX_AGENTS` agents (agent ids 1..MAX_AGENTS). Unknown keys are refused
+with the closest known key (a typo would otherwise run with the default).
 """
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -15,14 +25,56 @@ import yaml
 from . import fast
 from .controller import UPDATE_ORDERS, NNParams, NominalGains
 from .error_functions import SE3ErrorFunction
+from .errors import plain
 from .groups.se3 import exp_se3, inv_se3, make_pose
 from .model import RigidBodyModel
 
 NS_PER_S = 1_000_000_000
 
+MAX_DURATION = 1e5          # [s] simulated time of one run
+MAX_STEPS = 10 ** 8         # control steps of one run (duration / dt)
+MAX_AGENTS = 100_000        # agents of one team, and the largest agent id
+
+#: closed ranges [lo, hi] of the numeric scenario parameters: checked by :func:`scenario_from_params`
+#: (and so by sim, run, verify) and set as the nodes' ParameterDescriptor ranges (ROS enforces them)
+FLOAT_RANGES = {
+    'dt': (1e-6, 0.1), 'duration': (1e-3, MAX_DURATION), 'settle_time': (0.0, MAX_DURATION),
+    'diverge_pos_err': (1e-6, 1e9),
+    'gains.kp': (1e-6, 1e6), 'nn.varsigma': (1e-9, 1e6), 'nn.rho1': (0.0, 1e9), 'nn.rho2': (0.0, 1e9),
+    'nn.gamma1': (1e-9, 1e9), 'nn.gamma2': (0.0, 1e9), 'nn.alpha1': (0.0, 1e6), 'nn.alpha2': (0.0, 1e6),
+    'nn.varpi': (0.0, 1e9), 'plant.drag': (0.0, 1e6), 'plant.inertia_random': (0.0, 1e6),
+    'plant.inertia_osc': (0.0, 1e6), 'plant.inertia_period': (1e-6, 1e9), 'plant.disturbance_period': (1e-6, 1e9),
+}
+INT_RANGES = {'seed': (0, 2 ** 31 - 1), 'plant_substeps': (1, 1000), 'nn.hidden': (1, 10000),
+              'agents': (1, MAX_AGENTS)}
+
+#: every key of the `/**` section (``agent_<id>.`` keys in AGENT_KEYS); ``extends`` names a base file
+SCENARIO_KEYS = frozenset({
+    'extends', 'seed', 'dt', 'duration', 'plant_substeps', 'gravity', 'settle_time', 'diverge_pos_err',
+    'gains.kp', 'gains.Gamma_diag', 'gains.K_diag', 'gains.A_diag',
+    'nn.hidden', 'nn.varsigma', 'nn.rho1', 'nn.rho2', 'nn.gamma1', 'nn.gamma2', 'nn.alpha1', 'nn.alpha2',
+    'nn.varpi', 'nn.update_order',
+    'leader.inertia_diag', 'leader.initial_position', 'leader.initial_rotvec', 'leader.initial_twist',
+    'leader.ref_offset', 'leader.ref_amplitude', 'leader.ref_omega', 'leader.ref_direction',
+    'plant.inertia_base', 'plant.inertia_random', 'plant.inertia_osc', 'plant.inertia_period', 'plant.com_shift',
+    'plant.drag', 'plant.disturbance_amplitude', 'plant.disturbance_period', 'agent_ids'})
+AGENT_KEYS = frozenset({'offset_position', 'offset_rotvec', 'initial_position', 'initial_rotvec', 'initial_twist',
+                        'fault_axes', 'fault_start', 'fault_base', 'fault_amp', 'fault_period'})
+
+#: ``source`` of values given on the command line: messages name the option, not the file
+COMMAND_LINE = '<command line>'
+OPTION_NAMES = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt', 'agents': '--agents'}
+
 
 class ConfigError(ValueError):
     """A scenario file or parameter that cannot be used; the message is one line."""
+
+
+def _where(key: str, src: str) -> str:
+    """Who the message blames: ``option --duration`` or ``config.yaml: parameter `duration```."""
+    if src == COMMAND_LINE:
+        return f'option {OPTION_NAMES.get(key, key)}'
+    return f'{src}: parameter `{key}`'
 
 
 @dataclass(frozen=True)
@@ -110,23 +162,33 @@ class Scenario:
     def error_function(self) -> SE3ErrorFunction:
         return SE3ErrorFunction(self.Gamma, self.K)
 
+    @cached_property
+    def _by_id(self) -> dict:
+        return {a.id: a for a in self.agents}
+
     def agent(self, agent_id: int) -> AgentSpec:
-        for a in self.agents:
-            if a.id == agent_id:
-                return a
+        a = self._by_id.get(agent_id)
+        if a is not None:
+            return a
         raise ConfigError(f'agent id {agent_id} is not in {self.source} (agent_ids: {self.agent_ids})')
 
     def replace(self, **kw) -> 'Scenario':
         return replace(self, **kw)
 
-    def with_overrides(self, seed=None, dt=None, duration=None) -> 'Scenario':
+    def with_overrides(self, seed=None, dt=None, duration=None, source: str = COMMAND_LINE) -> 'Scenario':
+        """The scenario with these values replaced; errors blame ``source`` (default: the options)."""
         kw = {}
         if seed is not None:
-            kw['seed'] = _int('seed', seed, self.source, lo=0)
+            kw['seed'] = _ranged_int('seed', seed, source)
         if dt is not None:
-            kw['dt_ns'] = _dt_ns(dt, self.source)
+            kw['dt_ns'] = _dt_ns(dt, source)
         if duration is not None:
-            kw['duration'] = _float('duration', duration, self.source, lo=0.0, open_lo=True)
+            kw['duration'] = _ranged_float('duration', duration, source)
+        if not kw:
+            return self
+        _check_steps(kw.get('duration', self.duration), kw.get('dt_ns', self.dt_ns),
+                     source if (duration is not None or dt is not None) else self.source,
+                     'dt' if duration is None else 'duration')
         return replace(self, **kw)
 
     # --- what the scenario draws ---------------------------------------------------------
@@ -174,7 +236,7 @@ class Scenario:
         to its slot, initial twist); slots lie on a ring in the leader's x-y plane with neighbours
         at least 5 m apart (radius >= 10 m).
         """
-        n = _int('agents', n_agents, self.source, lo=1)
+        n = _ranged_int('agents', n_agents, COMMAND_LINE)
         if n <= len(self.agents):
             return replace(self, agents=self.agents[:n])
         radius = max(10.0, 5.0 * n / (2 * math.pi))
@@ -210,7 +272,14 @@ def read_params_file(path) -> dict:
     if not p.is_file():
         raise ConfigError(f'config file not found: {path}')
     try:
-        doc = yaml.safe_load(p.read_text())
+        text = p.read_bytes().decode('utf-8')
+    except OSError as exc:
+        raise ConfigError(f'{path}: cannot read: {exc.strerror}') from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f'{path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})') \
+            from None
+    try:
+        doc = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         where = getattr(exc, 'problem_mark', None)
         line = f' at line {where.line + 1}' if where is not None else ''
@@ -229,6 +298,17 @@ def load_scenario(path) -> Scenario:
     return scenario_from_params(read_params_file(path), source=str(path))
 
 
+def scenario_from_args(args) -> Scenario:
+    """The scenario of a command: ``args.config`` with the options ``--seed``, ``--dt``,
+    ``--duration`` and ``--agents`` (any of them may be absent or None) applied; an option's bad
+    value is blamed on the option."""
+    sc = load_scenario(args.config).with_overrides(seed=getattr(args, 'seed', None), dt=getattr(args, 'dt', None),
+                                                   duration=getattr(args, 'duration', None))
+    if getattr(args, 'agents', None) is not None:
+        sc = sc.generated(args.agents)
+    return sc
+
+
 def _get(params, key, src):
     if key not in params:
         raise ConfigError(f'{src}: missing parameter `{key}`')
@@ -239,15 +319,21 @@ def _float(key, v, src, lo=None, hi=None, open_lo=False):
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         try:
             v = float(v)
-        except (TypeError, ValueError):
-            raise ConfigError(f'{src}: parameter `{key}` must be a number, got {v!r}') from None
-    v = float(v)
+        except (TypeError, ValueError, OverflowError):
+            raise ConfigError(f'{_where(key, src)} must be a number, got {plain(v)}') from None
+    try:
+        v = float(v)
+    except OverflowError:                                 # an int beyond the double range
+        raise ConfigError(f'{_where(key, src)} must be finite, got an integer of {len(str(v))} digits') from None
     if not math.isfinite(v):
-        raise ConfigError(f'{src}: parameter `{key}` must be finite, got {v}')
+        raise ConfigError(f'{_where(key, src)} must be finite, got {plain(v)}')
+    if lo is not None and hi is not None and not open_lo and not (lo <= v <= hi):
+        raise ConfigError(f'{_where(key, src)} = {plain(v)} is out of range (must be in [{plain(lo)}, {plain(hi)}])')
     if lo is not None and (v < lo or (open_lo and v == lo)):
-        raise ConfigError(f'{src}: parameter `{key}` = {v} is out of range (must be {">" if open_lo else ">="} {lo})')
+        raise ConfigError(f'{_where(key, src)} = {plain(v)} is out of range '
+                          f'(must be {">" if open_lo else ">="} {plain(lo)})')
     if hi is not None and v > hi:
-        raise ConfigError(f'{src}: parameter `{key}` = {v} is out of range (must be <= {hi})')
+        raise ConfigError(f'{_where(key, src)} = {plain(v)} is out of range (must be <= {plain(hi)})')
     return v
 
 
@@ -259,53 +345,100 @@ def _int(key, v, src, lo=None, hi=None):
             else:
                 raise ValueError
         except ValueError:
-            raise ConfigError(f'{src}: parameter `{key}` must be an integer, got {v!r}') from None
+            raise ConfigError(f'{_where(key, src)} must be an integer, got {plain(v)}') from None
     v = int(v)
     if lo is not None and v < lo or hi is not None and v > hi:
         rng = f'>= {lo}' if hi is None else f'in [{lo}, {hi}]'
-        raise ConfigError(f'{src}: parameter `{key}` = {v} is out of range (must be {rng})')
+        raise ConfigError(f'{_where(key, src)} = {v} is out of range (must be {rng})')
     return v
+
+
+def _ranged_float(key, v, src):
+    lo, hi = FLOAT_RANGES[key]
+    return _float(key, v, src, lo=lo, hi=hi)
+
+
+def _ranged_int(key, v, src):
+    lo, hi = INT_RANGES[key]
+    return _int(key, v, src, lo=lo, hi=hi)
 
 
 def _choice(key, v, choices, src):
     if v not in choices:
-        raise ConfigError(f'{src}: parameter `{key}` must be one of {", ".join(choices)}, got {v!r}')
+        raise ConfigError(f'{_where(key, src)} must be one of {", ".join(choices)}, got {plain(v)}')
     return v
 
 
 def _vec(key, v, n, src, positive=False):
     if not isinstance(v, (list, tuple)) or len(v) != n:
-        raise ConfigError(f'{src}: parameter `{key}` must be a list of {n} numbers, got {v!r}')
+        raise ConfigError(f'{_where(key, src)} must be a list of {n} numbers, got {plain(v)}')
     out = np.array([_float(f'{key}[{i}]', x, src) for i, x in enumerate(v)])
     if positive and np.any(out <= 0):
-        raise ConfigError(f'{src}: parameter `{key}` must be positive, got {list(out)}')
+        raise ConfigError(f'{_where(key, src)} must be positive, got {plain(out)}')
     return out
 
 
 def _dt_ns(dt, src):
-    dt = _float('dt', dt, src, lo=0.0, open_lo=True)
-    if dt > 0.1:
-        raise ConfigError(f'{src}: parameter `dt` = {dt} is out of range (0, 0.1] s')
-    ns = round(dt * NS_PER_S)
-    if ns < 1000:
-        raise ConfigError(f'{src}: parameter `dt` = {dt} is below 1 us')
-    return ns
+    lo, hi = FLOAT_RANGES['dt']
+    dt = _float('dt', dt, src, lo=lo, hi=hi)
+    return round(dt * NS_PER_S)
+
+
+def _check_steps(duration: float, dt_ns: int, src: str, key: str = 'duration') -> int:
+    """duration / dt must be 1 .. MAX_STEPS control steps; returns the step count."""
+    n = duration * NS_PER_S / dt_ns
+    if round(n) < 1:
+        raise ConfigError(f'{_where(key, src)}: duration {plain(duration)} s is shorter than one control '
+                          f'period dt = {plain(dt_ns / NS_PER_S)} s')
+    if n > MAX_STEPS:
+        raise ConfigError(f'{_where(key, src)}: duration {plain(duration)} s at dt {plain(dt_ns / NS_PER_S)} s is '
+                          f'{n:.3g} control steps, above the limit of {MAX_STEPS:.0e} (hours of wall time)')
+    return int(round(n))
+
+
+def _agent_key(key: str):
+    """``agent_12.fault_axes`` -> (12, 'fault_axes'); None for any other key."""
+    head, dot, tail = key.partition('.')
+    if dot and head.startswith('agent_') and head[6:].isdigit():
+        return int(head[6:]), tail
+    return None
+
+
+def check_known_keys(params: dict, src: str) -> None:
+    """Refuse a key no part of the scenario reads, naming the closest known one (a typo such as
+    ``nn.rho_1`` would otherwise run with the default)."""
+    for key in params:
+        if key in SCENARIO_KEYS:
+            continue
+        ak = _agent_key(key)
+        if ak is not None and ak[1] in AGENT_KEYS:
+            continue
+        if ak is not None:
+            pool = [f'agent_{ak[0]}.{k}' for k in sorted(AGENT_KEYS)]
+        else:
+            pool = sorted(SCENARIO_KEYS - {'extends'})
+        close = difflib.get_close_matches(key, pool, n=1, cutoff=0.5)
+        hint = f' (did you mean `{close[0]}`?)' if close else ''
+        raise ConfigError(f'{src}: unknown parameter `{key}`{hint}')
 
 
 def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
     P, s = params, source
+    check_known_keys(P, s)
 
     def g(key):
         return _get(P, key, s)
 
+    def f(key, default=None):                              # a number in its FLOAT_RANGES range
+        return _ranged_float(key, g(key) if default is None else P.get(key, default), s)
+
+    def i(key, default=None):
+        return _ranged_int(key, g(key) if default is None else P.get(key, default), s)
+
     nn = NNParams(
-        hidden=_int('nn.hidden', g('nn.hidden'), s, lo=1, hi=10000),
-        varsigma=_float('nn.varsigma', g('nn.varsigma'), s, lo=0, open_lo=True),
-        rho1=_float('nn.rho1', g('nn.rho1'), s, lo=0), rho2=_float('nn.rho2', g('nn.rho2'), s, lo=0),
-        gamma1=_float('nn.gamma1', g('nn.gamma1'), s, lo=0, open_lo=True),
-        gamma2=_float('nn.gamma2', g('nn.gamma2'), s, lo=0),
-        alpha1=_float('nn.alpha1', g('nn.alpha1'), s, lo=0), alpha2=_float('nn.alpha2', g('nn.alpha2'), s, lo=0),
-        varpi=_float('nn.varpi', P.get('nn.varpi', 0.0), s, lo=0),
+        hidden=i('nn.hidden'), varsigma=f('nn.varsigma'), rho1=f('nn.rho1'), rho2=f('nn.rho2'),
+        gamma1=f('nn.gamma1'), gamma2=f('nn.gamma2'), alpha1=f('nn.alpha1'), alpha2=f('nn.alpha2'),
+        varpi=f('nn.varpi', 0.0),
         update_order=_choice('nn.update_order', P.get('nn.update_order', 'learn_first'), UPDATE_ORDERS, s))
     leader = LeaderSpec(
         inertia_diag=_vec('leader.inertia_diag', g('leader.inertia_diag'), 6, s, positive=True),
@@ -319,22 +452,22 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
     ids = g('agent_ids')
     if not isinstance(ids, (list, tuple)) or not ids:
         raise ConfigError(f'{s}: parameter `agent_ids` must be a non-empty list of integers')
-    ids = [_int('agent_ids', i, s, lo=1, hi=100000) for i in ids]
+    ids = [_int('agent_ids', a, s, lo=1, hi=MAX_AGENTS) for a in ids]
     if len(set(ids)) != len(ids):
         raise ConfigError(f'{s}: parameter `agent_ids` has duplicates: {ids}')
     agents = []
-    for i in ids:
-        pre = f'agent_{i}.'
+    for a in ids:
+        pre = f'agent_{a}.'
         axes = P.get(pre + 'fault_axes', [])
         if not isinstance(axes, (list, tuple)):
             raise ConfigError(f'{s}: parameter `{pre}fault_axes` must be a list of axis indices 0..5')
-        axes = tuple(_int(pre + 'fault_axes', a, s, lo=0, hi=5) for a in axes)
+        axes = tuple(_int(pre + 'fault_axes', x, s, lo=0, hi=5) for x in axes)
         base = _float(pre + 'fault_base', P.get(pre + 'fault_base', 1.0), s, lo=0, open_lo=True, hi=1.0)
         amp = _float(pre + 'fault_amp', P.get(pre + 'fault_amp', 0.0), s, lo=0)
         if base + amp > 1.0 + 1e-12:
-            raise ConfigError(f'{s}: agent_{i} fault efficiency base + amp = {base + amp} exceeds 1')
+            raise ConfigError(f'{s}: agent_{a} fault efficiency base + amp = {plain(base + amp)} exceeds 1')
         agents.append(AgentSpec(
-            id=i,
+            id=a,
             offset=make_pose(p=_vec(pre + 'offset_position', g(pre + 'offset_position'), 3, s),
                              rotvec=_vec(pre + 'offset_rotvec', P.get(pre + 'offset_rotvec', [0, 0, 0]), 3, s)),
             g0=make_pose(p=_vec(pre + 'initial_position', g(pre + 'initial_position'), 3, s),
@@ -345,24 +478,29 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
             fault_base=base, fault_amp=amp,
             fault_period=_float(pre + 'fault_period', P.get(pre + 'fault_period', 30.0), s, lo=0, open_lo=True)))
     A = np.diag(_vec('gains.A_diag', g('gains.A_diag'), 6, s, positive=True))
+    inertia_base = _vec('plant.inertia_base', g('plant.inertia_base'), 4, s, positive=True)
+    inertia_osc = f('plant.inertia_osc')
+    if inertia_osc >= inertia_base.min():
+        # I(t) = I + inertia_osc sin(2 pi t / T) I6 with I >= inertia_base (the draws are >= 0):
+        # positive for every draw and seed only if inertia_osc is below the smallest base entry
+        raise ConfigError(f'{_where("plant.inertia_osc", s)} = {plain(inertia_osc)} must be below the smallest '
+                          f'`plant.inertia_base` entry {plain(inertia_base.min())}: the inertia '
+                          f'I + inertia_osc sin(2 pi t / inertia_period) would turn non-positive')
+    dt_ns = _dt_ns(g('dt'), s)
+    duration = f('duration')
+    _check_steps(duration, dt_ns, s)
     return Scenario(
-        seed=_int('seed', g('seed'), s, lo=0),
-        dt_ns=_dt_ns(g('dt'), s),
-        duration=_float('duration', g('duration'), s, lo=0, open_lo=True),
-        substeps=_int('plant_substeps', P.get('plant_substeps', 1), s, lo=1, hi=1000),
+        seed=i('seed'), dt_ns=dt_ns, duration=duration, substeps=i('plant_substeps', 1),
         gravity=_vec('gravity', g('gravity'), 3, s),
-        settle_time=_float('settle_time', P.get('settle_time', 3.0), s, lo=0),
-        diverge_pos_err=_float('diverge_pos_err', P.get('diverge_pos_err', 1000.0), s, lo=0, open_lo=True),
-        kp=_float('gains.kp', g('gains.kp'), s, lo=0, open_lo=True),
+        settle_time=f('settle_time', 3.0), diverge_pos_err=f('diverge_pos_err', 1000.0),
+        kp=f('gains.kp'),
         Gamma=np.diag(_vec('gains.Gamma_diag', g('gains.Gamma_diag'), 3, s, positive=True)),
         K=np.diag(_vec('gains.K_diag', g('gains.K_diag'), 3, s, positive=True)),
         A=A, nn=nn, leader=leader,
-        inertia_base=_vec('plant.inertia_base', g('plant.inertia_base'), 4, s, positive=True),
-        inertia_random=_float('plant.inertia_random', g('plant.inertia_random'), s, lo=0),
-        inertia_osc=_float('plant.inertia_osc', g('plant.inertia_osc'), s, lo=0),
-        inertia_period=_float('plant.inertia_period', g('plant.inertia_period'), s, lo=0, open_lo=True),
+        inertia_base=inertia_base, inertia_random=f('plant.inertia_random'), inertia_osc=inertia_osc,
+        inertia_period=f('plant.inertia_period'),
         com_shift=_vec('plant.com_shift', g('plant.com_shift'), 3, s),
-        drag=_float('plant.drag', g('plant.drag'), s, lo=0),
+        drag=f('plant.drag'),
         dist_amp=_vec('plant.disturbance_amplitude', g('plant.disturbance_amplitude'), 6, s),
-        dist_period=_float('plant.disturbance_period', g('plant.disturbance_period'), s, lo=0, open_lo=True),
+        dist_period=f('plant.disturbance_period'),
         agents=tuple(agents), params=dict(P), source=s)

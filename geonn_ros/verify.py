@@ -22,8 +22,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-EXIT_OK, EXIT_MISMATCH, EXIT_BAD_INPUT = 0, 1, 2
-LEADER_TOPICS = ('/leader/pose', '/leader/twist', '/leader/accel')
+from . import topics as topic_names
+from .errors import EXIT_BAD_INPUT, EXIT_OK
+from .errors import EXIT_FAILURE as EXIT_MISMATCH
+
+LEADER_TOPICS = topic_names.LEADER_TOPICS
 
 
 class RecordingError(Exception):
@@ -137,12 +140,12 @@ def iter_steps(rec: Recording, ids=None, extra_topics=()):
     from .bag import BagError
     ids = rec.agent_ids if ids is None else list(ids)
     dec = _decoders()
-    route = {'/leader/pose': ('leader', None, 'pose'), '/leader/twist': ('leader', None, 'twist'),
-             '/leader/accel': ('leader', None, 'accel')}
+    route = {topic_names.LEADER_POSE: ('leader', None, 'pose'), topic_names.LEADER_TWIST: ('leader', None, 'twist'),
+             topic_names.LEADER_ACCEL: ('leader', None, 'accel')}
     for i in ids:
-        route[f'/agent_{i}/pose'] = ('own', i, 'pose')
-        route[f'/agent_{i}/twist'] = ('own', i, 'twist')
-        route[f'/agent_{i}/wrench'] = ('wrench', i, 'wrench')
+        route[topic_names.agent_pose(i)] = ('own', i, 'pose')
+        route[topic_names.agent_twist(i)] = ('own', i, 'twist')
+        route[topic_names.agent_wrench(i)] = ('wrench', i, 'wrench')
     topics = [t for t in (*route, *extra_topics) if t in rec.counts]
     try:
         for stamp, group in itertools.groupby(rec.reader.decoded(topics, backend='rclpy'), key=lambda m: m.log_time_ns):
@@ -215,7 +218,7 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
                              '(real-time agents act on the latest leader state, which the bag does not pin down)')
     ids = rec.agent_ids
     rec.need(LEADER_TOPICS, 'verify')
-    rec.need([f'/agent_{i}/{k}' for i in ids for k in ('pose', 'twist', 'wrench')], 'verify')
+    rec.need([topic_names.agent(i, k) for i in ids for k in ('pose', 'twist', 'wrench')], 'verify')
     sc = rec.scenario
     ctrl = {i: make_controller(name, sc, [i]) for i in ids}
     formation = {i: Formation(sc.agent(i).offset[None]) for i in ids}
@@ -227,7 +230,7 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
         t = step.stamp / 1e9
         t_end = t
         for i in ids:
-            topic = f'/agent_{i}/wrench'
+            topic = topic_names.agent_wrench(i)
             recorded = step.wrench.get(i)
             if recorded is not None and missing[i]:
                 s = missing[i][0]

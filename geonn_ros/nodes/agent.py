@@ -24,6 +24,7 @@ from std_msgs.msg import Float64MultiArray
 import msg_adapters as ma
 from msg_adapters import cdr
 
+from .. import topics
 from ..controller import tracking_errors
 from ..groups import SE3
 from ..metrics import Formation, MetricsAccumulator
@@ -31,7 +32,7 @@ from ..sim import make_controller
 from .common import LOCKSTEP_QOS, NodeConfigError, declare, declare_scenario, default_config_path, run_node
 
 OK, WARN, ERROR = 0, 1, 2
-MONITOR_LAYOUT = ('t', 'xi_tilde[6]', 'xi_star[6]', 'W_norm', 'V_norm', 'psi', 'xi_dev_norm', 'r1')
+MONITOR_LAYOUT = topics.MONITOR_LAYOUT
 
 
 class AgentNode(Node):
@@ -67,18 +68,18 @@ class AgentNode(Node):
         self.last_stamp = -1
         self.waiting_since = None
         self._last_error_log = -float('inf')
-        self.pub_wrench = self.create_publisher(WrenchStamped, f'/{name}/wrench', LOCKSTEP_QOS)
-        self.pub_monitor = self.create_publisher(Float64MultiArray, f'/{name}/monitor', LOCKSTEP_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', LOCKSTEP_QOS)
+        self.pub_wrench = self.create_publisher(WrenchStamped, topics.agent_wrench(self.id), LOCKSTEP_QOS)
+        self.pub_monitor = self.create_publisher(Float64MultiArray, topics.agent_monitor(self.id), LOCKSTEP_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, LOCKSTEP_QOS)
         self._wrench = WrenchStamped()
         # raw=True: the inputs are decoded straight from CDR (msg_adapters.cdr: same numbers and
         # checks as the message-object path, without building rclpy message objects each step)
-        for topic, kind, typ, conv in ((f'/{name}/pose', 'pose', PoseStamped, cdr.pose_stamped_cdr),
-                                       (f'/{name}/twist', 'twist', TwistStamped, cdr.twist_stamped_cdr)):
+        for topic, kind, typ, conv in ((topics.agent_pose(self.id), 'pose', PoseStamped, cdr.pose_stamped_cdr),
+                                       (topics.agent_twist(self.id), 'twist', TwistStamped, cdr.twist_stamped_cdr)):
             self.create_subscription(typ, topic, self._input_cb(False, kind, conv), LOCKSTEP_QOS, raw=True)
-        for topic, kind, typ, conv in (('/leader/pose', 'pose', PoseStamped, cdr.pose_stamped_cdr),
-                                       ('/leader/twist', 'twist', TwistStamped, cdr.twist_stamped_cdr),
-                                       ('/leader/accel', 'accel', AccelStamped, cdr.accel_stamped_cdr)):
+        for topic, kind, typ, conv in ((topics.LEADER_POSE, 'pose', PoseStamped, cdr.pose_stamped_cdr),
+                                       (topics.LEADER_TWIST, 'twist', TwistStamped, cdr.twist_stamped_cdr),
+                                       (topics.LEADER_ACCEL, 'accel', AccelStamped, cdr.accel_stamped_cdr)):
             self.create_subscription(typ, topic, self._input_cb(True, kind, conv), LOCKSTEP_QOS, raw=True)
         # wall (steady) clock: on sim time the watchdog would stop with the /clock it watches for
         self.create_timer(0.5, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))

@@ -19,25 +19,16 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from ..errors import EXIT_BAD_INPUT
+from ..scenario import FLOAT_RANGES as _FLOAT_RANGES  # the ranges ROS enforces: the scenario's own table
+from ..scenario import INT_RANGES as _INT_RANGES
 from ..scenario import ConfigError, read_params_file, scenario_from_params
-
-EXIT_BAD_INPUT = 2
 
 #: reliable, volatile, keep-last. The depth is the publisher's resend buffer: a sample the recorder
 #: missed is resent from it only while it is still there, and at a few hundred steps/s Fast DDS's
 #: heartbeat period spans hundreds of samples (depth 10 lost samples under load, 1000 did not).
 LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
-
-# Ranges ROS enforces when a parameter is set (name prefix -> (low, high)).
-_FLOAT_RANGES = {
-    'dt': (1e-6, 0.1), 'duration': (1e-3, 1e6), 'settle_time': (0.0, 1e6), 'diverge_pos_err': (1e-6, 1e9),
-    'gains.kp': (1e-6, 1e6), 'nn.varsigma': (1e-9, 1e6), 'nn.rho1': (0.0, 1e9), 'nn.rho2': (0.0, 1e9),
-    'nn.gamma1': (1e-9, 1e9), 'nn.gamma2': (0.0, 1e9), 'nn.alpha1': (0.0, 1e6), 'nn.alpha2': (0.0, 1e6),
-    'nn.varpi': (0.0, 1e9), 'plant.drag': (0.0, 1e6), 'plant.inertia_random': (0.0, 1e6),
-    'plant.inertia_osc': (0.0, 1e6), 'plant.inertia_period': (1e-6, 1e9), 'plant.disturbance_period': (1e-6, 1e9),
-}
-_INT_RANGES = {'seed': (0, 2 ** 31 - 1), 'plant_substeps': (1, 1000), 'nn.hidden': (1, 10000)}
 
 
 def default_config_path() -> str:

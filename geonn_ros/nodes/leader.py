@@ -14,6 +14,7 @@ from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
 
+from .. import topics
 from ..sim import Leader, step_time
 from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, run_node
 
@@ -30,11 +31,11 @@ class LeaderNode(Node):
         warm.advance(0.0, self.scenario.dt)
         self.dt_ns = self.scenario.dt_ns
         self.next_k = 0                                   # next step whose state is not yet published
-        self.pub_pose = self.create_publisher(PoseStamped, '/leader/pose', LOCKSTEP_QOS)
-        self.pub_twist = self.create_publisher(TwistStamped, '/leader/twist', LOCKSTEP_QOS)
-        self.pub_accel = self.create_publisher(AccelStamped, '/leader/accel', LOCKSTEP_QOS)
+        self.pub_pose = self.create_publisher(PoseStamped, topics.LEADER_POSE, LOCKSTEP_QOS)
+        self.pub_twist = self.create_publisher(TwistStamped, topics.LEADER_TWIST, LOCKSTEP_QOS)
+        self.pub_accel = self.create_publisher(AccelStamped, topics.LEADER_ACCEL, LOCKSTEP_QOS)
         self._pose, self._twist, self._accel = PoseStamped(), TwistStamped(), AccelStamped()
-        self.create_subscription(Clock, '/clock', self.on_clock, LOCKSTEP_QOS)
+        self.create_subscription(Clock, topics.CLOCK, self.on_clock, LOCKSTEP_QOS)
 
     def on_clock(self, msg: Clock):
         k = ma.clock_to_ns(msg) // self.dt_ns

@@ -28,10 +28,11 @@ from std_msgs.msg import Float64MultiArray
 
 import msg_adapters as ma
 
+from .. import topics
 from ..sim import Plant, step_count, step_time
 from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, run_node
 
-TRUTH_LAYOUT = ('t', 'disturbance[6]', 'efficiency[6]', 'inertia[6]')
+TRUTH_LAYOUT = topics.TRUTH_LAYOUT
 
 
 class PlantNode(Node):
@@ -64,13 +65,13 @@ class PlantNode(Node):
         self.done_future = Future()
         self.started = None
         self.step_published = None
-        self.pub_clock = self.create_publisher(Clock, '/clock', LOCKSTEP_QOS)
+        self.pub_clock = self.create_publisher(Clock, topics.CLOCK, LOCKSTEP_QOS)
         self.pub_pose, self.pub_twist, self.pub_truth = [], [], []
         for i in self.ids:
-            self.pub_pose.append(self.create_publisher(PoseStamped, f'/agent_{i}/pose', LOCKSTEP_QOS))
-            self.pub_twist.append(self.create_publisher(TwistStamped, f'/agent_{i}/twist', LOCKSTEP_QOS))
-            self.pub_truth.append(self.create_publisher(Float64MultiArray, f'/plant/agent_{i}/truth', LOCKSTEP_QOS))
-            self.create_subscription(WrenchStamped, f'/agent_{i}/wrench', self._wrench_cb(len(self.pub_pose) - 1),
+            self.pub_pose.append(self.create_publisher(PoseStamped, topics.agent_pose(i), LOCKSTEP_QOS))
+            self.pub_twist.append(self.create_publisher(TwistStamped, topics.agent_twist(i), LOCKSTEP_QOS))
+            self.pub_truth.append(self.create_publisher(Float64MultiArray, topics.plant_truth(i), LOCKSTEP_QOS))
+            self.create_subscription(WrenchStamped, topics.agent_wrench(i), self._wrench_cb(len(self.pub_pose) - 1),
                                      LOCKSTEP_QOS)
         self._clock_msg, self._pose, self._twist = Clock(), PoseStamped(), TwistStamped()
         self._t_created = time.monotonic()
@@ -83,10 +84,10 @@ class PlantNode(Node):
     def _graph_ready(self) -> bool:
         n = len(self.ids)
         for idx, i in enumerate(self.ids):
-            if self.count_publishers(f'/agent_{i}/wrench') < 1 or self.pub_pose[idx].get_subscription_count() < 1 \
+            if self.count_publishers(topics.agent_wrench(i)) < 1 or self.pub_pose[idx].get_subscription_count() < 1 \
                     or self.pub_twist[idx].get_subscription_count() < 1:
                 return False
-        return (self.count_publishers('/leader/pose') >= 1 and self.count_subscribers('/leader/accel') >= n
+        return (self.count_publishers(topics.LEADER_POSE) >= 1 and self.count_subscribers(topics.LEADER_ACCEL) >= n
                 and self.pub_clock.get_subscription_count() >= 1 + n)
 
     def _wait_for_graph(self):

@@ -39,6 +39,7 @@ from pathlib import Path
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from .. import topics as topic_names
 from ..bag import BagError, BagWriter, Qos, normalize_type_name
 from ..bag import _message_class as message_class
 from ..scenario import read_params_file
@@ -53,15 +54,16 @@ HEADER, CLOCK, ARRAY_T, LATEST_CLOCK = 'header', 'clock', 'array_t', 'latest_clo
 
 def known_topics(agent_ids) -> dict[str, str]:
     """The graph's topics (SPEC section 6) for these agents: ``{topic: pkg/msg/Type}``."""
-    topics = {'/clock': 'rosgraph_msgs/msg/Clock', '/leader/pose': 'geometry_msgs/msg/PoseStamped',
-              '/leader/twist': 'geometry_msgs/msg/TwistStamped', '/leader/accel': 'geometry_msgs/msg/AccelStamped',
-              '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
+    topics = {topic_names.CLOCK: 'rosgraph_msgs/msg/Clock', topic_names.LEADER_POSE: 'geometry_msgs/msg/PoseStamped',
+              topic_names.LEADER_TWIST: 'geometry_msgs/msg/TwistStamped',
+              topic_names.LEADER_ACCEL: 'geometry_msgs/msg/AccelStamped',
+              topic_names.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray'}
     for i in agent_ids:
-        topics.update({f'/agent_{i}/pose': 'geometry_msgs/msg/PoseStamped',
-                       f'/agent_{i}/twist': 'geometry_msgs/msg/TwistStamped',
-                       f'/agent_{i}/wrench': 'geometry_msgs/msg/WrenchStamped',
-                       f'/agent_{i}/monitor': 'std_msgs/msg/Float64MultiArray',
-                       f'/plant/agent_{i}/truth': 'std_msgs/msg/Float64MultiArray'})
+        topics.update({topic_names.agent_pose(i): 'geometry_msgs/msg/PoseStamped',
+                       topic_names.agent_twist(i): 'geometry_msgs/msg/TwistStamped',
+                       topic_names.agent_wrench(i): 'geometry_msgs/msg/WrenchStamped',
+                       topic_names.agent_monitor(i): 'std_msgs/msg/Float64MultiArray',
+                       topic_names.plant_truth(i): 'std_msgs/msg/Float64MultiArray'})
     return topics
 
 
@@ -306,7 +308,7 @@ def add_arguments(sub):
 
 
 def cmd_recorder(args):
-    from ..cli import node_environment
+    from ..dds import node_environment
     node_environment()                                    # DDS on this host; the graph's own domain id
     ros_args = ['recorder', '--ros-args', '-p', f'output:={Path(args.output).resolve()}',
                 '-p', f'config:={Path(args.config).resolve()}', '-p', f'compression:={args.compression}']
