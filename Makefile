@@ -8,7 +8,7 @@ OUT     ?= out
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 90 + 10 )))
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test test-unit bench clean
 
 setup: $(STAMP)
 
@@ -31,6 +31,10 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(VPY) -m pytest -q test
+
+# The fast subset (about a minute): no node processes, no DDS, no paper-length runs (markers: setup.cfg).
+test-unit: $(STAMP)
+	$(VPY) -m pytest -q -m "not graph and not slow" test
 
 bench: $(STAMP)
 	$(VPY) bench/bench_core.py

@@ -3,3 +3,31 @@ import os
 # DDS stays on this host for every test and every child process (network rule).
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 90))
+
+import pytest  # noqa: E402  (after the environment above, which must be set before anything imports rclpy)
+
+# Markers (registered in setup.cfg [tool:pytest]): `make test-unit` runs -m "not graph and not slow".
+#: modules whose tests start node processes, child processes of the launcher, or an rclpy context
+GRAPH_MODULES = frozenset({'test_graph', 'test_graph_faults', 'test_recorder', 'test_replay_verify_report',
+                           'test_colcon', 'test_launcher'})
+#: modules of paper-length closed-loop runs (minutes on 2 cores)
+SLOW_MODULES = frozenset({'test_acceptance'})
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.path.stem
+        if module in GRAPH_MODULES:
+            item.add_marker(pytest.mark.graph)
+        if module in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
+        if item.get_closest_marker('graph') is None:
+            item.add_marker(pytest.mark.unit)
+
+
+@pytest.fixture
+def probe():
+    """A graph probe node (graph_support.Probe) of this process, closed after the test."""
+    from graph_support import Probe
+    with Probe() as p:
+        yield p

@@ -15,8 +15,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from graph_support import UP_TIMEOUT, Probe, expected_subscriptions
 from rclpy.parameter_client import AsyncParameterClient
-from test_graph import UP_TIMEOUT, Probe, expected_subscriptions
 
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
 

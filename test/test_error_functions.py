@@ -1,14 +1,10 @@
 """Every analytic derivative against finite differences at random, non-symmetric points."""
 import numpy as np
 import pytest
+from support import spd
 
 from geonn_ros.error_functions import SE3ErrorFunction, SO3ErrorFunction
 from geonn_ros.groups import SE3, SO3, left_jacobian_numeric
-
-
-def spd(rng, n, lo=1.0, hi=12.0):
-    Q, _ = np.linalg.qr(rng.normal(size=(n, n)))
-    return Q @ np.diag(rng.uniform(lo, hi, n)) @ Q.T
 
 
 def random_points(seed, count=6):

@@ -20,8 +20,19 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped, WrenchStamped
+from graph_support import (
+    CONFIG,
+    IDS,
+    METRICS,
+    ROOT,
+    UP_TIMEOUT,
+    Probe,
+    log_of,
+    start_graph,
+    wait_stepping,
+    write_config,
+)
 from rosgraph_msgs.msg import Clock
-from test_graph import CONFIG, IDS, METRICS, ROOT, UP_TIMEOUT, Probe, log_of, start_graph, wait_stepping, write_config
 
 import msg_adapters as ma
 from geonn_ros.metrics import Formation

@@ -3,6 +3,7 @@
 No ROS graph and no ``rclpy.init``: messages are plain Python objects.
 """
 import math
+import subprocess
 import sys
 
 import numpy as np
@@ -37,9 +38,22 @@ bad = st.sampled_from([math.nan, math.inf, -math.inf])
 stamps = st.integers(min_value=-2 ** 31 * 10 ** 9, max_value=(2 ** 31 - 1) * 10 ** 9 + 999_999_999)
 
 
+NO_RCLPY = """
+import sys
+import msg_adapters, msg_adapters.cdr
+import numpy as np
+ma = msg_adapters
+msg = ma.matrix_to_pose_stamped(np.eye(4), 5, 'map')     # message classes build without a context
+assert ma.pose_to_matrix(msg.pose).shape == (4, 4)
+assert 'rclpy' not in sys.modules, sorted(m for m in sys.modules if m.startswith('rclpy'))
+"""
+
+
 def test_adapters_need_no_rclpy():
-    # importing the adapters pulls in no rclpy, and nothing here ever initialized a context
-    assert 'rclpy' not in sys.modules or not sys.modules['rclpy'].ok()
+    """In a fresh interpreter (in this one, other test modules have imported rclpy already):
+    importing and using the adapters pulls in no rclpy at all."""
+    r = subprocess.run([sys.executable, '-c', NO_RCLPY], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
 
 
 # ---------------------------------------------------------------- hand-built messages

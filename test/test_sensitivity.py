@@ -7,7 +7,7 @@ with sigma(t) = tanh(V x(t)) along an exogenous input x(t), W and V frozen.
 """
 import numpy as np
 import pytest
-from test_error_functions import spd
+from support import spd
 
 from geonn_ros.controller import NominalGains, lemma3_rhs
 from geonn_ros.error_functions import SE3ErrorFunction
