@@ -24,6 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from geonn_ros import topics  # noqa: E402
 from geonn_ros.bag import BagReader  # noqa: E402
 from geonn_ros.ros.launcher import ProcessGroup, ros_env  # noqa: E402
 from geonn_ros.run import node_argv, run_graph  # noqa: E402
@@ -94,7 +95,7 @@ def paper(duration: float, tmp: Path) -> dict:
     reader = BagReader(bag)
     counts = reader.message_counts()
     n = round(duration / sc.dt)
-    lockstep = [f'/agent_{i}/{k}' for i in sc.agent_ids for k in ('pose', 'twist', 'wrench')] + ['/clock']
+    lockstep = [topics.agent(i, k) for i in sc.agent_ids for k in ('pose', 'twist', 'wrench')] + [topics.CLOCK]
     size = bag.stat().st_size
     total = reader.message_count
     return {'duration_s': duration, 'steps': summary['steps'], 'failed': summary['failed'],

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 #: keys of the summary JSON object (SPEC section 5) and of each agent's entry
 SUMMARY_KEYS = ('controller', 'duration', 'dt', 'seed', 'wall_s', 'realtime_factor', 'agents')
-AGENT_KEYS = ('id', 'pos_err_max_settled', 'pos_err_rms_settled', 'rot_err_max_settled', 'vel_err_rms_settled',
+AGENT_SUMMARY_KEYS = ('id', 'pos_err_max_settled', 'pos_err_rms_settled', 'rot_err_max_settled', 'vel_err_rms_settled',
               'u_max', 'diverged')
 
 
