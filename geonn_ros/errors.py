@@ -24,6 +24,6 @@ def plain(x) -> str:
         x = x.tolist()
     if isinstance(x, (list, tuple)):
         return '[' + ', '.join(plain(v) for v in x) + ']'
-    if isinstance(x, float):
-        return repr(x)                                    # shortest round-trip form: 0.1, 1e+300, nan
+    if isinstance(x, (float, str)):
+        return repr(x)                                    # shortest round-trip form: 0.1, 1e+300, nan; 'text'
     return str(x)

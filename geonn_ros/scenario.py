@@ -349,7 +349,8 @@ def _int(key, v, src, lo=None, hi=None):
     v = int(v)
     if lo is not None and v < lo or hi is not None and v > hi:
         rng = f'>= {lo}' if hi is None else f'in [{lo}, {hi}]'
-        raise ConfigError(f'{_where(key, src)} = {v} is out of range (must be {rng})')
+        shown = v if len(str(v)) <= 30 else f'an integer of {len(str(abs(v)))} digits'
+        raise ConfigError(f'{_where(key, src)} = {shown} is out of range (must be {rng})')
     return v
 
 
