@@ -1,0 +1,97 @@
+"""One source for each fact: topic names, row layouts, exit codes, parameter ranges and keys."""
+import math
+
+import numpy as np
+import pytest
+
+from geonn_ros import errors, topics
+from geonn_ros.scenario import (
+    AGENT_KEYS,
+    FLOAT_RANGES,
+    INT_RANGES,
+    MAX_AGENTS,
+    SCENARIO_KEYS,
+    ConfigError,
+    check_known_keys,
+    load_scenario,
+    read_params_file,
+    scenario_from_params,
+)
+
+PAPER = 'config/paper.yaml'
+
+
+def test_topic_names():
+    assert (topics.agent_pose(3), topics.agent_twist(3), topics.agent_wrench(3), topics.agent_monitor(3)) == \
+        ('/agent_3/pose', '/agent_3/twist', '/agent_3/wrench', '/agent_3/monitor')
+    assert topics.plant_truth(12) == '/plant/agent_12/truth'
+    assert topics.LEADER_TOPICS == ('/leader/pose', '/leader/twist', '/leader/accel')
+    assert (topics.CLOCK, topics.DIAGNOSTICS) == ('/clock', '/diagnostics')
+    assert len(set(topics.agent_topics(1)) | set(topics.agent_topics(2))) == 10
+    with pytest.raises(ValueError):
+        topics.agent(1, 'truth')
+
+
+def test_row_layouts():
+    assert topics.MONITOR == {'t': slice(0, 1), 'xi_tilde': slice(1, 7), 'xi_star': slice(7, 13),
+                              'W_norm': slice(13, 14), 'V_norm': slice(14, 15), 'psi': slice(15, 16),
+                              'xi_dev_norm': slice(16, 17), 'r1': slice(17, 18)}
+    assert topics.TRUTH == {'t': slice(0, 1), 'disturbance': slice(1, 7), 'efficiency': slice(7, 13),
+                            'inertia': slice(13, 19)}
+    assert topics.layout_width(topics.MONITOR_LAYOUT) == 18 and topics.layout_width(topics.TRUTH_LAYOUT) == 19
+
+
+def test_exit_codes_and_plain_numbers():
+    assert (errors.EXIT_OK, errors.EXIT_FAILURE, errors.EXIT_BAD_INPUT, errors.EXIT_INTERRUPTED) == (0, 1, 2, 130)
+    assert errors.plain(np.float64(0.001)) == '0.001'
+    assert errors.plain(np.array([1.0, -2.5])) == '[1.0, -2.5]'
+    assert errors.plain(1e300) == '1e+300' and errors.plain(math.inf) == 'inf' and errors.plain(7) == '7'
+
+
+def test_the_nodes_use_the_scenario_ranges():
+    pytest.importorskip('rclpy')
+    from geonn_ros.nodes import common
+    assert common._FLOAT_RANGES is FLOAT_RANGES and common._INT_RANGES is INT_RANGES
+    from geonn_ros import replay, verify
+    from geonn_ros.nodes import common as c
+    assert verify.EXIT_BAD_INPUT == replay.EXIT_BAD_INPUT == c.EXIT_BAD_INPUT == errors.EXIT_BAD_INPUT
+
+
+def test_range_table_names_scenario_keys_and_holds_the_paper():
+    assert set(FLOAT_RANGES) <= SCENARIO_KEYS and set(INT_RANGES) - {'agents'} <= SCENARIO_KEYS
+    params = read_params_file(PAPER)
+    for key, (lo, hi) in {**FLOAT_RANGES, **INT_RANGES}.items():
+        if key in params:
+            assert lo <= params[key] <= hi, key
+    assert INT_RANGES['agents'] == (1, MAX_AGENTS)
+
+
+@pytest.mark.parametrize('key', sorted(FLOAT_RANGES))
+def test_each_range_end_is_enforced(key):
+    lo, hi = FLOAT_RANGES[key]
+    params = read_params_file(PAPER)
+    if key not in params:
+        params[key] = lo
+    for bad in (lo - max(abs(lo), 1e-3), hi * 2):
+        p = dict(params, **{key: bad})
+        with pytest.raises(ConfigError, match=f'`{key}`'):
+            scenario_from_params(p, 'f.yaml')
+
+
+def test_every_key_of_the_paper_is_known_and_a_typo_is_not():
+    params = read_params_file(PAPER)
+    check_known_keys(params, PAPER)
+    assert {k.split('.', 1)[1] for k in params if k.startswith('agent_1.')} == AGENT_KEYS
+    with pytest.raises(ConfigError, match=r'unknown parameter `plant\.inertia_bse` \(did you mean '
+                                          r'`plant\.inertia_base`\?\)'):
+        check_known_keys({**params, 'plant.inertia_bse': [1, 1, 1, 1]}, 'f.yaml')
+    with pytest.raises(ConfigError, match='unknown parameter `zzz`$'):  # nothing close: no suggestion
+        check_known_keys({**params, 'zzz': 1}, 'f.yaml')
+    check_known_keys({**params, 'extends': 'base.yaml'}, 'f.yaml')     # the base-file key (scenario loader)
+
+
+def test_agent_lookup_is_by_id():
+    sc = load_scenario(PAPER).generated(50)
+    assert [sc.agent(i).id for i in (50, 1, 17)] == [50, 1, 17]
+    with pytest.raises(ConfigError, match='agent id 51'):
+        sc.agent(51)
