@@ -11,15 +11,11 @@ import argparse
 import json
 import sys
 
-from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK
+from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, UsageError
 from .scenario import MAX_AGENTS, MAX_DURATION, ConfigError, scenario_from_args
 from .summary import diverged_agents, format_table
 
 NODE_COMMANDS = ('leader', 'agent', 'plant')
-
-
-class UsageError(Exception):
-    """Bad command-line input; the message is printed as one line and the exit status is 2."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -67,26 +63,10 @@ def build_parser():
     return parser
 
 
-def node_arguments(name: str, args: list) -> list:
-    """The node's argv for rclpy: everything must be ROS arguments (``--ros-args ...``); anything
-    else would be ignored by rclpy, so it is refused (UsageError)."""
-    from rclpy.utilities import remove_ros_args
-    argv = [f'geonn-ros-{name}', *args]
-    try:
-        rest = remove_ros_args(argv)[1:]
-    except RuntimeError as exc:                           # rclpy's UnknownROSArgsError: ['-x']
-        bad = str(exc).strip("[]'\"").replace("', '", ' ')
-        raise UsageError(f'geonn-ros {name}: error: unknown ROS arguments after --ros-args: {bad}') from None
-    if rest:
-        raise UsageError(f'geonn-ros {name}: error: unrecognized arguments: {" ".join(rest)} (node options are '
-                         f'ROS arguments: geonn-ros {name} --ros-args -p name:=value)')
-    return argv
-
-
 def run_node_command(name, args):
     import importlib
 
-    from .dds import node_environment
+    from .dds import node_arguments, node_environment
     node_environment()
     argv = node_arguments(name, args)
     mod = importlib.import_module(f'geonn_ros.nodes.{name}')

@@ -15,6 +15,10 @@ EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
 
+class UsageError(Exception):
+    """Bad command-line input; the message is printed as one line and the exit status is 2."""
+
+
 def plain(x) -> str:
     """A number as a user reads it in a message: ``0.001``, ``1e+300``, ``[1.0, 2.0]``, never
     ``np.float64(0.001)`` (numpy >= 2 puts its type into repr)."""
