@@ -32,7 +32,7 @@ run: $(STAMP)
 test: $(STAMP)
 	$(VPY) -m pytest -q test
 
-# The fast subset (about a minute): no node processes, no DDS, no paper-length runs (markers: setup.cfg).
+# The fast subset (about a minute): no node processes, no DDS, no paper-length runs (markers: pytest.ini).
 test-unit: $(STAMP)
 	$(VPY) -m pytest -q -m "not graph and not slow" test
 

@@ -6,7 +6,7 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(10 + os.getpid() % 90))
 
 import pytest  # noqa: E402  (after the environment above, which must be set before anything imports rclpy)
 
-# Markers (registered in setup.cfg [tool:pytest]): `make test-unit` runs -m "not graph and not slow".
+# Markers (registered in pytest.ini): `make test-unit` runs -m "not graph and not slow".
 #: modules whose tests start node processes, child processes of the launcher, or an rclpy context
 GRAPH_MODULES = frozenset({'test_graph', 'test_graph_faults', 'test_recorder', 'test_replay_verify_report',
                            'test_colcon', 'test_launcher'})
