@@ -1,4 +1,4 @@
-"""`geonn-ros` command line (SPEC section 5). Bad input: one line on stderr, exit status 2.
+"""`geonn-ros` command line (docs/DESIGN.md section 8). Bad input: one line on stderr, exit status 2.
 
 The top of the package's layers: this module owns the parser and nothing imports it (the
 subcommand modules register their options through ``add_arguments(sub)`` and take what they

@@ -21,7 +21,8 @@ LAYERS = (
     ('groups', ('geonn_ros.groups',)),
     ('math', ('geonn_ros.error_functions', 'geonn_ros.model', 'geonn_ros.controller', 'geonn_ros.metrics')),
     ('scenario', ('geonn_ros.scenario', 'geonn_ros.sim')),
-    ('io', ('msg_adapters', 'geonn_ros.bag', 'geonn_ros.ros')),
+    ('lockstep', ('geonn_ros.lockstep',)),            # what the nodes decide, without ROS
+    ('io', ('msg_adapters', 'geonn_ros.bag', 'geonn_ros.ros', 'geonn_ros.recording')),
     ('nodes', ('geonn_ros.nodes',)),
     ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay')),
     ('cli', ('geonn_ros.cli',)),

@@ -1,5 +1,8 @@
 """One source for each fact: topic names, row layouts, exit codes, parameter ranges and keys."""
+import ast
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -95,3 +98,51 @@ def test_agent_lookup_is_by_id():
     assert [sc.agent(i).id for i in (50, 1, 17)] == [50, 1, 17]
     with pytest.raises(ConfigError, match='agent id 51'):
         sc.agent(51)
+
+
+def _literals(tree):
+    """(line, text) of every string constant that is not a docstring, f-string parts included."""
+    docstrings = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                docstrings.add(id(first.value))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings:
+            yield node.lineno, node.value
+
+
+GRAPH_NAME = re.compile(r'^/(agent_|leader/|plant/|clock$|diagnostics$)')
+
+
+def test_topic_names_and_exit_codes_are_written_down_once():
+    """No module but topics.py spells a graph topic name; no module but errors.py binds an EXIT_*
+    name to a number (the others import them: recording, verify, report, replay, the nodes)."""
+    root = Path(__file__).resolve().parents[1]
+    names, codes = [], []
+    for pkg in ('geonn_ros', 'msg_adapters'):
+        for path in sorted((root / pkg).rglob('*.py')):
+            rel = path.relative_to(root).as_posix()
+            tree = ast.parse(path.read_text(), rel)
+            if rel != 'geonn_ros/topics.py':
+                names += [f'{rel}:{line} {text!r}' for line, text in _literals(tree) if GRAPH_NAME.match(text)]
+            if rel != 'geonn_ros/errors.py':
+                for node in ast.walk(tree):
+                    if isinstance(node, ast.Assign) and isinstance(node.value, (ast.Constant, ast.Tuple)):
+                        targets = [t for tgt in node.targets
+                                   for t in (tgt.elts if isinstance(tgt, ast.Tuple) else [tgt])]
+                        codes += [f'{rel}:{node.lineno} {t.id}' for t in targets
+                                  if isinstance(t, ast.Name) and t.id.startswith('EXIT_')]
+    assert not names, 'topic names outside geonn_ros/topics.py: ' + '; '.join(names)
+    assert not codes, 'exit codes outside geonn_ros/errors.py: ' + '; '.join(codes)
+
+
+def test_recording_and_lockstep_take_the_shared_definitions():
+    from geonn_ros import lockstep, recording
+    assert (recording.EXIT_OK, recording.EXIT_FAILURE, recording.EXIT_BAD_INPUT) == \
+        (errors.EXIT_OK, errors.EXIT_FAILURE, errors.EXIT_BAD_INPUT)
+    assert recording.LEADER_TOPICS is topics.LEADER_TOPICS and recording.CLOCK_TOPIC is topics.CLOCK
+    assert lockstep.MONITOR_LAYOUT is topics.MONITOR_LAYOUT
+    vectors = ('t', 'xi_tilde[6]', 'xi_star[6]')
+    assert lockstep.MONITOR_KEYS == tuple(f for f in topics.MONITOR_LAYOUT if f not in vectors)
