@@ -8,7 +8,7 @@ OUT     ?= out
 # session each lease a free one (domain_coordinator) and hold it while they run.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test test-unit bench clean
 
 setup: $(STAMP)
 
@@ -31,6 +31,10 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(VPY) -m pytest -q test
+
+# The fast subset (about a minute): no node processes, no DDS, no paper-length runs (markers: pytest.ini).
+test-unit: $(STAMP)
+	$(VPY) -m pytest -q -m "not graph and not slow" test
 
 bench: $(STAMP)
 	$(VPY) bench/bench_core.py

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import topics
 from .controller import tracking_errors
 from .groups import SE3
 from .metrics import Formation, MetricsAccumulator
@@ -32,9 +33,9 @@ from .sim import make_controller
 OK, WARN, ERROR = 0, 1, 2                    # diagnostic levels (diagnostic_msgs/DiagnosticStatus)
 OWN_KINDS = ('pose', 'twist')                # /agent_<id>/pose (4, 4), /agent_<id>/twist (6,)
 LEADER_KINDS = ('pose', 'twist', 'accel')    # /leader/pose (4, 4), /leader/twist (6,), /leader/accel (6,)
-#: /agent_<id>/monitor Float64MultiArray layout (xi~ and xi* in [omega; v] order)
-MONITOR_LAYOUT = ('t', 'xi_tilde[6]', 'xi_star[6]', 'W_norm', 'V_norm', 'psi', 'xi_dev_norm', 'r1')
-MONITOR_KEYS = ('W_norm', 'V_norm', 'psi', 'xi_dev_norm', 'r1')
+#: /agent_<id>/monitor Float64MultiArray layout (xi~ and xi* in [omega; v] order): topics.MONITOR_LAYOUT
+MONITOR_LAYOUT = topics.MONITOR_LAYOUT
+MONITOR_KEYS = MONITOR_LAYOUT[3:]          # the scalars after t, xi_tilde[6], xi_star[6]
 
 
 # ============================================================================================
@@ -140,7 +141,7 @@ class AgentCore:
             {k: v for k, v in vals.items() if math.isfinite(v)}
 
     def summary(self) -> dict:
-        """docs/DESIGN.md section 8 metrics of this agent plus its step counts."""
+        """The metrics of this agent (docs/DESIGN.md section 5.6) plus its step counts."""
         out = self.metrics.agents()[0] if self.metrics is not None else {'id': self.id}
         out.update(steps=self.steps, bad_input_steps=self.bad_input_steps)
         return out

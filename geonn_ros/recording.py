@@ -20,9 +20,11 @@ import heapq
 import json
 from dataclasses import dataclass, field
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
-LEADER_TOPICS = ('/leader/pose', '/leader/twist', '/leader/accel')
-CLOCK_TOPIC = '/clock'
+from . import topics as topic_names
+from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK  # noqa: F401 - re-exported (defined in errors only)
+from .topics import CLOCK as CLOCK_TOPIC
+from .topics import LEADER_TOPICS  # noqa: F401 - re-exported (defined in topics only)
+
 #: How far [ns of log time] the recorder's clock may run ahead of a stamp's messages. In lockstep
 #: the log time of a stamp's messages lies within a step or two of it (the leader publishes one
 #: step ahead); in real time it is the receive time.
@@ -184,12 +186,12 @@ def iter_steps(rec: Recording, ids=None, extra_topics=(), window_ns: int = REORD
     """
     ids = rec.agent_ids if ids is None else list(ids)
     dec = _decoders()
-    route = {'/leader/pose': ('leader', None, 'pose'), '/leader/twist': ('leader', None, 'twist'),
-             '/leader/accel': ('leader', None, 'accel')}
+    route = {topic_names.LEADER_POSE: ('leader', None, 'pose'), topic_names.LEADER_TWIST: ('leader', None, 'twist'),
+             topic_names.LEADER_ACCEL: ('leader', None, 'accel')}
     for i in ids:
-        route[f'/agent_{i}/pose'] = ('own', i, 'pose')
-        route[f'/agent_{i}/twist'] = ('own', i, 'twist')
-        route[f'/agent_{i}/wrench'] = ('wrench', i, 'wrench')
+        route[topic_names.agent_pose(i)] = ('own', i, 'pose')
+        route[topic_names.agent_twist(i)] = ('own', i, 'twist')
+        route[topic_names.agent_wrench(i)] = ('wrench', i, 'wrench')
     topics = [t for t in (*route, *extra_topics) if rec.counts.get(t)]
     pending: dict[int, Step] = {}
     opened: list[tuple[int, int]] = []               # heap of (first log time, stamp) of pending steps

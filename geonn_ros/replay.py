@@ -25,7 +25,9 @@ import signal
 import sys
 import time
 
-from .recording import CLOCK_TOPIC, EXIT_BAD_INPUT, RecordingError, open_bag_or_fail
+from .errors import EXIT_BAD_INPUT, EXIT_OK
+from .recording import RecordingError, open_bag_or_fail
+from .topics import CLOCK as CLOCK_TOPIC
 
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 RATE_RANGE = (1e-3, 1e3)                 # --rate: slower would never end, faster is no longer paced
@@ -236,4 +238,4 @@ def cmd_replay(args):
     except ReplayError as exc:
         print(f'geonn-ros replay: error: {exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
-    return 0
+    return EXIT_OK

@@ -35,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
+from . import topics as topic_names
+from .errors import EXIT_BAD_INPUT, EXIT_OK
 from .recording import (
-    EXIT_BAD_INPUT,
-    LEADER_TOPICS,
     RecordingError,
     clock_span,
     complete_inputs,
@@ -92,12 +92,13 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     from .metrics import error_norms
     sc = rec.scenario
     ids = rec.agent_ids
-    rec.need(LEADER_TOPICS, 'report')
-    rec.need([f'/agent_{i}/{k}' for i in ids for k in ('pose', 'twist', 'wrench')], 'report')
-    extra = [f'/agent_{i}/monitor' for i in ids] + [f'/plant/agent_{i}/truth' for i in ids]
+    rec.need(topic_names.LEADER_TOPICS, 'report')
+    rec.need([topic_names.agent(i, k) for i in ids for k in ('pose', 'twist', 'wrench')], 'report')
+    extra = [topic_names.agent_monitor(i) for i in ids] + [topic_names.plant_truth(i) for i in ids]
     # the metrics part of the agent node's step, on the recorded wrenches (controller not re-run)
     core = {i: AgentCore(sc, None, i, check_finite=False) for i in ids}   # values decoded by msg_adapters
     series = {i: AgentSeries() for i in ids}
+    MON, TRUTH = topic_names.MONITOR, topic_names.TRUTH   # row layouts
     leader_t, leader_theta = [], []
     k = 0
     missing: dict[int, int] = {}                    # agent id -> steps with inputs but no recorded wrench
@@ -113,16 +114,16 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
             leader_theta.append(_rotation_angle(lead['pose'][:3, :3]))
         for i in ids:
             s = series[i]
-            mon = step.extra.get(f'/agent_{i}/monitor')
-            if mon is not None and len(mon.data) >= 13:
-                s.mon_t.append(float(mon.data[0]))
-                s.xi_tilde.append(np.array(mon.data[1:7]))
-                s.xi_star.append(np.array(mon.data[7:13]))
-            truth = step.extra.get(f'/plant/agent_{i}/truth')
-            if truth is not None and len(truth.data) >= 13:
-                s.truth_t.append(float(truth.data[0]))
-                s.disturbance.append(np.array(truth.data[1:7]))
-                s.efficiency.append(np.array(truth.data[7:13]))
+            mon = step.extra.get(topic_names.agent_monitor(i))
+            if mon is not None and len(mon.data) >= MON['xi_star'].stop:
+                s.mon_t.append(float(mon.data[MON['t'].start]))
+                s.xi_tilde.append(np.array(mon.data[MON['xi_tilde']]))
+                s.xi_star.append(np.array(mon.data[MON['xi_star']]))
+            truth = step.extra.get(topic_names.plant_truth(i))
+            if truth is not None and len(truth.data) >= TRUTH['efficiency'].stop:
+                s.truth_t.append(float(truth.data[TRUTH['t'].start]))
+                s.disturbance.append(np.array(truth.data[TRUTH['disturbance']]))
+                s.efficiency.append(np.array(truth.data[TRUTH['efficiency']]))
             inputs = complete_inputs(step, i)
             u = step.wrench.get(i)
             if inputs is not None and u is None:
@@ -405,4 +406,4 @@ def cmd_report(args):
         print(json.dumps(doc))
     else:
         print(f'report: {len(written)} files in {out}: ' + ', '.join(Path(w).name for w in written))
-    return 0
+    return EXIT_OK

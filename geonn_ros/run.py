@@ -39,13 +39,14 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from . import topics as topic_names
+from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK
 from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_env
 
 NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.agent',
                 'plant': 'geonn_ros.nodes.plant', 'recorder': 'geonn_ros.nodes.recorder'}
 
 
-EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
 AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped before giving up
 GRAPH_UP_TIMEOUT_S = 60.0         # [s] every node of the run discovered by name
@@ -114,23 +115,22 @@ def start_recorder(group, record: str, common: dict, tmp: Path, run_info: dict, 
         time.sleep(0.05)
 
 
-LEADER_TOPICS = ('/leader/pose', '/leader/twist', '/leader/accel')
+LEADER_TOPICS = topic_names.LEADER_TOPICS
 
 
 def start_agents(group, common, controller, realtime, ids, tmp: Path) -> None:
     for i in ids:
-        group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i, 'controller': controller,
+        group.start(topic_names.agent_node(i), node_argv('agent', {**common, 'id': i, 'controller': controller,
                                                       'realtime': realtime,
                                                       'metrics_out': str(tmp / f'agent_{i}.json')},
-                                            remap_name=f'agent_{i}'))
+                                            remap_name=topic_names.agent_node(i)))
 
 
 def graph_topics(ids) -> dict[str, int]:
     """Topic -> publishers the recorder must have matched before the plant takes step 0."""
-    topics = {'/clock': 1, '/diagnostics': len(ids), **{t: 1 for t in LEADER_TOPICS}}
+    topics = {topic_names.CLOCK: 1, topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in LEADER_TOPICS}}
     for i in ids:
-        topics.update({f'/agent_{i}/pose': 1, f'/agent_{i}/twist': 1, f'/plant/agent_{i}/truth': 1,
-                       f'/agent_{i}/wrench': 1, f'/agent_{i}/monitor': 1})
+        topics.update({t: 1 for t in topic_names.agent_topics(i)})
     return topics
 
 
@@ -401,8 +401,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
         stale.unlink(missing_ok=True)                      # a reused --log-dir: never read an old summary
     env = {**ros_env(lease.domain_id), LEASE_ENV: str(lease.domain_id)}
     env.setdefault('PYTHONUNBUFFERED', '1')
-    expected_nodes = Counter(['/leader', '/plant', *(f'/agent_{i}' for i in ids)] + (['/recorder'] if record_path
-                                                                                      else []))
+    expected_nodes = Counter(['/leader', '/plant', *('/' + topic_names.agent_node(i) for i in ids)]
+                             + (['/recorder'] if record_path else []))
     expected_pubs = graph_topics(ids)
     failed: list[str] = []
     duplicates: dict[str, int] = {}
@@ -447,7 +447,7 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                                    f'run\'s ({what}); stopped before the first step, refusing to share the domain')
             if record_path is not None:
                 wait_recorder_matched(rec_group, tmp, graph_topics(ids))
-            watch.follow_sim_time(f'/plant/agent_{ids[0]}/truth')
+            watch.follow_sim_time(topic_names.plant_truth(ids[0]))
             (tmp / 'start').touch()
             deadline = t0 + timeout
             next_check = 0.0
@@ -607,7 +607,8 @@ class _ProgressLine:
 
 
 def cmd_run(args):
-    from .cli import format_table, scenario_from_args
+    from .scenario import scenario_from_args
+    from .summary import format_table
     args.agents = None
     sc = scenario_from_args(args)
     overrides = {}

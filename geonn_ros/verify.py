@@ -25,11 +25,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import topics as topic_names
+from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK
 from .recording import (  # noqa: F401 - iter_steps, open_recording, Step: re-exported
-    EXIT_BAD_INPUT,
-    EXIT_FAILED,
-    EXIT_OK,
-    LEADER_TOPICS,
     Recording,
     RecordingError,
     Step,
@@ -38,7 +36,8 @@ from .recording import (  # noqa: F401 - iter_steps, open_recording, Step: re-ex
     open_recording,
 )
 
-EXIT_MISMATCH = EXIT_FAILED
+LEADER_TOPICS = topic_names.LEADER_TOPICS
+EXIT_MISMATCH = EXIT_FAILURE                      # a recomputed wrench differs from the recorded one
 #: Steps at the very end without a wrench that are put down to the recording ending (a recorder
 #: stopped or killed between an agent's inputs and its answer); more than this is an agent that
 #: stopped answering, and verify fails.
@@ -97,7 +96,7 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
                              '(real-time agents act on the latest leader state, which the bag does not pin down)')
     ids = rec.agent_ids
     rec.need(LEADER_TOPICS, 'verify')
-    rec.need([f'/agent_{i}/{k}' for i in ids for k in ('pose', 'twist', 'wrench')], 'verify')
+    rec.need([topic_names.agent(i, k) for i in ids for k in ('pose', 'twist', 'wrench')], 'verify')
     sc = rec.scenario
     # the agent node's step (no metrics); check_finite=False as there: msg_adapters decoded every value
     core = {i: AgentCore(sc, name, i, metrics=False, check_finite=False) for i in ids}
@@ -111,7 +110,7 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
         if any(complete_inputs(step, i) is not None for i in ids):
             t_end = max(t_end, t)
         for i in ids:
-            topic = f'/agent_{i}/wrench'
+            topic = topic_names.agent_wrench(i)
             recorded = step.wrench.get(i)
             if recorded is not None and missing[i]:
                 s = missing[i][0]
@@ -175,7 +174,7 @@ def cmd_verify(args):
             print(f'verify: FAILED: {line}')
         print(f'verify: FAILED: {len(stopped)} agent(s) stopped answering; '
               f'{sum(res.compared.values())} wrenches compared before that matched to {args.tolerance:g}')
-        return EXIT_FAILED
+        return EXIT_FAILURE
     tail = {i: len(v) for i, v in res.tail_missing.items() if v}
     if tail:
         warn(f'warning: the recording ends before the wrenches of the last steps (agent: steps {tail}); '

@@ -27,6 +27,7 @@ from std_msgs.msg import Float64MultiArray
 import msg_adapters as ma
 from msg_adapters import cdr
 
+from .. import topics
 from ..lockstep import ERROR, MONITOR_LAYOUT, AgentCore, AgentSync  # noqa: F401 - MONITOR_LAYOUT re-exported
 from .common import (
     LOCKSTEP_QOS,
@@ -72,22 +73,22 @@ class AgentNode(Node):
         self._waiting = (None, 0.0)                       # (pending stamp, since) for the watchdog
         self._last_log = {}                               # throttle key -> monotonic time
         self.duplicate_publishers = []
-        self.pub_wrench = self.create_publisher(WrenchStamped, f'/{name}/wrench', LOCKSTEP_QOS)
-        self.pub_monitor = self.create_publisher(Float64MultiArray, f'/{name}/monitor', LOCKSTEP_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', LOCKSTEP_QOS)
+        self.pub_wrench = self.create_publisher(WrenchStamped, topics.agent_wrench(self.id), LOCKSTEP_QOS)
+        self.pub_monitor = self.create_publisher(Float64MultiArray, topics.agent_monitor(self.id), LOCKSTEP_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, LOCKSTEP_QOS)
         self._wrench = WrenchStamped()
         # raw=True: the inputs are decoded straight from CDR (msg_adapters.cdr: same numbers and
         # checks as the message-object path, without building rclpy message objects each step)
         self.input_topics = []
         for from_leader, topic, kind, typ, conv in (
-                (False, f'/{name}/pose', 'pose', PoseStamped, cdr.pose_stamped_cdr),
-                (False, f'/{name}/twist', 'twist', TwistStamped, cdr.twist_stamped_cdr),
-                (True, '/leader/pose', 'pose', PoseStamped, cdr.pose_stamped_cdr),
-                (True, '/leader/twist', 'twist', TwistStamped, cdr.twist_stamped_cdr),
-                (True, '/leader/accel', 'accel', AccelStamped, cdr.accel_stamped_cdr)):
+                (False, topics.agent_pose(self.id), 'pose', PoseStamped, cdr.pose_stamped_cdr),
+                (False, topics.agent_twist(self.id), 'twist', TwistStamped, cdr.twist_stamped_cdr),
+                (True, topics.LEADER_POSE, 'pose', PoseStamped, cdr.pose_stamped_cdr),
+                (True, topics.LEADER_TWIST, 'twist', TwistStamped, cdr.twist_stamped_cdr),
+                (True, topics.LEADER_ACCEL, 'accel', AccelStamped, cdr.accel_stamped_cdr)):
             self.create_subscription(typ, topic, self._input_cb(from_leader, kind, conv), LOCKSTEP_QOS, raw=True)
             self.input_topics.append(topic)
-        self.input_topics.append('/clock')                # use_sim_time subscribes to it
+        self.input_topics.append(topics.CLOCK)                # use_sim_time subscribes to it
         # wall (steady) clock: on sim time the watchdog would stop with the /clock it watches for
         self.create_timer(0.5, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
 

@@ -23,25 +23,16 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from ..errors import EXIT_BAD_INPUT, EXIT_OK
+from ..scenario import FLOAT_RANGES as _FLOAT_RANGES  # the ranges ROS enforces: the scenario's own table
+from ..scenario import INT_RANGES as _INT_RANGES
 from ..scenario import ConfigError, read_params_file, scenario_from_params
-
-EXIT_BAD_INPUT = 2
 
 #: reliable, volatile, keep-last. The depth is the publisher's resend buffer: a sample the recorder
 #: missed is resent from it only while it is still there, and at a few hundred steps/s Fast DDS's
 #: heartbeat period spans hundreds of samples (depth 10 lost samples under load, 1000 did not).
 LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
-
-# Ranges ROS enforces when a parameter is set (name prefix -> (low, high)).
-_FLOAT_RANGES = {
-    'dt': (1e-6, 0.1), 'duration': (1e-3, 1e6), 'settle_time': (0.0, 1e6), 'diverge_pos_err': (1e-6, 1e9),
-    'gains.kp': (1e-6, 1e6), 'nn.varsigma': (1e-9, 1e6), 'nn.rho1': (0.0, 1e9), 'nn.rho2': (0.0, 1e9),
-    'nn.gamma1': (1e-9, 1e9), 'nn.gamma2': (0.0, 1e9), 'nn.alpha1': (0.0, 1e6), 'nn.alpha2': (0.0, 1e6),
-    'nn.varpi': (0.0, 1e9), 'plant.drag': (0.0, 1e6), 'plant.inertia_random': (0.0, 1e6),
-    'plant.inertia_osc': (0.0, 1e6), 'plant.inertia_period': (1e-6, 1e9), 'plant.disturbance_period': (1e-6, 1e9),
-}
-_INT_RANGES = {'seed': (0, 2 ** 31 - 1), 'plant_substeps': (1, 1000), 'nn.hidden': (1, 10000)}
 
 
 def default_config_path() -> str:
@@ -215,7 +206,7 @@ def run_node(node_factory, args=None, prog='node'):
         print(f'{prog}: error: {msg}', file=sys.stderr)
         return EXIT_BAD_INPUT
     node = None
-    code = 0
+    code = EXIT_OK
     stop = _StopFlag()                                    # a node may install its own handlers after this
     try:
         executor = make_executor()
@@ -226,7 +217,7 @@ def run_node(node_factory, args=None, prog='node'):
         # it would ignore SIGINT/SIGTERM; between spin_once calls the shutdown is seen at once.
         while node.context.ok() and not stop.requested and not (done is not None and done.done()):
             executor.spin_once(timeout_sec=0.1)
-        code = getattr(node, 'exit_code', 0)
+        code = getattr(node, 'exit_code', EXIT_OK)
         if node.context.ok() and not flush_publishers(node):
             node.get_logger().warning('exit: a subscriber did not acknowledge every sample '
                                       f'within {FLUSH_TIMEOUT:.0f} s')
@@ -236,11 +227,11 @@ def run_node(node_factory, args=None, prog='node'):
         print(f'{prog}: error: {exc}', file=sys.stderr)
         code = EXIT_BAD_INPUT
     except (KeyboardInterrupt, ExternalShutdownException):
-        code = 0
+        code = EXIT_OK
     except RCLError:
         if node is not None and node.context.ok():
             raise
-        code = 0                                          # shut down between ok() and the next rcl call
+        code = EXIT_OK                                    # shut down between ok() and the next rcl call
     finally:
         if node is not None:
             finish = getattr(node, 'finish', None)

@@ -16,6 +16,7 @@ from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
 
+from .. import topics
 from ..lockstep import LeaderSchedule
 from ..sim import Leader, step_time
 from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, run_node
@@ -34,11 +35,11 @@ class LeaderNode(Node):
         self.dt_ns = self.scenario.dt_ns
         self.schedule = LeaderSchedule(self.dt_ns, self.lead_steps, max_jump=LOCKSTEP_QOS.depth)
         self._last_log = -float('inf')
-        self.pub_pose = self.create_publisher(PoseStamped, '/leader/pose', LOCKSTEP_QOS)
-        self.pub_twist = self.create_publisher(TwistStamped, '/leader/twist', LOCKSTEP_QOS)
-        self.pub_accel = self.create_publisher(AccelStamped, '/leader/accel', LOCKSTEP_QOS)
+        self.pub_pose = self.create_publisher(PoseStamped, topics.LEADER_POSE, LOCKSTEP_QOS)
+        self.pub_twist = self.create_publisher(TwistStamped, topics.LEADER_TWIST, LOCKSTEP_QOS)
+        self.pub_accel = self.create_publisher(AccelStamped, topics.LEADER_ACCEL, LOCKSTEP_QOS)
         self._pose, self._twist, self._accel = PoseStamped(), TwistStamped(), AccelStamped()
-        self.create_subscription(Clock, '/clock', self.on_clock, LOCKSTEP_QOS)
+        self.create_subscription(Clock, topics.CLOCK, self.on_clock, LOCKSTEP_QOS)
 
     def on_clock(self, msg: Clock):
         for k in self.schedule.due(ma.clock_to_ns(msg)):

@@ -39,7 +39,9 @@ from pathlib import Path
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from .. import topics as topic_names
 from ..bag import BagError, BagWriter, Qos, cdr_leading_stamp_ns, message_class, normalize_type_name
+from ..errors import EXIT_FAILURE
 from ..scenario import read_params_file
 from .common import NodeConfigError, declare, declare_scenario, default_config_path, run_node
 
@@ -48,15 +50,16 @@ CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 
 def known_topics(agent_ids) -> dict[str, str]:
     """The graph's topics (docs/DESIGN.md section 7.1) for these agents: ``{topic: pkg/msg/Type}``."""
-    topics = {'/clock': 'rosgraph_msgs/msg/Clock', '/leader/pose': 'geometry_msgs/msg/PoseStamped',
-              '/leader/twist': 'geometry_msgs/msg/TwistStamped', '/leader/accel': 'geometry_msgs/msg/AccelStamped',
-              '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
+    topics = {topic_names.CLOCK: 'rosgraph_msgs/msg/Clock', topic_names.LEADER_POSE: 'geometry_msgs/msg/PoseStamped',
+              topic_names.LEADER_TWIST: 'geometry_msgs/msg/TwistStamped',
+              topic_names.LEADER_ACCEL: 'geometry_msgs/msg/AccelStamped',
+              topic_names.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray'}
     for i in agent_ids:
-        topics.update({f'/agent_{i}/pose': 'geometry_msgs/msg/PoseStamped',
-                       f'/agent_{i}/twist': 'geometry_msgs/msg/TwistStamped',
-                       f'/agent_{i}/wrench': 'geometry_msgs/msg/WrenchStamped',
-                       f'/agent_{i}/monitor': 'std_msgs/msg/Float64MultiArray',
-                       f'/plant/agent_{i}/truth': 'std_msgs/msg/Float64MultiArray'})
+        topics.update({topic_names.agent_pose(i): 'geometry_msgs/msg/PoseStamped',
+                       topic_names.agent_twist(i): 'geometry_msgs/msg/TwistStamped',
+                       topic_names.agent_wrench(i): 'geometry_msgs/msg/WrenchStamped',
+                       topic_names.agent_monitor(i): 'std_msgs/msg/Float64MultiArray',
+                       topic_names.plant_truth(i): 'std_msgs/msg/Float64MultiArray'})
     return topics
 
 
@@ -245,7 +248,7 @@ class RecorderNode(Node):
             self.bag.close()
         except BagError as exc:
             print(f'recorder: error: {exc}', file=sys.stderr)
-            self.exit_code = 1
+            self.exit_code = EXIT_FAILURE
             return
         total = sum(self.counts.values())
         print(f'recorder: wrote {total} messages on {len(self.counts)} topics to {self.output} '
@@ -267,7 +270,7 @@ def add_arguments(sub):
 
 
 def cmd_recorder(args):
-    from ..cli import node_environment
+    from ..dds import node_environment
     node_environment()                                    # DDS on this host; the graph's own domain id
     ros_args = ['recorder', '--ros-args', '-p', f'output:={Path(args.output).resolve()}',
                 '-p', f'config:={Path(args.config).resolve()}', '-p', f'compression:={args.compression}']
