@@ -14,11 +14,9 @@ from pathlib import Path
 
 import rclpy
 import yaml
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.signals import SignalHandlerOptions
 
 import msg_adapters as ma
+from geonn_ros.ros.graph_watch import private_node
 from geonn_ros.ros.launcher import ProcessGroup
 from geonn_ros.run import node_argv
 
@@ -33,16 +31,7 @@ class Probe:
     """A test-side rclpy node in its own context: publish, collect, query the graph, spin with deadlines."""
 
     def __init__(self, name: str = 'graph_probe'):
-        self.context = Context()
-        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
-        try:
-            self.node = rclpy.create_node(name, context=self.context, enable_rosout=False,
-                                          start_parameter_services=False)
-            self.executor = SingleThreadedExecutor(context=self.context)
-            self.executor.add_node(self.node)
-        except BaseException:
-            rclpy.try_shutdown(context=self.context)
-            raise
+        self.context, self.node, self.executor = private_node(name)
 
     def __enter__(self) -> Probe:
         return self

@@ -145,17 +145,21 @@ class _Buf:
         except UnicodeDecodeError:
             raise _Corrupt('string field is not UTF-8') from None
 
-    def str_map(self) -> dict[str, str]:
+    def mapping(self, key, value, what: str = 'map field') -> dict:
+        """A u32-length-prefixed map of ``key(buf)`` -> ``value(buf)`` entries."""
         n = self.u32()
         inner = _Buf(self.b, self.p, self.p + n)
         if inner.end > self.end:
-            raise _Corrupt('map field runs past the end of its record')
-        out: dict[str, str] = {}
+            raise _Corrupt(f'{what} runs past the end of its record')
+        out = {}
         while inner.p < inner.end:
-            k = inner.string()
-            out[k] = inner.string()
+            k = key(inner)
+            out[k] = value(inner)
         self.p = inner.end
         return out
+
+    def str_map(self) -> dict[str, str]:
+        return self.mapping(_Buf.string, _Buf.string)
 
 
 def _parse_schema(body: _Buf) -> _Schema:
@@ -435,15 +439,7 @@ class BagReader:
     @staticmethod
     def _parse_statistics(body: _Buf) -> dict[int, int]:
         body.take(8 + 2 + 4 + 4 + 4 + 4 + 8 + 8)
-        n = body.u32()
-        inner = _Buf(body.b, body.p, body.p + n)
-        if inner.end > body.end:
-            raise _Corrupt('statistics record too short')
-        counts: dict[int, int] = {}
-        while inner.p < inner.end:
-            cid = inner.u16()
-            counts[cid] = inner.u64()
-        return counts
+        return body.mapping(_Buf.u16, _Buf.u64, 'statistics channel counts')
 
     def _segment_records(self, seg: _Segment) -> Iterator[tuple[int, memoryview]]:
         """(opcode, body) of each complete record in a segment; checks the chunk CRC."""

@@ -35,6 +35,22 @@ LATEST_ONLY = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=R
                          durability=DurabilityPolicy.VOLATILE)
 
 
+def private_node(name: str, args: list[str] | None = None, domain_id: int | None = None):
+    """(context, node, executor): a quiet node in a context of its own (no rosout, no parameter
+    services, no signal handlers), for tools and tests that look at a graph from outside it."""
+    context = Context()
+    kw = {} if domain_id is None else {'domain_id': int(domain_id)}
+    rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO, **kw)
+    try:
+        node = rclpy.create_node(name, context=context, enable_rosout=False, start_parameter_services=False)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+    except BaseException:
+        rclpy.try_shutdown(context=context)
+        raise
+    return context, node, executor
+
+
 class GraphWatch:
     """One hidden node in ``domain_id`` (DDS on this host); ``ros_args`` as a node would get them."""
 
@@ -43,17 +59,8 @@ class GraphWatch:
         os.environ.pop('ROS_STATIC_PEERS', None)
         os.environ.pop('ROS_LOCALHOST_ONLY', None)
         self.name = name or f'_geonn_run_{os.getpid()}'
-        self.context = Context()
-        rclpy.init(args=['geonn-ros-run', *(ros_args or [])], context=self.context, domain_id=int(domain_id),
-                   signal_handler_options=SignalHandlerOptions.NO)
-        try:
-            self.node = rclpy.create_node(self.name, context=self.context, enable_rosout=False,
-                                          start_parameter_services=False)
-            self.executor = SingleThreadedExecutor(context=self.context)
-            self.executor.add_node(self.node)
-        except BaseException:
-            rclpy.try_shutdown(context=self.context)
-            raise
+        self.context, self.node, self.executor = private_node(
+            self.name, args=['geonn-ros-run', *(ros_args or [])], domain_id=int(domain_id))
         self.sim_t = None                     # [s] newest sim time seen on the followed topic
         self.first_seen = None                # (wall monotonic, sim t) of the first sample
 
