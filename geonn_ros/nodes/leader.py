@@ -40,13 +40,38 @@ class LeaderNode(Node):
         self.pub_accel = self.create_publisher(AccelStamped, topics.LEADER_ACCEL, LOCKSTEP_QOS)
         self._pose, self._twist, self._accel = PoseStamped(), TwistStamped(), AccelStamped()
         self.create_subscription(Clock, topics.CLOCK, self.on_clock, LOCKSTEP_QOS)
+        # Step 0 waits until every agent's reader has matched each of the leader's writers: the
+        # plant sees the agents in the graph before each pair has matched, and a state sent before
+        # that is lost (volatile QoS), which would cost the agent its first steps.
+        self.n_readers = len(self.scenario.agent_ids)
+        self._matched = False
+        self._pending: list[int] = []
+        self._match_timer = None
+
+    def _all_matched(self) -> bool:
+        if not self._matched:
+            self._matched = all(p.get_subscription_count() >= self.n_readers
+                                for p in (self.pub_pose, self.pub_twist, self.pub_accel))
+        return self._matched
 
     def on_clock(self, msg: Clock):
-        for k in self.schedule.due(ma.clock_to_ns(msg)):
-            self.publish_step(k)
+        self._pending.extend(self.schedule.due(ma.clock_to_ns(msg)))
+        self._flush()
         if self.schedule.rejection is not None and time.monotonic() - self._last_log >= 1.0:
             self._last_log = time.monotonic()
             self.get_logger().warning(f'{self.schedule.rejection} ({self.schedule.rejected} so far)')
+
+    def _flush(self) -> None:
+        if not self._all_matched():
+            if self._match_timer is None:
+                self._match_timer = self.create_timer(0.01, self._flush)
+            return
+        if self._match_timer is not None:
+            self._match_timer.cancel()
+            self._match_timer = None
+        pending, self._pending = self._pending, []
+        for k in pending:
+            self.publish_step(k)
 
     def publish_step(self, k: int):
         """Control at t_k, publish the state at t_k, integrate to t_{k+1} (the simulator's order)."""

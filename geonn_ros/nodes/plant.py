@@ -70,13 +70,13 @@ class PlantNode(Node):
         self.done_future = Future()
         self.started = None
         self.pub_clock = self.create_publisher(Clock, topics.CLOCK, LOCKSTEP_QOS)
-        self.pub_pose, self.pub_twist, self.pub_truth = [], [], []
+        self.pub_pose, self.pub_twist, self.pub_truth, self.sub_wrench = [], [], [], []
         for i in self.ids:
             self.pub_pose.append(self.create_publisher(PoseStamped, topics.agent_pose(i), LOCKSTEP_QOS))
             self.pub_twist.append(self.create_publisher(TwistStamped, topics.agent_twist(i), LOCKSTEP_QOS))
             self.pub_truth.append(self.create_publisher(Float64MultiArray, topics.plant_truth(i), LOCKSTEP_QOS))
-            self.create_subscription(WrenchStamped, topics.agent_wrench(i), self._wrench_cb(len(self.pub_pose) - 1),
-                                     LOCKSTEP_QOS)
+            self.sub_wrench.append(self.create_subscription(WrenchStamped, topics.agent_wrench(i),
+                                                            self._wrench_cb(len(self.pub_pose) - 1), LOCKSTEP_QOS))
         self._clock_msg, self._pose, self._twist = Clock(), PoseStamped(), TwistStamped()
         self._t_created = time.monotonic()
         self._ready_since = None
@@ -90,7 +90,9 @@ class PlantNode(Node):
     def _graph_ready(self) -> bool:
         n = len(self.ids)
         for idx, i in enumerate(self.ids):
-            if self.count_publishers(topics.agent_wrench(i)) < 1 or self.pub_pose[idx].get_subscription_count() < 1 \
+            # matched by this node's own readers and writers, not only seen in the graph: a message
+            # sent before its pair has matched is lost (volatile QoS)
+            if self.sub_wrench[idx].get_publisher_count() < 1 or self.pub_pose[idx].get_subscription_count() < 1 \
                     or self.pub_twist[idx].get_subscription_count() < 1:
                 return False
         return (self.count_publishers(topics.LEADER_POSE) >= 1 and self.count_subscribers(topics.LEADER_ACCEL) >= n
