@@ -28,6 +28,14 @@
       alpha2: 0.5
       varpi: 0.0                 # assumed ideal-weight bound for the r1 monitor
       update_order: learn_first  # learn_first: u_k = W_{k+1} sigma_k; act_first: u_k = W_k sigma_k (see README)
+      variant: paper             # paper: eqs. w3, v3, gradwg1 (the keys above); robust: the law below (docs/robust_variant.md)
+      robust:                    # nn.variant robust: u = W phi(V x) - k_d s, W' = -k_w s phi^T - nu |s| W
+        k_w: 20000.0             # learning rate of W on s phi^T
+        k_d: 200.0               # damping on s = (xi~ - xi*) + lam d^L psi((g*)^-1 g~)
+        lam: 0.5                 # configuration weight in s [1/s]
+        eps: 1.0                 # phi = sigma / sqrt(eps + |sigma|^2)
+        nu: 1.0                  # e-modification; ||W|| <= k_w / nu
+        b_max: 5.0               # input-gain bound ||I^-1 E|| used by the discretization (eq. r-h)
 
     leader:                      # I0 = I6, g0(0) = I, xi0(0) = 0, tracks
       inertia_diag: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]   # exp(ref_offset^) exp(ref_amplitude sin(ref_omega t) ref_direction^)

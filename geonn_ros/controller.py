@@ -25,6 +25,27 @@ class NominalGains:
 
 
 UPDATE_ORDERS = ('learn_first', 'act_first')
+VARIANTS = ('paper', 'robust')
+
+
+@dataclass(frozen=True)
+class RobustParams:
+    """Gains of ``nn.variant: robust`` (geonn_ros/robust.py, docs/robust_variant.md), one set for every scenario."""
+
+    k_w: float = 20000.0      # learning rate of W_hat on s phi^T [N / (m/s)] per s (eq. r-w)
+    k_d: float = 200.0        # damping on s [N s/m] (eq. r-u)
+    lam: float = 0.5          # weight of the configuration deviation in s [1/s] (eq. r-s)
+    eps: float = 1.0          # normalization of the hidden layer (eq. r-phi)
+    nu: float = 1.0           # e-modification rate; ||W_hat|| <= k_w / nu at all times (eq. r-w)
+    b_max: float = 5.0        # assumed bound on the input gain ||I^-1 E|| for the discretization (eq. r-h)
+
+    def __post_init__(self):
+        for name in ('k_w', 'k_d', 'eps', 'nu', 'b_max'):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f'nn.robust.{name} must be a finite number > 0, got {v}')
+        if not (np.isfinite(self.lam) and self.lam >= 0):
+            raise ValueError(f'nn.robust.lam must be a finite number >= 0, got {self.lam}')
 
 
 @dataclass(frozen=True)
@@ -45,10 +66,14 @@ class NNParams:
     # 'learn_first': W_{k+1} = W_k + dt W'(t_k), then u_k = W_{k+1} sigma_k (symplectic-Euler
     #                ordering of the W / xi~ loop: no energy injected by the sampling; stable to 3 ms)
     update_order: str = 'learn_first'
+    variant: str = 'paper'    # 'paper': eqs. w3, v3, gradwg1 as printed; 'robust': RobustParams' law
+    robust: RobustParams = RobustParams()
 
     def __post_init__(self):
         if self.update_order not in UPDATE_ORDERS:
             raise ValueError(f'nn.update_order must be one of {", ".join(UPDATE_ORDERS)}, got {self.update_order!r}')
+        if self.variant not in VARIANTS:
+            raise ValueError(f'nn.variant must be one of {", ".join(VARIANTS)}, got {self.variant!r}')
 
     def r1(self) -> float:
         """Theorem 1 ultimate bound on ||W_tilde||."""

@@ -17,6 +17,7 @@ from .groups import SE3
 from .groups.so3 import wire_roundtrip_pose
 from .metrics import Formation, MetricsAccumulator
 from .model import step_rkmk4
+from .robust import RobustNNController
 from .scenario import NS_PER_S, Scenario
 
 CONTROLLERS = ('nn', 'pd', 'oracle')
@@ -28,6 +29,9 @@ def make_controller(name: str, scenario: Scenario, ids=None, dt=None):
     err_fn = scenario.error_function()
     if name == 'nn':
         V0 = np.stack([scenario.initial_V(i) for i in ids])
+        if scenario.nn.variant == 'robust':
+            return RobustNNController(SE3, err_fn, scenario.gains, scenario.nn.robust,
+                                      scenario.dt if dt is None else dt, V0)
         return NNController(SE3, err_fn, scenario.gains, scenario.nn, scenario.dt if dt is None else dt, V0)
     if name == 'pd':
         return PDController(SE3, err_fn, scenario.gains, len(ids))
@@ -133,7 +137,7 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
             hist['g0'].append(g0_seen[0].copy())
             hist['xi_tilde'].append(tracking_errors(SE3, g_seen, plant.xi, g_d, xi_d)[1])
             hist['u'].append(u.copy())
-            if isinstance(ctrl, NNController):
+            if isinstance(ctrl, (NNController, RobustNNController)):
                 hist['xi_star'].append(ctrl.xi_star.copy())
         if not ok:
             break
