@@ -17,13 +17,15 @@ h and tends to the continuous law as h -> 0. Tangent order [omega; v]; u = [torq
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from . import fast
-from .controller import NominalGains, RobustParams, tracking_errors
-from .error_functions import SE3ErrorFunction
-from .groups.se3 import SE3Group
+from .backend import PARALLEL_MIN_AGENTS, compiled, njit, njit_parallel, prange
+from .backend import announce_compile as _announce
+from .controller import NominalGains, RobustParams, _se3_paper_law, nn_input_size, nominal_law, tracking_errors
+from .groups.se3 import exp_se3_elems_into, inv_mul_pose_into, mul_pose_into
 
 
 def discrete_gains(p: RobustParams, h: float):
@@ -49,15 +51,16 @@ class RobustNNController:
 
     def __init__(self, group, err_fn, gains: NominalGains, params: RobustParams, dt: float, V0, backend='auto'):
         self.group, self.err_fn, self.gains, self.p, self.dt = group, err_fn, gains, params, dt
-        if backend not in ('auto', 'numpy', 'numba'):
-            raise ValueError(f'unknown backend {backend!r}')
-        eligible = isinstance(group, SE3Group) and isinstance(err_fn, SE3ErrorFunction) and V0.shape[-1] == 42
-        if backend == 'numba' and not (fast.HAVE_NUMBA and eligible):
-            raise ValueError('numba backend needs numba installed and the SE(3) paper input layout')
-        self.backend = 'numba' if (backend != 'numpy' and fast.HAVE_NUMBA and eligible) else 'numpy'
+        eligible = _se3_paper_law(group, err_fn) and np.shape(V0)[-1] == fast.NN_INPUT_SIZE_SE3
+        use_kernels = compiled(backend)                # checks the name (BackendError is a ValueError)
+        if backend == 'numba' and not eligible:
+            raise ValueError('numba backend needs the SE(3) paper input layout')
+        self.backend = 'numba' if (use_kernels and eligible) else 'numpy'
         V0 = np.asarray(V0, dtype=float)
         self.batch, self.m, self.M = V0.shape
         self.n = group.n
+        if self.M != nn_input_size(group):
+            raise ValueError(f'V0 has {self.M} inputs, the NN input on this group has {nn_input_size(group)} (eq. xx)')
         self.V0 = V0.copy()
         self.k_d_h, self.lam_h, self.k_w_h = discrete_gains(params, dt)
         self.reset()
@@ -73,11 +76,11 @@ class RobustNNController:
         if self.backend == 'numba':
             self.g_star = np.tile(np.eye(4), (B, 1, 1))
             self.xi_star = np.zeros((B, n))
-            self._first = np.ones(B, dtype=np.bool_)
+            self._state = RobustState(self.W, self.V, self.g_star, self.xi_star, np.ones(B, np.bool_))
+            self._law = nominal_law(self.gains, self.err_fn)
+            self._rates = RobustRates(self.k_w_h, self.k_d_h, self.lam_h, self.p.eps, self.p.nu, float(self.dt))
             self._mon = np.zeros((B, 5))
             self._u = np.zeros((B, n))
-            p = self.p
-            self._rp = np.array([self.gains.kp, self.k_w_h, self.k_d_h, self.lam_h, p.eps, p.nu, self.dt], float)
 
     def features(self, g_tilde, xi_tilde, g_d, xi_d, dxi_d):
         """NN input x = [breve(g~), xi~, breve(g_d), xi_d, dxi_d] (eq. xx), (B, M)."""
@@ -120,9 +123,9 @@ class RobustNNController:
 
     def _step_numba(self, g, xi, g_d, xi_d, dxi_d):
         f64 = np.ascontiguousarray
-        robust_step_se3(self.W, self.V, self.g_star, self.xi_star, self._first, f64(g, float), f64(xi, float),
-                        f64(g_d, float), f64(xi_d, float), f64(dxi_d, float), self.err_fn.chi, self.err_fn.K,
-                        self.gains.A, self._rp, self._u, self._mon)
+        _announce(robust_step_serial)
+        robust_step_se3(self._state, f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float),
+                        f64(dxi_d, float), self._law, self._rates, self._u, self._mon)
         self.k += 1
         self._last = None                              # built from self._mon on demand
         return self._u.copy()
@@ -137,42 +140,66 @@ class RobustNNController:
         return dict(self._last or {})
 
 
-# --- compiled twin (SE(3), the eq. xx layout) -------------------------------------------------
+# --- compiled twin (SE(3), the eq. xx layout; same names and order as the numpy code) ----------
 
-@fast._njit
-def _robust_agent(W, V, gs, xs, first, g, xi, gd, xid, dxid, chi, K, A, rp, u_out, mon_out):
-    """RobustNNController.step for one agent, in place (same equations and order as the numpy code).
+class RobustRates(NamedTuple):
+    """The gains of eq. r-h as applied at the control period dt, and eps, nu."""
 
-    rp = [kp, k_w,h, k_d,h, lam_h, eps, nu, h]; mon_out (5,) = ||W||, ||V||, psi(g~), ||Xi||, ||s||.
+    k_w_h: float
+    k_d_h: float
+    lam_h: float
+    eps: float
+    nu: float
+    dt: float
+
+
+class RobustState(NamedTuple):
+    """RobustNNController's state, leading axis B: W (n, m), V (m, M), g_star (4, 4), xi_star (n,), first."""
+
+    W: np.ndarray
+    V: np.ndarray
+    g_star: np.ndarray
+    xi_star: np.ndarray
+    first: np.ndarray
+
+
+@njit
+def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
+    """RobustNNController.step for agent b of the state S, in place.
+
+    Out: u_out (6,), mon_out (5,) = ||W||, ||V||, psi(g~), ||Xi||, ||s|| before the update.
     """
-    kp, k_w, k_d, lam, eps, nu, h = rp[0], rp[1], rp[2], rp[3], rp[4], rp[5], rp[6]
+    W, V, g_star, xi_star = S.W[b], S.V[b], S.g_star[b], S.xi_star[b]
+    kp, A, chi, K = law.kp, law.A, law.chi, law.K
+    k_w_h, k_d_h, lam_h, eps, nu, dt = rates.k_w_h, rates.k_d_h, rates.lam_h, rates.eps, rates.nu, rates.dt
     n, m = W.shape
     M = V.shape[1]
-    gt = np.empty((3, 4))
+    g_tilde = np.empty((3, 4))
     bg = np.empty((3, 4))
     ex = np.empty((3, 4))
     gnew = np.empty((3, 4))
-    xt = np.empty(6)
+    xi_tilde = np.empty(6)
     x = np.empty(M)
     e_g = np.empty(6)
     d_s = np.empty(6)
-    phi = np.empty(m)
     H = np.empty((6, 6))
-    fast._tracking_error(g[:3, :], xi, gd[:3, :], xid, gt, xt)     # eqs. conferr, velerr
-    if first[0]:                                                    # nominal error starts at the actual error
-        gs[:3, :] = gt
-        xs[:] = xt
-        first[0] = False
+    phi = np.empty(m)
+    s = np.empty(6)
+    fast._tracking_error(g[:3, :], xi, g_d[:3, :], xi_d, g_tilde, xi_tilde)   # eqs. conferr, velerr
+    if S.first[b]:                                                  # nominal error starts at the actual error
+        g_star[:3, :] = g_tilde
+        xi_star[:] = xi_tilde
+        S.first[b] = False
     k = 0                                                           # NN input, eq. xx
     for j in range(4):
         for i in range(3):
-            x[k] = gt[i, j]
-            x[18 + k] = gd[i, j]
+            x[k] = g_tilde[i, j]
+            x[18 + k] = g_d[i, j]
             k += 1
     for i in range(6):
-        x[12 + i] = xt[i]
-        x[30 + i] = xid[i]
-        x[36 + i] = dxid[i]
+        x[12 + i] = xi_tilde[i]
+        x[30 + i] = xi_d[i]
+        x[36 + i] = dxi_d[i]
     nV2 = 0.0
     sig2 = 0.0
     for j in range(m):                                              # sigma = tanh(V x), and ||V||
@@ -186,46 +213,65 @@ def _robust_agent(W, V, gs, xs, first, g, xi, gd, xid, dxid, chi, K, A, rp, u_ou
     scale = 1.0 / math.sqrt(eps + sig2)
     for j in range(m):                                              # eq. r-phi
         phi[j] *= scale
-    fast._inv_mul_pose(gs[:3, :], gt, bg)
+    inv_mul_pose_into(g_star[:3, :], g_tilde, bg)
     fast._dpsi(bg, chi, K, e_g)                                     # d^L psi at (g*)^-1 g~
-    s = np.empty(6)
     Xi2 = 0.0
     s2 = 0.0
     for i in range(6):                                              # eq. r-s
-        Xi = xt[i] - xs[i]
+        Xi = xi_tilde[i] - xi_star[i]
         Xi2 += Xi * Xi
-        s[i] = Xi + lam * e_g[i]
+        s[i] = Xi + lam_h * e_g[i]
         s2 += s[i] * s[i]
-    ns = math.sqrt(s2)
-    nW2 = 0.0
-    for i in range(n):
-        for j in range(m):
-            nW2 += W[i, j] * W[i, j]
-    mon_out[0] = math.sqrt(nW2)
+    norm_s = math.sqrt(s2)
+    mon_out[0] = fast._fro(W)
     mon_out[1] = math.sqrt(nV2)
-    mon_out[2] = fast._hess(gt, chi, K, H)                          # psi(g~) (the Hessian is not used)
+    mon_out[2] = fast._hess(g_tilde, chi, K, H)                     # psi(g~) (the Hessian is not used)
     mon_out[3] = math.sqrt(Xi2)
-    mon_out[4] = ns
-    den = 1.0 + h * nu * ns
+    mon_out[4] = norm_s
+    den = 1.0 + dt * nu * norm_s
     for i in range(n):                                              # eq. r-wk, then eq. r-u
         acc = 0.0
         for j in range(m):
-            w = (W[i, j] - h * k_w * s[i] * phi[j]) / den
+            w = (W[i, j] - dt * k_w_h * s[i] * phi[j]) / den
             W[i, j] = w
             acc += w * phi[j]
-        u_out[i] = acc - k_d * s[i]
-    fast._dpsi(gs[:3, :], chi, K, d_s)
-    dxs = -(A @ xs) - kp * d_s                                      # eq. ideal-error-dynamicsm2
-    fast._exp_se3_into(h * xs[0], h * xs[1], h * xs[2], h * xs[3], h * xs[4], h * xs[5], ex)
-    fast._mul_pose(gs[:3, :], ex, gnew)                             # eq. ideal-error-dynamicsm1
-    gs[:3, :] = gnew
+        u_out[i] = acc - k_d_h * s[i]
+    fast._dpsi(g_star[:3, :], chi, K, d_s)
+    dxi_star = np.empty(6)
+    for i in range(6):                                              # eq. ideal-error-dynamicsm2
+        acc = 0.0
+        for q in range(6):
+            acc += A[i, q] * xi_star[q]
+        dxi_star[i] = -acc - kp * d_s[i]
+    exp_se3_elems_into(dt * xi_star[0], dt * xi_star[1], dt * xi_star[2], dt * xi_star[3], dt * xi_star[4],
+                       dt * xi_star[5], ex)
+    mul_pose_into(g_star[:3, :], ex, gnew)                          # eq. ideal-error-dynamicsm1
+    g_star[:3, :] = gnew
     for i in range(6):
-        xs[i] = xs[i] + h * dxs[i]
+        xi_star[i] = xi_star[i] + dt * dxi_star[i]
 
 
-@fast._njit
-def robust_step_se3(W, V, gs, xs, first, g, xi, gd, xid, dxid, chi, K, A, rp, u_out, mon_out):
-    """One RobustNNController.step for every agent b (arrays with a leading agent axis)."""
-    for b in range(W.shape[0]):
-        _robust_agent(W[b], V[b], gs[b], xs[b], first[b:b + 1], g[b], xi[b], gd[b], xid[b], dxid[b],
-                      chi, K, A, rp, u_out[b], mon_out[b])
+@njit
+def robust_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+    """One RobustNNController.step for every agent b; rec = (*RobustState, *NominalLaw, *RobustRates)."""
+    S, law, rates = RobustState(*rec[0:5]), fast.NominalLaw(*rec[5:10]), RobustRates(*rec[10:16])
+    for b in range(S.W.shape[0]):
+        _robust_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
+
+
+@njit_parallel
+def robust_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+    """robust_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
+    S, law, rates = RobustState(*rec[0:5]), fast.NominalLaw(*rec[5:10]), RobustRates(*rec[10:16])
+    for b in prange(S.W.shape[0]):
+        _robust_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
+
+
+def robust_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, parallel=None):
+    """The robust step for every agent; large teams take the threaded driver (``parallel`` forces it)."""
+    parallel = S.W.shape[0] >= PARALLEL_MIN_AGENTS if parallel is None else parallel
+    (robust_step_parallel if parallel else robust_step_serial)(g, xi, g_d, xi_d, dxi_d, u_out, mon_out,
+                                                               *S, *law, *rates)
+
+
+assert (len(RobustState._fields), len(fast.NominalLaw._fields), len(RobustRates._fields)) == (5, 5, 6)

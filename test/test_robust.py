@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from geonn_ros import fast
+from geonn_ros.backend import HAVE_NUMBA
 from geonn_ros.controller import RobustParams
 from geonn_ros.groups import SE3
 from geonn_ros.groups.se3 import make_pose
@@ -89,7 +89,7 @@ def test_phi_is_a_bounded_basis_and_u_follows_eq_r_u(paper):
 
 # --- both backends -----------------------------------------------------------------------
 
-@pytest.mark.skipif(not fast.HAVE_NUMBA, reason='numba not installed')
+@pytest.mark.skipif(not HAVE_NUMBA, reason='numba not installed')
 def test_robust_kernel_matches_numpy_per_step(paper):
     sc = robust(paper)
     V0 = np.stack([sc.initial_V(i) for i in sc.agent_ids])
@@ -110,7 +110,7 @@ def test_robust_kernel_matches_numpy_per_step(paper):
     assert np.abs(a.W).max() > 1.0
 
 
-@pytest.mark.skipif(not fast.HAVE_NUMBA, reason='numba not installed')
+@pytest.mark.skipif(not HAVE_NUMBA, reason='numba not installed')
 def test_robust_kernel_matches_numpy_in_closed_loop(paper, monkeypatch):
     """0.15 s of the paper scenario at 1 ms with either backend inside the simulator."""
     import geonn_ros.sim as sim_mod
