@@ -182,8 +182,9 @@ def oracle_u_max(paper, case, seed):
 
 
 def _within_bounds(agents, u_oracle):
-    return all(not a['diverged'] and a['pos_err_max_settled'] <= 0.05 and a['pos_err_rms_settled'] <= 0.01
-               and a['u_max'] <= 3 * u_oracle for a in agents)
+    """Issue 12 item 5 for every agent; a run stopped before the settled window (metrics None) misses."""
+    return all(not a['diverged'] and a['pos_err_max_settled'] is not None and a['pos_err_max_settled'] <= 0.05
+               and a['pos_err_rms_settled'] <= 0.01 and a['u_max'] <= 3 * u_oracle for a in agents)
 
 
 @pytest.mark.slow
