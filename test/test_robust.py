@@ -134,6 +134,7 @@ def test_robust_kernel_matches_numpy_in_closed_loop(paper, monkeypatch):
 def test_variant_keys_parse_and_bad_values_are_one_line_errors():
     P = read_params_file('config/paper.yaml')
     assert scenario_from_params(P).nn.variant == 'paper'
+    assert load_scenario('config/robust.yaml').nn.variant == 'robust'
     sc = scenario_from_params({**P, 'nn.variant': 'robust', 'nn.robust.k_d': 150.0})
     assert sc.nn.variant == 'robust' and sc.nn.robust.k_d == 150.0
     assert isinstance(make_controller('nn', sc), RobustNNController)
