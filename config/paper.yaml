@@ -32,10 +32,10 @@
       robust:                    # nn.variant robust: u = W phi(V x) - k_d s, W' = -k_w s phi^T - nu |s| W
         k_w: 20000.0             # learning rate of W on s phi^T
         k_d: 200.0               # damping on s = (xi~ - xi*) + lam d^L psi((g*)^-1 g~)
-        lam: 0.5                 # configuration weight in s [1/s]
+        lam: 1.0                 # configuration weight in s [1/s]
         eps: 1.0                 # phi = sigma / sqrt(eps + |sigma|^2)
         nu: 1.0                  # e-modification; ||W|| <= k_w / nu
-        b_max: 5.0               # input-gain bound ||I^-1 E|| used by the discretization (eq. r-h)
+        b_max: 3.0               # input gain ||I^-1 E|| the discretization is built for; stable below 2 b_max (eq. r-h)
 
     leader:                      # I0 = I6, g0(0) = I, xi0(0) = 0, tracks
       inertia_diag: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]   # exp(ref_offset^) exp(ref_amplitude sin(ref_omega t) ref_direction^)

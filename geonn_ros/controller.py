@@ -34,10 +34,10 @@ class RobustParams:
 
     k_w: float = 20000.0      # learning rate of W_hat on s phi^T [N / (m/s)] per s (eq. r-w)
     k_d: float = 200.0        # damping on s [N s/m] (eq. r-u)
-    lam: float = 0.5          # weight of the configuration deviation in s [1/s] (eq. r-s)
+    lam: float = 1.0          # weight of the configuration deviation in s [1/s] (eq. r-s)
     eps: float = 1.0          # normalization of the hidden layer (eq. r-phi)
     nu: float = 1.0           # e-modification rate; ||W_hat|| <= k_w / nu at all times (eq. r-w)
-    b_max: float = 5.0        # assumed bound on the input gain ||I^-1 E|| for the discretization (eq. r-h)
+    b_max: float = 3.0        # input gain ||I^-1 E|| the discretization is built for; stable below 2 b_max (eq. r-h)
 
     def __post_init__(self):
         for name in ('k_w', 'k_d', 'eps', 'nu', 'b_max'):

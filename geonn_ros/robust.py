@@ -10,7 +10,7 @@ on the SE(3) errors relative to the nominal error dynamics, no plant model), wit
     W_hat' = -k_w s phi^T - nu |s| W_hat                         # eq. r-w    (e-modification)
 
 V_hat stays at V_hat(0) (random features). Discretized at the control period h with the gains
-of eq. r-h (implicit Euler of the damping and of the W / s loop for input gains up to b_max)
+of eq. r-h (implicit Euler of the damping and of the W / s loop, stable for input gains below 2 b_max)
 and eq. r-wk (W first, then u; leakage implicit), so that the closed loop is stable for any
 h and tends to the continuous law as h -> 0. Tangent order [omega; v]; u = [torque; force].
 """
@@ -31,9 +31,10 @@ from .groups.se3 import exp_se3_elems_into, inv_mul_pose_into, mul_pose_into
 def discrete_gains(p: RobustParams, h: float):
     """(k_d, lam, k_w) applied at control period h [s] (eq. r-h); -> (k_d, lam, k_w) as h -> 0.
 
-    k_d,h = k_d / (1 + h k_d b_max): implicit Euler of s' = -b k_d s for every b <= b_max, so
-    b k_d,h h <= b / b_max < 1; lam scales with it (the PID zero lam K stays below the damping);
-    k_w,h = k_w / (1 + h^2 k_w b_max) keeps b k_w,h h^2 < 1 (the W / s loop below Nyquist).
+    k_d,h = k_d / (1 + h k_d b_max) is the implicit-Euler gain of s' = -b_max k_d s, so that
+    b k_d,h h < b / b_max: the sampled damping loop is monotone for b <= b_max and stable for
+    b < 2 b_max at every h. lam scales with it (the PID zero lam K moves with the damping), and
+    k_w,h = k_w / (1 + h^2 k_w b_max) keeps b k_w,h h^2 < b / b_max (the W / s loop below Nyquist).
     """
     shrink = 1.0 + h * p.k_d * p.b_max
     return p.k_d / shrink, p.lam / shrink, p.k_w / (1.0 + h * h * p.k_w * p.b_max)

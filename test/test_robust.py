@@ -35,8 +35,8 @@ def test_discrete_gains_tend_to_the_continuous_law_and_bound_the_sampled_loops()
     assert np.isclose(k_d, p.k_d, rtol=1e-5) and np.isclose(lam, p.lam, rtol=1e-5) and np.isclose(k_w, p.k_w)
     for h in (1e-4, 1e-3, 5e-3, 1e-2, 0.1):
         k_d, lam, k_w = discrete_gains(p, h)
-        assert p.b_max * k_d * h < 1.0                 # implicit damping: |1 - b k_d,h h| < 1 for b <= b_max
-        assert p.b_max * k_w * h * h < 1.0             # W / s loop below Nyquist for b <= b_max
+        assert p.b_max * k_d * h < 1.0                 # implicit damping: 1 - b k_d,h h in (-1, 1) for b < 2 b_max
+        assert p.b_max * k_w * h * h < 1.0             # W / s loop: b k_w,h h^2 < 2 for b < 2 b_max
         assert np.isclose(lam / p.lam, k_d / p.k_d)    # PID zero moves with the damping
 
 
@@ -189,7 +189,7 @@ def _within_bounds(agents, u_oracle):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('case,dt', [('paper', 0.00025), ('paper', 0.005), ('heavy', 0.005),
+@pytest.mark.parametrize('case,dt', [('paper', 0.00025), ('paper', 0.005), ('heavy', 0.005), ('heavy', 0.01),
                                      ('slots_yaw', 0.001), ('faults_wide', 0.002)])
 @pytest.mark.parametrize('seed', [0, 1])
 def test_robust_meets_the_issue_12_bounds(paper, case, dt, seed):
