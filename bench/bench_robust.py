@@ -82,7 +82,7 @@ def base_scenario(path: str, controller: str):
 
 
 def run_one(job: dict) -> dict:
-    """One `geonn-ros sim --json` run; the SPEC section 5 object plus what the bench needs."""
+    """One `geonn-ros sim --json` run; the docs/DESIGN.md section 8 object plus what the bench needs."""
     from geonn_ros.progress import Progress
     from geonn_ros.sim import simulate
     sc, why = base_scenario(job['path'], job['controller'])
@@ -288,7 +288,7 @@ def parse_args(argv=None):
     ap.add_argument('--dt', type=float, nargs='+', help='control periods [s] to run every case at (default: '
                                                         "each file's own)")
     ap.add_argument('--jobs', type=int, default=1, help='runs in parallel (default 1)')
-    ap.add_argument('--json', help='write every run (SPEC section 5 object + case) to this file')
+    ap.add_argument('--json', help='write every run (docs/DESIGN.md section 8 object + case) to this file')
     ap.add_argument('--plot', help='write error vs control period (paper, robust) to this PNG')
     ap.add_argument('--load', nargs='+', metavar='JSON', help='no runs: print the table (and --plot) from the '
                                                               'runs of earlier --json files, merged')
