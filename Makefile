@@ -8,7 +8,7 @@ OUT     ?= out
 # session each lease a free one (domain_coordinator) and hold it while they run.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: setup run test test-unit bench clean
+.PHONY: setup run test test-unit bench bench-robust clean
 
 setup: $(STAMP)
 
@@ -22,11 +22,12 @@ $(STAMP): setup.py setup.cfg package.xml
 # checked by re-running the controllers on the recording, and the paper's figures drawn from it.
 run: $(STAMP)
 	mkdir -p $(OUT)
-	$(VENV)/bin/geonn-ros run --config config/paper.yaml --duration 30 --record $(OUT)/paper.mcap --json > $(OUT)/run.json
+	$(VENV)/bin/geonn-ros run --config config/paper.yaml --duration 30 --record $(OUT)/paper.mcap --overwrite --json > $(OUT)/run.json
 	$(VENV)/bin/geonn-ros verify $(OUT)/paper.mcap
 	$(VENV)/bin/geonn-ros report $(OUT)/paper.mcap --out $(OUT)/report --json > $(OUT)/report.json
 	$(VENV)/bin/geonn-ros sim --config config/paper.yaml --json --quiet > $(OUT)/sim.json
-	@echo "metrics: $(OUT)/run.json (graph), $(OUT)/sim.json (in-process); figures: $(OUT)/report/"
+	$(VENV)/bin/geonn-ros sim --config config/robust.yaml --json --quiet > $(OUT)/sim_robust.json
+	@echo "metrics: $(OUT)/run.json (graph), $(OUT)/sim.json (in-process), $(OUT)/sim_robust.json (nn.variant robust); figures: $(OUT)/report/"
 	@cat $(OUT)/run.json
 
 test: $(STAMP)
@@ -39,6 +40,11 @@ test-unit: $(STAMP)
 bench: $(STAMP)
 	$(VPY) bench/bench_core.py
 	$(VPY) bench/paper_table.py
+
+# The stress suite (config/stress/) x robust, paper, oracle, pd, seeds 0-4, 30 s: about 40 min here.
+bench-robust: $(STAMP)
+	mkdir -p $(OUT)
+	$(VPY) bench/bench_robust.py --seeds 0 1 2 3 4 --json $(OUT)/bench_robust.json --plot $(OUT)/bench_robust.png
 
 clean:
 	rm -rf $(VENV) $(OUT) build install log
