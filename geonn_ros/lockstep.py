@@ -75,10 +75,12 @@ class AgentCore:
     metrics only (:meth:`observe`, on wrenches computed elsewhere).
     """
 
-    def __init__(self, scenario, controller: str, agent_id: int, metrics: bool = True, check_finite: bool = True):
+    def __init__(self, scenario, controller: str, agent_id: int, metrics: bool = True, check_finite: bool = True,
+                 dt: float | None = None):
         self.id = int(agent_id)
         self.check_finite = check_finite     # False: the caller's decoders checked every value already
-        self.ctrl = make_controller(controller, scenario, [self.id]) if controller is not None else None
+        # dt: the controller's step (default the scenario's dt; real time: the agent's control period)
+        self.ctrl = make_controller(controller, scenario, [self.id], dt=dt) if controller is not None else None
         self.formation = Formation(scenario.agent(self.id).offset[None])
         self.metrics = MetricsAccumulator([self.id], scenario.settle_time, scenario.diverge_pos_err) \
             if metrics else None

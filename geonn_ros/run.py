@@ -52,7 +52,10 @@ AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped
 GRAPH_UP_TIMEOUT_S = 60.0         # [s] every node of the run discovered by name
 PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
 CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt'}
-REALTIME_TIMING = ('late_wrenches', 'missed_deadlines')   # not degraded in --realtime
+#: not degraded in --realtime: timing, not faults (a wrench overtaken by a newer one, a late control
+#: tick, a half-received state overtaken by a newer one)
+REALTIME_TIMING = ('late_wrenches', 'missed_deadlines', 'dropped_steps', 'zero_before_first_wrench')
+
 
 
 class RunRefused(Exception):
@@ -118,17 +121,21 @@ def start_recorder(group, record: str, common: dict, tmp: Path, run_info: dict, 
 LEADER_TOPICS = topic_names.LEADER_TOPICS
 
 
-def start_agents(group, common, controller, realtime, ids, tmp: Path) -> None:
+def start_agents(group, common, controller, realtime, ids, tmp: Path, start_file: Path | None = None) -> None:
     for i in ids:
+        extra = {'epoch_file': str(start_file)} if realtime and start_file is not None else {}
         group.start(topic_names.agent_node(i), node_argv('agent', {**common, 'id': i, 'controller': controller,
-                                                      'realtime': realtime,
+                                                      'realtime': realtime, **extra,
                                                       'metrics_out': str(tmp / f'agent_{i}.json')},
                                             remap_name=topic_names.agent_node(i)))
 
 
-def graph_topics(ids) -> dict[str, int]:
-    """Topic -> publishers the recorder must have matched before the plant takes step 0."""
-    topics = {topic_names.CLOCK: 1, topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in LEADER_TOPICS}}
+def graph_topics(ids, realtime: bool = False) -> dict[str, int]:
+    """Topic -> publishers the recorder must have matched before the plant takes step 0 (no /clock in
+    real time)."""
+    topics = {topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in LEADER_TOPICS}}
+    if not realtime:
+        topics[topic_names.CLOCK] = 1
     for i in ids:
         topics.update({t: 1 for t in topic_names.agent_topics(i)})
     return topics
@@ -397,13 +404,13 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
          t0) -> dict:
     ids = scenario.agent_ids
     logs.mkdir(parents=True, exist_ok=True)
-    for stale in [logs / 'plant.json', *(logs / f'agent_{i}.json' for i in ids)]:
+    for stale in [logs / 'plant.json', logs / 'leader.json', *(logs / f'agent_{i}.json' for i in ids)]:
         stale.unlink(missing_ok=True)                      # a reused --log-dir: never read an old summary
     env = {**ros_env(lease.domain_id), LEASE_ENV: str(lease.domain_id)}
     env.setdefault('PYTHONUNBUFFERED', '1')
     expected_nodes = Counter(['/leader', '/plant', *('/' + topic_names.agent_node(i) for i in ids)]
                              + (['/recorder'] if record_path else []))
-    expected_pubs = graph_topics(ids)
+    expected_pubs = graph_topics(ids, realtime)
     failed: list[str] = []
     duplicates: dict[str, int] = {}
     state = {'wall_s': 0.0, 'sim_t': None, 'duration': scenario.duration, 'realtime_factor': None}
@@ -417,6 +424,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
         with rec_group, ProcessGroup(env=env, log_dir=logs) as group:
             plant_params = {**common, 'realtime': realtime, 'summary_out': str(logs / 'plant.json'),
                             'start_file': str(tmp / 'start')}
+            if realtime:                                   # the plant writes t = 0 there for leader and agents
+                plant_params['epoch_file'] = str(tmp / 'epoch')
             if record_path is not None:
                 # The recorder must know every publisher before its first message (a volatile
                 # subscription misses what comes before): the plant takes step 0 only once the
@@ -424,8 +433,11 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                 start_recorder(rec_group, str(record_path), common, tmp,
                                {'controller': controller, 'realtime': realtime, 'agent_ids': list(ids),
                                 'overrides': overrides, 'ros_domain_id': lease.domain_id})
-            group.start('leader', node_argv('leader', common))
-            start_agents(group, common, controller, realtime, ids, logs)
+            leader_params = {**common, 'summary_out': str(logs / 'leader.json')}
+            if realtime:
+                leader_params.update(realtime=True, epoch_file=str(tmp / 'epoch'))
+            group.start('leader', node_argv('leader', leader_params))
+            start_agents(group, common, controller, realtime, ids, logs, tmp / 'epoch')
             group.start('plant', node_argv('plant', plant_params))
             # The plant also waits for the start file: every node of the run discovered by name,
             # and none that is not ours, before step 0.
@@ -446,7 +458,7 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                 raise _LateForeign(f'ROS_DOMAIN_ID={lease.domain_id} has nodes or publishers that are not this '
                                    f'run\'s ({what}); stopped before the first step, refusing to share the domain')
             if record_path is not None:
-                wait_recorder_matched(rec_group, tmp, graph_topics(ids))
+                wait_recorder_matched(rec_group, tmp, graph_topics(ids, realtime))
             watch.follow_sim_time(topic_names.plant_truth(ids[0]))
             (tmp / 'start').touch()
             deadline = t0 + timeout
@@ -491,15 +503,30 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             a['diverged'] = True                     # the plant stopped the run on a non-finite state
         agents.append(a)
     wall = plant.get('wall_s') or (time.monotonic() - t0)
-    return {'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
+    extra = {}
+    if realtime:
+        extra = {'plant': {k: plant.get(k) for k in ('timing', 'wrenches', 'sim_s')},
+                 'leader': _read_json(logs / 'leader.json').get('timing'),
+                 'published': published_counts(plant, _read_json(logs / 'leader.json'), agents)}
+    return {**extra, 'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
             'wall_s': round(wall, 4), 'realtime_factor': round(plant['realtime_factor'], 3)
             if plant.get('realtime_factor') else None, 'agents': agents,
             'mode': plant.get('mode', 'realtime' if realtime else 'lockstep'),
             'diverged_agents': plant.get('diverged', []),
             'steps': plant.get('steps'), 'exit_codes': codes, 'failed': failed,
             'degraded': degradation(plant, agents, duplicates, realtime),
-            'missed_deadlines': sum((plant.get('missed_steps') or {}).values()) if realtime else 0,
+            'missed_deadlines': sum(a.get('missed_deadlines') or 0 for a in agents) if realtime else 0,
             'ros_domain_id': lease.domain_id, 'logs': None}
+
+
+def published_counts(plant: dict, leader: dict, agents: list[dict]) -> dict:
+    """Topic -> messages its publisher published (each node counts its own), to hold against a recording."""
+    out = dict(plant.get('published') or {})
+    out.update(leader.get('published') or {})
+    for a in agents:
+        for topic, n in (a.get('published') or {}).items():
+            out[topic] = out.get(topic, 0) + n                # /diagnostics: every agent publishes on it
+    return out
 
 
 def _read_json(path: Path) -> dict:
@@ -655,10 +682,13 @@ def cmd_run(args):
               f"{describe_degradation(summary['degraded'])}; logs kept in {summary['logs']}", file=sys.stderr)
         code = code or EXIT_DEGRADED
     if summary['missed_deadlines']:
-        print(f"geonn-ros run: {summary['missed_deadlines']} missed deadlines (a wrench late for its step; "
-              "the plant held the last one)", file=sys.stderr)
+        print(f"geonn-ros run: {summary['missed_deadlines']} missed deadlines (agent control ticks later than "
+              "one control period; the plant held the last wrench)", file=sys.stderr)
     out = {k: summary[k] for k in ('controller', 'duration', 'dt', 'seed', 'wall_s', 'realtime_factor', 'agents',
                                    'mode', 'steps')}
+    for k in ('plant', 'leader', 'published'):          # --realtime: timing of the plant and the leader
+        if k in summary:
+            out[k] = summary[k]
     if summary['degraded']:
         out['degraded'] = summary['degraded']
     if args.json:

@@ -3,8 +3,14 @@
 Subscribes /agent_<id>/pose, /agent_<id>/twist, /leader/pose|twist|accel (and /clock through
 use_sim_time); publishes /agent_<id>/wrench, /agent_<id>/monitor and /diagnostics.
 Lockstep: it acts when its own state and the leader's of one stamp are all there, and stamps
-the wrench with that time. Real time (``realtime:=true``): it acts on each own state with the
-latest leader state (zero-order hold). Bad input (non-finite, non-unit quaternion): zero wrench,
+the wrench with that time. Real time (``realtime:=true``): no /clock (system time); it acts on
+its own wall-clock timer every ``control_period`` on its latest own state and the latest leader
+state, never waiting, and stamps the wrench with its clock at the tick. It measures its tick rate,
+missed deadlines (ticks later than one period), the latency from the receipt of the own state
+acted on to the wrench publish, and the age of that state (clock at the tick minus its stamp),
+on /diagnostics and in its summary (:class:`geonn_ros.realtime.ControlTiming`). A state older
+than ``state_timeout`` is not acted on (no wrench: the plant's wrench timeout applies zero).
+Bad input (non-finite, non-unit quaternion): zero wrench,
 an ERROR on /diagnostics, no learning step; it recovers with the next good sample. Stamps are
 input too: one too far ahead of /clock, stale, far behind or duplicated is rejected, counted
 and logged (throttled), and a stream that went back is resynchronised (``stamp_tolerance``).
@@ -29,6 +35,7 @@ from msg_adapters import cdr
 
 from .. import topics
 from ..lockstep import ERROR, MONITOR_LAYOUT, AgentCore, AgentSync  # noqa: F401 - MONITOR_LAYOUT re-exported
+from ..realtime import NS, ControlTiming, read_epoch
 from .common import (
     LOCKSTEP_QOS,
     NodeConfigError,
@@ -47,7 +54,16 @@ class AgentNode(Node):
         self.id = declare(self, 'id', 0, 'agent id (must be in the config agent_ids)', 0, 100000, read_only=True)
         self.controller_name = declare(self, 'controller', 'nn', 'nn | pd', read_only=True)
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
-        self.realtime = declare(self, 'realtime', False, 'act on the latest leader state instead of lockstep')
+        self.realtime = declare(self, 'realtime', False, 'act on a wall-clock timer on the latest states '
+                                'instead of lockstep', read_only=True)
+        self.control_period = declare(self, 'control_period', 0.005, 'real time: control timer period [s] '
+                                      '(the controller\'s step)', 1e-4, 1.0, read_only=True)
+        self.state_timeout = declare(self, 'state_timeout', 0.1, 'real time: do not act on a state older '
+                                     'than this [s]', 1e-3, 3600.0)
+        self.epoch_file = declare(self, 'epoch_file', '', 'real time: the run\'s epoch [ns, system clock] '
+                                  '(the plant writes it); empty: the first state acted on is t = 0')
+        if self.realtime:                                 # stamps are system time: /clock is not needed
+            self.set_parameters([Parameter('use_sim_time', value=False)])
         self.monitor_every = declare(self, 'monitor_every', 10, 'publish monitor/diagnostics every n steps', 1, 100000)
         self.leader_timeout = declare(self, 'leader_timeout', 2.0, 'warn when the leader is silent this long [s]',
                                       0.01, 3600.0)
@@ -63,7 +79,8 @@ class AgentNode(Node):
                                   f'(agent_ids: {sc.agent_ids})')
         # check_finite=False: every value comes through the msg_adapters.cdr decoders, which reject
         # non-finite numbers and non-unit quaternions (as an error string: a bad-input step)
-        self.core = AgentCore(sc, self.controller_name, self.id, check_finite=False)
+        self.core = AgentCore(sc, self.controller_name, self.id, check_finite=False,
+                              dt=self.control_period if self.realtime else None)
         self._warm_up(sc)                                 # before the graph sees us (the plant waits for it)
         clock = self.get_clock()
         self.sync = AgentSync(self.realtime, int(round(self.stamp_tolerance * 1e9)),
@@ -88,7 +105,16 @@ class AgentNode(Node):
                 (True, topics.LEADER_ACCEL, 'accel', AccelStamped, cdr.accel_stamped_cdr)):
             self.create_subscription(typ, topic, self._input_cb(from_leader, kind, conv), LOCKSTEP_QOS, raw=True)
             self.input_topics.append(topic)
-        self.input_topics.append(topics.CLOCK)                # use_sim_time subscribes to it
+        if not self.realtime:
+            self.input_topics.append(topics.CLOCK)            # use_sim_time subscribes to it
+        self.published = dict.fromkeys((topics.agent_wrench(self.id), topics.agent_monitor(self.id),
+                                        topics.DIAGNOSTICS), 0)
+        if self.realtime:
+            self.timing = ControlTiming(int(round(self.control_period * NS)))
+            self.epoch = None
+            self._latest = None                           # (stamp, own, lead, received [steady ns])
+            self._rt_timing = {}
+            self.create_timer(self.control_period, self._rt_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         # wall (steady) clock: on sim time the watchdog would stop with the /clock it watches for
         self.create_timer(0.5, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -123,25 +149,67 @@ class AgentNode(Node):
             decoded = self._decode(msg, conv)
             if decoded is None:
                 return
-            for stamp, own, lead in sync.offer(from_leader, kind, decoded[0], decoded[1]):
-                self._act(stamp, own, lead)
+            due = sync.offer(from_leader, kind, decoded[0], decoded[1])
+            if self.realtime:
+                if due:
+                    stamp, own, lead = due[-1]            # the newest: the timer acts on it
+                    self._latest = (stamp, own, lead, time.monotonic_ns())
+            else:
+                for stamp, own, lead in due:
+                    self._act(stamp, own, lead)
             if sync.rejection is not None:
                 self._log('stamp', sync.rejection, warn=True)
         return cb
 
     # --- control -----------------------------------------------------------------------
-    def _act(self, stamp, own, lead):
+    def _rt_tick(self):
+        """Real time: act on the latest own and leader state, now; never wait."""
+        timing = self.timing
+        timing.ticks.tick(time.monotonic_ns())
+        latest = self._latest
+        if latest is None:
+            timing.no_state += 1
+            return
+        stamp, own, lead, received = latest
+        now = time.time_ns()                              # the node's clock (system time in real time)
+        age = now - stamp
+        if age > self.state_timeout * NS:
+            timing.stale_skipped += 1
+            self._log('stale', f'latest state t={stamp / 1e9:.6f} s is {age / 1e6:.1f} ms old (> state_timeout '
+                      f'{self.state_timeout * 1e3:g} ms): no wrench', warn=True)
+            return
+        if self.epoch is None:
+            self.epoch = (read_epoch(self.epoch_file) if self.epoch_file else None) or stamp
+        self._act(stamp - self.epoch, own, lead, wrench_stamp=now)
+        timing.acted_on(received, time.monotonic_ns(), age)
+
+    def _act(self, stamp, own, lead, wrench_stamp=None):
         step = self.core.step(stamp, own, lead)
-        self.pub_wrench.publish(ma.u_to_wrench_stamped(step.u, stamp, self.frame, msg=self._wrench))
+        header = stamp if wrench_stamp is None else wrench_stamp      # real time: the node's clock
+        self.pub_wrench.publish(ma.u_to_wrench_stamped(step.u, header, self.frame, msg=self._wrench))
+        self.published[self.pub_wrench.topic_name] += 1
         if step.bad is not None:
             t = stamp / 1e9
-            self._diagnose(stamp, ERROR, f'bad input at t={t:.6f} s, zero wrench: {step.bad}', {})
+            self._diagnose(header, ERROR, f'bad input at t={t:.6f} s, zero wrench: {step.bad}', {})
             self._log('bad', f'bad input at t={t:.6f} s (zero wrench): {step.bad}')
         elif self.core.steps % self.monitor_every == 1 or self.monitor_every == 1:
             row, level, message, values = self.core.monitor(step)
             if row is not None:
                 self.pub_monitor.publish(Float64MultiArray(data=row))
-            self._diagnose(stamp, level, message, values)
+                self.published[self.pub_monitor.topic_name] += 1
+            if self.realtime:
+                values = {**values, **self._timing_values()}
+            self._diagnose(header, level, message, values)
+
+    def _timing_values(self) -> dict:
+        """The real-time figures for /diagnostics, over the last ~2 s; recomputed once a second."""
+        now = time.monotonic()
+        if now - self._rt_timing.get('_at', -1.0) >= 1.0:
+            s = self.timing.summary(last=int(2.0 / self.control_period))
+            self._rt_timing = {'_at': now, **{k: float(s[k]) for k in (
+                'control_rate_hz', 'latency_p50_ms', 'latency_p99_ms', 'missed_deadlines', 'state_age_p99_ms')
+                if s.get(k) is not None}}
+        return {k: v for k, v in self._rt_timing.items() if k != '_at'}
 
     def _log(self, key, text, warn=False):
         now = time.monotonic()
@@ -155,6 +223,7 @@ class AgentNode(Node):
     def _diagnose(self, stamp, level, message, values):
         status = ma.monitor_to_diagnostic_status(f'geonn_ros/{self.frame}', self.frame, level, message, values)
         self.pub_diag.publish(ma.diagnostic_array([status], stamp))
+        self.published[topics.DIAGNOSTICS] += 1
 
     def _watchdog(self):
         now = time.monotonic()
@@ -174,6 +243,10 @@ class AgentNode(Node):
         out = self.core.summary()
         out['degraded'] = {'bad_input_steps': self.core.bad_input_steps, **self.sync.counts(),
                            'duplicate_publishers': list(self.duplicate_publishers)}
+        out['published'] = dict(self.published)
+        if self.realtime:
+            out.update(self.timing.summary())
+            out['control_period_ms'] = self.control_period * 1e3
         return out
 
     def finish(self):

@@ -7,10 +7,13 @@ for (and which /clock readings are rejected as input) is :class:`geonn_ros.locks
 """
 from __future__ import annotations
 
+import json
 import sys
 import time
 
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped
+from rclpy.clock import Clock as RclClock
+from rclpy.clock import ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
@@ -18,6 +21,8 @@ import msg_adapters as ma
 
 from .. import topics
 from ..lockstep import LeaderSchedule
+from ..model import step_rkmk4
+from ..realtime import NS, TickStats, read_epoch, substeps
 from ..sim import Leader, step_time
 from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, run_node
 
@@ -27,6 +32,12 @@ class LeaderNode(Node):
         super().__init__('leader', enable_rosout=False)
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
         self.lead_steps = declare(self, 'lead_steps', 1, 'steps published ahead of /clock', 0, 100)
+        self.realtime = declare(self, 'realtime', False, 'run on a wall-clock timer instead of /clock',
+                                read_only=True)
+        self.period = declare(self, 'period', 0.005, 'real time: timer period [s]', 1e-4, 1.0, read_only=True)
+        self.epoch_file = declare(self, 'epoch_file', '', 'real time: the run\'s epoch [ns, system clock] is '
+                                  'in this file (the plant writes it); empty: start at the first tick')
+        self.summary_out = declare(self, 'summary_out', '', 'write the published message counts here on exit')
         self.scenario = declare_scenario(self, config)
         self.leader = Leader(self.scenario)
         warm = Leader(self.scenario)                      # load the compiled kernels now, not in step 0
@@ -39,7 +50,48 @@ class LeaderNode(Node):
         self.pub_twist = self.create_publisher(TwistStamped, topics.LEADER_TWIST, LOCKSTEP_QOS)
         self.pub_accel = self.create_publisher(AccelStamped, topics.LEADER_ACCEL, LOCKSTEP_QOS)
         self._pose, self._twist, self._accel = PoseStamped(), TwistStamped(), AccelStamped()
-        self.create_subscription(Clock, topics.CLOCK, self.on_clock, LOCKSTEP_QOS)
+        self.published = 0
+        if self.realtime:
+            self.epoch = None
+            self.t_ns = 0
+            self.ticks = TickStats(int(round(self.period * NS)))
+            self.create_timer(self.period, self._rt_tick, clock=RclClock(clock_type=ClockType.STEADY_TIME))
+        else:
+            self.create_subscription(Clock, topics.CLOCK, self.on_clock, LOCKSTEP_QOS)
+
+    def _rt_tick(self):
+        """Integrate to now with the control held, control at now, publish the state at now."""
+        now = time.time_ns()
+        if self.epoch is None:
+            self.epoch = read_epoch(self.epoch_file) if self.epoch_file else now
+            if self.epoch is None:
+                return                                    # the run has not started yet
+            self.leader.control(0.0)                      # u0(0): held over the first interval
+        target = now - self.epoch
+        if target < 0:
+            return
+        self.ticks.tick(time.monotonic_ns())
+        n, _ = substeps(target - self.t_ns, 1_000_000)
+        if n:
+            lead = self.leader
+            lead.g, lead.xi = step_rkmk4(lead.model, self.t_ns / NS, (target - self.t_ns) / NS, lead.g, lead.xi,
+                                         lead.u, n)
+            self.t_ns = target
+        dxi0 = self.leader.control(self.t_ns / NS)
+        stamp = self.epoch + self.t_ns
+        self.pub_pose.publish(ma.matrix_to_pose_stamped(self.leader.g[0], stamp, msg=self._pose))
+        self.pub_twist.publish(ma.xi_to_twist_stamped(self.leader.xi[0], stamp, msg=self._twist))
+        self.pub_accel.publish(ma.dxi_to_accel_stamped(dxi0[0], stamp, msg=self._accel))
+        self.published += 1
+
+    def finish(self):
+        if self.summary_out:
+            out = {'published': {t: self.published for t in (topics.LEADER_POSE, topics.LEADER_TWIST,
+                                                              topics.LEADER_ACCEL)}}
+            if self.realtime:
+                out['timing'] = self.ticks.summary('tick_')
+            with open(self.summary_out, 'w') as f:
+                json.dump(out, f)
 
     def on_clock(self, msg: Clock):
         for k in self.schedule.due(ma.clock_to_ns(msg)):
@@ -56,6 +108,7 @@ class LeaderNode(Node):
         self.pub_pose.publish(ma.matrix_to_pose_stamped(self.leader.g[0], stamp, msg=self._pose))
         self.pub_twist.publish(ma.xi_to_twist_stamped(self.leader.xi[0], stamp, msg=self._twist))
         self.pub_accel.publish(ma.dxi_to_accel_stamped(dxi0[0], stamp, msg=self._accel))
+        self.published += 1
         self.leader.advance(t, self.scenario.dt)
 
 

@@ -9,10 +9,13 @@ missing after ``wrench_timeout`` [s] wall time is applied as zero, counted and w
 after ``lost_after`` such timeouts in a row the plant stops waiting for that agent (zero wrench,
 a missed step each step) until a wrench of it arrives again, so a dead agent costs the others
 ``lost_after * wrench_timeout`` once, not ``wrench_timeout`` every step.
-``realtime:=true``: steps on a wall-clock timer, applies the latest wrench of each agent (zero-
-order hold) and counts a missed deadline when an agent's wrench for the previous step is late.
+``realtime:=true``: integrates on a wall-clock timer (``integration_period`` <= 1 ms) exactly the
+wall time elapsed since the last tick, in RKMK4 substeps of at most ``max_substep``; publishes the
+states stamped with the system clock (``epoch + t``) every ``publish_period``; applies each agent's
+latest wrench (zero-order hold; zero before the first one and after ``wrench_timeout`` of silence).
+No /clock in real time. See :mod:`geonn_ros.realtime`.
 The barrier, the timeouts and the lost-agent logic are :class:`geonn_ros.lockstep.WrenchBarrier`
-(real time: :class:`~geonn_ros.lockstep.RealtimeHold`); this node wires topics and timers to them.
+(real time: :class:`~geonn_ros.realtime.WrenchHold`); this node wires topics and timers to them.
 The summary's ``degraded`` section counts what makes a run not a clean lockstep run.
 """
 from __future__ import annotations
@@ -35,11 +38,16 @@ import msg_adapters as ma
 
 from .. import topics
 from ..errors import EXIT_FAILURE
-from ..lockstep import OK, RealtimeHold, WrenchBarrier
+from ..lockstep import OK, WrenchBarrier
+from ..model import step_rkmk4
+from ..realtime import NS, PublishGrid, TickStats, WrenchHold, substeps
 from ..sim import Plant, step_count, step_time
 from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, duplicate_publishers, run_node
 
 TRUTH_LAYOUT = topics.TRUTH_LAYOUT
+#: [ns] real time: the scenario's t = 0 lies this far after the plant writes it (the leader and the
+#: agents poll the epoch file on their timers)
+EPOCH_LEAD_NS = 200_000_000
 
 
 class PlantNode(Node):
@@ -48,8 +56,17 @@ class PlantNode(Node):
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
         self.realtime = declare(self, 'realtime', False, 'step on a wall-clock timer instead of lockstep',
                                 read_only=True)
-        self.wrench_timeout = declare(self, 'wrench_timeout', 2.0,
-                                      'lockstep: apply zero after waiting this long for a wrench [s]', 0.001, 3600.0)
+        self.wrench_timeout = declare(self, 'wrench_timeout', 0.1 if self.realtime else 2.0,
+                                      'lockstep: apply zero after waiting this long for a wrench; real time: '
+                                      'apply zero after this long without a new wrench [s]', 0.001, 3600.0)
+        self.integration_period = declare(self, 'integration_period', 0.001, 'real time: integration timer '
+                                          'period [s] (<= 1 ms)', 1e-5, 0.001, read_only=True)
+        self.max_substep = declare(self, 'max_substep', 0.001, 'real time: longest RKMK4 substep [s]',
+                                   1e-6, 0.001, read_only=True)
+        self.epoch_file = declare(self, 'epoch_file', '', 'real time: write the scenario\'s epoch [ns, system '
+                                  'clock] here when starting (the leader and agents read it)', read_only=True)
+        self.publish_period = declare(self, 'publish_period', 0.005, 'real time: publish the states every '
+                                      'this long [s] (default: the agents\' 200 Hz)', 1e-4, 10.0, read_only=True)
         self.lost_after = declare(self, 'lost_after', 3, 'lockstep: stop waiting for an agent after this many '
                                   'wrench timeouts in a row, until it answers again', 1, 1000000)
         self.startup_timeout = declare(self, 'startup_timeout', 60.0, 'wait this long for the graph [s]', 0.1, 3600.0)
@@ -60,16 +77,28 @@ class PlantNode(Node):
         self.scenario = sc = declare_scenario(self, config)
         self.ids = sc.agent_ids
         self.plant = Plant(sc, self.ids)
+        step_rkmk4(self.plant.model, 0.0, 1e-3, self.plant.g, self.plant.xi, np.zeros((len(self.ids), 6)), 1)  # warm-up
         self.dt_ns = sc.dt_ns
         self.n_steps = step_count(sc.duration, sc.dt_ns)
         self.k = 0
-        self.barrier = RealtimeHold(self.ids) if self.realtime else \
-            WrenchBarrier(self.ids, self.wrench_timeout, self.lost_after)
+        if self.realtime:
+            self.barrier = WrenchHold(self.ids, int(round(self.wrench_timeout * NS)))
+            self.rt_ticks = TickStats(int(round(self.integration_period * NS)))
+            self.grid = PublishGrid(int(round(self.publish_period * NS)))
+            self.max_substep_ns = int(round(self.max_substep * NS))
+            self.end_ns = int(round(sc.duration * NS))
+            self.t_ns = 0                                 # scenario time of the state [ns]
+            self.epoch = None                             # scenario time origin [ns, system clock]
+            self.integrated_substeps = 0
+            self.published = {}
+        else:
+            self.barrier = WrenchBarrier(self.ids, self.wrench_timeout, self.lost_after)
         self.duplicate_publishers = []
         self._last_log = {}
         self.done_future = Future()
         self.started = None
-        self.pub_clock = self.create_publisher(Clock, topics.CLOCK, LOCKSTEP_QOS)
+        # real time: the nodes run on the system clock (stamps epoch + t); nothing needs /clock
+        self.pub_clock = None if self.realtime else self.create_publisher(Clock, topics.CLOCK, LOCKSTEP_QOS)
         self.pub_pose, self.pub_twist, self.pub_truth = [], [], []
         for i in self.ids:
             self.pub_pose.append(self.create_publisher(PoseStamped, topics.agent_pose(i), LOCKSTEP_QOS))
@@ -94,7 +123,7 @@ class PlantNode(Node):
                     or self.pub_twist[idx].get_subscription_count() < 1:
                 return False
         return (self.count_publishers(topics.LEADER_POSE) >= 1 and self.count_subscribers(topics.LEADER_ACCEL) >= n
-                and self.pub_clock.get_subscription_count() >= 1 + n)
+                and (self.realtime or self.pub_clock.get_subscription_count() >= 1 + n))
 
     def _wait_for_graph(self):
         now = time.monotonic()
@@ -108,7 +137,16 @@ class PlantNode(Node):
                 self.started = time.perf_counter()
                 self._check_publishers()
                 if self.realtime:
-                    self._rt_timer = self.create_timer(self.dt_ns / 1e9, self._realtime_tick)
+                    # t = 0 a little from now, written for the leader and the agents (same host)
+                    self.epoch = time.time_ns() + EPOCH_LEAD_NS
+                    if self.epoch_file:
+                        tmp = f'{self.epoch_file}.tmp'
+                        with open(tmp, 'w') as f:
+                            f.write(f'{self.epoch}\n')
+                        os.replace(tmp, self.epoch_file)
+                    self._steady_at_epoch = time.monotonic_ns() - (time.time_ns() - self.epoch)
+                    self._rt_timer = self.create_timer(self.integration_period, self._realtime_tick,
+                                                       clock=RclClock(clock_type=ClockType.STEADY_TIME))
                 else:
                     self._timeout_timer = self.create_timer(min(0.05, self.wrench_timeout / 4), self._check_timeout)
                     self._publish_step()
@@ -147,6 +185,12 @@ class PlantNode(Node):
             except (ma.AdapterError, ValueError) as exc:
                 self._log('rejected', f'agent_{self.ids[idx]}: rejected wrench ({exc}); applying zero')
                 stamp, u = ma.header_ns(msg), None
+            if self.realtime:
+                if self.epoch is not None:                # before the start: no wrench to hold yet
+                    barrier.offer(idx, stamp, u, time.time_ns())
+                    if barrier.events:
+                        self._flush_events()
+                return
             complete = barrier.offer(idx, stamp, u)
             if barrier.events:
                 self._flush_events()
@@ -202,16 +246,38 @@ class PlantNode(Node):
             self._publish_step()
 
     def _realtime_tick(self):
-        if self.k > 0:
-            u = self.barrier.close()                      # deadline missed: the last wrench is held
-            self.plant.advance(step_time(self.k - 1, self.dt_ns), self.scenario.dt, u)
+        """Integrate exactly the wall time since the last tick (<= max_substep substeps), publish on the grid."""
+        now = time.monotonic_ns()
+        target = min(now - self._steady_at_epoch, self.end_ns)
+        if target < 0:
+            return                                        # before the run's epoch
+        self.rt_ticks.tick(now)
+        elapsed = target - self.t_ns
+        n, _ = substeps(elapsed, self.max_substep_ns)
+        if n:
+            u = self.barrier.wrenches(self.epoch + target)    # held at the tick over [t, target]
+            if self.barrier.events:
+                self._flush_events()
+            p = self.plant
+            p.g, p.xi = step_rkmk4(p.model, self.t_ns / NS, elapsed / NS, p.g, p.xi, u, n)
+            self.integrated_substeps += n
+            self.t_ns = target
             if self._diverged():
                 return
-        if self.k >= self.n_steps:
+        if self.grid.due(self.t_ns):
+            self._publish_rt_states()
+        if self.t_ns >= self.end_ns:
             self._finish_run()
-            return
-        self._publish_step()
-        self.k += 1
+
+    def _publish_rt_states(self):
+        stamp = self.epoch + self.t_ns
+        for idx, i in enumerate(self.ids):
+            self.pub_pose[idx].publish(ma.matrix_to_pose_stamped(self.plant.g[idx], stamp, msg=self._pose))
+            self.pub_twist[idx].publish(ma.xi_to_twist_stamped(self.plant.xi[idx], stamp, f'agent_{i}',
+                                                               msg=self._twist))
+        if (self.grid.published - 1) % self.truth_every == 0:
+            self._publish_truth(self.t_ns / NS)
+        self.k = self.grid.published
 
     def _diverged(self) -> bool:
         """A non-finite state (the closed loop blew up) ends the run with status 1; no NaN is published."""
@@ -236,18 +302,46 @@ class PlantNode(Node):
     def summary(self) -> dict:
         """Run figures; ``degraded`` holds the counts that make a run not a clean lockstep run."""
         wall = time.perf_counter() - self.started if self.started is not None else 0.0
+        if self.realtime:
+            return self._rt_summary(wall)
         steps = self.k
         sim_s = steps * self.dt_ns / 1e9
         b = self.barrier
         counts = b.counts()
-        missed = b.missed_deadlines if self.realtime else b.zero_wrench_steps
-        return {'mode': 'realtime' if self.realtime else 'lockstep', 'steps': steps, 'steps_planned': self.n_steps,
+        missed = b.zero_wrench_steps
+        return {'mode': 'lockstep', 'steps': steps, 'steps_planned': self.n_steps,
                 'sim_s': sim_s, 'wall_s': wall, 'realtime_factor': sim_s / wall if wall > 0 else None,
                 'achieved_rate_hz': steps / wall if wall > 0 else None,
                 'missed_steps': {str(i): int(n) for i, n in zip(self.ids, missed)},
                 'diverged': [int(i) for i in getattr(self, 'diverged', [])],
                 'rejected_wrenches': counts['rejected_wrenches'],
                 'degraded': {**counts, 'duplicate_publishers': list(self.duplicate_publishers)}}
+
+    def _rt_summary(self, wall: float) -> dict:
+        """Real time: the integration timer's jitter (tick lateness), achieved integration and publish
+        rates, the wrench hold's counts. ``missed_steps``: ticks applied as zero after a wrench timeout."""
+        b = self.barrier
+        c = b.counts()
+        sim_s = self.t_ns / NS
+        span = (self.rt_ticks.last - self.rt_ticks.start) / NS if self.rt_ticks.ticks > 1 else 0.0
+        n_pub = self.grid.published
+        timing = {**self.rt_ticks.summary('tick_'),
+                  'integration_rate_hz': round(self.integrated_substeps / span, 3) if span > 0 else None,
+                  'substeps': self.integrated_substeps,
+                  'publish_rate_hz': round((n_pub - 1) / span, 3) if span > 0 and n_pub > 1 else None,
+                  'integration_period_ms': self.integration_period * 1e3,
+                  'publish_period_ms': self.publish_period * 1e3}
+        published = {topics.agent_pose(i): n_pub for i in self.ids}
+        published.update({topics.agent_twist(i): n_pub for i in self.ids})
+        published.update({topics.plant_truth(i): (n_pub + self.truth_every - 1) // self.truth_every for i in self.ids})
+        timing_keys = ('late_wrenches', 'zero_before_first_wrench', 'wrenches_received')
+        return {'mode': 'realtime', 'steps': n_pub, 'steps_planned': self.n_steps, 'sim_s': sim_s, 'wall_s': wall,
+                'realtime_factor': sim_s / wall if wall > 0 else None, 'achieved_rate_hz': timing['publish_rate_hz'],
+                'missed_steps': c['zero_wrench_ticks'], 'timing': timing, 'published': published,
+                'wrenches': c, 'diverged': [int(i) for i in getattr(self, 'diverged', [])],
+                'rejected_wrenches': c['rejected_wrenches'],
+                'degraded': {**{k: v for k, v in c.items() if k not in timing_keys},
+                             'duplicate_publishers': list(self.duplicate_publishers)}}
 
     def finish(self):
         if self.summary_out:

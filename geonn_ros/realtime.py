@@ -1,0 +1,260 @@
+"""What the graph's nodes decide in real time (``realtime:=true``), without ROS: plain numbers.
+
+Real time: nothing waits for anything. Every node runs on its own wall-clock timer:
+
+- the plant integrates on a timer at ``integration_period`` (<= 1 ms): each tick integrates
+  exactly the wall time elapsed since the last one, in substeps of at most ``max_substep``
+  (:func:`substeps`), so the physics stays right when a tick is late; it publishes the states on
+  its own grid (``publish_period``) and applies each agent's latest wrench (:class:`WrenchHold`:
+  zero-order hold; zero before the first wrench and after ``wrench_timeout`` of silence);
+- each agent acts on its own timer (``control_period``) on its latest own state and the latest
+  leader state (the bounds of :class:`geonn_ros.lockstep.AgentSync`, realtime=True);
+- the leader integrates its known model to the wall time on its own timer (``period``).
+
+Times: every node shares the scenario time origin ``epoch`` [ns, system clock] (the run writes it
+into the start file; a node started by hand takes its own start). Stamps are system time
+(``epoch + t``), so an agent's clock bounds them (AgentSync's *ahead*), and the age of a state is
+the agent's clock minus its stamp.
+
+:class:`TickStats` measures a periodic timer: the lateness of each tick against its ideal grid,
+the ticks later than one period (missed deadlines), the achieved rate. :class:`Samples` keeps
+samples for percentiles (latency, state age).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+NS = 1_000_000_000
+
+
+def substeps(elapsed_ns: int, max_substep_ns: int) -> tuple[int, int]:
+    """(n, h_ns): integrate ``elapsed_ns`` exactly in n equal substeps of at most ``max_substep_ns``.
+
+    n = ceil(elapsed / max_substep); the substep ``h = elapsed / n`` is returned rounded only for
+    display: the caller integrates ``elapsed_ns`` in ``n`` substeps (n >= 1 for elapsed > 0; n = 0
+    for nothing to integrate).
+    """
+    if elapsed_ns <= 0:
+        return 0, 0
+    n = -(-int(elapsed_ns) // int(max_substep_ns))
+    return n, int(elapsed_ns) // n
+
+
+class Samples:
+    """Samples of one quantity (e.g. milliseconds) for percentiles; the newest ``cap`` are kept."""
+
+    def __init__(self, cap: int = 1_000_000):
+        self.cap = int(cap)
+        self.values: list = []
+        self.count = 0
+
+    def add(self, x: float) -> None:
+        self.count += 1
+        if len(self.values) >= self.cap:
+            del self.values[:self.cap // 2]          # amortised: memory stays bounded on long runs
+        self.values.append(float(x))
+
+    def percentile(self, q: float, last: int | None = None) -> float | None:
+        vals = self.values[-last:] if last else self.values
+        if not vals:
+            return None
+        return float(np.percentile(np.asarray(vals), q))
+
+
+class TickStats:
+    """One periodic timer: the lateness of each tick against its ideal grid ``start + k period``.
+
+    ``tick(now_ns)`` returns the tick's lateness [ns] (>= 0 up to timer rounding). A tick later
+    than one period is a missed deadline (``missed``); the grid then moves on to the next point
+    after ``now`` (``skipped`` counts the grid points that never got a tick), so one stall is one
+    miss plus its skipped periods, not a miss on every later tick.
+    """
+
+    def __init__(self, period_ns: int):
+        self.period_ns = int(period_ns)
+        self.start = None
+        self.expected = None
+        self.ticks = 0
+        self.missed = 0
+        self.skipped = 0
+        self.last = None
+        self.lateness_ms = Samples()
+
+    def tick(self, now_ns: int) -> int:
+        now_ns = int(now_ns)
+        if self.start is None:
+            self.start = self.expected = now_ns
+        late = now_ns - self.expected
+        self.ticks += 1
+        self.last = now_ns
+        self.lateness_ms.add(max(late, 0) / 1e6)
+        if late > self.period_ns:
+            self.missed += 1
+        behind = max(late, 0) // self.period_ns      # grid points passed without a tick
+        self.skipped += behind
+        self.expected += self.period_ns * (behind + 1)
+        return late
+
+    def rate_hz(self) -> float | None:
+        """Achieved tick rate over the ticks so far (None before two ticks)."""
+        if self.ticks < 2 or self.last == self.start:
+            return None
+        return (self.ticks - 1) * NS / (self.last - self.start)
+
+    def summary(self, prefix: str = '') -> dict:
+        p50, p99 = self.lateness_ms.percentile(50), self.lateness_ms.percentile(99)
+        rate = self.rate_hz()
+        return {f'{prefix}rate_hz': round(rate, 3) if rate else None, f'{prefix}ticks': self.ticks,
+                f'{prefix}missed_deadlines': self.missed, f'{prefix}skipped_periods': self.skipped,
+                f'{prefix}jitter_p50_ms': _r(p50), f'{prefix}jitter_p99_ms': _r(p99),
+                f'{prefix}jitter_max_ms': _r(max(self.lateness_ms.values, default=None))}
+
+
+def _r(x, nd: int = 4):
+    return None if x is None or not math.isfinite(x) else round(float(x), nd)
+
+
+class WrenchHold:
+    """The plant's wrenches in real time: each agent's newest, held (zero-order hold).
+
+    ``offer(idx, stamp, u, now_ns)``: kept if its stamp is newer than the held one (older: *late*,
+    overtaken on the way; equal: *duplicate*) and not more than ``tolerance_ns`` past the plant's
+    clock ``now_ns`` (*ahead*: a rogue stamp would otherwise shadow every later wrench); ``u`` None
+    (content rejected) holds zero (*rejected*). ``wrenches(now_ns)`` returns the (n, 6) wrenches to
+    apply: zero for an agent never heard from (``zero_before_first``) or silent for more than
+    ``timeout_ns`` (``timeouts``: silences, ``zero_ticks``: ticks applied as zero after one).
+    """
+
+    def __init__(self, ids, timeout_ns: int, tolerance_ns: int = NS):
+        self.ids = list(ids)
+        n = len(self.ids)
+        self.timeout_ns = int(timeout_ns)
+        self.tolerance_ns = int(tolerance_ns)
+        self.u = np.zeros((n, 6))
+        self.out = np.zeros((n, 6))
+        self.held = [None] * n                       # stamp of the held wrench
+        self.received = [None] * n                   # plant clock when it came
+        self.silent = [False] * n                    # in a timeout now
+        self.wrenches_received = [0] * n
+        self.late_wrenches = [0] * n
+        self.duplicate_wrenches = [0] * n
+        self.ahead_wrenches = [0] * n
+        self.rejected_wrenches = [0] * n
+        self.timeouts = [0] * n
+        self.zero_ticks = [0] * n
+        self.zero_before_first = [0] * n
+        self.events: list = []
+
+    def offer(self, idx: int, stamp: int, u, now_ns: int) -> bool:
+        held = self.held[idx]
+        name = f'agent_{self.ids[idx]}'
+        if stamp > now_ns + self.tolerance_ns:
+            self.ahead_wrenches[idx] += 1
+            self.events.append((1, ('ahead', idx), f'{name}: wrench stamped t={stamp / NS:.9g} s, more than '
+                                                   f'{self.tolerance_ns / NS:g} s past the clock; ignored'))
+            return False
+        if held is not None and stamp <= held:
+            if stamp == held:
+                self.duplicate_wrenches[idx] += 1
+            else:
+                self.late_wrenches[idx] += 1
+            return False
+        if u is None:
+            self.rejected_wrenches[idx] += 1
+            u = 0.0
+        self.u[idx] = u
+        self.held[idx] = int(stamp)
+        self.received[idx] = int(now_ns)
+        self.wrenches_received[idx] += 1
+        if self.silent[idx]:
+            self.silent[idx] = False
+            self.events.append((0, None, f'{name} answers again'))
+        return True
+
+    def wrenches(self, now_ns: int) -> np.ndarray:
+        out = self.out
+        for idx in range(len(self.ids)):
+            got = self.received[idx]
+            if got is None:
+                self.zero_before_first[idx] += 1
+                out[idx] = 0.0
+            elif now_ns - got > self.timeout_ns:
+                if not self.silent[idx]:
+                    self.silent[idx] = True
+                    self.timeouts[idx] += 1
+                    self.events.append((1, None, f'agent_{self.ids[idx]}: no wrench for more than '
+                                                 f'{self.timeout_ns / 1e6:g} ms; applying zero until it answers'))
+                self.zero_ticks[idx] += 1
+                out[idx] = 0.0
+            else:
+                out[idx] = self.u[idx]
+        return out
+
+    def counts(self) -> dict:
+        per = lambda xs: {str(i): int(n) for i, n in zip(self.ids, xs)}  # noqa: E731
+        return {'wrenches_received': per(self.wrenches_received), 'wrench_timeouts': per(self.timeouts),
+                'zero_wrench_ticks': per(self.zero_ticks), 'zero_before_first_wrench': per(self.zero_before_first),
+                'rejected_wrenches': per(self.rejected_wrenches), 'duplicate_wrenches': per(self.duplicate_wrenches),
+                'ahead_wrenches': per(self.ahead_wrenches), 'late_wrenches': per(self.late_wrenches)}
+
+
+class PublishGrid:
+    """When to publish on a grid of ``period_ns`` from time 0: ``due(t_ns)`` True once per grid point
+    reached (a late check publishes once, not once per point passed)."""
+
+    def __init__(self, period_ns: int):
+        self.period_ns = int(period_ns)
+        self.next = 0
+        self.published = 0
+
+    def due(self, t_ns: int) -> bool:
+        if t_ns < self.next:
+            return False
+        self.next = (t_ns // self.period_ns + 1) * self.period_ns
+        self.published += 1
+        return True
+
+
+class ControlTiming:
+    """An agent's real-time figures: control ticks (:class:`TickStats`), the latency from the
+    receipt of the own state acted on to the wrench publish, and the age of that state (the agent's
+    clock at the tick minus the state's stamp), both in ms."""
+
+    def __init__(self, period_ns: int):
+        self.ticks = TickStats(period_ns)
+        self.latency_ms = Samples()
+        self.state_age_ms = Samples()
+        self.acted = 0
+        self.no_state = 0                            # ticks without a complete own + leader state yet
+        self.stale_skipped = 0                       # ticks whose state was older than state_timeout
+
+    def acted_on(self, received_ns: int, published_ns: int, age_ns: int) -> None:
+        self.acted += 1
+        self.latency_ms.add((published_ns - received_ns) / 1e6)
+        self.state_age_ms.add(age_ns / 1e6)
+
+    def summary(self, last: int | None = None) -> dict:
+        t = self.ticks
+        rate = t.rate_hz()
+        return {'control_rate_hz': _r(rate, 3), 'control_ticks': t.ticks, 'acted_ticks': self.acted,
+                'missed_deadlines': t.missed, 'skipped_periods': t.skipped,
+                'missed_deadline_frac': _r(t.missed / t.ticks, 6) if t.ticks else None,
+                'tick_jitter_p99_ms': _r(t.lateness_ms.percentile(99, last)),
+                'latency_p50_ms': _r(self.latency_ms.percentile(50, last)),
+                'latency_p99_ms': _r(self.latency_ms.percentile(99, last)),
+                'state_age_p50_ms': _r(self.state_age_ms.percentile(50, last)),
+                'state_age_p99_ms': _r(self.state_age_ms.percentile(99, last)),
+                'no_state_ticks': self.no_state, 'stale_state_ticks': self.stale_skipped}
+
+
+def read_epoch(path: str) -> int | None:
+    """The scenario time origin [ns, system clock] in the start file (one integer), None if not there
+    yet or not written completely; a file without one (lockstep's empty start file) is None too."""
+    try:
+        with open(path) as f:
+            text = f.read().strip()
+    except OSError:
+        return None
+    return int(text) if text.isdigit() else None
