@@ -10,7 +10,7 @@
   the stream went back and resynchronises it, so no single message can stop the controller).
 - :class:`WrenchBarrier`: the plant's lockstep barrier (every agent's wrench of step k, or zero
   after a timeout; an agent late ``lost_after`` times in a row is not waited for until it
-  answers again) and :class:`RealtimeHold` (real time: the latest wrench of each agent).
+  answers again). Real time (the plant's wrench hold, tick timing): :mod:`geonn_ros.realtime`.
 
 Stamps are integer nanoseconds; times ``t`` are seconds (``stamp / 1e9``, the number the
 simulator's ``step_time`` gives). Inputs are arrays, or a one-line error string for a message
@@ -420,71 +420,6 @@ class WrenchBarrier:
         return {'zero_wrench_steps': per(self.zero_wrench_steps), 'rejected_wrenches': per(self.rejected_wrenches),
                 'duplicate_wrenches': per(self.duplicate_wrenches), 'ahead_wrenches': per(self.ahead_wrenches),
                 'late_wrenches': per(self.late_wrenches), 'lost_agents': list(self.ever_lost)}
-
-
-class RealtimeHold:
-    """Real time: the latest wrench of each agent, held until a newer one (zero before the first).
-
-    ``open(stamp)`` when a step's states are published; ``offer(idx, stamp, u)`` keeps ``u`` if
-    its stamp is not after the published step and not before the held one; ``close()`` at the
-    tick: counts a missed deadline for each agent without a wrench since ``open`` (and a zero
-    wrench step while it has never answered) and returns the wrenches to apply.
-    """
-
-    def __init__(self, ids):
-        self.ids = list(ids)
-        n = len(self.ids)
-        self.u = np.zeros((n, 6))
-        self.got = np.zeros(n, bool)
-        self.held = [None] * n                       # stamp of the held wrench
-        self.missed_deadlines = [0] * n
-        self.zero_wrench_steps = [0] * n
-        self.rejected_wrenches = [0] * n
-        self.duplicate_wrenches = [0] * n
-        self.late_wrenches = [0] * n
-        self.ahead_wrenches = [0] * n
-        self.stamp = None
-        self.events: list = []
-
-    def open(self, stamp: int, now: float | None = None) -> None:
-        self.stamp = int(stamp)
-        self.got[:] = False
-
-    def offer(self, idx: int, stamp: int, u) -> bool:
-        if self.stamp is None:
-            return False
-        held = self.held[idx]
-        if stamp > self.stamp:
-            self.ahead_wrenches[idx] += 1
-            self.events.append(_ahead_event(self.ids[idx], idx, stamp, self.stamp))
-            return False
-        if held is not None and stamp <= held:
-            if stamp == held:
-                self.duplicate_wrenches[idx] += 1
-            else:
-                self.late_wrenches[idx] += 1         # overtaken by a newer one
-            return False
-        if u is None:
-            self.rejected_wrenches[idx] += 1
-            u = 0.0
-        self.u[idx] = u
-        self.held[idx] = stamp
-        self.got[idx] = True
-        return False
-
-    def close(self) -> np.ndarray:
-        for idx in range(len(self.ids)):
-            if not self.got[idx]:
-                self.missed_deadlines[idx] += 1      # deadline missed: hold the last wrench
-            if self.held[idx] is None:
-                self.zero_wrench_steps[idx] += 1
-        return self.u
-
-    def counts(self) -> dict:
-        per = lambda xs: {str(i): int(n) for i, n in zip(self.ids, xs)}  # noqa: E731
-        return {'zero_wrench_steps': per(self.zero_wrench_steps), 'rejected_wrenches': per(self.rejected_wrenches),
-                'duplicate_wrenches': per(self.duplicate_wrenches), 'ahead_wrenches': per(self.ahead_wrenches),
-                'late_wrenches': per(self.late_wrenches), 'lost_agents': []}
 
 
 # ============================================================================================

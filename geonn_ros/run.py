@@ -121,9 +121,12 @@ def start_recorder(group, record: str, common: dict, tmp: Path, run_info: dict, 
 LEADER_TOPICS = topic_names.LEADER_TOPICS
 
 
-def start_agents(group, common, controller, realtime, ids, tmp: Path, start_file: Path | None = None) -> None:
+def start_agents(group, common, controller, realtime, ids, tmp: Path, epoch_file: Path | None = None,
+                 control_period: float | None = None) -> None:
     for i in ids:
-        extra = {'epoch_file': str(start_file)} if realtime and start_file is not None else {}
+        extra = {}
+        if realtime:                                       # the scenario's dt is the real-time control period
+            extra = {'control_period': float(control_period), 'epoch_file': str(epoch_file)}
         group.start(topic_names.agent_node(i), node_argv('agent', {**common, 'id': i, 'controller': controller,
                                                       'realtime': realtime, **extra,
                                                       'metrics_out': str(tmp / f'agent_{i}.json')},
@@ -425,7 +428,7 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             plant_params = {**common, 'realtime': realtime, 'summary_out': str(logs / 'plant.json'),
                             'start_file': str(tmp / 'start')}
             if realtime:                                   # the plant writes t = 0 there for leader and agents
-                plant_params['epoch_file'] = str(tmp / 'epoch')
+                plant_params.update(epoch_file=str(tmp / 'epoch'), publish_period=float(scenario.dt))
             if record_path is not None:
                 # The recorder must know every publisher before its first message (a volatile
                 # subscription misses what comes before): the plant takes step 0 only once the
@@ -435,9 +438,9 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                                 'overrides': overrides, 'ros_domain_id': lease.domain_id})
             leader_params = {**common, 'summary_out': str(logs / 'leader.json')}
             if realtime:
-                leader_params.update(realtime=True, epoch_file=str(tmp / 'epoch'))
+                leader_params.update(realtime=True, epoch_file=str(tmp / 'epoch'), period=float(scenario.dt))
             group.start('leader', node_argv('leader', leader_params))
-            start_agents(group, common, controller, realtime, ids, logs, tmp / 'epoch')
+            start_agents(group, common, controller, realtime, ids, logs, tmp / 'epoch', scenario.dt)
             group.start('plant', node_argv('plant', plant_params))
             # The plant also waits for the start file: every node of the run discovered by name,
             # and none that is not ours, before step 0.

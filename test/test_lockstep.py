@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geonn_ros.lockstep import AgentCore, AgentSync, LeaderSchedule, RealtimeHold, WrenchBarrier
+from geonn_ros.lockstep import AgentCore, AgentSync, LeaderSchedule, WrenchBarrier
 from geonn_ros.metrics import Formation, MetricsAccumulator
+from geonn_ros.realtime import ControlTiming, PublishGrid, Samples, TickStats, WrenchHold, read_epoch, substeps
 from geonn_ros.scenario import load_scenario
 from geonn_ros.sim import Leader, make_controller
 
@@ -353,25 +354,6 @@ def test_barrier_timeout_lost_agent_and_rejoin():
     assert any('3 wrench timeouts in a row' in text for _, _, text in b.events)
 
 
-def test_realtime_hold():
-    h = RealtimeHold([1, 2])
-    h.open(0)
-    assert np.array_equal(h.close(), np.zeros((2, 6)))           # nothing yet: zero, two deadlines missed
-    h.open(DT)
-    h.offer(0, DT, U1)
-    h.offer(0, 2 * DT, U2)                                       # ahead of the published step: ignored
-    h.offer(1, 0, U2)
-    h.offer(1, 0, U1)                                            # same stamp again: duplicate
-    assert np.array_equal(h.close(), np.stack([U1, U2]))
-    h.open(2 * DT)
-    h.offer(0, 0, U2)                                            # older than the held one: ignored
-    assert np.array_equal(h.close(), np.stack([U1, U2]))         # held
-    c = h.counts()
-    assert h.missed_deadlines == [2, 2] and c['zero_wrench_steps'] == {'1': 1, '2': 1}
-    assert c['ahead_wrenches'] == {'1': 1, '2': 0} and c['duplicate_wrenches'] == {'1': 0, '2': 1}
-    assert c['late_wrenches'] == {'1': 1, '2': 0}
-
-
 # =============================================================================================
 # LeaderSchedule
 
@@ -390,3 +372,149 @@ def test_lockstep_module_needs_no_rclpy():
             '("rclpy", "msg_adapters", "rosidl_runtime_py")]; print(bad); sys.exit(1 if bad else 0)')
     r = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+# =============================================================================================
+# Real time (geonn_ros.realtime): substeps, tick timing, the plant's wrench hold, epoch file
+
+def test_realtime_module_needs_no_rclpy():
+    code = ('import sys, geonn_ros.realtime; bad = [m for m in sys.modules if m.split(".")[0] in '
+            '("rclpy", "msg_adapters")]; print(bad); sys.exit(1 if bad else 0)')
+    r = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+@pytest.mark.parametrize('elapsed, n', [(0, 0), (-5, 0), (1, 1), (DT, 1), (DT + 1, 2), (3 * DT, 3), (37 * DT // 10, 4)])
+def test_substeps_cover_the_elapsed_time_in_at_most_max_substep(elapsed, n):
+    got, h = substeps(elapsed, DT)
+    assert got == n
+    if n:
+        assert elapsed / n <= DT and h == elapsed // n
+
+
+def test_late_ticks_integrate_the_elapsed_wall_time(sc):
+    """A timer with jitter (0.3..4.7 ms ticks) integrated with substeps <= 1 ms lands on the state of a
+    uniform 1 ms integration of the same time span; counting each tick as one 1 ms step does not."""
+    from geonn_ros.model import step_rkmk4
+    from geonn_ros.sim import Plant
+    rng = np.random.default_rng(1)
+    ticks = np.cumsum(rng.integers(300_000, 4_700_000, size=200))
+    end = int(ticks[-1])
+    u = np.tile([0.1, -0.2, 0.05, 1.0, -0.5, 11.0], (3, 1))
+    ref, rt, naive = Plant(sc), Plant(sc), Plant(sc)
+    n_ref = end // 100_000                                         # 0.1 ms steps: the reference
+    ref.g, ref.xi = step_rkmk4(ref.model, 0.0, end / S, ref.g, ref.xi, u, n_ref)
+    t = 0
+    for now in ticks:
+        n, _ = substeps(int(now) - t, DT)
+        rt.g, rt.xi = step_rkmk4(rt.model, t / S, (int(now) - t) / S, rt.g, rt.xi, u, n)
+        naive.g, naive.xi = step_rkmk4(naive.model, t / S, 1e-3, naive.g, naive.xi, u, 1)
+        t = int(now)
+    err_rt = np.abs(rt.g[:, :3, 3] - ref.g[:, :3, 3]).max()
+    err_naive = np.abs(naive.g[:, :3, 3] - ref.g[:, :3, 3]).max()
+    assert err_rt < 1e-6, err_rt
+    assert err_naive > 0.1, err_naive                              # the physics would be wrong (0.5 m)
+
+
+def test_tick_stats_lateness_missed_deadlines_and_skipped_periods():
+    ts = TickStats(5 * DT)
+    for now in (0, 5 * DT, 10 * DT + DT // 2, 15 * DT, 31 * DT, 35 * DT, 40 * DT):
+        ts.tick(now)
+    # 31 ms is 11 ms late for the 20 ms grid point: one missed deadline, 20 and 25 ms skipped
+    assert ts.ticks == 7 and ts.missed == 1 and ts.skipped == 2
+    assert ts.lateness_ms.values == [0.0, 0.0, 0.5, 0.0, 11.0, 0.0, 0.0]
+    assert ts.rate_hz() == pytest.approx(6 / 0.040)
+    s = ts.summary('tick_')
+    assert s['tick_missed_deadlines'] == 1 and s['tick_jitter_max_ms'] == 11.0 and s['tick_jitter_p50_ms'] == 0.0
+    on_time = TickStats(5 * DT)
+    for k in range(100):
+        on_time.tick(k * 5 * DT + DT)                              # 1 ms late each: within the period
+    assert on_time.missed == 0 and on_time.skipped == 0
+
+
+def test_control_timing_percentiles():
+    ct = ControlTiming(5 * DT)
+    for k in range(100):
+        ct.ticks.tick(k * 5 * DT)
+        ct.acted_on(received_ns=k * 5 * DT, published_ns=k * 5 * DT + (k % 10) * DT // 10, age_ns=k * DT)
+    s = ct.summary()
+    assert s['control_rate_hz'] == pytest.approx(200.0) and s['missed_deadlines'] == 0 and s['acted_ticks'] == 100
+    assert s['latency_p50_ms'] == pytest.approx(0.45) and s['latency_p99_ms'] == pytest.approx(0.9)
+    assert s['state_age_p99_ms'] == pytest.approx(np.percentile(np.arange(100.0), 99))
+    assert ct.summary(last=10)['state_age_p50_ms'] == pytest.approx(94.5)
+    smp = Samples(cap=10)
+    for k in range(25):
+        smp.add(k)
+    assert smp.count == 25 and len(smp.values) <= 10 and smp.values[-1] == 24
+
+
+U1, U2 = np.arange(6.0), -np.arange(6.0)
+
+
+def test_wrench_hold_newest_wins_and_zero_before_first():
+    h = WrenchHold([1, 2], timeout_ns=100 * DT)
+    t0 = 10 ** 18
+    assert np.array_equal(h.wrenches(t0), np.zeros((2, 6)))
+    assert h.offer(0, t0, U1, t0) and not h.offer(0, t0, U2, t0)           # same stamp: duplicate
+    assert h.offer(1, t0 + 5 * DT, U2, t0 + 5 * DT)
+    assert not h.offer(1, t0 + 4 * DT, U1, t0 + 6 * DT)                    # overtaken on the way: late
+    assert np.array_equal(h.wrenches(t0 + 6 * DT), np.stack([U1, U2]))     # held
+    assert not h.offer(0, t0 + 10 * S, U2, t0 + 7 * DT)                    # far ahead of the clock
+    assert np.array_equal(h.wrenches(t0 + 7 * DT), np.stack([U1, U2]))
+    assert h.offer(0, t0 + 8 * DT, None, t0 + 8 * DT)                      # unusable content: zero
+    assert np.array_equal(h.wrenches(t0 + 8 * DT), np.stack([np.zeros(6), U2]))
+    c = h.counts()
+    assert c['zero_before_first_wrench'] == {'1': 1, '2': 1} and c['duplicate_wrenches'] == {'1': 1, '2': 0}
+    assert c['late_wrenches'] == {'1': 0, '2': 1} and c['ahead_wrenches'] == {'1': 1, '2': 0}
+    assert c['rejected_wrenches'] == {'1': 1, '2': 0} and c['wrenches_received'] == {'1': 2, '2': 1}
+    assert c['wrench_timeouts'] == {'1': 0, '2': 0} and c['zero_wrench_ticks'] == {'1': 0, '2': 0}
+
+
+def test_wrench_hold_times_out_to_zero_and_recovers():
+    h = WrenchHold([1], timeout_ns=100 * DT)
+    h.offer(0, 0, U1, 0)
+    assert np.array_equal(h.wrenches(100 * DT)[0], U1)                     # at the timeout: still held
+    for k in (101, 150, 200):
+        assert np.array_equal(h.wrenches(k * DT)[0], np.zeros(6))          # silent too long: zero
+    h.offer(0, 201 * DT, U2, 201 * DT)
+    assert np.array_equal(h.wrenches(202 * DT)[0], U2)
+    c = h.counts()
+    assert c['wrench_timeouts'] == {'1': 1} and c['zero_wrench_ticks'] == {'1': 3}
+    assert any('answers again' in text for _, _, text in h.events)
+    assert any('no wrench for more than 100 ms' in text for _, _, text in h.events)
+
+
+def test_publish_grid_once_per_point_reached():
+    g = PublishGrid(5 * DT)
+    due = [t for t in range(0, 30 * DT, DT // 2) if g.due(t)]
+    assert due == [0, 5 * DT, 10 * DT, 15 * DT, 20 * DT, 25 * DT] and g.published == 6
+    g2 = PublishGrid(5 * DT)
+    assert g2.due(0) and g2.due(17 * DT) and not g2.due(19 * DT) and g2.due(20 * DT)   # a late tick: once
+
+
+def test_read_epoch(tmp_path):
+    p = tmp_path / 'epoch'
+    assert read_epoch(str(p)) is None                                      # not there yet
+    p.write_text('')
+    assert read_epoch(str(p)) is None                                      # lockstep's empty start file
+    p.write_text('1797166204037714387\n')
+    assert read_epoch(str(p)) == 1797166204037714387
+
+
+def test_agent_core_steps_its_controller_at_the_control_period(sc):
+    assert AgentCore(sc, 'nn', 1).ctrl.dt == sc.dt
+    assert AgentCore(sc, 'nn', 1, dt=0.005).ctrl.dt == 0.005
+
+
+def test_realtime_sync_keeps_only_the_newest_complete_own_state():
+    """The real-time agent keeps the last due step of each offer: older own states are never acted on
+    after a newer one (stale), and a late leader state does not replace the held one."""
+    sync = AgentSync(realtime=True, tolerance_ns=S)
+    for kind, v in tokens(DT)[1].items():
+        sync.offer(True, kind, DT, v)
+    own2, _ = tokens(2 * DT)
+    own3, _ = tokens(3 * DT)
+    sync.offer(False, 'pose', 3 * DT, own3['pose'])
+    assert [d[0] for d in sync.offer(False, 'twist', 3 * DT, own3['twist'])] == [3 * DT]
+    sync.offer(False, 'pose', 2 * DT, own2['pose'])                        # older than the acted-on one
+    assert sync.offer(False, 'twist', 2 * DT, own2['twist']) == () and sync.rejected['stale'] == 2

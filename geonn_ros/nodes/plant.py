@@ -323,6 +323,8 @@ class PlantNode(Node):
         b = self.barrier
         c = b.counts()
         sim_s = self.t_ns / NS
+        if self.rt_ticks.ticks:                           # the run's wall time: epoch to the last tick
+            wall = (self.rt_ticks.last - self._steady_at_epoch) / NS
         span = (self.rt_ticks.last - self.rt_ticks.start) / NS if self.rt_ticks.ticks > 1 else 0.0
         n_pub = self.grid.published
         timing = {**self.rt_ticks.summary('tick_'),
