@@ -319,33 +319,40 @@ def test_stalled_agent_is_dropped_then_readmitted(tmp_path):
 # (f) issue 9.4: in real time one future-stamped pose + twist must not silence the agent
 
 def test_realtime_future_stamp_is_rejected_and_the_agent_goes_on(tmp_path):
-    future = 10 ** 6 * 10 ** 9                                  # 1e6 s
+    """Real time: stamps are system time and the agent acts on its own timer (no /clock)."""
+    import time
     with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
         drv = AgentDriver(probe)
-        clock_pub = probe.publisher(Clock, '/clock')
         rogue_pose = probe.publisher(PoseStamped, '/agent_1/pose')        # a second publisher: flagged
         rogue_twist = probe.publisher(TwistStamped, '/agent_1/twist')
         group.start('agent_1', node_argv('agent', {'config': str(CONFIG), 'id': 1, 'realtime': True,
                                                    'metrics_out': str(tmp_path / 'agent_1.json')},
                                          remap_name='agent_1'))
         drv.wait_matched()
+        future = time.time_ns() + 10 ** 6 * 10 ** 9                # 1e6 s past the agent's clock
         for k in range(30):
             msgs = drv.messages(k)
-            clock_pub.publish(ma.ns_to_clock(k * DT_NS))
+            stamp = time.time_ns()
+            for m in msgs.values():
+                m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp, 10 ** 9)
+            before = len(drv.wrench)
             drv.publish(msgs, only=('lpose', 'ltwist', 'laccel'))
             drv.publish(msgs, only=('twist', 'pose'))
-            u = drv.wrench_at(k)                                  # every step answered (main: silent after 5)
+            probe.spin_until(lambda: len(drv.wrench) > before, 10.0, f'a wrench after state {k}')
+            u = np.array([getattr(drv.wrench[-1][1].wrench.torque, a) for a in 'xyz'])
             assert np.all(np.isfinite(u)), (k, u)
             if k == 5:
                 rogue_twist.publish(ma.xi_to_twist_stamped(np.zeros(6), future))
                 rogue_pose.publish(ma.matrix_to_pose_stamped(np.eye(4), future))
         probe.spin_for(1.2)                                       # the duplicate-publisher check runs every 0.5 s
-        assert not any(ma.header_ns(m) == future for _, m in drv.wrench), 'acted on the future stamp'
         codes = group.stop()
     assert codes == {'agent_1': 0}
     err = log_of(group, 'agent_1')
     assert 'Traceback' not in err and 'rejected own' in err and 'ahead' in err, err
-    degraded = json.loads((tmp_path / 'agent_1.json').read_text())['degraded']
+    summary = json.loads((tmp_path / 'agent_1.json').read_text())
+    # had it held the future state, every later one would be stale and the age of what it acts on negative
+    assert 0 <= summary['state_age_p50_ms'] < 1000 and summary['acted_ticks'] >= 30, summary
+    degraded = summary['degraded']
     assert degraded['rejected_stamps']['ahead'] == 2, degraded
     assert set(degraded['duplicate_publishers']) == {'/agent_1/pose', '/agent_1/twist'}, degraded
 
