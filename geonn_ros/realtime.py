@@ -125,6 +125,9 @@ class WrenchHold:
     (content rejected) holds zero (*rejected*). ``wrenches(now_ns)`` returns the (n, 6) wrenches to
     apply: zero for an agent never heard from (``zero_before_first``) or silent for more than
     ``timeout_ns`` (``timeouts``: silences, ``zero_ticks``: ticks applied as zero after one).
+    Silence is counted while the plant runs: after a gap of more than half the timeout between two
+    of its own ticks (the plant stalled, the wrenches that came meanwhile are still in its queue)
+    every agent's silence starts again at that tick (``plant_stalls`` counts these).
     """
 
     def __init__(self, ids, timeout_ns: int, tolerance_ns: int = NS):
@@ -145,6 +148,9 @@ class WrenchHold:
         self.timeouts = [0] * n
         self.zero_ticks = [0] * n
         self.zero_before_first = [0] * n
+        self.last_tick = None
+        self.grace_from = None                       # the tick after the plant's last own stall
+        self.plant_stalls = 0
         self.events: list = []
 
     def offer(self, idx: int, stamp: int, u, now_ns: int) -> bool:
@@ -175,12 +181,16 @@ class WrenchHold:
 
     def wrenches(self, now_ns: int) -> np.ndarray:
         out = self.out
+        if self.last_tick is not None and now_ns - self.last_tick > self.timeout_ns // 2:
+            self.grace_from = now_ns                 # our own stall: the agents' answers are queued
+            self.plant_stalls += 1
+        self.last_tick = now_ns
         for idx in range(len(self.ids)):
             got = self.received[idx]
             if got is None:
                 self.zero_before_first[idx] += 1
                 out[idx] = 0.0
-            elif now_ns - got > self.timeout_ns:
+            elif now_ns - max(got, self.grace_from or got) > self.timeout_ns:
                 if not self.silent[idx]:
                     self.silent[idx] = True
                     self.timeouts[idx] += 1
@@ -197,7 +207,8 @@ class WrenchHold:
         return {'wrenches_received': per(self.wrenches_received), 'wrench_timeouts': per(self.timeouts),
                 'zero_wrench_ticks': per(self.zero_ticks), 'zero_before_first_wrench': per(self.zero_before_first),
                 'rejected_wrenches': per(self.rejected_wrenches), 'duplicate_wrenches': per(self.duplicate_wrenches),
-                'ahead_wrenches': per(self.ahead_wrenches), 'late_wrenches': per(self.late_wrenches)}
+                'ahead_wrenches': per(self.ahead_wrenches), 'late_wrenches': per(self.late_wrenches),
+                'plant_stalls': self.plant_stalls}
 
 
 class PublishGrid:

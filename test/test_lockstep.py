@@ -518,3 +518,19 @@ def test_realtime_sync_keeps_only_the_newest_complete_own_state():
     assert [d[0] for d in sync.offer(False, 'twist', 3 * DT, own3['twist'])] == [3 * DT]
     sync.offer(False, 'pose', 2 * DT, own2['pose'])                        # older than the acted-on one
     assert sync.offer(False, 'twist', 2 * DT, own2['twist']) == () and sync.rejected['stale'] == 2
+
+
+def test_wrench_hold_does_not_blame_the_agents_for_the_plants_own_stall():
+    h = WrenchHold([1], timeout_ns=100 * DT)
+    h.offer(0, 0, U1, 0)
+    for k in range(0, 60):
+        h.wrenches(k * DT)                                                 # the plant ticks every 1 ms
+    assert np.array_equal(h.wrenches(180 * DT)[0], U1)                     # it stalled 120 ms: hold
+    assert np.array_equal(h.wrenches(181 * DT)[0], U1)                     # the queued wrenches come next
+    h.offer(0, 170 * DT, U2, 181 * DT)
+    assert np.array_equal(h.wrenches(182 * DT)[0], U2)
+    for k in range(183, 282):
+        h.wrenches(k * DT)
+    assert np.array_equal(h.wrenches(282 * DT)[0], np.zeros(6))           # then a real silence: zero
+    c = h.counts()
+    assert c['plant_stalls'] == 1 and c['wrench_timeouts'] == {'1': 1}

@@ -165,7 +165,7 @@ class AgentNode(Node):
     def _rt_tick(self):
         """Real time: act on the latest own and leader state, now; never wait."""
         timing = self.timing
-        timing.ticks.tick(time.monotonic_ns())
+        tick = time.monotonic_ns()
         latest = self._latest
         if latest is None:
             timing.no_state += 1
@@ -173,11 +173,12 @@ class AgentNode(Node):
         stamp, own, lead, received = latest
         now = time.time_ns()                              # the node's clock (system time in real time)
         age = now - stamp
-        if age > self.state_timeout * NS:
+        if age > self.state_timeout * NS:                 # the plant stopped (or stalled): nothing to control
             timing.stale_skipped += 1
             self._log('stale', f'latest state t={stamp / 1e9:.6f} s is {age / 1e6:.1f} ms old (> state_timeout '
                       f'{self.state_timeout * 1e3:g} ms): no wrench', warn=True)
             return
+        timing.ticks.tick(tick)                           # the control loop's ticks: while it has a state
         if self.epoch is None:
             self.epoch = (read_epoch(self.epoch_file) if self.epoch_file else None) or stamp
         self._act(stamp - self.epoch, own, lead, wrench_stamp=now)

@@ -336,7 +336,7 @@ class PlantNode(Node):
         published = {topics.agent_pose(i): n_pub for i in self.ids}
         published.update({topics.agent_twist(i): n_pub for i in self.ids})
         published.update({topics.plant_truth(i): (n_pub + self.truth_every - 1) // self.truth_every for i in self.ids})
-        timing_keys = ('late_wrenches', 'zero_before_first_wrench', 'wrenches_received')
+        timing_keys = ('late_wrenches', 'zero_before_first_wrench', 'wrenches_received', 'plant_stalls')
         return {'mode': 'realtime', 'steps': n_pub, 'steps_planned': self.n_steps, 'sim_s': sim_s, 'wall_s': wall,
                 'realtime_factor': sim_s / wall if wall > 0 else None, 'achieved_rate_hz': timing['publish_rate_hz'],
                 'missed_steps': c['zero_wrench_ticks'], 'timing': timing, 'published': published,
