@@ -228,13 +228,69 @@ class PublishGrid:
         return True
 
 
-class ControlTiming:
-    """An agent's real-time figures: control ticks (:class:`TickStats`), the latency from the
-    receipt of the own state acted on to the wrench publish, and the age of that state (the agent's
-    clock at the tick minus the state's stamp), both in ms."""
+class ControlGate:
+    """When a real-time agent acts: its control loop runs at ``period``, phase-locked to its state stream.
 
-    def __init__(self, period_ns: int):
-        self.ticks = TickStats(period_ns)
+    A timer of free phase adds up to a period of delay between a state's arrival and the control
+    acting on it (the robust law at 5 ms then limit-cycles on a light axis). So the loop is released
+    by a fresh own state once ``period - slack`` has passed since the last control step
+    (:meth:`on_state`: latency ~0 when the states come at the control rate), and a fallback timer
+    acts on the latest state once ``period + slack`` passed without one (:meth:`on_timer`): it never
+    waits for a state. The control rate stays within [1 / (period + slack + timer period),
+    1 / (period - slack)] whatever rate the states come at.
+
+    Deadlines: control step k is due ``period`` after step k - 1; one later than one period past
+    that (an interval > 2 periods) is a missed deadline. ``lateness_ms``: interval - period (>= 0).
+    """
+
+    def __init__(self, period_ns: int, slack_ns: int | None = None):
+        self.period_ns = int(period_ns)
+        self.slack_ns = int(period_ns // 10 if slack_ns is None else slack_ns)
+        self.last = None
+        self.first = None
+        self.ticks = 0
+        self.missed = 0
+        self.skipped = 0
+        self.by_state = 0
+        self.by_timer = 0
+        self.lateness_ms = Samples()
+
+    def on_state(self, now_ns: int) -> bool:
+        return self.last is None or now_ns - self.last >= self.period_ns - self.slack_ns
+
+    def on_timer(self, now_ns: int) -> bool:
+        return self.last is not None and now_ns - self.last >= self.period_ns + self.slack_ns
+
+    def acted(self, now_ns: int, by_state: bool) -> None:
+        now_ns = int(now_ns)
+        if self.last is None:
+            self.first = now_ns
+        else:
+            interval = now_ns - self.last
+            self.lateness_ms.add(max(interval - self.period_ns, 0) / 1e6)
+            if interval > 2 * self.period_ns:
+                self.missed += 1
+                self.skipped += interval // self.period_ns - 1
+        self.last = now_ns
+        self.ticks += 1
+        if by_state:
+            self.by_state += 1
+        else:
+            self.by_timer += 1
+
+    def rate_hz(self) -> float | None:
+        if self.ticks < 2 or self.last == self.first:
+            return None
+        return (self.ticks - 1) * NS / (self.last - self.first)
+
+
+class ControlTiming:
+    """An agent's real-time figures: control steps (:class:`ControlGate`), the latency from the
+    receipt of the own state acted on to the wrench publish, and the age of that state (the agent's
+    clock when it acts minus the state's stamp), both in ms."""
+
+    def __init__(self, period_ns: int, slack_ns: int | None = None):
+        self.ticks = ControlGate(period_ns, slack_ns)
         self.latency_ms = Samples()
         self.state_age_ms = Samples()
         self.acted = 0
@@ -250,9 +306,10 @@ class ControlTiming:
         t = self.ticks
         rate = t.rate_hz()
         return {'control_rate_hz': _r(rate, 3), 'control_ticks': t.ticks, 'acted_ticks': self.acted,
+                'released_by_state': t.by_state, 'released_by_timer': t.by_timer,
                 'missed_deadlines': t.missed, 'skipped_periods': t.skipped,
                 'missed_deadline_frac': _r(t.missed / t.ticks, 6) if t.ticks else None,
-                'tick_jitter_p99_ms': _r(t.lateness_ms.percentile(99, last)),
+                'tick_lateness_p99_ms': _r(t.lateness_ms.percentile(99, last)),
                 'latency_p50_ms': _r(self.latency_ms.percentile(50, last)),
                 'latency_p99_ms': _r(self.latency_ms.percentile(99, last)),
                 'state_age_p50_ms': _r(self.state_age_ms.percentile(50, last)),

@@ -14,7 +14,16 @@ import pytest
 
 from geonn_ros.lockstep import AgentCore, AgentSync, LeaderSchedule, WrenchBarrier
 from geonn_ros.metrics import Formation, MetricsAccumulator
-from geonn_ros.realtime import ControlTiming, PublishGrid, Samples, TickStats, WrenchHold, read_epoch, substeps
+from geonn_ros.realtime import (
+    ControlGate,
+    ControlTiming,
+    PublishGrid,
+    Samples,
+    TickStats,
+    WrenchHold,
+    read_epoch,
+    substeps,
+)
 from geonn_ros.scenario import load_scenario
 from geonn_ros.sim import Leader, make_controller
 
@@ -432,10 +441,28 @@ def test_tick_stats_lateness_missed_deadlines_and_skipped_periods():
     assert on_time.missed == 0 and on_time.skipped == 0
 
 
+def test_control_gate_phase_locks_to_the_states_and_never_waits():
+    g = ControlGate(5 * DT)                                       # slack 0.5 ms
+    assert not g.on_timer(0) and g.on_state(123)                  # the first state releases at once
+    g.acted(123, True)
+    assert not g.on_state(123 + 4 * DT)                           # too early: the rate stays <= 1 / 4.5 ms
+    assert g.on_state(123 + 4 * DT + DT // 2)                     # a fresh state near the period: act now
+    assert not g.on_timer(123 + 5 * DT + DT // 2 - 1) and g.on_timer(123 + 5 * DT + DT // 2)   # no state: fallback
+    t = 123
+    for k in range(1, 200):                                       # states every 5 ms +- 0.3 ms jitter
+        t_state = 123 + k * 5 * DT + (300_000 if k % 2 else -300_000)
+        if g.on_state(t_state):
+            g.acted(t_state, True)
+            t = t_state
+    assert g.by_state == 200 and g.missed == 0 and g.rate_hz() == pytest.approx(200.0, rel=1e-3)
+    g.acted(t + 11 * DT, False)                                   # a stall: 11 ms since the last step
+    assert g.missed == 1 and g.skipped == 1 and g.lateness_ms.values[-1] == pytest.approx(6.0)
+
+
 def test_control_timing_percentiles():
     ct = ControlTiming(5 * DT)
     for k in range(100):
-        ct.ticks.tick(k * 5 * DT)
+        ct.ticks.acted(k * 5 * DT, by_state=True)
         ct.acted_on(received_ns=k * 5 * DT, published_ns=k * 5 * DT + (k % 10) * DT // 10, age_ns=k * DT)
     s = ct.summary()
     assert s['control_rate_hz'] == pytest.approx(200.0) and s['missed_deadlines'] == 0 and s['acted_ticks'] == 100

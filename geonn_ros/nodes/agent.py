@@ -3,10 +3,12 @@
 Subscribes /agent_<id>/pose, /agent_<id>/twist, /leader/pose|twist|accel (and /clock through
 use_sim_time); publishes /agent_<id>/wrench, /agent_<id>/monitor and /diagnostics.
 Lockstep: it acts when its own state and the leader's of one stamp are all there, and stamps
-the wrench with that time. Real time (``realtime:=true``): no /clock (system time); it acts on
-its own wall-clock timer every ``control_period`` on its latest own state and the latest leader
-state, never waiting, and stamps the wrench with its clock at the tick. It measures its tick rate,
-missed deadlines (ticks later than one period), the latency from the receipt of the own state
+the wrench with that time. Real time (``realtime:=true``): no /clock (system time); its control
+loop runs every ``control_period`` on its latest own state and the latest leader state, never
+waiting, phase-locked to its state stream (a fresh own state releases the step once the period is
+nearly over; a wall-clock fallback timer acts on the latest state if none came:
+:class:`geonn_ros.realtime.ControlGate`), and stamps the wrench with its clock. It measures its
+control rate, missed deadlines (steps later than one period past due), the latency from the receipt of the own state
 acted on to the wrench publish, and the age of that state (clock at the tick minus its stamp),
 on /diagnostics and in its summary (:class:`geonn_ros.realtime.ControlTiming`). A state older
 than ``state_timeout`` is not acted on (no wrench: the plant's wrench timeout applies zero).
@@ -114,7 +116,8 @@ class AgentNode(Node):
             self.epoch = None
             self._latest = None                           # (stamp, own, lead, received [steady ns])
             self._rt_timing = {}
-            self.create_timer(self.control_period, self._rt_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+            # the fallback timer (a quarter period: the deadline is checked with <= 25 % resolution)
+            self.create_timer(self.control_period / 4, self._rt_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         # wall (steady) clock: on sim time the watchdog would stop with the /clock it watches for
         self.create_timer(0.5, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -152,8 +155,11 @@ class AgentNode(Node):
             due = sync.offer(from_leader, kind, decoded[0], decoded[1])
             if self.realtime:
                 if due:
-                    stamp, own, lead = due[-1]            # the newest: the timer acts on it
-                    self._latest = (stamp, own, lead, time.monotonic_ns())
+                    stamp, own, lead = due[-1]            # the newest complete own state
+                    now = time.monotonic_ns()
+                    self._latest = (stamp, own, lead, now)
+                    if self.timing.ticks.on_state(now):   # the loop's phase follows the states
+                        self._rt_act(by_state=True)
             else:
                 for stamp, own, lead in due:
                     self._act(stamp, own, lead)
@@ -163,6 +169,11 @@ class AgentNode(Node):
 
     # --- control -----------------------------------------------------------------------
     def _rt_tick(self):
+        """Real time, the fallback timer: act on the latest state if no fresh one released the loop."""
+        if self.timing.ticks.on_timer(time.monotonic_ns()):
+            self._rt_act(by_state=False)
+
+    def _rt_act(self, by_state: bool):
         """Real time: act on the latest own and leader state, now; never wait."""
         timing = self.timing
         tick = time.monotonic_ns()
@@ -178,7 +189,7 @@ class AgentNode(Node):
             self._log('stale', f'latest state t={stamp / 1e9:.6f} s is {age / 1e6:.1f} ms old (> state_timeout '
                       f'{self.state_timeout * 1e3:g} ms): no wrench', warn=True)
             return
-        timing.ticks.tick(tick)                           # the control loop's ticks: while it has a state
+        timing.ticks.acted(tick, by_state)
         if self.epoch is None:
             self.epoch = (read_epoch(self.epoch_file) if self.epoch_file else None) or stamp
         self._act(stamp - self.epoch, own, lead, wrench_stamp=now)
