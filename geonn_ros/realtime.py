@@ -229,25 +229,29 @@ class PublishGrid:
 
 
 class ControlGate:
-    """When a real-time agent acts: its control loop runs at ``period``, phase-locked to its state stream.
+    """When a real-time agent acts: its control loop runs on a grid of ``period``, phase-locked to its
+    state stream, and never waits.
 
     A timer of free phase adds up to a period of delay between a state's arrival and the control
-    acting on it (the robust law at 5 ms then limit-cycles on a light axis). So the loop is released
-    by a fresh own state once ``period - slack`` has passed since the last control step
-    (:meth:`on_state`: latency ~0 when the states come at the control rate), and a fallback timer
-    acts on the latest state once ``period + slack`` passed without one (:meth:`on_timer`): it never
-    waits for a state. The control rate stays within [1 / (period + slack + timer period),
-    1 / (period - slack)] whatever rate the states come at.
+    step acting on it (the robust law at 5 ms then limit-cycled on a light axis). So step k is due
+    at ``due_k = t_0 + k period`` (t_0: the first step, on the first state) and is released by the
+    first fresh own state in ``[due_k - window, ...)`` (:meth:`on_state`: latency ~0 when the states
+    come at the control rate, whatever their jitter up to ``window``), or, without one, by a fallback
+    timer at ``due_k + slack``, on the latest state (:meth:`on_timer`). The grid keeps the average
+    rate at exactly 1 / period whatever rate the states come at.
 
-    Deadlines: control step k is due ``period`` after step k - 1; one later than one period past
-    that (an interval > 2 periods) is a missed deadline. ``lateness_ms``: interval - period (>= 0).
+    Deadlines: a step later than one period past its due time is a missed deadline (the grid then
+    moves to the next point after it; ``skipped`` counts the points passed). ``lateness_ms``:
+    max(0, step - due).
     """
 
-    def __init__(self, period_ns: int, slack_ns: int | None = None):
+    def __init__(self, period_ns: int, window_ns: int | None = None, slack_ns: int | None = None):
         self.period_ns = int(period_ns)
+        self.window_ns = int(period_ns // 2 if window_ns is None else window_ns)
         self.slack_ns = int(period_ns // 10 if slack_ns is None else slack_ns)
-        self.last = None
+        self.due = None
         self.first = None
+        self.last = None
         self.ticks = 0
         self.missed = 0
         self.skipped = 0
@@ -256,21 +260,22 @@ class ControlGate:
         self.lateness_ms = Samples()
 
     def on_state(self, now_ns: int) -> bool:
-        return self.last is None or now_ns - self.last >= self.period_ns - self.slack_ns
+        return self.due is None or now_ns >= self.due - self.window_ns
 
     def on_timer(self, now_ns: int) -> bool:
-        return self.last is not None and now_ns - self.last >= self.period_ns + self.slack_ns
+        return self.due is not None and now_ns >= self.due + self.slack_ns
 
     def acted(self, now_ns: int, by_state: bool) -> None:
         now_ns = int(now_ns)
-        if self.last is None:
-            self.first = now_ns
-        else:
-            interval = now_ns - self.last
-            self.lateness_ms.add(max(interval - self.period_ns, 0) / 1e6)
-            if interval > 2 * self.period_ns:
-                self.missed += 1
-                self.skipped += interval // self.period_ns - 1
+        if self.due is None:
+            self.due = self.first = now_ns
+        late = now_ns - self.due
+        self.lateness_ms.add(max(late, 0) / 1e6)
+        if late > self.period_ns:
+            self.missed += 1
+        behind = max(late, 0) // self.period_ns
+        self.skipped += behind
+        self.due += self.period_ns * (behind + 1)
         self.last = now_ns
         self.ticks += 1
         if by_state:

@@ -442,20 +442,24 @@ def test_tick_stats_lateness_missed_deadlines_and_skipped_periods():
 
 
 def test_control_gate_phase_locks_to_the_states_and_never_waits():
-    g = ControlGate(5 * DT)                                       # slack 0.5 ms
+    g = ControlGate(5 * DT)                                       # window 2.5 ms, slack 0.5 ms
     assert not g.on_timer(0) and g.on_state(123)                  # the first state releases at once
-    g.acted(123, True)
-    assert not g.on_state(123 + 4 * DT)                           # too early: the rate stays <= 1 / 4.5 ms
-    assert g.on_state(123 + 4 * DT + DT // 2)                     # a fresh state near the period: act now
+    g.acted(123, True)                                            # step 0; step 1 due at 5 ms
+    assert not g.on_state(123 + 2 * DT) and g.on_state(123 + 2 * DT + DT // 2)   # window: [2.5 ms, ...)
     assert not g.on_timer(123 + 5 * DT + DT // 2 - 1) and g.on_timer(123 + 5 * DT + DT // 2)   # no state: fallback
-    t = 123
-    for k in range(1, 200):                                       # states every 5 ms +- 0.3 ms jitter
-        t_state = 123 + k * 5 * DT + (300_000 if k % 2 else -300_000)
+    rng = np.random.default_rng(0)
+    for k in range(1, 201):                                       # states every 5 ms, +-2 ms jitter
+        t_state = 123 + k * 5 * DT + int(rng.integers(-2 * DT, 2 * DT))
         if g.on_state(t_state):
             g.acted(t_state, True)
-            t = t_state
-    assert g.by_state == 200 and g.missed == 0 and g.rate_hz() == pytest.approx(200.0, rel=1e-3)
-    g.acted(t + 11 * DT, False)                                   # a stall: 11 ms since the last step
+    assert g.by_state == 201 and g.missed == 0 and g.skipped == 0
+    assert g.rate_hz() == pytest.approx(200.0, rel=0.01)
+    fast = ControlGate(5 * DT)                                    # states at 1 kHz: still 200 Hz steps
+    for t in range(0, 1000 * DT, DT):
+        if fast.on_state(t):
+            fast.acted(t, True)
+    assert fast.ticks == 200 and fast.rate_hz() == pytest.approx(200.0, rel=0.01)
+    g.acted(g.due + 6 * DT, False)                                # a stall: 6 ms past due
     assert g.missed == 1 and g.skipped == 1 and g.lateness_ms.values[-1] == pytest.approx(6.0)
 
 
