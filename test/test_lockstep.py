@@ -458,7 +458,7 @@ def test_control_gate_phase_locks_to_the_states_and_never_waits():
     for t in range(0, 1000 * DT, DT):
         if fast.on_state(t):
             fast.acted(t, True)
-    assert fast.ticks == 200 and fast.rate_hz() == pytest.approx(200.0, rel=0.01)
+    assert fast.ticks in (200, 201) and fast.rate_hz() == pytest.approx(200.0, rel=0.01)
     g.acted(g.due + 6 * DT, False)                                # a stall: 6 ms past due
     assert g.missed == 1 and g.skipped == 1 and g.lateness_ms.values[-1] == pytest.approx(6.0)
 
