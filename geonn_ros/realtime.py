@@ -238,7 +238,9 @@ class ControlGate:
     first fresh own state in ``[due_k - window, ...)`` (:meth:`on_state`: latency ~0 when the states
     come at the control rate, whatever their jitter up to ``window``), or, without one, by a fallback
     timer at ``due_k + slack``, on the latest state (:meth:`on_timer`). The grid keeps the average
-    rate at exactly 1 / period whatever rate the states come at.
+    rate at exactly 1 / period whatever rate the states come at. A fallback step on a fresh state
+    (it came before the window: the grid's phase is off, e.g. anchored on a late first state)
+    re-phases the grid onto that state's arrival (``rephased``).
 
     Deadlines: a step later than one period past its due time is a missed deadline (the grid then
     moves to the next point after it; ``skipped`` counts the points passed). ``lateness_ms``:
@@ -257,6 +259,7 @@ class ControlGate:
         self.skipped = 0
         self.by_state = 0
         self.by_timer = 0
+        self.rephased = 0
         self.lateness_ms = Samples()
 
     def on_state(self, now_ns: int) -> bool:
@@ -265,7 +268,8 @@ class ControlGate:
     def on_timer(self, now_ns: int) -> bool:
         return self.due is not None and now_ns >= self.due + self.slack_ns
 
-    def acted(self, now_ns: int, by_state: bool) -> None:
+    def acted(self, now_ns: int, by_state: bool, received_ns: int | None = None) -> None:
+        """A control step at ``now_ns`` on the state received at ``received_ns``."""
         now_ns = int(now_ns)
         if self.due is None:
             self.due = self.first = now_ns
@@ -276,6 +280,9 @@ class ControlGate:
         behind = max(late, 0) // self.period_ns
         self.skipped += behind
         self.due += self.period_ns * (behind + 1)
+        if not by_state and received_ns is not None and self.last is not None and received_ns > self.last:
+            self.due = int(received_ns) + self.period_ns * (behind + 1)      # the states come earlier: follow
+            self.rephased += 1
         self.last = now_ns
         self.ticks += 1
         if by_state:
@@ -311,7 +318,7 @@ class ControlTiming:
         t = self.ticks
         rate = t.rate_hz()
         return {'control_rate_hz': _r(rate, 3), 'control_ticks': t.ticks, 'acted_ticks': self.acted,
-                'released_by_state': t.by_state, 'released_by_timer': t.by_timer,
+                'released_by_state': t.by_state, 'released_by_timer': t.by_timer, 'rephased': t.rephased,
                 'missed_deadlines': t.missed, 'skipped_periods': t.skipped,
                 'missed_deadline_frac': _r(t.missed / t.ticks, 6) if t.ticks else None,
                 'tick_lateness_p99_ms': _r(t.lateness_ms.percentile(99, last)),

@@ -461,6 +461,18 @@ def test_control_gate_phase_locks_to_the_states_and_never_waits():
     assert fast.ticks in (200, 201) and fast.rate_hz() == pytest.approx(200.0, rel=0.01)
     g.acted(g.due + 6 * DT, False)                                # a stall: 6 ms past due
     assert g.missed == 1 and g.skipped == 1 and g.lateness_ms.values[-1] == pytest.approx(6.0)
+    late_first = ControlGate(5 * DT)                              # anchored on a first state 3 ms late
+    late_first.acted(3 * DT, True)
+    by = []
+    for k in range(1, 50):                                        # the states really come at 5k ms
+        t = k * 5 * DT
+        if late_first.on_state(t):
+            late_first.acted(t, True, t)
+            by.append('state')
+        elif late_first.on_timer(t + 3 * DT + DT // 2):           # the fallback timer acts on it
+            late_first.acted(t + 3 * DT + DT // 2, False, t)
+            by.append('timer')
+    assert by[0] == 'timer' and set(by[1:]) == {'state'} and late_first.rephased == 1, by
 
 
 def test_control_timing_percentiles():

@@ -189,7 +189,7 @@ class AgentNode(Node):
             self._log('stale', f'latest state t={stamp / 1e9:.6f} s is {age / 1e6:.1f} ms old (> state_timeout '
                       f'{self.state_timeout * 1e3:g} ms): no wrench', warn=True)
             return
-        timing.ticks.acted(tick, by_state)
+        timing.ticks.acted(tick, by_state, received)
         if self.epoch is None:
             self.epoch = (read_epoch(self.epoch_file) if self.epoch_file else None) or stamp
         self._act(stamp - self.epoch, own, lead, wrench_stamp=now)
