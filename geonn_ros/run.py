@@ -340,7 +340,8 @@ def describe_degradation(degraded: dict) -> str:
 
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
-              progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None) -> dict:
+              progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None,
+              rt_priority: int = 0) -> dict:
     """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
     (docs/DESIGN.md section 8 + extras).
 
@@ -360,6 +361,8 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     if log_dir is not None:
         check_writable_dir(log_dir, f'--log-dir {log_dir}')
     common = {'config': str(Path(config_path).resolve()), **overrides}
+    if realtime and rt_priority:
+        common['sched_priority'] = int(rt_priority)     # every node declares it (the recorder ignores it)
     requested = _requested_domain(domain_id)
     tried: list[int] = []
     while True:
@@ -570,6 +573,9 @@ def add_arguments(sub):
     p.add_argument('--timeout', type=float, help='give up after this many wall seconds, start-up included '
                    '(default: 120 + 10 x duration; 120 + 2 x duration with --realtime)')
     p.add_argument('--quiet', action='store_true', help='no progress on stderr')
+    p.add_argument('--rt-priority', type=int, default=0, metavar='N',
+                   help='with --realtime: run plant, leader and agents under SCHED_FIFO priority N (1..99; needs '
+                   'CAP_SYS_NICE or an rtprio limit; default 0: the normal scheduler)')
     p.set_defaults(func=cmd_run)
 
 
@@ -651,8 +657,13 @@ def cmd_run(args):
     progress = _ProgressLine(enabled=not args.quiet)
     with _StopOnSignals() as signals:
         try:
+            if not 0 <= args.rt_priority <= 99:
+                raise RunRefused(f'--rt-priority must be in 0..99, got {args.rt_priority}')
+            if args.rt_priority and not args.realtime:
+                raise RunRefused('--rt-priority needs --realtime')
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
-                                args.timeout, overrides, progress, overwrite=args.overwrite)
+                                args.timeout, overrides, progress, overwrite=args.overwrite,
+                                rt_priority=args.rt_priority)
         except RunRefused as exc:
             progress.end()
             print(f'geonn-ros run: error: {exc}', file=sys.stderr)
