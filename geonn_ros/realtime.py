@@ -341,14 +341,23 @@ def read_epoch(path: str) -> int | None:
 
 
 def set_sched_priority(priority: int) -> str | None:
-    """Run this process under SCHED_FIFO at ``priority`` (1..99; 0: leave it as it is); the error text
+    """Run this process (all its threads; later ones inherit it) under SCHED_FIFO at ``priority``
+    (1..99; 0: leave it as it is); the error text
     if the OS refuses (no CAP_SYS_NICE / rtprio limit), else None. The kernel's RT throttling
     (sched_rt_runtime_us, 95 % by default) still leaves the rest of the machine some CPU."""
     import os
     if priority <= 0:
         return None
+    try:                                             # every thread of the process (the DDS ones too)
+        tids = [int(t) for t in os.listdir('/proc/self/task')]
+    except OSError:
+        tids = [0]
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+        for tid in tids:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(int(priority)))
+            except ProcessLookupError:
+                pass                                 # a thread that ended meanwhile
     except (OSError, AttributeError) as exc:
         return f'SCHED_FIFO priority {priority} refused: {exc}'
     return None
