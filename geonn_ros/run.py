@@ -549,7 +549,9 @@ exit status: 0 clean; 1 failed (a node failed, the closed loop diverged, --timeo
 2 bad input or a shared ROS domain (nothing was run); 3 degraded: a lockstep run that
 applied a zero (timed-out) wrench, had a bad-input step or a rejected wrench, lost an agent
 or saw a duplicate publisher on its topics (its metrics are not those of `geonn-ros sim`;
-the counts on stderr, the logs kept); 130 interrupted (SIGINT, SIGTERM, SIGHUP: every node
+the counts on stderr, the logs kept); with --realtime also a wrench timeout (the plant applied
+zero after wrench_timeout of silence), while late wrenches and missed deadlines are timing, not
+degradation (reported in --json: agents[i].missed_deadlines, plant.timing); 130 interrupted (SIGINT, SIGTERM, SIGHUP: every node
 stopped, the recording finalized).
 ROS_DOMAIN_ID: unset, a free domain is leased (domain_coordinator); set, it is used if no
 other run holds it. Either way a domain with nodes that are not this run's is refused."""

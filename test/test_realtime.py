@@ -89,3 +89,25 @@ def test_realtime_recording_holds_every_published_message(rt_run):
         recording.close()
     assert {t: counts.get(t, 0) for t in want} == {t: published[t] for t in want}
     assert all(published[t] > 0 for t in want), published
+
+
+def test_realtime_verdict_counts_timing_as_timing():
+    """Pure: late wrenches, missed deadlines, dropped half states and the zero before the first wrench
+    do not make a real-time run degraded; a wrench timeout (zero applied after silence) does."""
+    from geonn_ros.run import degradation, published_counts
+    plant = {'missed_steps': {'1': 0}, 'rejected_wrenches': {'1': 0},
+             'degraded': {'wrench_timeouts': {'1': 0}, 'zero_wrench_ticks': {'1': 0}, 'ahead_wrenches': {'1': 0},
+                          'duplicate_wrenches': {'1': 0}, 'rejected_wrenches': {'1': 0}, 'late_wrenches': {'1': 4},
+                          'zero_before_first_wrench': {'1': 3}, 'duplicate_publishers': []}}
+    agents = [{'id': 1, 'bad_input_steps': 0, 'missed_deadlines': 12,
+               'degraded': {'bad_input_steps': 0, 'dropped_steps': 2, 'resyncs': 0,
+                            'rejected_stamps': {'ahead': 0, 'behind': 0, 'stale': 0, 'duplicate': 0}}}]
+    assert degradation(plant, agents, {}, realtime=True) == {}
+    plant['degraded'].update(wrench_timeouts={'1': 1}, zero_wrench_ticks={'1': 40})
+    assert degradation(plant, agents, {}, realtime=True) == {'wrench_timeouts': {'1': 1},
+                                                            'zero_wrench_ticks': {'1': 40}}
+    pub = published_counts({'published': {'/agent_1/pose': 5}}, {'published': {'/leader/pose': 6}},
+                           [{'published': {'/agent_1/wrench': 5, '/diagnostics': 2}},
+                            {'published': {'/agent_2/wrench': 4, '/diagnostics': 3}}])
+    assert pub == {'/agent_1/pose': 5, '/leader/pose': 6, '/agent_1/wrench': 5, '/agent_2/wrench': 4,
+                   '/diagnostics': 5}
