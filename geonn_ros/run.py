@@ -551,8 +551,8 @@ applied a zero (timed-out) wrench, had a bad-input step or a rejected wrench, lo
 or saw a duplicate publisher on its topics (its metrics are not those of `geonn-ros sim`;
 the counts on stderr, the logs kept); with --realtime also a wrench timeout (the plant applied
 zero after wrench_timeout of silence), while late wrenches and missed deadlines are timing, not
-degradation (reported in --json: agents[i].missed_deadlines, plant.timing); 130 interrupted (SIGINT, SIGTERM, SIGHUP: every node
-stopped, the recording finalized).
+degradation (reported in --json: agents[i].missed_deadlines, plant.timing); 130 interrupted
+(SIGINT, SIGTERM, SIGHUP: every node stopped, the recording finalized).
 ROS_DOMAIN_ID: unset, a free domain is leased (domain_coordinator); set, it is used if no
 other run holds it. Either way a domain with nodes that are not this run's is refused."""
 
