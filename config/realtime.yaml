@@ -5,8 +5,6 @@
 # `geonn-ros sim --config config/realtime.yaml` is the lockstep twin (u held over 5 ms, plant at 1 ms).
 /**:
   ros__parameters:
-    extends: paper.yaml              # this file is its changes over that one (see geonn_ros/scenario.py)
+    extends: robust.yaml             # paper.yaml with nn.variant robust (see geonn_ros/scenario.py)
     dt: 0.005                        # control period [s]: 200 Hz
     plant_substeps: 5                # lockstep twin: RKMK4 at 1 ms under the 5 ms zero-order hold
-    nn:
-      variant: robust
