@@ -52,7 +52,10 @@ AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped
 GRAPH_UP_TIMEOUT_S = 60.0         # [s] every node of the run discovered by name
 PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
 CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt'}
-REALTIME_TIMING = ('late_wrenches', 'missed_deadlines')   # not degraded in --realtime
+#: not degraded in --realtime: timing, not faults (a wrench overtaken by a newer one, a late control
+#: tick, a half-received state overtaken by a newer one)
+REALTIME_TIMING = ('late_wrenches', 'missed_deadlines', 'dropped_steps', 'zero_before_first_wrench')
+
 
 
 class RunRefused(Exception):
@@ -118,17 +121,24 @@ def start_recorder(group, record: str, common: dict, tmp: Path, run_info: dict, 
 LEADER_TOPICS = topic_names.LEADER_TOPICS
 
 
-def start_agents(group, common, controller, realtime, ids, tmp: Path) -> None:
+def start_agents(group, common, controller, realtime, ids, tmp: Path, epoch_file: Path | None = None,
+                 control_period: float | None = None) -> None:
     for i in ids:
+        extra = {}
+        if realtime:                                       # the scenario's dt is the real-time control period
+            extra = {'control_period': float(control_period), 'epoch_file': str(epoch_file)}
         group.start(topic_names.agent_node(i), node_argv('agent', {**common, 'id': i, 'controller': controller,
-                                                      'realtime': realtime,
+                                                      'realtime': realtime, **extra,
                                                       'metrics_out': str(tmp / f'agent_{i}.json')},
                                             remap_name=topic_names.agent_node(i)))
 
 
-def graph_topics(ids) -> dict[str, int]:
-    """Topic -> publishers the recorder must have matched before the plant takes step 0."""
-    topics = {topic_names.CLOCK: 1, topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in LEADER_TOPICS}}
+def graph_topics(ids, realtime: bool = False) -> dict[str, int]:
+    """Topic -> publishers the recorder must have matched before the plant takes step 0 (no /clock in
+    real time)."""
+    topics = {topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in LEADER_TOPICS}}
+    if not realtime:
+        topics[topic_names.CLOCK] = 1
     for i in ids:
         topics.update({t: 1 for t in topic_names.agent_topics(i)})
     return topics
@@ -330,7 +340,8 @@ def describe_degradation(degraded: dict) -> str:
 
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
-              progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None) -> dict:
+              progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None,
+              rt_priority: int = 0) -> dict:
     """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
     (docs/DESIGN.md section 8 + extras).
 
@@ -350,6 +361,8 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     if log_dir is not None:
         check_writable_dir(log_dir, f'--log-dir {log_dir}')
     common = {'config': str(Path(config_path).resolve()), **overrides}
+    if realtime and rt_priority:
+        common['sched_priority'] = int(rt_priority)     # every node declares it (the recorder ignores it)
     requested = _requested_domain(domain_id)
     tried: list[int] = []
     while True:
@@ -397,13 +410,13 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
          t0) -> dict:
     ids = scenario.agent_ids
     logs.mkdir(parents=True, exist_ok=True)
-    for stale in [logs / 'plant.json', *(logs / f'agent_{i}.json' for i in ids)]:
+    for stale in [logs / 'plant.json', logs / 'leader.json', *(logs / f'agent_{i}.json' for i in ids)]:
         stale.unlink(missing_ok=True)                      # a reused --log-dir: never read an old summary
     env = {**ros_env(lease.domain_id), LEASE_ENV: str(lease.domain_id)}
     env.setdefault('PYTHONUNBUFFERED', '1')
     expected_nodes = Counter(['/leader', '/plant', *('/' + topic_names.agent_node(i) for i in ids)]
                              + (['/recorder'] if record_path else []))
-    expected_pubs = graph_topics(ids)
+    expected_pubs = graph_topics(ids, realtime)
     failed: list[str] = []
     duplicates: dict[str, int] = {}
     state = {'wall_s': 0.0, 'sim_t': None, 'duration': scenario.duration, 'realtime_factor': None}
@@ -417,6 +430,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
         with rec_group, ProcessGroup(env=env, log_dir=logs) as group:
             plant_params = {**common, 'realtime': realtime, 'summary_out': str(logs / 'plant.json'),
                             'start_file': str(tmp / 'start')}
+            if realtime:                                   # the plant writes t = 0 there for leader and agents
+                plant_params.update(epoch_file=str(tmp / 'epoch'), publish_period=float(scenario.dt))
             if record_path is not None:
                 # The recorder must know every publisher before its first message (a volatile
                 # subscription misses what comes before): the plant takes step 0 only once the
@@ -424,8 +439,11 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                 start_recorder(rec_group, str(record_path), common, tmp,
                                {'controller': controller, 'realtime': realtime, 'agent_ids': list(ids),
                                 'overrides': overrides, 'ros_domain_id': lease.domain_id})
-            group.start('leader', node_argv('leader', common))
-            start_agents(group, common, controller, realtime, ids, logs)
+            leader_params = {**common, 'summary_out': str(logs / 'leader.json')}
+            if realtime:
+                leader_params.update(realtime=True, epoch_file=str(tmp / 'epoch'), period=float(scenario.dt))
+            group.start('leader', node_argv('leader', leader_params))
+            start_agents(group, common, controller, realtime, ids, logs, tmp / 'epoch', scenario.dt)
             group.start('plant', node_argv('plant', plant_params))
             # The plant also waits for the start file: every node of the run discovered by name,
             # and none that is not ours, before step 0.
@@ -446,7 +464,7 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                 raise _LateForeign(f'ROS_DOMAIN_ID={lease.domain_id} has nodes or publishers that are not this '
                                    f'run\'s ({what}); stopped before the first step, refusing to share the domain')
             if record_path is not None:
-                wait_recorder_matched(rec_group, tmp, graph_topics(ids))
+                wait_recorder_matched(rec_group, tmp, graph_topics(ids, realtime))
             watch.follow_sim_time(topic_names.plant_truth(ids[0]))
             (tmp / 'start').touch()
             deadline = t0 + timeout
@@ -491,15 +509,30 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             a['diverged'] = True                     # the plant stopped the run on a non-finite state
         agents.append(a)
     wall = plant.get('wall_s') or (time.monotonic() - t0)
-    return {'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
+    extra = {}
+    if realtime:
+        extra = {'plant': {k: plant.get(k) for k in ('timing', 'wrenches', 'sim_s')},
+                 'leader': _read_json(logs / 'leader.json').get('timing'),
+                 'published': published_counts(plant, _read_json(logs / 'leader.json'), agents)}
+    return {**extra, 'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
             'wall_s': round(wall, 4), 'realtime_factor': round(plant['realtime_factor'], 3)
             if plant.get('realtime_factor') else None, 'agents': agents,
             'mode': plant.get('mode', 'realtime' if realtime else 'lockstep'),
             'diverged_agents': plant.get('diverged', []),
             'steps': plant.get('steps'), 'exit_codes': codes, 'failed': failed,
             'degraded': degradation(plant, agents, duplicates, realtime),
-            'missed_deadlines': sum((plant.get('missed_steps') or {}).values()) if realtime else 0,
+            'missed_deadlines': sum(a.get('missed_deadlines') or 0 for a in agents) if realtime else 0,
             'ros_domain_id': lease.domain_id, 'logs': None}
+
+
+def published_counts(plant: dict, leader: dict, agents: list[dict]) -> dict:
+    """Topic -> messages its publisher published (each node counts its own), to hold against a recording."""
+    out = dict(plant.get('published') or {})
+    out.update(leader.get('published') or {})
+    for a in agents:
+        for topic, n in (a.get('published') or {}).items():
+            out[topic] = out.get(topic, 0) + n                # /diagnostics: every agent publishes on it
+    return out
 
 
 def _read_json(path: Path) -> dict:
@@ -516,8 +549,10 @@ exit status: 0 clean; 1 failed (a node failed, the closed loop diverged, --timeo
 2 bad input or a shared ROS domain (nothing was run); 3 degraded: a lockstep run that
 applied a zero (timed-out) wrench, had a bad-input step or a rejected wrench, lost an agent
 or saw a duplicate publisher on its topics (its metrics are not those of `geonn-ros sim`;
-the counts on stderr, the logs kept); 130 interrupted (SIGINT, SIGTERM, SIGHUP: every node
-stopped, the recording finalized).
+the counts on stderr, the logs kept); with --realtime also a wrench timeout (the plant applied
+zero after wrench_timeout of silence), while late wrenches and missed deadlines are timing, not
+degradation (reported in --json: agents[i].missed_deadlines, plant.timing); 130 interrupted
+(SIGINT, SIGTERM, SIGHUP: every node stopped, the recording finalized).
 ROS_DOMAIN_ID: unset, a free domain is leased (domain_coordinator); set, it is used if no
 other run holds it. Either way a domain with nodes that are not this run's is refused."""
 
@@ -540,6 +575,9 @@ def add_arguments(sub):
     p.add_argument('--timeout', type=float, help='give up after this many wall seconds, start-up included '
                    '(default: 120 + 10 x duration; 120 + 2 x duration with --realtime)')
     p.add_argument('--quiet', action='store_true', help='no progress on stderr')
+    p.add_argument('--rt-priority', type=int, default=0, metavar='N',
+                   help='with --realtime: run plant, leader and agents under SCHED_FIFO priority N (1..99; needs '
+                   'CAP_SYS_NICE or an rtprio limit; default 0: the normal scheduler)')
     p.set_defaults(func=cmd_run)
 
 
@@ -621,8 +659,13 @@ def cmd_run(args):
     progress = _ProgressLine(enabled=not args.quiet)
     with _StopOnSignals() as signals:
         try:
+            if not 0 <= args.rt_priority <= 99:
+                raise RunRefused(f'--rt-priority must be in 0..99, got {args.rt_priority}')
+            if args.rt_priority and not args.realtime:
+                raise RunRefused('--rt-priority needs --realtime')
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
-                                args.timeout, overrides, progress, overwrite=args.overwrite)
+                                args.timeout, overrides, progress, overwrite=args.overwrite,
+                                rt_priority=args.rt_priority)
         except RunRefused as exc:
             progress.end()
             print(f'geonn-ros run: error: {exc}', file=sys.stderr)
@@ -655,10 +698,13 @@ def cmd_run(args):
               f"{describe_degradation(summary['degraded'])}; logs kept in {summary['logs']}", file=sys.stderr)
         code = code or EXIT_DEGRADED
     if summary['missed_deadlines']:
-        print(f"geonn-ros run: {summary['missed_deadlines']} missed deadlines (a wrench late for its step; "
-              "the plant held the last one)", file=sys.stderr)
+        print(f"geonn-ros run: {summary['missed_deadlines']} missed deadlines (agent control ticks later than "
+              "one control period; the plant held the last wrench)", file=sys.stderr)
     out = {k: summary[k] for k in ('controller', 'duration', 'dt', 'seed', 'wall_s', 'realtime_factor', 'agents',
                                    'mode', 'steps')}
+    for k in ('plant', 'leader', 'published'):          # --realtime: timing of the plant and the leader
+        if k in summary:
+            out[k] = summary[k]
     if summary['degraded']:
         out['degraded'] = summary['degraded']
     if args.json:
