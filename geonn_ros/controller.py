@@ -200,6 +200,23 @@ class OracleController:
         return {}
 
 
+def init_nn(ctrl, group, err_fn, gains, params, dt: float, V0, backend: str) -> None:
+    """What both NN variants set up alike: the law's objects, the backend (compiled kernels for the
+    SE(3) paper input layout), the sizes batch, m (hidden), M (input, eq. xx), n, and V0."""
+    ctrl.group, ctrl.err_fn, ctrl.gains, ctrl.p, ctrl.dt = group, err_fn, gains, params, dt
+    eligible = _se3_paper_law(group, err_fn) and np.shape(V0)[-1] == fast.NN_INPUT_SIZE_SE3
+    use_kernels = compiled(backend)                # checks the name (BackendError is a ValueError)
+    if backend == 'numba' and not eligible:
+        raise ValueError('numba backend needs the SE(3) paper input layout')
+    ctrl.backend = 'numba' if (use_kernels and eligible) else 'numpy'
+    V0 = np.asarray(V0, dtype=float)
+    ctrl.batch, ctrl.m, ctrl.M = V0.shape
+    ctrl.n = group.n
+    if ctrl.M != nn_input_size(group):
+        raise ValueError(f'V0 has {ctrl.M} inputs, the NN input on this group has {nn_input_size(group)} (eq. xx)')
+    ctrl.V0 = V0.copy()
+
+
 class NNController:
     """The geometric NN controller u = W sigma(V x) with learning laws w3, v3, gradwg1.
 
@@ -212,18 +229,7 @@ class NNController:
     name = 'nn'
 
     def __init__(self, group, err_fn, gains: NominalGains, params: NNParams, dt: float, V0, backend='auto'):
-        self.group, self.err_fn, self.gains, self.p, self.dt = group, err_fn, gains, params, dt
-        eligible = _se3_paper_law(group, err_fn) and np.shape(V0)[-1] == fast.NN_INPUT_SIZE_SE3
-        use_kernels = compiled(backend)                # checks the name (BackendError is a ValueError)
-        if backend == 'numba' and not eligible:
-            raise ValueError('numba backend needs the SE(3) paper input layout')
-        self.backend = 'numba' if (use_kernels and eligible) else 'numpy'
-        V0 = np.asarray(V0, dtype=float)
-        self.batch, self.m, self.M = V0.shape
-        self.n = group.n
-        if self.M != nn_input_size(group):
-            raise ValueError(f'V0 has {self.M} inputs, the NN input on this group has {nn_input_size(group)} (eq. xx)')
-        self.V0 = V0.copy()
+        init_nn(self, group, err_fn, gains, params, dt, V0, backend)
         self.A_inv = np.linalg.inv(gains.A)
         self.reset()
 

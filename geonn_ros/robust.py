@@ -22,9 +22,9 @@ from typing import NamedTuple
 import numpy as np
 
 from . import fast
-from .backend import PARALLEL_MIN_AGENTS, compiled, njit, njit_parallel, prange
+from .backend import PARALLEL_MIN_AGENTS, njit, njit_parallel, prange
 from .backend import announce_compile as _announce
-from .controller import NominalGains, RobustParams, _se3_paper_law, nn_input_size, nominal_law, tracking_errors
+from .controller import NominalGains, RobustParams, init_nn, nominal_law, tracking_errors
 from .groups.se3 import exp_se3_elems_into, inv_mul_pose_into, mul_pose_into
 
 
@@ -51,18 +51,7 @@ class RobustNNController:
     name = 'nn'
 
     def __init__(self, group, err_fn, gains: NominalGains, params: RobustParams, dt: float, V0, backend='auto'):
-        self.group, self.err_fn, self.gains, self.p, self.dt = group, err_fn, gains, params, dt
-        eligible = _se3_paper_law(group, err_fn) and np.shape(V0)[-1] == fast.NN_INPUT_SIZE_SE3
-        use_kernels = compiled(backend)                # checks the name (BackendError is a ValueError)
-        if backend == 'numba' and not eligible:
-            raise ValueError('numba backend needs the SE(3) paper input layout')
-        self.backend = 'numba' if (use_kernels and eligible) else 'numpy'
-        V0 = np.asarray(V0, dtype=float)
-        self.batch, self.m, self.M = V0.shape
-        self.n = group.n
-        if self.M != nn_input_size(group):
-            raise ValueError(f'V0 has {self.M} inputs, the NN input on this group has {nn_input_size(group)} (eq. xx)')
-        self.V0 = V0.copy()
+        init_nn(self, group, err_fn, gains, params, dt, V0, backend)
         self.k_d_h, self.lam_h, self.k_w_h = discrete_gains(params, dt)
         self.reset()
 

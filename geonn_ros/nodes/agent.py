@@ -37,12 +37,13 @@ from msg_adapters import cdr
 
 from .. import topics
 from ..lockstep import ERROR, MONITOR_LAYOUT, AgentCore, AgentSync  # noqa: F401 - MONITOR_LAYOUT re-exported
-from ..realtime import NS, ControlTiming, read_epoch, set_sched_priority
+from ..realtime import NS, ControlTiming, read_epoch
 from .common import (
     LOCKSTEP_QOS,
     NodeConfigError,
     declare,
     declare_scenario,
+    declare_sched_priority,
     default_config_path,
     duplicate_publishers,
     run_node,
@@ -64,12 +65,7 @@ class AgentNode(Node):
                                      'than this [s]', 1e-3, 3600.0)
         self.epoch_file = declare(self, 'epoch_file', '', 'real time: the run\'s epoch [ns, system clock] '
                                   '(the plant writes it); empty: the first state acted on is t = 0')
-        self.sched_priority = declare(self, 'sched_priority', 0, 'real time: run under SCHED_FIFO at this '
-                                      'priority (0: the default scheduler)', 0, 99, read_only=True)
-        if self.realtime and self.sched_priority:
-            problem = set_sched_priority(self.sched_priority)
-            if problem:
-                self.get_logger().warning(f'{problem}; running with the default scheduler')
+        self.sched_priority = declare_sched_priority(self, self.realtime)
         if self.realtime:                                 # stamps are system time: /clock is not needed
             self.set_parameters([Parameter('use_sim_time', value=False)])
         self.monitor_every = declare(self, 'monitor_every', 10, 'publish monitor/diagnostics every n steps', 1, 100000)

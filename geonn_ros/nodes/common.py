@@ -189,6 +189,19 @@ def flush_publishers(node, timeout: float = FLUSH_TIMEOUT) -> bool:
     return ok
 
 
+def declare_sched_priority(node, realtime: bool) -> int:
+    """The ``sched_priority`` parameter; in real time a non-zero value puts every thread of the
+    process under SCHED_FIFO at that priority (a warning, and the default scheduler, if refused)."""
+    from ..realtime import set_sched_priority
+    prio = declare(node, 'sched_priority', 0, 'real time: run under SCHED_FIFO at this priority '
+                   '(0: the default scheduler)', 0, 99, read_only=True)
+    if realtime and prio:
+        problem = set_sched_priority(prio)
+        if problem:
+            node.get_logger().warning(f'{problem}; running with the default scheduler')
+    return prio
+
+
 def run_node(node_factory, args=None, prog='node'):
     """The STYLE.md main(): init, build, spin until done or signalled, clean up.
 

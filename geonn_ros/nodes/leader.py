@@ -22,9 +22,9 @@ import msg_adapters as ma
 from .. import topics
 from ..lockstep import LeaderSchedule
 from ..model import step_rkmk4
-from ..realtime import NS, TickStats, read_epoch, set_sched_priority, substeps
+from ..realtime import NS, TickStats, read_epoch, substeps
 from ..sim import Leader, step_time
-from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, run_node
+from .common import LOCKSTEP_QOS, declare, declare_scenario, declare_sched_priority, default_config_path, run_node
 
 
 class LeaderNode(Node):
@@ -38,12 +38,7 @@ class LeaderNode(Node):
         self.epoch_file = declare(self, 'epoch_file', '', 'real time: the run\'s epoch [ns, system clock] is '
                                   'in this file (the plant writes it); empty: start at the first tick')
         self.summary_out = declare(self, 'summary_out', '', 'write the published message counts here on exit')
-        self.sched_priority = declare(self, 'sched_priority', 0, 'real time: run under SCHED_FIFO at this '
-                                      'priority (0: the default scheduler)', 0, 99, read_only=True)
-        if self.realtime and self.sched_priority:
-            problem = set_sched_priority(self.sched_priority)
-            if problem:
-                self.get_logger().warning(f'{problem}; running with the default scheduler')
+        self.sched_priority = declare_sched_priority(self, self.realtime)
         self.scenario = declare_scenario(self, config)
         self.leader = Leader(self.scenario)
         warm = Leader(self.scenario)                      # load the compiled kernels now, not in step 0

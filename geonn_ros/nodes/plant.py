@@ -40,9 +40,17 @@ from .. import topics
 from ..errors import EXIT_FAILURE
 from ..lockstep import OK, WrenchBarrier
 from ..model import step_rkmk4
-from ..realtime import NS, PublishGrid, TickStats, WrenchHold, set_sched_priority, substeps
+from ..realtime import NS, PublishGrid, TickStats, WrenchHold, substeps
 from ..sim import Plant, step_count, step_time
-from .common import LOCKSTEP_QOS, declare, declare_scenario, default_config_path, duplicate_publishers, run_node
+from .common import (
+    LOCKSTEP_QOS,
+    declare,
+    declare_scenario,
+    declare_sched_priority,
+    default_config_path,
+    duplicate_publishers,
+    run_node,
+)
 
 TRUTH_LAYOUT = topics.TRUTH_LAYOUT
 #: [ns] real time: the scenario's t = 0 lies this far after the plant writes it (the leader and the
@@ -74,12 +82,7 @@ class PlantNode(Node):
         self.start_file = declare(self, 'start_file', '', 'if set, also wait for this file before step 0 '
                                   '(geonn-ros run --record creates it once the recorder has every publisher)')
         self.truth_every = declare(self, 'truth_every', 10, 'publish ground truth every n steps', 1, 100000)
-        self.sched_priority = declare(self, 'sched_priority', 0, 'real time: run under SCHED_FIFO at this '
-                                      'priority (0: the default scheduler)', 0, 99, read_only=True)
-        if self.realtime and self.sched_priority:
-            problem = set_sched_priority(self.sched_priority)
-            if problem:
-                self.get_logger().warning(f'{problem}; running with the default scheduler')
+        self.sched_priority = declare_sched_priority(self, self.realtime)
         self.scenario = sc = declare_scenario(self, config)
         self.ids = sc.agent_ids
         self.plant = Plant(sc, self.ids)
