@@ -217,6 +217,16 @@ def init_nn(ctrl, group, err_fn, gains, params, dt: float, V0, backend: str) -> 
     ctrl.V0 = V0.copy()
 
 
+def nn_monitor(ctrl) -> dict:
+    """The monitor of an NN controller: from the compiled kernels' rows (``ctrl._mon``, columns
+    ``ctrl.MONITOR_COLUMNS``) or the numpy step's dict (``ctrl._last``), plus the bound r1."""
+    if ctrl.backend == 'numba' and ctrl._last is None and ctrl.k:
+        out = {name: ctrl._mon[:, j].copy() for j, name in enumerate(ctrl.MONITOR_COLUMNS)}
+        out['r1'] = np.full(ctrl.batch, ctrl.r1())
+        return out
+    return dict(ctrl._last or {})
+
+
 class NNController:
     """The geometric NN controller u = W sigma(V x) with learning laws w3, v3, gradwg1.
 
@@ -321,10 +331,12 @@ class NNController:
         self._last = None                              # built from self._mon on demand
         return self._u.copy()
 
+    #: the columns of the compiled kernels' monitor rows, in order
+    MONITOR_COLUMNS = ('W_norm', 'V_norm', 'psi', 'xi_dev_norm')
+
+    def r1(self) -> float:
+        return self.p.r1()
+
     def monitor(self):
         """||W||, ||V||, psi(g~), ||xi~ - xi*|| of the last step (before its update) and r1, per agent."""
-        if self.backend == 'numba' and self._last is None and self.k:
-            mon = self._mon
-            return {'W_norm': mon[:, 0].copy(), 'V_norm': mon[:, 1].copy(), 'psi': mon[:, 2].copy(),
-                    'xi_dev_norm': mon[:, 3].copy(), 'r1': np.full(self.batch, self.p.r1())}
-        return dict(self._last or {})
+        return nn_monitor(self)

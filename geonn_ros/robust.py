@@ -24,7 +24,7 @@ import numpy as np
 from . import fast
 from .backend import PARALLEL_MIN_AGENTS, njit, njit_parallel, prange
 from .backend import announce_compile as _announce
-from .controller import NominalGains, RobustParams, init_nn, nominal_law, tracking_errors
+from .controller import NominalGains, RobustParams, init_nn, nn_monitor, nominal_law, tracking_errors
 from .groups.se3 import exp_se3_elems_into, inv_mul_pose_into, mul_pose_into
 
 
@@ -120,14 +120,12 @@ class RobustNNController:
         self._last = None                              # built from self._mon on demand
         return self._u.copy()
 
+    #: the columns of the compiled kernel's monitor rows, in order
+    MONITOR_COLUMNS = ('W_norm', 'V_norm', 'psi', 'xi_dev_norm', 's_norm')
+
     def monitor(self):
         """||W||, ||V||, psi(g~), ||xi~ - xi*||, ||s|| of the last step (before its update) and r1, per agent."""
-        if self.backend == 'numba' and self._last is None and self.k:
-            mon = self._mon
-            return {'W_norm': mon[:, 0].copy(), 'V_norm': mon[:, 1].copy(), 'psi': mon[:, 2].copy(),
-                    'xi_dev_norm': mon[:, 3].copy(), 's_norm': mon[:, 4].copy(),
-                    'r1': np.full(self.batch, self.r1())}
-        return dict(self._last or {})
+        return nn_monitor(self)
 
 
 # --- compiled twin (SE(3), the eq. xx layout; same names and order as the numpy code) ----------

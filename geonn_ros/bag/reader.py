@@ -478,12 +478,17 @@ class BagReader:
                 cid, _seq, log_t, pub_t = unpack(body)
                 if channels is None or cid in channels:
                     yield log_t, pub_t, cid, bytes(body[_MSG_HEAD.size:])
-            elif opcode == _OP_SCHEMA:
-                s = _parse_schema(_Buf(body))
-                self._schemas.setdefault(s.id, s)
-            elif opcode == _OP_CHANNEL:
-                c = _parse_channel(_Buf(body))
-                self._channels.setdefault(c.id, c)
+            elif opcode in (_OP_SCHEMA, _OP_CHANNEL):
+                self._note_definition(opcode, body)
+
+    def _note_definition(self, opcode: int, body) -> None:
+        """A schema or channel record met in the data (the first one of an id wins)."""
+        if opcode == _OP_SCHEMA:
+            s = _parse_schema(_Buf(body))
+            self._schemas.setdefault(s.id, s)
+        else:
+            c = _parse_channel(_Buf(body))
+            self._channels.setdefault(c.id, c)
 
     def _full_scan(self) -> None:
         """No usable summary: read every segment for schemas, channels and message counts."""
@@ -495,12 +500,8 @@ class BagReader:
                         raise _Corrupt('message record too short')
                     cid = _U16.unpack_from(body)[0]
                     counts[cid] = counts.get(cid, 0) + 1
-                elif opcode == _OP_SCHEMA:
-                    s = _parse_schema(_Buf(body))
-                    self._schemas.setdefault(s.id, s)
-                elif opcode == _OP_CHANNEL:
-                    c = _parse_channel(_Buf(body))
-                    self._channels.setdefault(c.id, c)
+                elif opcode in (_OP_SCHEMA, _OP_CHANNEL):
+                    self._note_definition(opcode, body)
         self._counts = counts
 
     # -- queries ----------------------------------------------------------------------------
