@@ -100,12 +100,10 @@ def test_bad_input_is_one_line_exit_2(argv, message, capsys):
     assert exc.value.code == 2 and message in err and err.count('\n') == 1, err
 
 
-def test_robust_is_skipped_with_a_line_while_the_loader_does_not_know_it(capsys):
+def test_robust_rows_run_the_robust_variant():
+    """The bench's robust rows are nn with nn.variant robust (over any stress file, which extends the paper law)."""
     sc, why = bench.base_scenario(str(ROOT / 'config' / 'stress' / 'dt_1ms.yaml'), 'robust')
-    if sc is not None:
-        assert sc.nn.variant == 'robust'
-        pytest.skip('nn.variant robust exists in this tree')
-    with pytest.raises(SystemExit) as exc:
-        bench.main(['--controllers', 'robust', '--cases', 'dt_1ms', '--duration', '0.01'])
-    err = capsys.readouterr().err
-    assert exc.value.code == 2 and 'skipping controller robust' in err and 'no controller left to run' in err
+    assert sc is not None, why
+    assert sc.nn.variant == 'robust'
+    paper, _ = bench.base_scenario(str(ROOT / 'config' / 'stress' / 'dt_1ms.yaml'), 'paper')
+    assert paper.nn.variant == 'paper'
