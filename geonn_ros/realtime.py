@@ -302,7 +302,7 @@ class ControlTiming:
     clock when it acts minus the state's stamp), both in ms."""
 
     def __init__(self, period_ns: int, slack_ns: int | None = None):
-        self.ticks = ControlGate(period_ns, slack_ns)
+        self.ticks = ControlGate(period_ns, slack_ns=slack_ns)
         self.latency_ms = Samples()
         self.state_age_ms = Samples()
         self.acted = 0

@@ -440,6 +440,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                                {'controller': controller, 'realtime': realtime, 'agent_ids': list(ids),
                                 'overrides': overrides, 'ros_domain_id': lease.domain_id})
             leader_params = {**common, 'summary_out': str(logs / 'leader.json')}
+            if record_path is not None:                    # the recorder reads every topic too
+                plant_params['extra_readers'] = leader_params['extra_readers'] = 1
             if realtime:
                 leader_params.update(realtime=True, epoch_file=str(tmp / 'epoch'), period=float(scenario.dt))
             group.start('leader', node_argv('leader', leader_params))

@@ -23,6 +23,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
+from ..backend import BackendError
 from ..errors import EXIT_BAD_INPUT, EXIT_OK
 from ..scenario import FLOAT_RANGES as _FLOAT_RANGES  # the ranges ROS enforces: the scenario's own table
 from ..scenario import INT_RANGES as _INT_RANGES
@@ -234,8 +235,8 @@ def run_node(node_factory, args=None, prog='node'):
         if node.context.ok() and not flush_publishers(node):
             node.get_logger().warning('exit: a subscriber did not acknowledge every sample '
                                       f'within {FLUSH_TIMEOUT:.0f} s')
-    except (ConfigError, ValueError) as exc:
-        if not isinstance(exc, ConfigError) and 'parameter' not in str(exc):
+    except (ConfigError, ValueError) as exc:                # BackendError is a ValueError: bad GEONN_ROS_BACKEND
+        if not isinstance(exc, (ConfigError, BackendError)) and 'parameter' not in str(exc):
             raise
         print(f'{prog}: error: {exc}', file=sys.stderr)
         code = EXIT_BAD_INPUT

@@ -54,7 +54,9 @@ class LeaderNode(Node):
         # Step 0 waits until every agent's reader has matched each of the leader's writers: the
         # plant sees the agents in the graph before each pair has matched, and a state sent before
         # that is lost (volatile QoS), which would cost the agent its first steps.
-        self.n_readers = len(self.scenario.agent_ids)
+        self.n_readers = len(self.scenario.agent_ids) + declare(
+            self, 'extra_readers', 0, 'readers beyond the agents (a recorder) that must have matched each '
+            'leader writer before step 0', 0, 100)
         self._matched = False
         self._pending: list[int] = []
         self._match_timer = None

@@ -79,6 +79,8 @@ class PlantNode(Node):
                                   'wrench timeouts in a row, until it answers again', 1, 1000000)
         self.startup_timeout = declare(self, 'startup_timeout', 60.0, 'wait this long for the graph [s]', 0.1, 3600.0)
         self.summary_out = declare(self, 'summary_out', '', 'write the run summary JSON here on exit')
+        self.extra_readers = declare(self, 'extra_readers', 0, 'readers beyond the agents (a recorder) that must '
+                                     'have matched each state and /clock writer before step 0', 0, 100)
         self.start_file = declare(self, 'start_file', '', 'if set, also wait for this file before step 0 '
                                   '(geonn-ros run --record creates it once the recorder has every publisher)')
         self.truth_every = declare(self, 'truth_every', 10, 'publish ground truth every n steps', 1, 100000)
@@ -130,11 +132,12 @@ class PlantNode(Node):
         for idx, i in enumerate(self.ids):
             # matched by this node's own readers and writers, not only seen in the graph: a message
             # sent before its pair has matched is lost (volatile QoS)
-            if self.sub_wrench[idx].get_publisher_count() < 1 or self.pub_pose[idx].get_subscription_count() < 1 \
-                    or self.pub_twist[idx].get_subscription_count() < 1:
+            readers = 1 + self.extra_readers
+            if self.sub_wrench[idx].get_publisher_count() < 1 or self.pub_pose[idx].get_subscription_count() < readers \
+                    or self.pub_twist[idx].get_subscription_count() < readers:
                 return False
         return (self.count_publishers(topics.LEADER_POSE) >= 1 and self.count_subscribers(topics.LEADER_ACCEL) >= n
-                and (self.realtime or self.pub_clock.get_subscription_count() >= 1 + n))
+                and (self.realtime or self.pub_clock.get_subscription_count() >= 1 + n + self.extra_readers))
 
     def _wait_for_graph(self):
         now = time.monotonic()
@@ -192,10 +195,16 @@ class PlantNode(Node):
 
         def cb(msg):
             try:
-                stamp, u = ma.header_ns(msg), ma.wrench_to_u(msg)
+                stamp = ma.header_ns(msg)
+            except (ma.AdapterError, ValueError) as exc:     # no step to apply it to: dropped, counted
+                barrier.rejected_wrenches[idx] += 1          # degraded, like an unusable payload
+                self._log('rejected', f'agent_{self.ids[idx]}: dropped a wrench with an unreadable stamp ({exc})')
+                return
+            try:
+                u = ma.wrench_to_u(msg)
             except (ma.AdapterError, ValueError) as exc:
                 self._log('rejected', f'agent_{self.ids[idx]}: rejected wrench ({exc}); applying zero')
-                stamp, u = ma.header_ns(msg), None
+                u = None
             if self.realtime:
                 if self.epoch is not None:                # before the start: no wrench to hold yet
                     barrier.offer(idx, stamp, u, time.time_ns())
