@@ -5,8 +5,8 @@
   node, a wrench that does not match its recording.
 - ``EXIT_BAD_INPUT`` (2): an option, parameter or file that cannot be used; one line on stderr
   names it, nothing was run.
-- ``EXIT_DEGRADED`` (3): ``geonn-ros run`` finished, but its lockstep was degraded (a zero or
-  rejected wrench, a bad-input step, a lost agent, a duplicate publisher): its metrics are not
+- ``EXIT_DEGRADED`` (3): ``geonn-ros run`` finished, but the run (lockstep or real time) was
+  degraded (a zero or rejected wrench, a bad-input step, a lost agent, a duplicate publisher): its metrics are not
   the closed loop's; the counts are on stderr and the logs are kept.
 - ``EXIT_INTERRUPTED`` (130): stopped by SIGINT before the end (128 + SIGINT, as shells report it).
 """

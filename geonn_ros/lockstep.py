@@ -31,8 +31,6 @@ from .metrics import Formation, MetricsAccumulator
 from .sim import make_controller
 
 OK, WARN, ERROR = 0, 1, 2                    # diagnostic levels (diagnostic_msgs/DiagnosticStatus)
-OWN_KINDS = ('pose', 'twist')                # /agent_<id>/pose (4, 4), /agent_<id>/twist (6,)
-LEADER_KINDS = ('pose', 'twist', 'accel')    # /leader/pose (4, 4), /leader/twist (6,), /leader/accel (6,)
 #: /agent_<id>/monitor Float64MultiArray layout (xi~ and xi* in [omega; v] order): topics.MONITOR_LAYOUT
 MONITOR_LAYOUT = topics.MONITOR_LAYOUT
 MONITOR_KEYS = MONITOR_LAYOUT[3:]          # the scalars after t, xi_tilde[6], xi_star[6]

@@ -1,7 +1,7 @@
 """The metrics summary every closed-loop command prints (`sim`, `run`): its table form."""
 from __future__ import annotations
 
-#: keys of the summary `--json` object (docs/DESIGN.md section 8) and of each agent's entry
+#: keys every summary `--json` object has (docs/DESIGN.md section 8; `run` adds more) and every agent entry
 SUMMARY_KEYS = ('controller', 'duration', 'dt', 'seed', 'wall_s', 'realtime_factor', 'agents')
 AGENT_SUMMARY_KEYS = ('id', 'pos_err_max_settled', 'pos_err_rms_settled', 'rot_err_max_settled', 'vel_err_rms_settled',
               'u_max', 'diverged')

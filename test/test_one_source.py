@@ -146,3 +146,20 @@ def test_recording_and_lockstep_take_the_shared_definitions():
     assert lockstep.MONITOR_LAYOUT is topics.MONITOR_LAYOUT
     vectors = ('t', 'xi_tilde[6]', 'xi_star[6]')
     assert lockstep.MONITOR_KEYS == tuple(f for f in topics.MONITOR_LAYOUT if f not in vectors)
+
+
+def test_sim_json_has_the_documented_keys():
+    """`geonn-ros sim --json` prints at least the documented schema (summary.SUMMARY_KEYS, AGENT_SUMMARY_KEYS)."""
+    import json
+    import subprocess
+    import sys
+
+    from geonn_ros.summary import AGENT_SUMMARY_KEYS, SUMMARY_KEYS
+    config = Path(__file__).resolve().parents[1] / 'config' / 'paper.yaml'
+    r = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', str(config),
+                        '--duration', '0.05', '--json', '--quiet'], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert set(SUMMARY_KEYS) <= set(out), set(SUMMARY_KEYS) - set(out)
+    for agent in out['agents']:
+        assert set(AGENT_SUMMARY_KEYS) <= set(agent), set(AGENT_SUMMARY_KEYS) - set(agent)

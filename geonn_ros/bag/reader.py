@@ -43,7 +43,7 @@ from .common import (
     BagTruncatedWarning,
     BagWarning,
 )
-from .definitions import message_class, normalize_type_name
+from .definitions import message_class
 
 if TYPE_CHECKING:  # typing.Self is Python >= 3.11; the package supports 3.10
     from typing import Self
@@ -564,14 +564,6 @@ class BagReader:
         """The recorded offered QoS profiles of ``topic`` as dicts."""
         text = self.channel_metadata(topic).get('offered_qos_profiles', '')
         return list(yaml.safe_load(text) or []) if text else []
-
-    def schema_text(self, type_name: str) -> str:
-        """The stored message definition of ``type_name``."""
-        full = normalize_type_name(type_name)
-        for s in self._schemas.values():
-            if s.name == full:
-                return s.data.decode('utf-8')
-        raise KeyError(type_name)
 
     # -- messages ---------------------------------------------------------------------------
 
