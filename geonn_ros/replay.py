@@ -28,8 +28,8 @@ import time
 from .errors import EXIT_BAD_INPUT, EXIT_OK
 from .recording import RecordingError, open_bag_or_fail
 from .topics import CLOCK as CLOCK_TOPIC
+from .topics import CLOCK_TYPE
 
-CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 RATE_RANGE = (1e-3, 1e3)                 # --rate: slower would never end, faster is no longer paced
 QOS_DEPTH_RANGE = (1, 1_000_000)         # --qos-depth: the recorder's own upper bound
 

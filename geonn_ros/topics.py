@@ -6,6 +6,7 @@ name remap does not move the topics the other nodes expect.
 from __future__ import annotations
 
 CLOCK = '/clock'                     # rosgraph_msgs/Clock, published by the plant (lockstep)
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 DIAGNOSTICS = '/diagnostics'         # diagnostic_msgs/DiagnosticArray, every agent
 LEADER_POSE = '/leader/pose'         # geometry_msgs/PoseStamped
 LEADER_TWIST = '/leader/twist'       # geometry_msgs/TwistStamped

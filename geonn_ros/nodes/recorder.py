@@ -45,12 +45,12 @@ from ..errors import EXIT_FAILURE
 from ..scenario import read_params_file
 from .common import NodeConfigError, declare, declare_scenario, default_config_path, run_node
 
-CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+CLOCK_TYPE = topic_names.CLOCK_TYPE
 
 
 def known_topics(agent_ids) -> dict[str, str]:
     """The graph's topics (docs/DESIGN.md section 7.1) for these agents: ``{topic: pkg/msg/Type}``."""
-    topics = {topic_names.CLOCK: 'rosgraph_msgs/msg/Clock', topic_names.LEADER_POSE: 'geometry_msgs/msg/PoseStamped',
+    topics = {topic_names.CLOCK: CLOCK_TYPE, topic_names.LEADER_POSE: 'geometry_msgs/msg/PoseStamped',
               topic_names.LEADER_TWIST: 'geometry_msgs/msg/TwistStamped',
               topic_names.LEADER_ACCEL: 'geometry_msgs/msg/AccelStamped',
               topic_names.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray'}
