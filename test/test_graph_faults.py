@@ -291,7 +291,9 @@ def test_stalled_agent_is_dropped_then_readmitted(tmp_path):
     stalled = f'agent_{2}'
     with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
         clock = probe.collect(Clock, '/clock')
-        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.2, 'lost_after': 3},
+        # 0.5 s, not 0.2: the moment an agent is stopped, DDS delivery to its peers can stall for
+        # a few hundred ms (seen: agent 3 late once at the SIGSTOP of agent 2, on a quiet host)
+        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.5, 'lost_after': 3},
                     agent_params={'controller': 'pd'})
         wait_stepping(probe, clock, group, min_t=0.1)
         group.children[stalled].signal_group(signal.SIGSTOP)
