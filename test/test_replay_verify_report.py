@@ -63,11 +63,12 @@ def test_verify_fails_on_one_altered_wrench(recorded, tmp_path):
     bag, _ = recorded
     target = 150_000_000                             # t = 0.15 s
 
-    def edit(m):
-        if m.topic == '/agent_2/wrench' and m.log_time_ns == target:
+    def edit(m):                                         # by header stamp: log times are the recorder's clock
+        if m.topic == '/agent_2/wrench':
             msg = deserialize_message(m.data, WrenchStamped)
-            msg.wrench.force.y += 1e-6
-            return serialize_message(msg)
+            if msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec == target:
+                msg.wrench.force.y += 1e-6
+                return serialize_message(msg)
         return None
     altered = tmp_path / 'altered.mcap'
     rewrite(bag, altered, edit)
