@@ -676,10 +676,16 @@ def cmd_run(args):
             progress.end()
             print(f'geonn-ros run: error: {exc}', file=sys.stderr)
             return EXIT_FAILURE
-        except RunInterrupted as exc:
+        except (RunInterrupted, RuntimeError) as exc:
+            # the signal handler's KeyboardInterrupt, raised while rclpy was inside a C++ call, can
+            # come out of pybind11 as a RuntimeError; the process groups have stopped every node
+            if not isinstance(exc, RunInterrupted):
+                if signals.received is None:
+                    raise
+                exc = RunInterrupted(None)
             progress.end()
             rec = ''
-            if args.record:
+            if args.record and exc.recorder_rc is not None:
                 rec = (f'; the recording {args.record} was finalized' if exc.recorder_rc == 0 else
                        f'; the recorder exited with status {exc.recorder_rc}')
             print(f'geonn-ros run: interrupted by {signals.received or "SIGINT"}: every node stopped{rec}',
