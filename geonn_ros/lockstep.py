@@ -336,6 +336,14 @@ class WrenchBarrier:
     counts the lateness and marks agents lost); ``close()`` returns the (n, 6) wrenches to apply:
     zero for an agent not heard from (``zero_wrench_steps``). ``events`` collects (level, throttle
     key or None, text) for the caller's log. ``now`` is any monotonic wall clock [s].
+
+    An agent's deadline is ``timeout`` after the step opened or after its last sign of progress,
+    whichever is later: a wrench for a newer step than any it sent before, even a late one. A
+    stalled agent that resumes (SIGSTOP/SIGCONT, a long GC pause) first drains its backlog,
+    answering old steps one by one; the plant waits while those answers keep coming, so the agent
+    catches up instead of being timed out again and again (measured: without this, an agent lost
+    after a stall under load never came back in the rest of a 2 s run; it ran exactly as fast as
+    the plant produced steps for it).
     """
 
     def __init__(self, ids, timeout: float, lost_after: int):
@@ -353,6 +361,8 @@ class WrenchBarrier:
         self.late_wrenches = [0] * n                 # stamped before the open step (after a timeout)
         self.ahead_wrenches = [0] * n                # stamped after the open step: cannot be an answer
         self.ever_lost: list = []
+        self.newest = [-1] * n                       # the newest stamp each agent has answered
+        self.progress = [-math.inf] * n              # when it last answered a newer step [s]
         self.stamp = None
         self.opened = None
         self.events: list = []
@@ -361,9 +371,13 @@ class WrenchBarrier:
         self.stamp, self.opened = int(stamp), now
         self.got[:] = False
 
-    def offer(self, idx: int, stamp: int, u) -> bool:
+    def offer(self, idx: int, stamp: int, u, now: float | None = None) -> bool:
         if self.stamp is None:
             return False                             # not started
+        if stamp > self.newest[idx] and stamp <= self.stamp:
+            self.newest[idx] = stamp
+            if now is not None:
+                self.progress[idx] = now
         if self.lost[idx]:
             self.lost[idx] = False
             self.late[idx] = 0
@@ -391,6 +405,9 @@ class WrenchBarrier:
     def timed_out(self, now: float) -> bool:
         if self.opened is None or now - self.opened <= self.timeout:
             return False
+        if any(not self.got[idx] and not self.lost[idx] and now - self.progress[idx] <= self.timeout
+               for idx in range(len(self.ids))):
+            return False                             # still catching up: answers keep coming
         for idx, i in enumerate(self.ids):
             if not self.got[idx] and not self.lost[idx]:
                 self.late[idx] += 1

@@ -286,20 +286,24 @@ def test_stalled_agent_is_dropped_then_readmitted(tmp_path):
 
     PD agents: the test is about the plant's scheduling; the NN law, fed stale states after the
     stall on a loaded host, can diverge (which ends the run) and make the test depend on load.
+    The stall is timed from the plant's own log, not from the probe's /clock, which lags the
+    plant by tens of steps on a loaded host (a SIGCONT sent "100 steps later" by a lagging probe
+    could come before the plant had even timed out).
     """
-    config = write_config(tmp_path / 'stall.yaml', duration=1.0)
+    steps = 2000
+    config = write_config(tmp_path / 'stall.yaml', duration=steps * DT_NS / 1e9)
     stalled = f'agent_{2}'
+    lost_line = 'agent_2: 3 wrench timeouts in a row'
     with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
         clock = probe.collect(Clock, '/clock')
-        # 0.5 s, not 0.2: the moment an agent is stopped, DDS delivery to its peers can stall for
-        # a few hundred ms (seen: agent 3 late once at the SIGSTOP of agent 2, on a quiet host)
         start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.5, 'lost_after': 3},
                     agent_params={'controller': 'pd'})
         wait_stepping(probe, clock, group, min_t=0.1)
         group.children[stalled].signal_group(signal.SIGSTOP)
         try:
-            t_stop = ma.clock_to_ns(clock[-1][1])
-            probe.spin_until(lambda: ma.clock_to_ns(clock[-1][1]) >= t_stop + 100 * DT_NS, 20.0,
+            probe.spin_until(lambda: lost_line in log_of(group, 'plant'), 30.0, 'the plant giving up on agent_2')
+            t_lost = ma.clock_to_ns(clock[-1][1])            # <= the plant's step when it gave up
+            probe.spin_until(lambda: ma.clock_to_ns(clock[-1][1]) >= t_lost + 100 * DT_NS, 20.0,
                              'plant going on without the stalled agent')
         finally:
             group.children[stalled].signal_group(signal.SIGCONT)
@@ -308,13 +312,17 @@ def test_stalled_agent_is_dropped_then_readmitted(tmp_path):
     assert set(codes.values()) == {0}, codes
     summary = json.loads((tmp_path / 'plant.json').read_text())
     missed = summary['missed_steps']
-    assert summary['steps'] == 1000 and missed['1'] == missed['3'] == 0, summary
-    assert 50 <= missed['2'] < 1000 - round(t_stop / DT_NS) - 10, (missed, t_stop)   # back well before the end
     plant_log = log_of(group, 'plant')
-    assert 'agent_2: 3 wrench timeouts in a row' in plant_log and 'agent_2 answers again' in plant_log
+    assert summary['steps'] == steps and missed['1'] == missed['3'] == 0, (summary, plant_log[-3000:])
+    # given up, then waited for again at the end. It can be given up on more than once: after a
+    # SIGCONT the samples dropped while it was stopped come back through DDS's reliable repair,
+    # in order, with gaps longer than the timeout on a loaded host (seen: twice in 6 runs).
+    back = 'agent_2 answers again'
+    assert lost_line in plant_log and plant_log.rfind(back) > plant_log.rfind(lost_line), plant_log[-3000:]
+    assert 100 <= missed['2'] < steps - round(t_lost / DT_NS) - 10, (missed, t_lost)   # back well before the end
     assert summary['degraded']['lost_agents'] == [2] and summary['degraded']['zero_wrench_steps'] == missed
     answered = json.loads((tmp_path / 'agent_2.json').read_text())['steps']
-    assert answered >= 1000 - missed['2'], (answered, missed)
+    assert answered >= steps - missed['2'], (answered, missed)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -513,6 +513,37 @@ def test_wrench_hold_newest_wins_and_zero_before_first():
     assert c['wrench_timeouts'] == {'1': 0, '2': 0} and c['zero_wrench_ticks'] == {'1': 0, '2': 0}
 
 
+
+def test_barrier_waits_while_a_resumed_agent_drains_its_backlog():
+    """After a stall an agent answers its old steps one by one: each newer answer is progress
+    and moves its deadline; once the answers stop coming, the timeout applies as before."""
+    b = WrenchBarrier([1, 2], timeout=0.5, lost_after=3)
+    t = 0.0
+    for k in range(3):                                           # agent 2 stalled: lost
+        b.open(k * DT, now=t)
+        b.offer(0, k * DT, U1, now=t)
+        assert b.timed_out(t + 0.6)
+        b.close()
+        t += 0.6
+    for k in range(3, 50):                                       # the plant goes on without it
+        b.open(k * DT, now=t)
+        assert b.offer(0, k * DT, U1, now=t) is True
+        b.close()
+    b.open(50 * DT, now=t)
+    assert b.offer(1, 3 * DT, U2, now=t) is False and not b.lost[1]   # resumed: answers again (late)
+    assert b.offer(0, 50 * DT, U1, now=t) is False                   # so it is waited for
+    for k in range(4, 50):                                       # 46 more late answers, 0.3 s apart
+        t += 0.3
+        assert b.offer(1, k * DT, U2, now=t) is False
+        assert not b.lost[1] and not b.timed_out(t + 0.4), k     # progress: still waited for
+    assert b.offer(1, 50 * DT, U2, now=t + 0.3) is True          # caught up
+    c = b.counts()
+    assert c['zero_wrench_steps'] == {'1': 0, '2': 50} and c['late_wrenches']['2'] == 47
+    b.close()
+    b.open(51 * DT, now=t + 1.0)
+    assert b.offer(1, 40 * DT, U2, now=t + 1.1) is False         # an old stamp again: no progress
+    assert not b.timed_out(t + 1.5) and b.timed_out(t + 1.6) and b.missing() == [1, 2]
+
 def test_wrench_hold_times_out_to_zero_and_recovers():
     h = WrenchHold([1], timeout_ns=100 * DT)
     h.offer(0, 0, U1, 0)

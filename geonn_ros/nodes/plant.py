@@ -211,7 +211,7 @@ class PlantNode(Node):
                     if barrier.events:
                         self._flush_events()
                 return
-            complete = barrier.offer(idx, stamp, u)
+            complete = barrier.offer(idx, stamp, u, time.monotonic())
             if barrier.events:
                 self._flush_events()
             if complete:
