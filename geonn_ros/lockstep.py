@@ -154,6 +154,10 @@ class AgentCore:
 REJECT_REASONS = ('ahead', 'behind', 'stale', 'duplicate')
 
 
+#: ``AgentSync(clock=STREAMS)``: bound stamps by the input streams themselves (lockstep, no /clock)
+STREAMS = 'streams'
+
+
 class AgentSync:
     """Collects the agent's inputs by stamp and says when to act.
 
@@ -163,7 +167,10 @@ class AgentSync:
 
     Stamps are bounded (``rejected`` counts by reason, ``rejection`` is the text of the last
     one for the caller's throttled log): *ahead* more than ``tolerance_ns`` past the node's
-    clock (``clock() -> ns``; a clock <= 0 means not known yet: no bound); *behind* more than
+    clock (``clock() -> ns``; a clock <= 0 means not known yet: no bound; ``clock=STREAMS``: the
+    newest stamp accepted on either input stream, which is the clock a lockstep agent needs, as
+    the plant stamps its states with the step and the leader runs at most ``lead_steps`` ahead:
+    no ``/clock`` subscription, three deliveries per step fewer in the graph); *behind* more than
     ``tolerance_ns`` before the newest accepted stamp of the same stream; *stale* at or before
     the last step (own state; leader in lockstep) or the held leader state (real time);
     *duplicate* a second message of one kind and stamp (the first is kept). When
@@ -177,7 +184,7 @@ class AgentSync:
                  resync_after: int = 10, max_pending: int = 1000):
         self.realtime = realtime
         self.tolerance_ns = int(tolerance_ns)
-        self.clock = clock
+        self.clock = self._streams_clock if clock is STREAMS else clock
         self.resync_after = int(resync_after)
         self.max_pending = int(max_pending)
         self.own: dict = {}                  # stamp -> {'pose', 'twist'}
@@ -236,6 +243,11 @@ class AgentSync:
                 self._resync(from_leader)
                 self.rejection += f'; {self.resync_after} in a row: the stream went back, resynchronised'
         return ()
+
+    def _streams_clock(self) -> int:
+        """The newest accepted stamp of either stream + 1 ns (0: nothing accepted yet)."""
+        newest = [s for s in self.newest if s is not None]
+        return max(newest) + 1 if newest else 0
 
     def _trim(self, store: dict) -> None:
         """Keep the newest ``max_pending`` entries (a silent leader must not grow memory without bound)."""

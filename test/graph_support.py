@@ -86,8 +86,8 @@ def _lockstep_qos():
 
 
 def expected_subscriptions(i: int) -> set[str]:
-    """docs/DESIGN.md 7.6: agent <i> subscribes to its own state, the leader's and /clock, nothing else."""
-    return {f'/agent_{i}/pose', f'/agent_{i}/twist', '/leader/pose', '/leader/twist', '/leader/accel', '/clock'}
+    """docs/DESIGN.md 7.6: agent <i> subscribes to its own state and the leader's, nothing else (no /clock)."""
+    return {f'/agent_{i}/pose', f'/agent_{i}/twist', '/leader/pose', '/leader/twist', '/leader/accel'}
 
 
 def write_config(path: Path, **overrides) -> Path:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from geonn_ros.lockstep import AgentCore, AgentSync, LeaderSchedule, WrenchBarrier
+from geonn_ros.lockstep import STREAMS, AgentCore, AgentSync, LeaderSchedule, WrenchBarrier
 from geonn_ros.metrics import Formation, MetricsAccumulator
 from geonn_ros.realtime import (
     ControlGate,
@@ -121,6 +121,24 @@ def test_duplicates_are_rejected_and_the_first_kept():
     assert sync.offer(False, 'pose', 0, own['pose']) == () and sync.rejected['stale'] == 1
     assert sync.offer(True, 'accel', 0, lead['accel']) == () and sync.rejected['stale'] == 2
 
+
+
+def test_lockstep_without_clock_the_streams_bound_each_other():
+    """clock=STREAMS (the lockstep agent: no /clock): a stamp far past the newest accepted input
+    stamp is rejected as ahead; in-order steps (the leader one step ahead) never are."""
+    sync = AgentSync(tolerance_ns=S // 10, clock=STREAMS)
+    assert feed(sync, 0, *tokens(0), order=('lpose', 'ltwist', 'laccel')) == []
+    for k in range(30):
+        own, lead = tokens(k * DT)
+        feed(sync, (k + 1) * DT, *tokens((k + 1) * DT), order=('lpose', 'ltwist', 'laccel'))   # leader ahead
+        assert feed(sync, k * DT, own, lead, order=('pose', 'twist')) == [(k * DT, own, lead)]
+    assert sync.rejected['ahead'] == 0 and sync.last_stamp == 29 * DT
+    for kind in ('pose', 'twist'):                                # a rogue own state 50 s ahead
+        assert sync.offer(False, kind, 50 * S, 'x') == ()
+    assert sync.rejected['ahead'] == 2 and 'ahead' in sync.rejection
+    assert sync.offer(True, 'pose', 50 * S, 'x') == () and sync.rejected['ahead'] == 3   # a rogue leader one
+    own, lead = tokens(30 * DT)
+    assert feed(sync, 30 * DT, own, lead, order=('pose', 'twist')) == [(30 * DT, own, lead)]   # not silenced
 
 def test_stamp_ahead_of_the_clock_is_rejected():
     now = {'t': 0}

@@ -1,9 +1,9 @@
-"""Per-agent controller node: sees its own state, the leader's and /clock, publishes its wrench.
+"""Per-agent controller node: sees its own state and the leader's, publishes its wrench.
 
-Subscribes /agent_<id>/pose, /agent_<id>/twist, /leader/pose|twist|accel (and /clock through
-use_sim_time); publishes /agent_<id>/wrench, /agent_<id>/monitor and /diagnostics.
-Lockstep: it acts when its own state and the leader's of one stamp are all there, and stamps
-the wrench with that time. Real time (``realtime:=true``): no /clock (system time); its control
+Subscribes /agent_<id>/pose, /agent_<id>/twist, /leader/pose|twist|accel (nothing else: no
+/clock, the stamps gate a lockstep step); publishes /agent_<id>/wrench, /agent_<id>/monitor and
+/diagnostics. Lockstep: it acts when its own state and the leader's of one stamp are all there,
+and stamps the wrench with that time. Real time (``realtime:=true``): system time; its control
 loop runs every ``control_period`` on its latest own state and the latest leader state, never
 waiting, phase-locked to its state stream (a fresh own state releases the step once the period is
 nearly over; a wall-clock fallback timer acts on the latest state if none came:
@@ -14,7 +14,8 @@ on /diagnostics and in its summary (:class:`geonn_ros.realtime.ControlTiming`). 
 than ``state_timeout`` is not acted on (no wrench: the plant's wrench timeout applies zero).
 Bad input (non-finite, non-unit quaternion): zero wrench,
 an ERROR on /diagnostics, no learning step; it recovers with the next good sample. Stamps are
-input too: one too far ahead of /clock, stale, far behind or duplicated is rejected, counted
+input too: one too far ahead (of the newest stamp of its input streams in lockstep, of the
+system clock in real time), stale, far behind or duplicated is rejected, counted
 and logged (throttled), and a stream that went back is resynchronised (``stamp_tolerance``).
 What it decides lives in :mod:`geonn_ros.lockstep` (``AgentCore``, ``AgentSync``); this node
 wires topics, parameters and timers to it.
@@ -29,14 +30,13 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped, WrenchStamped
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
 import msg_adapters as ma
 from msg_adapters import cdr
 
 from .. import topics
-from ..lockstep import ERROR, MONITOR_LAYOUT, AgentCore, AgentSync  # noqa: F401 - MONITOR_LAYOUT re-exported
+from ..lockstep import ERROR, MONITOR_LAYOUT, STREAMS, AgentCore, AgentSync  # noqa: F401 - MONITOR_LAYOUT re-exported
 from ..realtime import NS, ControlTiming, read_epoch
 from .common import (
     LOCKSTEP_QOS,
@@ -52,8 +52,7 @@ from .common import (
 
 class AgentNode(Node):
     def __init__(self):
-        super().__init__('agent', enable_rosout=False,
-                         parameter_overrides=[Parameter('use_sim_time', value=True)])
+        super().__init__('agent', enable_rosout=False)
         self.id = declare(self, 'id', 0, 'agent id (must be in the config agent_ids)', 0, 100000, read_only=True)
         self.controller_name = declare(self, 'controller', 'nn', 'nn | pd', read_only=True)
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
@@ -66,13 +65,12 @@ class AgentNode(Node):
         self.epoch_file = declare(self, 'epoch_file', '', 'real time: the run\'s epoch [ns, system clock] '
                                   '(the plant writes it); empty: the first state acted on is t = 0')
         self.sched_priority = declare_sched_priority(self, self.realtime)
-        if self.realtime:                                 # stamps are system time: /clock is not needed
-            self.set_parameters([Parameter('use_sim_time', value=False)])
         self.monitor_every = declare(self, 'monitor_every', 10, 'publish monitor/diagnostics every n steps', 1, 100000)
         self.leader_timeout = declare(self, 'leader_timeout', 2.0, 'warn when the leader is silent this long [s]',
                                       0.01, 3600.0)
         self.stamp_tolerance = declare(self, 'stamp_tolerance', 1.0, 'reject input stamps more than this ahead of '
-                                       '/clock or behind the newest of their stream [s] (>= (lead_steps + 1) dt)',
+                                       'the clock (lockstep: the newest input stamp) or behind the newest of '
+                                       'their stream [s] (>= (lead_steps + 1) dt)',
                                        1e-6, 3600.0, read_only=True)
         self.metrics_out = declare(self, 'metrics_out', '', 'write this agent\'s metrics JSON here on exit')
         if self.controller_name not in ('nn', 'pd'):
@@ -86,9 +84,9 @@ class AgentNode(Node):
         self.core = AgentCore(sc, self.controller_name, self.id, check_finite=False,
                               dt=self.control_period if self.realtime else None)
         self._warm_up(sc)                                 # before the graph sees us (the plant waits for it)
-        clock = self.get_clock()
+        # lockstep: no /clock (a delivery per step saved); the input streams bound each other
         self.sync = AgentSync(self.realtime, int(round(self.stamp_tolerance * 1e9)),
-                              clock=lambda: clock.now().nanoseconds)
+                              clock=time.time_ns if self.realtime else STREAMS)
         name = f'agent_{self.id}'
         self.frame = name
         self._waiting = (None, 0.0)                       # (pending stamp, since) for the watchdog
@@ -109,8 +107,6 @@ class AgentNode(Node):
                 (True, topics.LEADER_ACCEL, 'accel', AccelStamped, cdr.accel_stamped_cdr)):
             self.create_subscription(typ, topic, self._input_cb(from_leader, kind, conv), LOCKSTEP_QOS, raw=True)
             self.input_topics.append(topic)
-        if not self.realtime:
-            self.input_topics.append(topics.CLOCK)            # use_sim_time subscribes to it
         self.published = dict.fromkeys((topics.agent_wrench(self.id), topics.agent_monitor(self.id),
                                         topics.DIAGNOSTICS), 0)
         if self.realtime:

@@ -22,6 +22,7 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
 
 from ..backend import BackendError
 from ..errors import EXIT_BAD_INPUT, EXIT_OK
@@ -227,10 +228,15 @@ def run_node(node_factory, args=None, prog='node'):
         node = node_factory(executor)
         executor.add_node(node)
         done = getattr(node, 'done_future', None)
-        # spin_once in a loop: EventsExecutor.spin() in these wheels never returns to Python, so
-        # it would ignore SIGINT/SIGTERM; between spin_once calls the shutdown is seen at once.
+        # EventsExecutor.spin() in these wheels never returns to Python, so it would ignore
+        # SIGINT/SIGTERM: spin in slices of 0.1 s instead. spin_until_future_complete stays in C++
+        # for a whole slice (one call per 0.1 s, not one per event as spin_once); the signal
+        # flag is set by Python handlers, which run in the next callback or at the slice's end.
+        until = done if isinstance(done, Future) else Future()
+        spin = (executor.spin_once if isinstance(executor, SingleThreadedExecutor)
+                else lambda timeout_sec: executor.spin_until_future_complete(until, timeout_sec=timeout_sec))
         while node.context.ok() and not stop.requested and not (done is not None and done.done()):
-            executor.spin_once(timeout_sec=0.1)
+            spin(timeout_sec=0.1)
         code = getattr(node, 'exit_code', EXIT_OK)
         if node.context.ok() and not flush_publishers(node):
             node.get_logger().warning('exit: a subscriber did not acknowledge every sample '

@@ -137,7 +137,7 @@ class PlantNode(Node):
                     or self.pub_twist[idx].get_subscription_count() < readers:
                 return False
         return (self.count_publishers(topics.LEADER_POSE) >= 1 and self.count_subscribers(topics.LEADER_ACCEL) >= n
-                and (self.realtime or self.pub_clock.get_subscription_count() >= 1 + n + self.extra_readers))
+                and (self.realtime or self.pub_clock.get_subscription_count() >= 1 + self.extra_readers))   # the leader
 
     def _wait_for_graph(self):
         now = time.monotonic()
