@@ -26,11 +26,13 @@ sys.path.insert(0, str(ROOT))
 
 from geonn_ros import topics  # noqa: E402
 from geonn_ros.bag import BagReader  # noqa: E402
+from geonn_ros.nodes.common import LOCKSTEP_QOS  # noqa: E402
 from geonn_ros.ros.launcher import ProcessGroup, ros_env  # noqa: E402
 from geonn_ros.run import node_argv, run_graph  # noqa: E402
 from geonn_ros.scenario import load_scenario  # noqa: E402
 
 CONFIG = ROOT / 'config' / 'paper.yaml'
+LOCKSTEP_DEPTH = LOCKSTEP_QOS.depth          # what every publisher of the graph uses
 
 PUBLISHER = r'''
 import sys, time, rclpy
@@ -65,7 +67,7 @@ print(wall)
 '''
 
 
-def flood(rate: float, n: int, tmp: Path, depth: int = 10) -> dict:
+def flood(rate: float, n: int, tmp: Path, depth: int = LOCKSTEP_DEPTH) -> dict:
     bag, ready = tmp / f'flood_{int(rate)}.mcap', tmp / f'ready_{int(rate)}'
     with ProcessGroup(env=ros_env(), log_dir=tmp / 'logs') as group:
         rec = group.start(f'recorder_{int(rate)}', node_argv('recorder', {'config': str(CONFIG), 'output': str(bag),
@@ -109,11 +111,12 @@ def paper(duration: float, tmp: Path) -> dict:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--parts', nargs='+', default=['flood', 'paper'], choices=['flood', 'paper'])
-    ap.add_argument('--rates', nargs='+', type=float, default=[2000, 4000, 8000, 16000],
+    ap.add_argument('--rates', nargs='+', type=float, default=[5000, 10000, 20000, 30000],
                     help='total messages/s offered in the flood')
     ap.add_argument('--seconds', type=float, default=3.0, help='flood length at each rate [s]')
     ap.add_argument('--duration', type=float, default=3.0, help='paper scenario simulated time [s]')
-    ap.add_argument('--pub-depth', type=int, default=10, help='flood publisher KEEP_LAST depth (LOCKSTEP_QOS: 10)')
+    ap.add_argument('--pub-depth', type=int, default=LOCKSTEP_DEPTH,
+                    help=f'flood publisher KEEP_LAST depth (default: the graph\'s LOCKSTEP_QOS, {LOCKSTEP_DEPTH})')
     ap.add_argument('--json', help='write the results here')
     args = ap.parse_args()
     results = {}

@@ -85,31 +85,44 @@ def echo_main(args=None):
 
 # ====================================================================== part rtf
 
-def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool) -> dict:
+def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool, dt: float | None = None, record: bool = False) -> dict:
+    from geonn_ros.run import graph_topics, start_recorder, wait_recorder_matched
     from geonn_ros.scenario import load_scenario
     from geonn_ros.sim import simulate
 
-    sc = load_scenario(CONFIG).with_overrides(duration=sim_duration)
+    overrides = {'duration': sim_duration, **({'dt': dt} if dt else {})}
+    sc = load_scenario(CONFIG).with_overrides(**overrides)
     t0 = time.perf_counter()
     simulate(sc, 'nn')
     sim_wall = time.perf_counter() - t0
 
-    common = {'config': str(CONFIG), 'duration': float(sim_duration)}
+    common = {'config': str(CONFIG), **{k: float(v) for k, v in overrides.items()}}
     summary_path = log_dir / 'plant.json'
+    log_dir.mkdir(parents=True, exist_ok=True)
     env = ros_env()
-    with ProcessGroup(env=env, log_dir=log_dir) as group:
-        group.start('leader', node_argv('leader', common))
+    with ProcessGroup(env=env, log_dir=log_dir) as rec_group, ProcessGroup(env=env, log_dir=log_dir) as group:
+        plant_params = {**common, 'summary_out': str(summary_path)}
+        leader_params = dict(common)
+        if record:                                   # as `geonn-ros run --record` does it
+            start_recorder(rec_group, str(log_dir / 'rtf.mcap'), common, log_dir,
+                           {'controller': 'nn', 'realtime': False, 'agent_ids': list(sc.agent_ids)})
+            plant_params.update(extra_readers=1, start_file=str(log_dir / 'start'))
+            leader_params['extra_readers'] = 1
+        group.start('leader', node_argv('leader', leader_params))
         for i in sc.agent_ids:
             params = {**common, 'id': i, 'metrics_out': str(log_dir / f'agent_{i}.json')}
             group.start(f'agent_{i}', node_argv('agent', params, remap_name=f'agent_{i}'))
-        group.start('plant', node_argv('plant', {**common, 'summary_out': str(summary_path)}))
+        group.start('plant', node_argv('plant', plant_params))
+        if record:
+            wait_recorder_matched(rec_group, log_dir, graph_topics(sc.agent_ids, False))
+            (log_dir / 'start').touch()
         plant_err = group.children['plant'].stderr_path
         deadline = time.monotonic() + 120
         while 'graph up' not in plant_err.read_text(errors='replace'):
             if time.monotonic() > deadline or group['plant'].poll() is not None:
                 raise RuntimeError(f'graph did not come up; logs in {log_dir}')
             time.sleep(0.005)
-        pids = {n: c.pid for n, c in group.children.items()}
+        pids = {n: c.pid for g in (group, rec_group) for n, c in g.children.items()}
         cpu0 = {n: cpu_seconds(p) for n, p in pids.items()}
         last = dict(cpu0)
         deadline = time.monotonic() + 60 + 30 * sim_duration
@@ -127,12 +140,14 @@ def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool) -> dict:
     plant = json.loads(summary_path.read_text())
     steps = plant['steps']
     cpu_us = {n: 1e6 * (last[n] - cpu0[n]) / steps for n in pids}
-    res = {'sim_s': plant['sim_s'], 'steps': steps, 'wall_s': plant['wall_s'],
+    res = {'dt': sc.dt, 'recorded': record, 'sim_s': plant['sim_s'], 'steps': steps, 'wall_s': plant['wall_s'],
            'realtime_factor': plant['realtime_factor'], 'missed_steps': plant['missed_steps'], 'exit_codes': codes,
            'cpu_us_per_step': cpu_us,
            'cpu_us_per_step_total': sum(cpu_us.values()), 'inprocess_sim_realtime_factor': sim_duration / sim_wall}
     if not quiet:
-        print(f'rtf: {steps} steps of 1 ms, {plant["wall_s"]:.2f} s wall -> {plant["realtime_factor"]:.3f}x real time '
+        rec = ' (recorded)' if record else ''
+        print(f'rtf: {steps} steps of {sc.dt * 1e3:g} ms{rec}, {plant["wall_s"]:.2f} s wall -> '
+              f'{plant["realtime_factor"]:.3f}x real time '
               f'(in-process sim: {res["inprocess_sim_realtime_factor"]:.2f}x); missed {plant["missed_steps"]}; '
               f'exit codes {codes}')
         print('     CPU per step [us]: ' + ', '.join(f'{n} {v:.0f}' for n, v in cpu_us.items())
@@ -258,6 +273,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--parts', default='rtf,latency', help='comma-separated: rtf, latency')
     ap.add_argument('--sim-duration', type=float, default=5.0, help='rtf: simulated seconds [s]')
+    ap.add_argument('--dt', type=float, default=None, help='rtf: control period [s] (default: the config\'s, 1 ms)')
+    ap.add_argument('--record', action='store_true', help='rtf: with the recorder, as `geonn-ros run --record`')
     ap.add_argument('--samples', type=int, default=2000, help='latency: measured samples per node')
     ap.add_argument('--warmup', type=int, default=200)
     ap.add_argument('--json', help='write the results here')
@@ -272,7 +289,7 @@ def main():
     with tempfile.TemporaryDirectory(prefix='bench_ros_') as tmp:
         logs = Path(args.log_dir or tmp)
         if 'rtf' in parts:
-            out['rtf'] = bench_rtf(args.sim_duration, logs / 'rtf', args.quiet)
+            out['rtf'] = bench_rtf(args.sim_duration, logs / 'rtf', args.quiet, args.dt, args.record)
         if 'latency' in parts:
             out['latency'] = bench_latency(args.samples, args.warmup, logs / 'latency', args.quiet)
     out['host']['loadavg_end'] = os.getloadavg()
