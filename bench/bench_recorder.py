@@ -68,14 +68,10 @@ print(wall)
 
 
 def flood(rate: float, n: int, tmp: Path, depth: int = LOCKSTEP_DEPTH) -> dict:
-    bag, ready = tmp / f'flood_{int(rate)}.mcap', tmp / f'ready_{int(rate)}'
+    bag = tmp / f'flood_{int(rate)}.mcap'
     with ProcessGroup(env=ros_env(), log_dir=tmp / 'logs') as group:
-        rec = group.start(f'recorder_{int(rate)}', node_argv('recorder', {'config': str(CONFIG), 'output': str(bag),
-                                                                           'ready_file': str(ready)}))
-        while not ready.exists():
-            if rec.poll() is not None:
-                raise RuntimeError('recorder died')
-            time.sleep(0.05)
+        # autostart: the recorder subscribes and writes at once; the publisher waits for its match
+        group.start(f'recorder_{int(rate)}', node_argv('recorder', {'config': str(CONFIG), 'output': str(bag)}))
         pub = group.start(f'flood_{int(rate)}', [sys.executable, '-c', PUBLISHER, str(n), str(rate), str(depth)],
                           stdout='pipe')
         out, _ = pub.communicate(timeout=600)

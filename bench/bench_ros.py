@@ -86,6 +86,7 @@ def echo_main(args=None):
 # ====================================================================== part rtf
 
 def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool, dt: float | None = None, record: bool = False) -> dict:
+    from geonn_ros.ros.graph_watch import GraphWatch
     from geonn_ros.run import graph_topics, start_recorder, wait_recorder_matched
     from geonn_ros.scenario import load_scenario
     from geonn_ros.sim import simulate
@@ -103,10 +104,10 @@ def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool, dt: float | None 
     with ProcessGroup(env=env, log_dir=log_dir) as rec_group, ProcessGroup(env=env, log_dir=log_dir) as group:
         plant_params = {**common, 'summary_out': str(summary_path)}
         leader_params = dict(common)
-        if record:                                   # as `geonn-ros run --record` does it
-            start_recorder(rec_group, str(log_dir / 'rtf.mcap'), common, log_dir,
+        if record:                                   # as `geonn-ros run --record` brings it up
+            start_recorder(rec_group, str(log_dir / 'rtf.mcap'), common,
                            {'controller': 'nn', 'realtime': False, 'agent_ids': list(sc.agent_ids)})
-            plant_params.update(extra_readers=1, start_file=str(log_dir / 'start'))
+            plant_params.update(extra_readers=1, autostart=False)
             leader_params['extra_readers'] = 1
         group.start('leader', node_argv('leader', leader_params))
         for i in sc.agent_ids:
@@ -114,8 +115,14 @@ def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool, dt: float | None 
             group.start(f'agent_{i}', node_argv('agent', params, remap_name=f'agent_{i}'))
         group.start('plant', node_argv('plant', plant_params))
         if record:
-            wait_recorder_matched(rec_group, log_dir, graph_topics(sc.agent_ids, False))
-            (log_dir / 'start').touch()
+            with GraphWatch(int(env['ROS_DOMAIN_ID'])) as watch:
+                for node in ('recorder', 'plant'):
+                    if node == 'plant':
+                        wait_recorder_matched(watch, (rec_group, group), graph_topics(sc.agent_ids, False))
+                    for transition in ('configure', 'activate'):
+                        failed = watch.change_state([node], transition, 60.0)
+                        if failed:
+                            raise RuntimeError(f'{transition} failed: {failed}; logs in {log_dir}')
         plant_err = group.children['plant'].stderr_path
         deadline = time.monotonic() + 120
         while 'graph up' not in plant_err.read_text(errors='replace'):

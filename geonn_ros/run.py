@@ -99,36 +99,26 @@ def yaml_string(text: str) -> str:
     return "'" + text.replace("'", "''") + "'"
 
 
-def start_recorder(group, record: str, common: dict, tmp: Path, run_info: dict, timeout: float = 60.0) -> None:
-    """Start the recorder and wait until it has subscribed to the graph's topics (its ready file)."""
-    ready = tmp / 'recorder.ready'
+def start_recorder(group, record: str, common: dict, run_info: dict) -> None:
+    """Start the recorder as a managed node that waits to be configured (autostart false)."""
     group.start('recorder', node_argv('recorder', {**common, 'output': str(Path(record).resolve()),
                                                    'controller': run_info['controller'],
                                                    'realtime': bool(run_info['realtime']),
                                                    'run_info': yaml_string(json.dumps(run_info)),
-                                                   'ready_file': str(ready),
-                                                   'status_file': str(tmp / 'recorder.status')}))
-    deadline = time.monotonic() + timeout
-    while not ready.exists():
-        rc = group['recorder'].poll()
-        if rc is not None:
-            raise RunFailed(f'the recorder exited with status {rc} before it was ready (logs in {group.log_dir})')
-        if time.monotonic() > deadline:
-            raise RunFailed(f'the recorder was not ready within {timeout:.0f} s (logs in {group.log_dir})')
-        time.sleep(0.05)
+                                                   'autostart': False}))
 
 
 LEADER_TOPICS = topic_names.LEADER_TOPICS
 
 
 def start_agents(group, common, controller, realtime, ids, tmp: Path, epoch_file: Path | None = None,
-                 control_period: float | None = None) -> None:
+                 control_period: float | None = None, autostart: bool = True) -> None:
     for i in ids:
         extra = {}
         if realtime:                                       # the scenario's dt is the real-time control period
             extra = {'control_period': float(control_period), 'epoch_file': str(epoch_file)}
         group.start(topic_names.agent_node(i), node_argv('agent', {**common, 'id': i, 'controller': controller,
-                                                      'realtime': realtime, **extra,
+                                                      'realtime': realtime, 'autostart': autostart, **extra,
                                                       'metrics_out': str(tmp / f'agent_{i}.json')},
                                             remap_name=topic_names.agent_node(i)))
 
@@ -144,22 +134,26 @@ def graph_topics(ids, realtime: bool = False) -> dict[str, int]:
     return topics
 
 
-def wait_recorder_matched(group, tmp: Path, topics: dict[str, int], timeout: float = 60.0) -> None:
-    """Wait until the recorder (its status file) has matched ``topics`` (topic -> publisher count)."""
-    status = tmp / 'recorder.status'
+def wait_recorder_matched(watch, groups, topics: dict[str, int], timeout: float = 60.0) -> None:
+    """Wait until the recorder (its ``/recorder/status``) has matched ``topics`` (topic -> publisher count)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        try:
-            matched = json.loads(status.read_text())['matched_publishers']
-            if all(matched.get(t, 0) >= n for t, n in topics.items()):
-                return
-        except (OSError, ValueError, KeyError):
-            pass
-        if group['recorder'].poll() is not None:
-            raise RunFailed(f'the recorder exited with status {group["recorder"].poll()} (logs in {group.log_dir})')
-        time.sleep(0.05)
+        if watch.recorder_matched(topics):
+            return
+        for g in groups:
+            rc = g.poll().get('recorder')
+            if rc is not None:
+                raise RunFailed(f'the recorder exited with status {rc} (logs in {g.log_dir})')
+        watch.spin(0.05)
     print(f'geonn-ros run: warning: the recorder did not see every publisher within {timeout:.0f} s; '
           'the first messages may be missing from the recording', file=sys.stderr)
+
+
+def bring_up(watch, names: list[str], transition: str, logs, timeout: float = 60.0) -> None:
+    """One lifecycle transition of every node in ``names``; RunFailed names those that did not make it."""
+    failed = watch.change_state(names, transition, timeout)
+    if failed:
+        raise RunFailed(f'{transition} failed: {", ".join(failed)} (logs in {logs})')
 
 
 # ---------------------------------------------------------------------------------- inputs
@@ -429,23 +423,20 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
     try:
         with rec_group, ProcessGroup(env=env, log_dir=logs) as group:
             plant_params = {**common, 'realtime': realtime, 'summary_out': str(logs / 'plant.json'),
-                            'start_file': str(tmp / 'start')}
+                            'autostart': False}
             if realtime:                                   # the plant writes t = 0 there for leader and agents
                 plant_params.update(epoch_file=str(tmp / 'epoch'), publish_period=float(scenario.dt))
             if record_path is not None:
-                # The recorder must know every publisher before its first message (a volatile
-                # subscription misses what comes before): the plant takes step 0 only once the
-                # recorder has matched every publisher of the graph (the start file).
-                start_recorder(rec_group, str(record_path), common, tmp,
+                start_recorder(rec_group, str(record_path), common,
                                {'controller': controller, 'realtime': realtime, 'agent_ids': list(ids),
                                 'overrides': overrides, 'ros_domain_id': lease.domain_id})
-            leader_params = {**common, 'summary_out': str(logs / 'leader.json')}
+            leader_params = {**common, 'summary_out': str(logs / 'leader.json'), 'autostart': False}
             if record_path is not None:                    # the recorder reads every topic too
                 plant_params['extra_readers'] = leader_params['extra_readers'] = 1
             if realtime:
                 leader_params.update(realtime=True, epoch_file=str(tmp / 'epoch'), period=float(scenario.dt))
             group.start('leader', node_argv('leader', leader_params))
-            start_agents(group, common, controller, realtime, ids, logs, tmp / 'epoch', scenario.dt)
+            start_agents(group, common, controller, realtime, ids, logs, tmp / 'epoch', scenario.dt, autostart=False)
             group.start('plant', node_argv('plant', plant_params))
             # The plant also waits for the start file: every node of the run discovered by name,
             # and none that is not ours, before step 0.
@@ -465,10 +456,18 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                 what = _names(foreign) if foreign else ', '.join(f'{t} ({n} publishers)' for t, n in excess.items())
                 raise _LateForeign(f'ROS_DOMAIN_ID={lease.domain_id} has nodes or publishers that are not this '
                                    f'run\'s ({what}); stopped before the first step, refusing to share the domain')
+            # Bring-up over the lifecycle services, in order: every node configured (in the graph,
+            # matched, not acting); the recorder active once it has matched every publisher (a
+            # volatile subscription misses what comes before); leader and agents active; the
+            # plant, which drives the run, last (it still checks its own matches before step 0).
+            names = [n.lstrip('/') for n in expected_nodes]
+            bring_up(watch, names, 'configure', logs)
             if record_path is not None:
-                wait_recorder_matched(rec_group, tmp, graph_topics(ids, realtime))
+                wait_recorder_matched(watch, (rec_group, group), graph_topics(ids, realtime))
+                bring_up(watch, ['recorder'], 'activate', logs)
+            bring_up(watch, [n for n in names if n not in ('plant', 'recorder')], 'activate', logs)
             watch.follow_sim_time(topic_names.plant_truth(ids[0]))
-            (tmp / 'start').touch()
+            bring_up(watch, ['plant'], 'activate', logs)
             deadline = t0 + timeout
             next_check = 0.0
             while group['plant'].poll() is None:

@@ -12,6 +12,22 @@ LEADER_POSE = '/leader/pose'         # geometry_msgs/PoseStamped
 LEADER_TWIST = '/leader/twist'       # geometry_msgs/TwistStamped
 LEADER_ACCEL = '/leader/accel'       # geometry_msgs/AccelStamped (body acceleration dxi0)
 LEADER_TOPICS = (LEADER_POSE, LEADER_TWIST, LEADER_ACCEL)
+#: diagnostic_msgs/DiagnosticArray, transient local, depth 1: the recorder's matched publishers per
+#: topic (one key per topic), republished when a count changes; what an orchestrator waits on
+RECORDER_STATUS = '/recorder/status'
+RECORDER_STATUS_NAME = 'geonn_ros/recorder/matched_publishers'   # the DiagnosticStatus name in it
+#: lifecycle_msgs/TransitionEvent: every managed node publishes ``/<node>/transition_event``
+TRANSITION_EVENT_SUFFIX = '/transition_event'
+
+
+def change_state_service(node: str) -> str:
+    """lifecycle_msgs/srv/ChangeState of a managed node (``/<node>/change_state``)."""
+    return f'/{node.lstrip("/")}/change_state'
+
+
+def get_state_service(node: str) -> str:
+    """lifecycle_msgs/srv/GetState of a managed node (``/<node>/get_state``)."""
+    return f'/{node.lstrip("/")}/get_state'
 
 #: the fields of an agent's own topics, as `agent(i, kind)` names them
 AGENT_KINDS = ('pose', 'twist', 'wrench', 'monitor')

@@ -361,3 +361,23 @@ def diagnostic_array(statuses, stamp_ns: int, frame_id: str = '') -> DiagnosticA
     """DiagnosticArray with header stamp [ns] holding ``statuses`` (iterable of DiagnosticStatus)."""
     msg = DiagnosticArray(status=list(statuses))
     return _fill_header(msg, stamp_ns, frame_id)
+
+
+def counts_to_diagnostic_array(name: str, hardware_id: str, message: str, counts: dict[str, int],
+                               stamp_ns: int) -> DiagnosticArray:
+    """One DiagnosticStatus (level OK) whose key-values are ``counts`` (name -> int), in an array."""
+    kvs = [KeyValue(key=str(k), value=str(int(v))) for k, v in counts.items()]
+    status = DiagnosticStatus(level=_level_byte('OK'), name=name, message=message, hardware_id=hardware_id,
+                              values=kvs)
+    return diagnostic_array([status], stamp_ns)
+
+
+def diagnostic_array_to_counts(msg: DiagnosticArray, name: str) -> dict[str, int]:
+    """The key-values of the status called ``name`` as ints (inverse of counts_to_diagnostic_array)."""
+    for status in msg.status:
+        if status.name == name:
+            try:
+                return {kv.key: int(kv.value) for kv in status.values}
+            except ValueError:
+                raise AdapterError(f'diagnostic status {name!r}: a value is not an integer') from None
+    raise AdapterError(f'no diagnostic status {name!r} in the array')

@@ -92,3 +92,54 @@ def test_lockstep_run_matches_in_process_sim(tmp_path):
         for key in METRICS:
             assert ref[key] is not None and math.isfinite(ref[key]), (key, ref)
             assert ran[key] == pytest.approx(ref[key], rel=0, abs=1e-9), f'agent {ran["id"]} {key}'
+
+
+# ----------------------------------------------------------------------------------------------
+# managed nodes: brought up over the standard lifecycle services, as any orchestrator can
+
+def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
+    """autostart:=false: every node waits unconfigured; configured, the plant does not step;
+    activated (plant last), the run equals `sim`; a shutdown transition ends a node with exit 0."""
+    import time
+
+    from geonn_ros.ros.graph_watch import GraphWatch
+    from geonn_ros.run import node_argv
+
+    config = write_config(tmp_path / 'lc.yaml', settle_time=0.1, duration=0.3)
+    sim = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', str(config), '--json'],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert sim.returncode == 0, sim.stderr
+    ref = {a['id']: a for a in json.loads(sim.stdout)['agents']}
+    env = ros_env()
+    common = {'config': str(config), 'autostart': False}
+    names = ['leader', *(f'agent_{i}' for i in IDS), 'plant']
+    with ProcessGroup(env=env, log_dir=tmp_path / 'logs') as group, Probe() as probe, \
+            GraphWatch(int(env['ROS_DOMAIN_ID'])) as watch:
+        clock = probe.collect(Clock, '/clock')
+        group.start('leader', node_argv('leader', common))
+        for i in IDS:
+            params = {**common, 'id': i, 'metrics_out': str(tmp_path / f'a{i}.json')}
+            group.start(f'agent_{i}', node_argv('agent', params, remap_name=f'agent_{i}'))
+        group.start('plant', node_argv('plant', common))
+        for n in names:
+            assert watch.state(n, timeout=UP_TIMEOUT) == 'unconfigured', n
+        assert watch.change_state(names, 'configure', 30.0) == []
+        assert {n: watch.state(n) for n in names} == dict.fromkeys(names, 'inactive')
+        probe.spin_for(1.0)
+        assert clock == [], 'an inactive plant stepped'
+        assert watch.change_state(names[:-1], 'activate', 30.0) == []
+        assert watch.change_state(['plant'], 'activate', 30.0) == []
+        assert group.wait_for('plant', timeout=60.0)['plant'] == 0, log_of(group, 'plant')
+        probe.spin_until(lambda: len(clock) >= 300, 10.0, 'every /clock of the run')
+        assert len(clock) == 300
+        assert watch.change_state(names[:-1], 'shutdown', 30.0) == []
+        deadline = time.monotonic() + 10.0
+        while any(rc is None for rc in group.poll().values()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        codes = group.poll()
+    assert codes == dict.fromkeys(names, 0), codes
+    for i in IDS:
+        ran = json.loads((tmp_path / f'a{i}.json').read_text())
+        assert ran['steps'] == 300
+        for key in METRICS:
+            assert ran[key] == pytest.approx(ref[i][key], rel=0, abs=1e-9), (i, key)

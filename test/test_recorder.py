@@ -19,6 +19,7 @@ import pytest
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
 from geonn_ros.recording import REORDER_WINDOW_NS
+from geonn_ros.ros.graph_watch import GraphWatch
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
 from geonn_ros.run import graph_topics, node_argv, run_graph, wait_recorder_matched
 from geonn_ros.scenario import load_scenario
@@ -132,14 +133,6 @@ def test_recorded_fields_read_by_rosbags_and_mcap_ros2(recorded):
     assert got == expected
 
 
-def _wait_file(path: Path, proc, timeout=30.0):
-    deadline = time.monotonic() + timeout
-    while not path.exists():
-        assert proc.poll() is None, f'exited with {proc.returncode}'
-        assert time.monotonic() < deadline, f'{path} not written'
-        time.sleep(0.05)
-
-
 def test_recorder_standalone_fields_and_discovery(tmp_path):
     """Messages published by this test (known topics, a discovered one) are all in the file, unchanged."""
     import numpy as np
@@ -152,12 +145,10 @@ def test_recorder_standalone_fields_and_discovery(tmp_path):
 
     import msg_adapters as ma
 
-    bag, ready = tmp_path / 'alone.mcap', tmp_path / 'ready'
+    bag = tmp_path / 'alone.mcap'
     with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group:
-        proc = group.start('recorder', node_argv('recorder', {'config': str(CONFIG), 'output': str(bag),
-                                                              'ready_file': str(ready), 'discovery_period': 0.1}))
-        _wait_file(ready, proc)
-        assert '/agent_1/pose' in json.loads(ready.read_text())['topics']
+        group.start('recorder', node_argv('recorder', {'config': str(CONFIG), 'output': str(bag),
+                                                       'discovery_period': 0.1}))   # autostart: active
         ctx = rclpy.Context()
         rclpy.init(context=ctx)
         try:
@@ -216,21 +207,21 @@ def test_recorder_standalone_fields_and_discovery(tmp_path):
 
 def test_sigkill_leaves_a_readable_file(tmp_path):
     """A recorder killed mid-run: report, replay and verify read up to the last complete record, warning."""
-    bag, ready = tmp_path / 'killed.mcap', tmp_path / 'ready'
+    bag = tmp_path / 'killed.mcap'
     env = ros_env()
     common = {'config': str(CONFIG), 'duration': 3.0}
-    with ProcessGroup(env=env, log_dir=tmp_path / 'logs') as group:
-        rec = group.start('recorder', node_argv('recorder', {**common, 'output': str(bag), 'ready_file': str(ready),
-                                                             'status_file': str(tmp_path / 'recorder.status'),
-                                                             'controller': 'nn', 'flush_period': 0.1}))
-        _wait_file(ready, rec)
-        start = tmp_path / 'start'                               # in geonn-ros run's order
-        group.start('leader', node_argv('leader', common))
+    with ProcessGroup(env=env, log_dir=tmp_path / 'logs') as group, GraphWatch(int(env['ROS_DOMAIN_ID'])) as watch:
+        rec = group.start('recorder', node_argv('recorder', {**common, 'output': str(bag), 'controller': 'nn',
+                                                             'flush_period': 0.1}))        # autostart: active
+        group.start('leader', node_argv('leader', {**common, 'extra_readers': 1}))
         for i in (1, 2, 3):
             group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i}, remap_name=f'agent_{i}'))
-        group.start('plant', node_argv('plant', {**common, 'start_file': str(start)}))
-        wait_recorder_matched(group, tmp_path, graph_topics([1, 2, 3]))
-        start.touch()
+        # the plant waits to be activated (as geonn-ros run brings it up), once the recorder has
+        # matched every publisher (its /recorder/status)
+        group.start('plant', node_argv('plant', {**common, 'extra_readers': 1, 'autostart': False}))
+        wait_recorder_matched(watch, (group,), graph_topics([1, 2, 3]))
+        assert watch.change_state(['plant'], 'configure', 30.0) == []
+        assert watch.change_state(['plant'], 'activate', 30.0) == []
         deadline = time.monotonic() + 60
         while not bag.exists() or bag.stat().st_size < 300_000:
             assert time.monotonic() < deadline and rec.poll() is None

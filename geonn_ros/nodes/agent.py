@@ -29,7 +29,6 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped, WrenchStamped
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
 import msg_adapters as ma
@@ -40,6 +39,7 @@ from ..lockstep import ERROR, MONITOR_LAYOUT, STREAMS, AgentCore, AgentSync  # n
 from ..realtime import NS, ControlTiming, read_epoch
 from .common import (
     LOCKSTEP_QOS,
+    ManagedNode,
     NodeConfigError,
     declare,
     declare_scenario,
@@ -50,9 +50,9 @@ from .common import (
 )
 
 
-class AgentNode(Node):
+class AgentNode(ManagedNode):
     def __init__(self):
-        super().__init__('agent', enable_rosout=False)
+        super().__init__('agent')
         self.id = declare(self, 'id', 0, 'agent id (must be in the config agent_ids)', 0, 100000, read_only=True)
         self.controller_name = declare(self, 'controller', 'nn', 'nn | pd', read_only=True)
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
@@ -92,21 +92,7 @@ class AgentNode(Node):
         self._waiting = (None, 0.0)                       # (pending stamp, since) for the watchdog
         self._last_log = {}                               # throttle key -> monotonic time
         self.duplicate_publishers = []
-        self.pub_wrench = self.create_publisher(WrenchStamped, topics.agent_wrench(self.id), LOCKSTEP_QOS)
-        self.pub_monitor = self.create_publisher(Float64MultiArray, topics.agent_monitor(self.id), LOCKSTEP_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, LOCKSTEP_QOS)
-        self._wrench = WrenchStamped()
-        # raw=True: the inputs are decoded straight from CDR (msg_adapters.cdr: same numbers and
-        # checks as the message-object path, without building rclpy message objects each step)
-        self.input_topics = []
-        for from_leader, topic, kind, typ, conv in (
-                (False, topics.agent_pose(self.id), 'pose', PoseStamped, cdr.pose_stamped_cdr),
-                (False, topics.agent_twist(self.id), 'twist', TwistStamped, cdr.twist_stamped_cdr),
-                (True, topics.LEADER_POSE, 'pose', PoseStamped, cdr.pose_stamped_cdr),
-                (True, topics.LEADER_TWIST, 'twist', TwistStamped, cdr.twist_stamped_cdr),
-                (True, topics.LEADER_ACCEL, 'accel', AccelStamped, cdr.accel_stamped_cdr)):
-            self.create_subscription(typ, topic, self._input_cb(from_leader, kind, conv), LOCKSTEP_QOS, raw=True)
-            self.input_topics.append(topic)
+        self.input_topics = [topics.agent_pose(self.id), topics.agent_twist(self.id), *topics.LEADER_TOPICS]
         self.published = dict.fromkeys((topics.agent_wrench(self.id), topics.agent_monitor(self.id),
                                         topics.DIAGNOSTICS), 0)
         if self.realtime:
@@ -114,9 +100,25 @@ class AgentNode(Node):
             self.epoch = None
             self._latest = None                           # (stamp, own, lead, received [steady ns])
             self._rt_timing = {}
+
+    def configure(self):
+        self.pub_wrench = self.create_publisher(WrenchStamped, topics.agent_wrench(self.id), LOCKSTEP_QOS)
+        self.pub_monitor = self.create_publisher(Float64MultiArray, topics.agent_monitor(self.id), LOCKSTEP_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, LOCKSTEP_QOS)
+        self._wrench = WrenchStamped()
+        # raw=True: the inputs are decoded straight from CDR (msg_adapters.cdr: same numbers and
+        # checks as the message-object path, without building rclpy message objects each step)
+        for from_leader, topic, kind, typ, conv in (
+                (False, topics.agent_pose(self.id), 'pose', PoseStamped, cdr.pose_stamped_cdr),
+                (False, topics.agent_twist(self.id), 'twist', TwistStamped, cdr.twist_stamped_cdr),
+                (True, topics.LEADER_POSE, 'pose', PoseStamped, cdr.pose_stamped_cdr),
+                (True, topics.LEADER_TWIST, 'twist', TwistStamped, cdr.twist_stamped_cdr),
+                (True, topics.LEADER_ACCEL, 'accel', AccelStamped, cdr.accel_stamped_cdr)):
+            self.create_subscription(typ, topic, self._input_cb(from_leader, kind, conv), LOCKSTEP_QOS, raw=True)
+        if self.realtime:
             # the fallback timer (a quarter period: the deadline is checked with <= 25 % resolution)
             self.create_timer(self.control_period / 4, self._rt_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
-        # wall (steady) clock: on sim time the watchdog would stop with the /clock it watches for
+        # wall (steady) clock: the watchdog must run while the states it watches for are missing
         self.create_timer(0.5, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _warm_up(self, sc):
@@ -147,6 +149,8 @@ class AgentNode(Node):
         sync = self.sync
 
         def cb(msg):
+            if not self.active:
+                return                                    # configured, not active: in the graph, not acting
             decoded = self._decode(msg, conv)
             if decoded is None:
                 return
@@ -168,7 +172,7 @@ class AgentNode(Node):
     # --- control -----------------------------------------------------------------------
     def _rt_tick(self):
         """Real time, the fallback timer: act on the latest state if no fresh one released the loop."""
-        if self.timing.ticks.on_timer(time.monotonic_ns()):
+        if self.active and self.timing.ticks.on_timer(time.monotonic_ns()):
             self._rt_act(by_state=False)
 
     def _rt_act(self, by_state: bool):

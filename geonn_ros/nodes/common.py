@@ -20,6 +20,7 @@ from rclpy._rclpy_pybind11 import RCLError, RCLInvalidROSArgsError, UnknownROSAr
 from rclpy.duration import Duration
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
@@ -35,6 +36,9 @@ from ..scenario import ConfigError, read_params_file, scenario_from_params
 #: heartbeat period spans hundreds of samples (depth 10 lost samples under load, 1000 did not).
 LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
+#: latched state for whoever subscribes late (an orchestrator): /recorder/status
+STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def default_config_path() -> str:
@@ -65,6 +69,82 @@ def describe(description: str, lo=None, hi=None, read_only: bool = False, intege
 
 class NodeConfigError(ConfigError):
     pass
+
+
+class ManagedNode(LifecycleNode):
+    """A node of the graph as a ROS 2 managed (lifecycle) node.
+
+    - ``__init__`` (state *unconfigured*): declares and checks the parameters and builds what
+      needs no ROS entity (scenario, models, compiled kernels). Bad input fails here: one line,
+      exit 2, before the node is in the graph.
+    - *configure* -> :meth:`configure`: creates the publishers, subscriptions and timers (state
+      *inactive*: in the graph, matched, not acting).
+    - *activate* -> :meth:`activate`: acts (the plant steps, the leader answers ``/clock``, an
+      agent answers its states, the recorder writes). *deactivate*: stops acting.
+    - *shutdown*: the node leaves its spin loop and exits 0. *cleanup* is refused (FAILURE: stop
+      and restart the process instead; a cleaned-up node would have to rebuild its run).
+
+    ``autostart`` (default true): configure and activate at once, so a node started on its own
+    (``ros2 run geonn_ros agent``) just runs. ``geonn-ros run`` starts every node with
+    ``autostart:=false`` and brings the graph up in order over the standard lifecycle services
+    (``/<node>/change_state``), as any orchestrator can.
+    """
+
+    def __init__(self, name: str, **kwargs):
+        super().__init__(name, enable_rosout=False, **kwargs)
+        self.autostart = declare(self, 'autostart', True, 'configure and activate at once (false: wait for an '
+                                 'orchestrator on the lifecycle services)', read_only=True)
+        self.active = False
+        self.exit_requested = False
+
+    # --- what a node defines ---------------------------------------------------------------
+    def configure(self) -> None:
+        """Create the ROS entities."""
+
+    def activate(self) -> None:
+        """Start acting (``self.active`` is already True)."""
+
+    def deactivate(self) -> None:
+        """Stop acting (``self.active`` is already False)."""
+
+    # --- the lifecycle callbacks -------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self.configure()
+        except (ConfigError, OSError, ValueError) as exc:
+            self.get_logger().error(f'configure failed: {exc}')
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = True
+        self.activate()
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        self.deactivate()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.get_logger().error('cleanup is not supported: stop the node and start it again')
+        return TransitionCallbackReturn.FAILURE
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if self.active:
+            self.active = False
+            self.deactivate()
+        self.exit_requested = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def start(self) -> bool:
+        """Called once after construction: with ``autostart``, configure and activate now."""
+        if not self.autostart:
+            self.get_logger().info(f'unconfigured: waiting for configure and activate on '
+                                   f'{self.get_fully_qualified_name()}/change_state')
+            return True
+        ok = TransitionCallbackReturn.SUCCESS
+        return self.trigger_configure() == ok and self.trigger_activate() == ok
 
 
 def declare(node, name, default, description, lo=None, hi=None, read_only=False):
@@ -227,6 +307,8 @@ def run_node(node_factory, args=None, prog='node'):
         executor = make_executor()
         node = node_factory(executor)
         executor.add_node(node)
+        if isinstance(node, ManagedNode) and not node.start():
+            raise ConfigError('autostart: configure or activate failed (see the log line above)')
         done = getattr(node, 'done_future', None)
         # EventsExecutor.spin() in these wheels never returns to Python, so it would ignore
         # SIGINT/SIGTERM: spin in slices of 0.1 s instead. spin_until_future_complete stays in C++
@@ -235,7 +317,8 @@ def run_node(node_factory, args=None, prog='node'):
         until = done if isinstance(done, Future) else Future()
         spin = (executor.spin_once if isinstance(executor, SingleThreadedExecutor)
                 else lambda timeout_sec: executor.spin_until_future_complete(until, timeout_sec=timeout_sec))
-        while node.context.ok() and not stop.requested and not (done is not None and done.done()):
+        while node.context.ok() and not stop.requested and not (done is not None and done.done()) \
+                and not getattr(node, 'exit_requested', False):
             spin(timeout_sec=0.1)
         code = getattr(node, 'exit_code', EXIT_OK)
         if node.context.ok() and not flush_publishers(node):

@@ -14,7 +14,6 @@ import time
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped
 from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
@@ -24,12 +23,20 @@ from ..lockstep import LeaderSchedule
 from ..model import step_rkmk4
 from ..realtime import NS, TickStats, read_epoch, substeps
 from ..sim import Leader, step_time
-from .common import LOCKSTEP_QOS, declare, declare_scenario, declare_sched_priority, default_config_path, run_node
+from .common import (
+    LOCKSTEP_QOS,
+    ManagedNode,
+    declare,
+    declare_scenario,
+    declare_sched_priority,
+    default_config_path,
+    run_node,
+)
 
 
-class LeaderNode(Node):
+class LeaderNode(ManagedNode):
     def __init__(self):
-        super().__init__('leader', enable_rosout=False)
+        super().__init__('leader')
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
         self.lead_steps = declare(self, 'lead_steps', 1, 'steps published ahead of /clock', 0, 100)
         self.realtime = declare(self, 'realtime', False, 'run on a wall-clock timer instead of /clock',
@@ -47,9 +54,6 @@ class LeaderNode(Node):
         self.dt_ns = self.scenario.dt_ns
         self.schedule = LeaderSchedule(self.dt_ns, self.lead_steps, max_jump=LOCKSTEP_QOS.depth)
         self._last_log = -float('inf')
-        self.pub_pose = self.create_publisher(PoseStamped, topics.LEADER_POSE, LOCKSTEP_QOS)
-        self.pub_twist = self.create_publisher(TwistStamped, topics.LEADER_TWIST, LOCKSTEP_QOS)
-        self.pub_accel = self.create_publisher(AccelStamped, topics.LEADER_ACCEL, LOCKSTEP_QOS)
         self._pose, self._twist, self._accel = PoseStamped(), TwistStamped(), AccelStamped()
         # Step 0 waits until every agent's reader has matched each of the leader's writers: the
         # plant sees the agents in the graph before each pair has matched, and a state sent before
@@ -65,6 +69,12 @@ class LeaderNode(Node):
             self.epoch = None
             self.t_ns = 0
             self.ticks = TickStats(int(round(self.period * NS)))
+
+    def configure(self):
+        self.pub_pose = self.create_publisher(PoseStamped, topics.LEADER_POSE, LOCKSTEP_QOS)
+        self.pub_twist = self.create_publisher(TwistStamped, topics.LEADER_TWIST, LOCKSTEP_QOS)
+        self.pub_accel = self.create_publisher(AccelStamped, topics.LEADER_ACCEL, LOCKSTEP_QOS)
+        if self.realtime:
             self.create_timer(self.period, self._rt_tick, clock=RclClock(clock_type=ClockType.STEADY_TIME))
         else:
             self.create_subscription(Clock, topics.CLOCK, self.on_clock, LOCKSTEP_QOS)
@@ -77,6 +87,8 @@ class LeaderNode(Node):
 
     def _rt_tick(self):
         """Integrate to now with the control held, control at now, publish the state at now."""
+        if not self.active:
+            return
         now = time.time_ns()
         if self.epoch is None:
             if not self._all_matched():
@@ -112,6 +124,8 @@ class LeaderNode(Node):
                 json.dump(out, f)
 
     def on_clock(self, msg: Clock):
+        if not self.active:
+            return                                        # configured, not active: in the graph, not acting
         self._pending.extend(self.schedule.due(ma.clock_to_ns(msg)))
         self._flush()
         if self.schedule.rejection is not None and time.monotonic() - self._last_log >= 1.0:

@@ -29,7 +29,6 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped, TwistStamped, WrenchStamped
 from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
-from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
@@ -44,6 +43,7 @@ from ..realtime import NS, PublishGrid, TickStats, WrenchHold, substeps
 from ..sim import Plant, step_count, step_time
 from .common import (
     LOCKSTEP_QOS,
+    ManagedNode,
     declare,
     declare_scenario,
     declare_sched_priority,
@@ -58,9 +58,9 @@ TRUTH_LAYOUT = topics.TRUTH_LAYOUT
 EPOCH_LEAD_NS = 200_000_000
 
 
-class PlantNode(Node):
+class PlantNode(ManagedNode):
     def __init__(self):
-        super().__init__('plant', enable_rosout=False)
+        super().__init__('plant')
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
         self.realtime = declare(self, 'realtime', False, 'step on a wall-clock timer instead of lockstep',
                                 read_only=True)
@@ -81,8 +81,6 @@ class PlantNode(Node):
         self.summary_out = declare(self, 'summary_out', '', 'write the run summary JSON here on exit')
         self.extra_readers = declare(self, 'extra_readers', 0, 'readers beyond the agents (a recorder) that must '
                                      'have matched each state and /clock writer before step 0', 0, 100)
-        self.start_file = declare(self, 'start_file', '', 'if set, also wait for this file before step 0 '
-                                  '(geonn-ros run --record creates it once the recorder has every publisher)')
         self.truth_every = declare(self, 'truth_every', 10, 'publish ground truth every n steps', 1, 100000)
         self.sched_priority = declare_sched_priority(self, self.realtime)
         self.scenario = sc = declare_scenario(self, config)
@@ -108,6 +106,13 @@ class PlantNode(Node):
         self._last_log = {}
         self.done_future = Future()
         self.started = None
+        self._paused = False
+        self._clock_msg, self._pose, self._twist = Clock(), PoseStamped(), TwistStamped()
+        self._wrench_topics = [topics.agent_wrench(i) for i in self.ids]
+        self._ready_since = None
+        self._wait_timer = self._timeout_timer = self._rt_timer = None
+
+    def configure(self):
         # real time: the nodes run on the system clock (stamps epoch + t); nothing needs /clock
         self.pub_clock = None if self.realtime else self.create_publisher(Clock, topics.CLOCK, LOCKSTEP_QOS)
         self.pub_pose, self.pub_twist, self.pub_truth, self.sub_wrench = [], [], [], []
@@ -117,14 +122,30 @@ class PlantNode(Node):
             self.pub_truth.append(self.create_publisher(Float64MultiArray, topics.plant_truth(i), LOCKSTEP_QOS))
             self.sub_wrench.append(self.create_subscription(WrenchStamped, topics.agent_wrench(i),
                                                             self._wrench_cb(len(self.pub_pose) - 1), LOCKSTEP_QOS))
-        self._clock_msg, self._pose, self._twist = Clock(), PoseStamped(), TwistStamped()
-        self._t_created = time.monotonic()
-        self._ready_since = None
-        self._wait_timer = self.create_timer(0.05, self._wait_for_graph)
-        self._wrench_topics = [topics.agent_wrench(i) for i in self.ids]
         self.create_timer(0.5, self._check_publishers, clock=RclClock(clock_type=ClockType.STEADY_TIME))
-        self._timeout_timer = None
-        self._rt_timer = None
+
+    def activate(self):
+        """The first activation starts the run (graph gate, then step 0); a later one resumes it."""
+        if self.started is None:
+            if self._wait_timer is None:
+                self._t_activated = time.monotonic()
+                self._wait_timer = self.create_timer(0.05, self._wait_for_graph)
+        elif self._paused:
+            self._paused = False
+            self.get_logger().info(f'active again: resuming at t={self.k * self.dt_ns / 1e9:.6f} s')
+            self._publish_step()
+
+    def deactivate(self):
+        """Lockstep: pause after the step in progress. Real time cannot pause: the run ends."""
+        if self.started is None:
+            if self._wait_timer is not None:
+                self._wait_timer.cancel()
+                self._wait_timer = None
+        elif self.realtime:
+            self.get_logger().warning('deactivated: a real-time run cannot pause; it ends here')
+            self._finish_run()
+        else:
+            self.get_logger().info('deactivated: pausing after the step in progress')
 
     # --- start-up -----------------------------------------------------------------------
     def _graph_ready(self) -> bool:
@@ -141,7 +162,7 @@ class PlantNode(Node):
 
     def _wait_for_graph(self):
         now = time.monotonic()
-        if self._graph_ready() and (not self.start_file or os.path.exists(self.start_file)):
+        if self._graph_ready():
             if self._ready_since is None:
                 self._ready_since = now
             elif now - self._ready_since > 0.5:          # let the other pairs finish matching too
@@ -166,7 +187,7 @@ class PlantNode(Node):
                     self._publish_step()
         else:
             self._ready_since = None
-            if now - self._t_created > self.startup_timeout:
+            if now - self._t_activated > self.startup_timeout:
                 self.get_logger().error(f'graph not up after {self.startup_timeout} s '
                                         '(need the leader and every agent); giving up')
                 self.exit_code = EXIT_FAILURE
@@ -262,6 +283,8 @@ class PlantNode(Node):
             return
         if self.k >= self.n_steps:
             self._finish_run()
+        elif not self.active:
+            self._paused = True                           # deactivated: the next step waits for activate
         else:
             self._publish_step()
 

@@ -17,11 +17,15 @@
   effective scenario parameters (JSON, after ``-p`` overrides), the recorder's parameters,
   ``controller``, ``realtime`` and ``run_info`` (JSON from the orchestrator). A second record at
   close adds the wall time and message counts.
-- Ready: once subscribed, it writes ``ready_file`` (JSON), and keeps ``status_file`` (JSON) up
-  to date with the number of publishers matched per topic, so that ``geonn-ros run`` can hold
-  back the agents (and so the plant's first step) until the recorder is matched with the plant
-  and the leader: DDS discovery between two processes can lag behind the plant's own graph check,
-  and a volatile subscription misses whatever is published before it is matched.
+- Managed node (:class:`geonn_ros.nodes.common.ManagedNode`): *configure* subscribes; *active*
+  writes (what arrives while inactive is counted in ``dropped_inactive``, not written; an
+  orchestrator activates the recorder before anything publishes). It publishes the number of
+  publishers matched per topic on ``/recorder/status`` (DiagnosticArray, transient local),
+  republished when a count changes, so that an orchestrator (``geonn-ros run``) can hold back
+  the plant's first step until the recorder has matched every publisher: DDS discovery between
+  two processes can lag behind the plant's own graph check, and a volatile subscription misses
+  whatever is published before it is matched. Lifecycle transition events and its own status
+  are not recorded (bring-up chatter, not the run).
 - Shutdown (SIGINT/SIGTERM): whatever already sits in the subscriptions' queues is taken and
   written, then the file is finalized (summary, statistics, rosbag2 metadata). After SIGKILL the
   file is readable up to its last flushed chunk (``flush_period`` [s]).
@@ -29,21 +33,22 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from rclpy.node import Node
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+import msg_adapters as ma
 
 from .. import topics as topic_names
 from ..bag import BagError, BagWriter, Qos, cdr_leading_stamp_ns, message_class, normalize_type_name
 from ..errors import EXIT_FAILURE
 from ..scenario import read_params_file
-from .common import NodeConfigError, declare, declare_scenario, default_config_path, run_node
+from .common import STATUS_QOS, ManagedNode, NodeConfigError, declare, declare_scenario, default_config_path, run_node
 
 CLOCK_TYPE = topic_names.CLOCK_TYPE
 
@@ -73,9 +78,9 @@ class _StopRequest:
         return self.requested
 
 
-class RecorderNode(Node):
+class RecorderNode(ManagedNode):
     def __init__(self):
-        super().__init__('recorder', enable_rosout=False)
+        super().__init__('recorder')
         self.t_wall0 = time.time()
         # A KeyboardInterrupt raised inside a write could leave a chunk half built: replace rclpy's
         # SIGINT/SIGTERM handling by a flag that ends the spin loop between callbacks.
@@ -90,12 +95,10 @@ class RecorderNode(Node):
                                            'the run steps on wall time: log times are receive times', read_only=True)
         run_info = declare(self, 'run_info', '{}', 'JSON object from the orchestrator, kept in the metadata',
                            read_only=True)
-        self.ready_file = declare(self, 'ready_file', '', 'write this file (JSON) once subscribed', read_only=True)
-        self.status_file = declare(self, 'status_file', '', 'keep the matched publisher count per topic here (JSON)',
-                                   read_only=True)
         self.qos_depth = declare(self, 'qos_depth', 1000, 'KEEP_LAST depth of every subscription', 100, 1000000,
                                  read_only=True)
-        period = declare(self, 'discovery_period', 0.5, 'poll the graph for new topics this often [s]', 0.01, 60.0)
+        self.discovery_period = period = declare(self, 'discovery_period', 0.5,
+                                                 'poll the graph for new topics this often [s]', 0.01, 60.0)
         flush_period = declare(self, 'flush_period', 1.0, 'flush the file at least this often [s] (wall)', 0.01, 3600.0)
         compression = declare(self, 'compression', 'none', 'chunk compression: none | lz4 | zstd', read_only=True)
         if not self.output:
@@ -132,20 +135,18 @@ class RecorderNode(Node):
         self.latest_clock = 0
         self.counts: dict[str, int] = {}
         self.subs = {}                                    # topic -> (subscription, type name)
-        self.skipped: set[str] = set()
+        self.skipped: set[str] = {topic_names.RECORDER_STATUS}
         self.closed = False
-        for topic, type_name in known_topics(sc.agent_ids).items():
+        self.dropped_inactive = 0
+        self.matched: dict[str, int] = {}
+
+    def configure(self):
+        for topic, type_name in known_topics(self.scenario.agent_ids).items():
             self._subscribe(topic, type_name, Qos())
         self._discover()
-        self.create_timer(period, self._discover)
-        self.matched: dict[str, int] = {}
-        if self.status_file:
-            self.create_timer(0.05, self._write_status)
-        if self.ready_file:
-            tmp = f'{self.ready_file}.tmp'
-            with open(tmp, 'w') as f:
-                json.dump({'pid': os.getpid(), 'output': self.output, 'topics': sorted(self.subs)}, f)
-            os.replace(tmp, self.ready_file)
+        self.create_timer(self.discovery_period, self._discover)
+        self.pub_status = self.create_publisher(DiagnosticArray, topic_names.RECORDER_STATUS, STATUS_QOS)
+        self.create_timer(0.05, self._publish_status)
         self.get_logger().info(f'recording {len(self.subs)} topics to {self.output}')
 
     # --- subscriptions -------------------------------------------------------------------
@@ -165,19 +166,17 @@ class RecorderNode(Node):
         sub = self.create_subscription(cls, topic, self._callback(topic, type_name == CLOCK_TYPE), qos, raw=True)
         self.subs[topic] = (sub, type_name)
 
-    def _write_status(self) -> None:
-        """Rewrite ``status_file`` when the number of matched publishers of a topic changes."""
+    def _publish_status(self) -> None:
+        """Publish ``/recorder/status`` when the number of matched publishers of a topic changes."""
         matched = {t: sub.get_publisher_count() for t, (sub, _) in self.subs.items()}
         if matched != self.matched:
             self.matched = matched
-            tmp = f'{self.status_file}.tmp'
-            with open(tmp, 'w') as f:
-                json.dump({'matched_publishers': matched}, f)
-            os.replace(tmp, self.status_file)
+            self.pub_status.publish(ma.counts_to_diagnostic_array(
+                topic_names.RECORDER_STATUS_NAME, 'recorder', 'matched publishers per topic', matched, time.time_ns()))
 
     def _discover(self) -> None:
         for topic, types in self.get_topic_names_and_types():
-            if topic in self.subs or topic in self.skipped:
+            if topic in self.subs or topic in self.skipped or topic.endswith(topic_names.TRANSITION_EVENT_SUFFIX):
                 continue
             if len(types) != 1:
                 self.skipped.add(topic)
@@ -196,7 +195,16 @@ class RecorderNode(Node):
         write = self.bag.write
         counts = self.counts
         time_ns = time.time_ns
+        inner = self._inner_callback(topic, is_clock, write, counts, time_ns)
 
+        def cb(data):
+            if self.active or self.closed:               # closed: taking what was queued at shutdown
+                inner(data)
+            else:
+                self.dropped_inactive += 1
+        return cb
+
+    def _inner_callback(self, topic, is_clock, write, counts, time_ns):
         if self.realtime:
             def cb(data):
                 now = time_ns()
@@ -244,7 +252,8 @@ class RecorderNode(Node):
         try:
             self.bag.add_metadata({'finished_utc': datetime.now(timezone.utc).isoformat(timespec='seconds'),
                                    'recorder_wall_s': f'{time.time() - self.t_wall0:.3f}',
-                                   'message_counts': json.dumps(self.counts)})
+                                   'message_counts': json.dumps(self.counts),
+                                   'dropped_inactive': str(self.dropped_inactive)})
             self.bag.close()
         except BagError as exc:
             print(f'recorder: error: {exc}', file=sys.stderr)
@@ -264,7 +273,6 @@ def add_arguments(sub):
     p.add_argument('output', metavar='FILE.mcap')
     p.add_argument('--config', default=default_config_path(), help='scenario YAML (ROS params format)')
     p.add_argument('--controller', default='', help='controller name to note in the metadata')
-    p.add_argument('--ready-file', default='', help='write this file once subscribed')
     p.add_argument('--compression', default='none', choices=['none', 'lz4', 'zstd'])
     p.set_defaults(func=cmd_recorder)
 
@@ -276,8 +284,6 @@ def cmd_recorder(args):
                 '-p', f'config:={Path(args.config).resolve()}', '-p', f'compression:={args.compression}']
     if args.controller:
         ros_args += ['-p', f'controller:={args.controller}']
-    if args.ready_file:
-        ros_args += ['-p', f'ready_file:={Path(args.ready_file).resolve()}']
     return main(ros_args)
 
 

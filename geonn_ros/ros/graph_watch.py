@@ -7,6 +7,9 @@
 - Lists the nodes and counts the publishers in the domain: ``geonn-ros run`` refuses a domain
   that has nodes which are not its own, and reports a publisher on its graph's topics that is
   not one of its nodes (a duplicate) as a degraded run.
+- Brings the graph up the ROS way: the nodes are managed (lifecycle) nodes started with
+  ``autostart:=false``; :meth:`GraphWatch.change_state` calls ``/<node>/change_state`` on
+  each, and :meth:`GraphWatch.recorder_matched` reads the recorder's ``/recorder/status``.
 - Follows the run's sim time for the progress line: the first agent's ground truth topic
   (published every ``truth_every`` steps), best effort, keep last 1, so the plant never waits
   for it and only the newest sample is taken when the run loop looks (twice a second).
@@ -21,13 +24,18 @@ import time
 from collections import Counter
 
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray
 
-from ..nodes.common import declare_scenario
+import msg_adapters as ma
+
+from .. import topics
+from ..nodes.common import STATUS_QOS, declare_scenario
 
 #: hidden (leading underscore) like every ros2cli daemon; passive ros2cli daemons are not foreign
 PASSIVE_PREFIXES = ('_ros2cli_daemon',)
@@ -63,6 +71,9 @@ class GraphWatch:
             self.name, args=['geonn-ros-run', *(ros_args or [])], domain_id=int(domain_id))
         self.sim_t = None                     # [s] newest sim time seen on the followed topic
         self.first_seen = None                # (wall monotonic, sim t) of the first sample
+        self._clients: dict = {}              # service name -> client
+        self._recorder_status = None          # topic -> matched publishers (None: nothing yet)
+        self._status_sub = None
 
     def close(self) -> None:
         try:
@@ -115,6 +126,68 @@ class GraphWatch:
             if count > n:
                 out[topic] = count
         return out
+
+    # ------------------------------------------------------------ lifecycle
+    def _client(self, srv_type, name: str):
+        if name not in self._clients:
+            self._clients[name] = self.node.create_client(srv_type, name)
+        return self._clients[name]
+
+    def change_state(self, nodes, transition: str, timeout: float) -> list[str]:
+        """Ask every node in ``nodes`` (names, e.g. 'agent_1') for ``transition`` ('configure',
+        'activate', 'deactivate', 'shutdown') over its ``change_state`` service, all at once.
+        Returns the nodes that did not succeed within ``timeout`` [s] (no service, refused, no
+        answer), each as 'name (why)'; empty: all done."""
+        deadline = time.monotonic() + timeout
+        clients = {n: self._client(ChangeState, topics.change_state_service(n)) for n in nodes}
+        pending = dict(clients)
+        futures, failed = {}, {}
+        while pending or futures:
+            for n, c in list(pending.items()):
+                if c.service_is_ready():
+                    req = ChangeState.Request()
+                    req.transition.label = transition
+                    futures[n] = c.call_async(req)
+                    del pending[n]
+            for n, f in list(futures.items()):
+                if f.done():
+                    del futures[n]
+                    result = f.result()
+                    if result is None or not result.success:
+                        failed[n] = 'refused'
+            if time.monotonic() > deadline:
+                failed.update({n: 'no lifecycle service' for n in pending})
+                failed.update({n: 'no answer' for n in futures})
+                break
+            self.spin(0.02)
+        return [f'{n} ({why})' for n, why in sorted(failed.items())]
+
+    def state(self, node: str, timeout: float = 2.0) -> str | None:
+        """The lifecycle state label of ``node`` ('unconfigured', 'inactive', 'active', ...), None if unknown."""
+        c = self._client(GetState, topics.get_state_service(node))
+        deadline = time.monotonic() + timeout
+        while not c.service_is_ready():
+            if time.monotonic() > deadline:
+                return None
+            self.spin(0.02)
+        f = c.call_async(GetState.Request())
+        while not f.done():
+            if time.monotonic() > deadline:
+                return None
+            self.spin(0.02)
+        return f.result().current_state.label if f.result() is not None else None
+
+    def recorder_matched(self, expected: dict[str, int]) -> bool:
+        """True once ``/recorder/status`` says every topic has at least ``expected[topic]`` publishers matched."""
+        if self._status_sub is None:
+            def cb(msg):
+                try:
+                    self._recorder_status = ma.diagnostic_array_to_counts(msg, topics.RECORDER_STATUS_NAME)
+                except ma.AdapterError:
+                    pass                        # not the recorder's counts: ignore
+            self._status_sub = self.node.create_subscription(DiagnosticArray, topics.RECORDER_STATUS, cb, STATUS_QOS)
+        status = self._recorder_status or {}
+        return self._recorder_status is not None and all(status.get(t, 0) >= n for t, n in expected.items())
 
     # ------------------------------------------------------------ sim time
     def follow_sim_time(self, topic: str) -> None:
