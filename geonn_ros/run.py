@@ -231,12 +231,14 @@ def _refusal_for(exc, overrides: dict) -> RunRefused:
     return RunRefused(detail)
 
 
-def open_domain(domain_id: int | None, common: dict, overrides: dict, tried: list[int] | None = None):
+def open_domain(domain_id: int | None, common: dict, overrides: dict, tried: list[int] | None = None,
+                hosts=None):
     """(lease, watch): a domain held for the run, with no node in it; the node parameters validated.
 
     ``domain_id`` None: a free domain (domain_coordinator); one with foreign nodes is skipped.
     Otherwise that domain, refused (RunRefused) if another run holds it or it has foreign nodes.
-    ``tried``: automatic domains already skipped (appended to).
+    ``tried``: automatic domains already skipped (appended to). ``hosts`` (``--hosts``): the watch
+    runs on the ground host (geonn_ros/ros/netns.py).
     """
     from .ros.graph_watch import GraphWatch
     from .scenario import ConfigError
@@ -251,7 +253,11 @@ def open_domain(domain_id: int | None, common: dict, overrides: dict, tried: lis
             raise RunRefused(str(exc)) from None
         watch = None
         try:
-            watch = GraphWatch(lease.domain_id, ['--ros-args', *param_args(common)])
+            ros_args = ['--ros-args', *param_args(common)]
+            if hosts is None:
+                watch = GraphWatch(lease.domain_id, ros_args)
+            else:
+                watch = hosts.watch(GraphWatch, lease.domain_id, ros_args)
             if not validated:
                 try:
                     watch.validate_scenario(common['config'])
@@ -341,9 +347,10 @@ def describe_degradation(degraded: dict) -> str:
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None,
-              rt_priority: int = 0) -> dict:
+              rt_priority: int = 0, hosts: bool = False) -> dict:
     """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
-    (docs/DESIGN.md section 8 + extras).
+    (docs/DESIGN.md section 8 + extras). ``hosts``: every node on a host of its own (network
+    namespaces, docs/DESIGN.md section 7.10; RunRefused where they cannot be made).
 
     Raises RunRefused (bad input, a shared domain: nothing run), RunFailed (could not finish) or
     RunInterrupted (SIGINT...). ``progress(state)`` is called about ten times a second with
@@ -365,16 +372,29 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
         common['sched_priority'] = int(rt_priority)     # every node declares it (the recorder ignores it)
     requested = _requested_domain(domain_id)
     tried: list[int] = []
-    while True:
-        lease, watch = open_domain(requested, common, overrides, tried)
-        try:
-            return _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout, overrides,
-                                  progress, keep_logs, lease, watch, t0)
-        except _LateForeign as exc:
-            if requested is not None or len(tried) + 1 >= AUTO_DOMAIN_TRIES:
-                raise RunRefused(str(exc)) from None
-            tried.append(lease.domain_id)                  # an automatic domain: start again in another
-            print(f'geonn-ros run: note: {exc}; starting again in another domain', file=sys.stderr)
+    with _run_hosts(hosts, scenario.agent_ids, record_path is not None) as on_hosts:
+        while True:
+            lease, watch = open_domain(requested, common, overrides, tried, on_hosts)
+            try:
+                return _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout,
+                                      overrides, progress, keep_logs, lease, watch, t0, on_hosts)
+            except _LateForeign as exc:
+                if requested is not None or len(tried) + 1 >= AUTO_DOMAIN_TRIES:
+                    raise RunRefused(str(exc)) from None
+                tried.append(lease.domain_id)              # an automatic domain: start again in another
+                print(f'geonn-ros run: note: {exc}; starting again in another domain', file=sys.stderr)
+
+
+def _run_hosts(hosts: bool, ids, record: bool):
+    """``--hosts``: the run's hosts (removed when the block ends, whatever ends it); else nothing."""
+    import contextlib
+    if not hosts:
+        return contextlib.nullcontext()
+    from .ros.netns import HostsError, RunHosts
+    try:
+        return RunHosts(ids, record)
+    except HostsError as exc:
+        raise RunRefused(f'--hosts: {exc}') from None
 
 
 class _LateForeign(Exception):
@@ -382,13 +402,13 @@ class _LateForeign(Exception):
 
 
 def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout, overrides, progress,
-                   keep_logs, lease, watch, t0) -> dict:
+                   keep_logs, lease, watch, t0, hosts=None) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix='geonn_run_'))
     logs = log_dir or tmp / 'logs'
     keep = bool(keep_logs)
     try:
         summary = _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides,
-                       progress, lease, watch, t0)
+                       progress, lease, watch, t0, hosts)
         keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'])
         summary['logs'] = str(logs) if keep or log_dir else None
         return summary
@@ -407,7 +427,7 @@ def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir,
 
 
 def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides, progress, lease, watch,
-         t0) -> dict:
+         t0, hosts=None) -> dict:
     ids = scenario.agent_ids
     logs.mkdir(parents=True, exist_ok=True)
     for stale in [logs / 'plant.json', logs / 'leader.json', *(logs / f'agent_{i}.json' for i in ids)]:
@@ -425,9 +445,13 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
         if progress is not None:
             state.update(wall_s=now - t0, sim_t=watch.sim_t, realtime_factor=watch.realtime_factor())
             progress(state)
-    rec_group = ProcessGroup(env=env, log_dir=logs)      # stopped after the rest: it drains last
+    def new_group():
+        return ProcessGroup(env=env, log_dir=logs) if hosts is None else hosts.process_group(env=env, log_dir=logs)
+    rec_group = new_group()                              # stopped after the rest: it drains last
+    links_before = hosts.counters() if hosts is not None else None
+    extra_hosts: dict = {}
     try:
-        with rec_group, ProcessGroup(env=env, log_dir=logs) as group:
+        with rec_group, new_group() as group:
             plant_params = {**common, 'realtime': realtime, 'summary_out': str(logs / 'plant.json'),
                             'start_file': str(tmp / 'start')}
             if realtime:                                   # the plant writes t = 0 there for leader and agents
@@ -494,6 +518,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             report(time.monotonic())
             codes = group.stop()
             codes.update(rec_group.stop())
+            if hosts is not None:
+                extra_hosts = {'hosts': hosts.summary(links_before, {**group.host_of, **rec_group.host_of})}
     except KeyboardInterrupt:
         raise RunInterrupted(rec_group.returncodes.get('recorder')) from None
     for name, rc in codes.items():
@@ -516,6 +542,7 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
         extra = {'plant': {k: plant.get(k) for k in ('timing', 'wrenches', 'sim_s')},
                  'leader': _read_json(logs / 'leader.json').get('timing'),
                  'published': published_counts(plant, _read_json(logs / 'leader.json'), agents)}
+    extra.update(extra_hosts)
     return {**extra, 'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
             'wall_s': round(wall, 4), 'realtime_factor': round(plant['realtime_factor'], 3)
             if plant.get('realtime_factor') else None, 'agents': agents,
@@ -577,6 +604,8 @@ def add_arguments(sub):
     p.add_argument('--timeout', type=float, help='give up after this many wall seconds, start-up included '
                    '(default: 120 + 10 x duration; 120 + 2 x duration with --realtime)')
     p.add_argument('--quiet', action='store_true', help='no progress on stderr')
+    p.add_argument('--hosts', action='store_true', help='every node on a host of its own: Linux network namespaces '
+                   'joined by a bridge, DDS across them (needs root; docs/DESIGN.md section 7.10)')
     p.add_argument('--rt-priority', type=int, default=0, metavar='N',
                    help='with --realtime: run plant, leader and agents under SCHED_FIFO priority N (1..99; needs '
                    'CAP_SYS_NICE or an rtprio limit; default 0: the normal scheduler)')
@@ -667,7 +696,7 @@ def cmd_run(args):
                 raise RunRefused('--rt-priority needs --realtime')
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
                                 args.timeout, overrides, progress, overwrite=args.overwrite,
-                                rt_priority=args.rt_priority)
+                                rt_priority=args.rt_priority, hosts=args.hosts)
         except RunRefused as exc:
             progress.end()
             print(f'geonn-ros run: error: {exc}', file=sys.stderr)
@@ -710,7 +739,7 @@ def cmd_run(args):
               "one control period; the plant held the last wrench)", file=sys.stderr)
     out = {k: summary[k] for k in ('controller', 'duration', 'dt', 'seed', 'wall_s', 'realtime_factor', 'agents',
                                    'mode', 'steps')}
-    for k in ('plant', 'leader', 'published'):          # --realtime: timing of the plant and the leader
+    for k in ('plant', 'leader', 'published', 'hosts'):  # --realtime: timing; --hosts: hosts and link counters
         if k in summary:
             out[k] = summary[k]
     if summary['degraded']:

@@ -52,12 +52,19 @@ def private_node(name: str, args: list[str] | None = None, domain_id: int | None
 
 
 class GraphWatch:
-    """One hidden node in ``domain_id`` (DDS on this host); ``ros_args`` as a node would get them."""
+    """One hidden node in ``domain_id`` (DDS on this host); ``ros_args`` as a node would get them.
 
-    def __init__(self, domain_id: int, ros_args: list[str] | None = None, name: str | None = None):
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'     # this process's participant too
-        os.environ.pop('ROS_STATIC_PEERS', None)
-        os.environ.pop('ROS_LOCALHOST_ONLY', None)
+    ``dds_env``: DDS variables to set instead of LOCALHOST (``run --hosts``, geonn_ros/ros/netns.py;
+    the caller restores them)."""
+
+    def __init__(self, domain_id: int, ros_args: list[str] | None = None, name: str | None = None,
+                 dds_env: dict[str, str] | None = None):
+        if dds_env is None:
+            os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'     # this process's participant too
+            os.environ.pop('ROS_STATIC_PEERS', None)
+            os.environ.pop('ROS_LOCALHOST_ONLY', None)
+        else:                                 # `run --hosts`: the DDS variables of the host it watches from
+            os.environ.update(dds_env)
         self.name = name or f'_geonn_run_{os.getpid()}'
         self.context, self.node, self.executor = private_node(
             self.name, args=['geonn-ros-run', *(ros_args or [])], domain_id=int(domain_id))
