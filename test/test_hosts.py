@@ -1,0 +1,288 @@
+"""Hosts as network namespaces (geonn_ros/ros/netns.py) and `geonn-ros run --hosts` (docs/DESIGN.md 7.10).
+
+- the helper: hosts reach each other over the bridge and nothing is made in the root namespace;
+  every namespace goes when the block ends, also on an exception; leftovers of a dead process
+  (and only those) are removed; a child started on a host dies with its SIGKILLed supervisor;
+- `run --hosts` (leader + plant on one host, each agent and the recorder on its own): the
+  lockstep metrics equal `geonn-ros sim` bit for bit, the recording verifies, and the link
+  counters show every topic's samples on the veth links (UDPv4 only, no shared memory);
+- agent 1's host: agent_1 subscribes to its own state only, no other agent's state topic has a
+  subscriber there; SIGTERM ends the run with 130, no node and no namespace left behind;
+- without root: `run --hosts` is one line and exit 2.
+
+Needs root and iproute2; otherwise every test here skips with one line.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+from graph_support import IDS, METRICS, ROOT, expected_subscriptions, write_config
+
+from geonn_ros.ros import netns
+from geonn_ros.ros.netns import Hosts
+
+pytestmark = pytest.mark.graph
+
+_REASON = netns.unavailable()
+needs_hosts = pytest.mark.skipif(_REASON is not None, reason=_REASON or '')
+CLI = [sys.executable, '-m', 'geonn_ros.cli']
+
+
+def _ours(pid: int) -> list[str]:
+    return [ns for ns in netns.list_namespaces() if ns.startswith(f'{netns.PREFIX}{pid}-')]
+
+
+def _root_links() -> set[str]:
+    out = subprocess.run(['ip', '-o', 'link', 'show'], capture_output=True, text=True, check=True).stdout
+    return {line.split(':')[1].strip().split('@')[0] for line in out.splitlines()}
+
+
+def _root_addresses() -> str:
+    return subprocess.run(['ip', '-4', '-o', 'addr', 'show'], capture_output=True, text=True, check=True).stdout
+
+
+def _udp_echo(hosts: Hosts, src: str, dst: str, timeout: float = 5.0) -> bytes:
+    """One UDP datagram from host ``src`` to host ``dst``'s address; what ``dst`` received."""
+    rx = hosts[dst].call(socket.socket, socket.AF_INET, socket.SOCK_DGRAM)
+    tx = hosts[src].call(socket.socket, socket.AF_INET, socket.SOCK_DGRAM)
+    with rx, tx:
+        rx.bind((hosts[dst].address, 0))
+        rx.settimeout(timeout)
+        tx.sendto(b'geonn', rx.getsockname())
+        return rx.recv(64)
+
+
+# ---------------------------------------------------------------------------------------- helper
+
+@needs_hosts
+def test_hosts_reach_each_other_and_nothing_is_left():
+    links, addrs = _root_links(), _root_addresses()
+    with Hosts(['a', 'b', 'c']) as hosts:
+        names = hosts.namespaces
+        assert len(names) == 4 and all(n.startswith(f'{netns.PREFIX}{os.getpid()}-') for n in names)
+        assert set(names) <= set(netns.list_namespaces())
+        assert _root_links() == links and _root_addresses() == addrs, 'something was made in the root namespace'
+        net = hosts.subnet
+        assert net.is_private and not any(net.overlaps(u) for u in netns._used_networks())
+        before = hosts['b'].counters()
+        assert _udp_echo(hosts, 'a', 'b') == b'geonn'
+        assert _udp_echo(hosts, 'c', 'a') == b'geonn'
+        after = hosts['b'].counters()
+        assert after['eth0']['rx_packets'] > before['eth0']['rx_packets'], 'the datagram did not cross the veth'
+        assert after['lo']['rx_packets'] == before['lo']['rx_packets']
+        assert set(after) == {'lo', 'eth0'}
+        env = hosts.env('a', base={})
+        assert env['ROS_STATIC_PEERS'] == f"{hosts['b'].address};{hosts['c'].address}"
+        assert env['FASTDDS_BUILTIN_TRANSPORTS'] == 'UDPv4'
+        hosts['b'].set_link(False)                    # a cut link: nothing arrives
+        with pytest.raises(OSError):
+            _udp_echo(hosts, 'a', 'b', timeout=0.5)
+        hosts['b'].set_link(True)
+        assert _udp_echo(hosts, 'a', 'b') == b'geonn'
+    assert not set(names) & set(netns.list_namespaces())
+    assert _root_links() == links
+
+
+@needs_hosts
+def test_hosts_are_removed_when_the_block_raises_and_leftovers_of_dead_processes_go():
+    with pytest.raises(RuntimeError, match='boom'), Hosts(['a']) as hosts:
+        names = hosts.namespaces
+        raise RuntimeError('boom')
+    assert not set(names) & set(netns.list_namespaces())
+    # a namespace of a dead process (a SIGKILLed run) goes with the next Hosts; a live one's stays
+    dead = subprocess.Popen(['true'])
+    dead.wait()
+    stale, live = f'{netns.PREFIX}{dead.pid}-1-x', f'{netns.PREFIX}{os.getppid()}-1-x'
+    subprocess.run(['ip', 'netns', 'add', stale], check=True)
+    subprocess.run(['ip', 'netns', 'add', live], check=True)
+    try:
+        with Hosts(['a']):
+            pass
+        left = netns.list_namespaces()
+        assert stale not in left and live in left
+    finally:
+        for ns in (stale, live):
+            subprocess.run(['ip', 'netns', 'delete', ns], capture_output=True)
+
+
+@needs_hosts
+def test_a_child_on_a_host_dies_with_its_sigkilled_supervisor():
+    script = textwrap.dedent('''
+        import subprocess, time
+        from geonn_ros.ros.netns import Hosts, HostProcessGroup
+        hosts = Hosts(['a', 'b'])
+        group = HostProcessGroup(hosts, lambda name: name, env={'PATH': '/usr/bin:/bin'})
+        for h in ('a', 'b'):
+            group.start(h, ['sleep', '300'], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        print(' '.join(str(c.pid) for c in group.children.values()), flush=True)
+        time.sleep(300)
+    ''')
+    sup = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE, text=True,
+                           env={**os.environ, 'PYTHONPATH': str(ROOT)})
+    try:
+        pids = [int(p) for p in sup.stdout.readline().split()]
+        assert len(pids) == 2
+        names = _ours(sup.pid)
+        assert len(names) == 3
+        for pid, ns in zip(pids, sorted(n for n in names if not n.endswith('bridge'))):
+            assert os.stat(f'/proc/{pid}/ns/net').st_ino == os.stat(f'/var/run/netns/{ns}').st_ino
+            inside = subprocess.run(['ip', 'netns', 'pids', ns], capture_output=True, text=True).stdout.split()
+            assert inside == [str(pid)], (ns, inside, pids)        # ip execs the command: same pid
+        sup.kill()
+        sup.wait(10)
+        deadline = time.monotonic() + 10
+        while any(os.path.exists(f'/proc/{p}') for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not [p for p in pids if os.path.exists(f'/proc/{p}')], 'a child outlived its SIGKILLed supervisor'
+        netns.remove_leftovers()
+        assert not _ours(sup.pid)
+    finally:
+        if sup.poll() is None:
+            sup.kill()
+            sup.wait(10)
+        for ns in _ours(sup.pid):
+            subprocess.run(['ip', 'netns', 'delete', ns], capture_output=True)
+
+
+def test_hosts_without_root_is_one_line_and_exit_2(monkeypatch, capsys, tmp_path):
+    from geonn_ros import cli
+    monkeypatch.setattr(os, 'geteuid', lambda: 1000)        # what netns sees as a user without root
+    made = set(netns.list_namespaces()) if shutil.which('ip') else set()
+    code = cli.main(['run', '--config', str(ROOT / 'config' / 'paper.yaml'), '--duration', '0.1', '--hosts',
+                     '--log-dir', str(tmp_path / 'logs')])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith('geonn-ros run: error: --hosts: network-namespace hosts need '), err
+    assert 'root' in err[0] or not shutil.which('ip'), err
+    assert not list((tmp_path / 'logs').iterdir()), 'a node was started'
+    if made:
+        assert set(netns.list_namespaces()) == made
+
+
+# ---------------------------------------------------------------------------------------- run --hosts
+
+@needs_hosts
+def test_run_across_hosts_equals_sim_and_every_topic_crosses_a_link(tmp_path):
+    config = write_config(tmp_path / 'short.yaml', settle_time=0.1, duration=0.3)
+    sim = subprocess.run([*CLI, 'sim', '--config', str(config), '--json', '--quiet'], capture_output=True,
+                         text=True, timeout=120, cwd=ROOT)
+    assert sim.returncode == 0, sim.stderr
+    sim = json.loads(sim.stdout)
+    rec = tmp_path / 'hosts.mcap'
+    ours_before = {n for n in netns.list_namespaces() if n.startswith(netns.PREFIX)}
+    run = subprocess.run([*CLI, 'run', '--config', str(config), '--hosts', '--json', '--quiet', '--record', str(rec),
+                          '--timeout', '150'], capture_output=True, text=True, timeout=200, cwd=ROOT)
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    assert {n for n in netns.list_namespaces() if n.startswith(netns.PREFIX)} <= ours_before, 'namespaces left'
+    assert out['mode'] == 'lockstep' and out['steps'] == 300
+    assert [a['id'] for a in out['agents']] == [a['id'] for a in sim['agents']] == list(IDS)
+    for ran, ref in zip(out['agents'], sim['agents']):
+        assert ran['missed_steps'] == 0 and ran['bad_input_steps'] == 0 and ran['diverged'] is ref['diverged'] is False
+        for key in METRICS:
+            assert ref[key] is not None
+            assert ran[key] == ref[key], f'agent {ran["id"]} {key}: {ran[key]!r} across hosts, {ref[key]!r} in sim'
+    verify = subprocess.run([*CLI, 'verify', str(rec)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    # Every topic has its publisher and its subscribers on different hosts (the layout), and each
+    # host's samples show on its veth: per step an agent host receives its pose and twist, the
+    # leader's pose, twist and accel and /clock (>= 6 datagrams) and sends its wrench; the
+    # recorder's host receives every message of every topic. Nothing of that goes over lo.
+    h = out['hosts']
+    assert set(h) == {'ground', 'recorder', *(f'agent{i}' for i in IDS)}
+    assert h['ground']['nodes'] == ['leader', 'plant'] and h['recorder']['nodes'] == ['recorder']
+    steps = out['steps']
+    for i in IDS:
+        link, lo = h[f'agent{i}']['eth0'], h[f'agent{i}']['lo']
+        assert h[f'agent{i}']['nodes'] == [f'agent_{i}']
+        assert link['rx_packets'] >= 6 * steps and link['tx_packets'] >= steps, (i, link)
+        assert lo['rx_packets'] < steps / 10, (i, lo)
+    rec_link = h['recorder']['eth0']
+    # 3 agents x (pose, twist, wrench) + the leader's pose, twist, accel + /clock, every step
+    assert rec_link['rx_packets'] >= 3 * 3 * steps + 4 * steps, rec_link
+    assert h['ground']['eth0']['tx_packets'] >= (3 * 2 + 3 * 3 + 3) * steps      # to the agents, and to the recorder
+
+
+_PROBE = textwrap.dedent('''
+    import json, sys, time
+    from geonn_ros.ros.graph_watch import private_node
+    ids = [int(i) for i in sys.argv[1].split(',')]
+    context, node, executor = private_node('hosts_probe')
+    want = set(json.loads(sys.argv[2]))
+    end = time.monotonic() + 20
+    subs = set()
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.1)
+        try:
+            subs = {t for t, _ in node.get_subscriber_names_and_types_by_node('agent_1', '/')}
+        except Exception:
+            continue
+        if want <= subs and all(node.count_subscribers(f'/agent_{j}/pose') for j in ids):
+            break
+    others = {}
+    for j in ids:
+        for t in (f'/agent_{j}/pose', f'/agent_{j}/twist'):
+            others[t] = sorted(e.node_name for e in node.get_subscriptions_info_by_topic(t))
+    print(json.dumps({'subs': sorted(subs), 'subscribers': others}))
+''')
+
+
+def _env_of_host(ns: str, all_ns: list[str]) -> dict:
+    """The DDS environment of a node on namespace ``ns`` of a running `run --hosts` (as netns.Hosts.env)."""
+    def addr(n):
+        out = subprocess.run(['ip', '-n', n, '-4', '-o', 'addr', 'show', 'dev', 'eth0'], capture_output=True,
+                             text=True, check=True).stdout
+        return out.split('inet ')[1].split('/')[0]
+    peers = ';'.join(addr(n) for n in all_ns if n != ns and not n.endswith('-bridge'))
+    return {**os.environ, 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_STATIC_PEERS': peers,
+            'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4', 'PYTHONPATH': str(ROOT)}
+
+
+@needs_hosts
+def test_agent_1s_host_sees_only_its_own_state_and_sigterm_leaves_nothing(tmp_path):
+    config = write_config(tmp_path / 'long.yaml', duration=1000.0)
+    run = subprocess.Popen([*CLI, 'run', '--config', str(config), '--hosts', '--quiet'], cwd=ROOT,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                           env={**os.environ, 'TMPDIR': str(tmp_path)})   # its run directory: the start file
+    try:
+        deadline = time.monotonic() + 90
+        while not list(tmp_path.glob('geonn_run_*/start')):       # the plant steps once it exists
+            assert run.poll() is None, run.stderr.read()
+            assert time.monotonic() < deadline, 'the run did not start stepping'
+            time.sleep(0.1)
+        names = _ours(run.pid)
+        agent1 = next(n for n in names if n.endswith('-agent1'))
+        nodes = {n: subprocess.run(['ip', 'netns', 'pids', n], capture_output=True, text=True).stdout.split()
+                 for n in names}
+        assert len(nodes[agent1]) == 1 and all(nodes[n] for n in names if not n.endswith('-bridge'))
+        probe = subprocess.run(['ip', 'netns', 'exec', agent1, sys.executable, '-c', _PROBE,
+                                ','.join(map(str, IDS)), json.dumps(sorted(expected_subscriptions(1)))],
+                               capture_output=True, text=True, timeout=60, env=_env_of_host(agent1, names))
+        assert probe.returncode == 0, probe.stderr
+        seen = json.loads(probe.stdout)
+        assert set(seen['subs']) == expected_subscriptions(1), seen
+        for topic, subscribers in seen['subscribers'].items():
+            owner = topic.split('/')[1]
+            assert subscribers == [owner], f'{topic} is read by {subscribers} (agent 1\'s host: only agent_1)'
+        run.send_signal(signal.SIGTERM)
+        assert run.wait(30) == 130, run.stderr.read()
+        err = run.stderr.read()
+        assert 'interrupted by SIGTERM: every node stopped' in err and 'Traceback' not in err
+        pids = [p for ps in nodes.values() for p in ps]
+        assert not [p for p in pids if os.path.exists(f'/proc/{p}')], 'nodes left after SIGTERM'
+        assert not _ours(run.pid), 'namespaces left after SIGTERM'
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait(10)
+        netns.remove_leftovers()
+
