@@ -52,8 +52,7 @@ def run(args: list[str], timeout: float = 600) -> dict:
     res = subprocess.run([*CLI, 'run', *args, '--json', '--quiet'], capture_output=True, text=True, timeout=timeout,
                          cwd=ROOT, env={**os.environ, 'PYTHONPATH': str(ROOT)})
     if res.returncode not in (0, 3):
-        raise SystemExit(f'bench_hosts: geonn-ros run {" ".join(args)} exited {res.returncode}: '
-                         f'{res.stderr.strip().splitlines()[-1] if res.stderr.strip() else ""}')
+        raise SystemExit(f'bench_hosts: geonn-ros run {" ".join(args)} exited {res.returncode}:\n{res.stderr.strip()}')
     out = json.loads(res.stdout)
     out['exit'] = res.returncode
     return out
