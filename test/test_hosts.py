@@ -168,6 +168,56 @@ def test_hosts_without_root_is_one_line_and_exit_2(monkeypatch, capsys, tmp_path
         assert set(netns.list_namespaces()) == made
 
 
+_TALK = textwrap.dedent('''
+    import sys, time
+    from std_msgs.msg import Float64MultiArray
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from geonn_ros.ros.graph_watch import private_node
+    role, n = sys.argv[1], int(sys.argv[2])
+    context, node, executor = private_node(f'shm_{role}')
+    qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    end = time.monotonic() + 30
+    if role == 'pub':
+        pub = node.create_publisher(Float64MultiArray, '/geonn_shm_probe', qos)
+        while pub.get_subscription_count() == 0 and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        for k in range(n):
+            pub.publish(Float64MultiArray(data=[float(k)] * 13))
+            time.sleep(0.001)
+        pub.wait_for_all_acked()
+    else:
+        got = []
+        node.create_subscription(Float64MultiArray, '/geonn_shm_probe', got.append, qos)
+        while len(got) < n and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        print(len(got))
+''')
+
+
+@needs_hosts
+def test_two_nodes_on_one_host_talk_over_udp_not_shared_memory():
+    """Hosts.env keeps Fast DDS off /dev/shm even where it would take it (one host, same host id):
+    the samples go through lo. (Across hosts they go through eth0: the run test below.)"""
+    n = 300
+    with Hosts(['a']) as hosts:
+        env = {**hosts.env('a'), 'PYTHONPATH': str(ROOT)}
+        before = hosts['a'].counters()['lo']
+        sub = subprocess.Popen(hosts['a'].argv([sys.executable, '-c', _TALK, 'sub', str(n)]), env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            pub = subprocess.run(hosts['a'].argv([sys.executable, '-c', _TALK, 'pub', str(n)]), env=env,
+                                 capture_output=True, text=True, timeout=60)
+            out, err = sub.communicate(timeout=60)
+        finally:
+            if sub.poll() is None:
+                sub.kill()
+                sub.wait(10)
+        assert pub.returncode == 0 and sub.returncode == 0, pub.stderr + err
+        assert int(out) == n
+        lo = hosts['a'].counters()['lo']
+        assert lo['rx_packets'] - before['rx_packets'] >= n, 'the samples did not go over UDP (shared memory?)'
+
+
 # ---------------------------------------------------------------------------------------- run --hosts
 
 @needs_hosts
