@@ -276,7 +276,9 @@ _PROBE = textwrap.dedent('''
             subs = {t for t, _ in node.get_subscriber_names_and_types_by_node('agent_1', '/')}
         except Exception:
             continue
-        if want <= subs and all(node.count_subscribers(f'/agent_{j}/pose') for j in ids):
+        names = [e.node_name for j in ids for e in node.get_subscriptions_info_by_topic(f'/agent_{j}/pose')]
+        if want <= subs and all(node.count_subscribers(f'/agent_{j}/pose') for j in ids) \
+                and '_NODE_NAME_UNKNOWN_' not in names:       # node names come with discovery, later
             break
     others = {}
     for j in ids:
@@ -300,12 +302,13 @@ def _env_of_host(ns: str, all_ns: list[str]) -> dict:
 @needs_hosts
 def test_agent_1s_host_sees_only_its_own_state_and_sigterm_leaves_nothing(tmp_path):
     config = write_config(tmp_path / 'long.yaml', duration=1000.0)
-    run = subprocess.Popen([*CLI, 'run', '--config', str(config), '--hosts', '--quiet'], cwd=ROOT,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                           env={**os.environ, 'TMPDIR': str(tmp_path)})   # its run directory: the start file
+    logs = tmp_path / 'logs'
+    run = subprocess.Popen([*CLI, 'run', '--config', str(config), '--hosts', '--quiet', '--log-dir', str(logs)],
+                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
+        # the probe must come after the run's check for foreign nodes: wait for step 0 (the plant's log)
         deadline = time.monotonic() + 90
-        while not list(tmp_path.glob('geonn_run_*/start')):       # the plant steps once it exists
+        while not (logs / 'plant.err').exists() or 'graph up' not in (logs / 'plant.err').read_text(errors='replace'):
             assert run.poll() is None, run.stderr.read()
             assert time.monotonic() < deadline, 'the run did not start stepping'
             time.sleep(0.1)
