@@ -323,3 +323,14 @@ def test_diagnostic_rejections():
         ma.monitor_to_diagnostic_status('n', 'h', 4, '', {})
     with pytest.raises(ma.AdapterError, match='not a number'):
         ma.monitor_to_diagnostic_status('n', 'h', 0, '', {'x': 'abc'})
+
+
+def test_counts_round_trip_through_a_diagnostic_array():
+    counts = {'/agent_1/pose': 1, '/clock': 2, '/leader/accel': 0}
+    msg = ma.counts_to_diagnostic_array('geonn_ros/recorder/matched_publishers', 'recorder', 'matched', counts, 5)
+    assert ma.diagnostic_array_to_counts(msg, 'geonn_ros/recorder/matched_publishers') == counts
+    with pytest.raises(ma.AdapterError, match='no diagnostic status'):
+        ma.diagnostic_array_to_counts(msg, 'other')
+    msg.status[0].values[0].value = 'x'
+    with pytest.raises(ma.AdapterError, match='not an integer'):
+        ma.diagnostic_array_to_counts(msg, 'geonn_ros/recorder/matched_publishers')
