@@ -329,17 +329,6 @@ class ControlTiming:
                 'no_state_ticks': self.no_state, 'stale_state_ticks': self.stale_skipped}
 
 
-def read_epoch(path: str) -> int | None:
-    """The scenario time origin [ns, system clock] in the start file (one integer), None if not there
-    yet or not written completely; a file without one (lockstep's empty start file) is None too."""
-    try:
-        with open(path) as f:
-            text = f.read().strip()
-    except OSError:
-        return None
-    return int(text) if text.isdigit() else None
-
-
 def set_sched_priority(priority: int) -> str | None:
     """Run this process (all its threads; later ones inherit it) under SCHED_FIFO at ``priority``
     (1..99; 0: leave it as it is); the error text

@@ -111,12 +111,12 @@ def start_recorder(group, record: str, common: dict, run_info: dict) -> None:
 LEADER_TOPICS = topic_names.LEADER_TOPICS
 
 
-def start_agents(group, common, controller, realtime, ids, tmp: Path, epoch_file: Path | None = None,
-                 control_period: float | None = None, autostart: bool = True) -> None:
+def start_agents(group, common, controller, realtime, ids, tmp: Path, control_period: float | None = None,
+                 autostart: bool = True) -> None:
     for i in ids:
         extra = {}
         if realtime:                                       # the scenario's dt is the real-time control period
-            extra = {'control_period': float(control_period), 'epoch_file': str(epoch_file)}
+            extra = {'control_period': float(control_period), 'epoch_from_plant': True}
         group.start(topic_names.agent_node(i), node_argv('agent', {**common, 'id': i, 'controller': controller,
                                                       'realtime': realtime, 'autostart': autostart, **extra,
                                                       'metrics_out': str(tmp / f'agent_{i}.json')},
@@ -125,10 +125,12 @@ def start_agents(group, common, controller, realtime, ids, tmp: Path, epoch_file
 
 def graph_topics(ids, realtime: bool = False) -> dict[str, int]:
     """Topic -> publishers the recorder must have matched before the plant takes step 0 (no /clock in
-    real time)."""
+    real time; /plant/epoch instead)."""
     topics = {topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in LEADER_TOPICS}}
     if not realtime:
         topics[topic_names.CLOCK] = 1
+    else:
+        topics[topic_names.PLANT_EPOCH] = 1
     for i in ids:
         topics.update({t: 1 for t in topic_names.agent_topics(i)})
     return topics
@@ -448,8 +450,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
         with rec_group, new_group() as group:
             plant_params = {**common, 'realtime': realtime, 'summary_out': str(logs / 'plant.json'),
                             'autostart': False}
-            if realtime:                                   # the plant writes t = 0 there for leader and agents
-                plant_params.update(epoch_file=str(tmp / 'epoch'), publish_period=float(scenario.dt))
+            if realtime:                                   # the plant publishes t = 0 on /plant/epoch
+                plant_params.update(publish_period=float(scenario.dt))
             if record_path is not None:
                 start_recorder(rec_group, str(record_path), common,
                                {'controller': controller, 'realtime': realtime, 'agent_ids': list(ids),
@@ -458,9 +460,9 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             if record_path is not None:                    # the recorder reads every topic too
                 plant_params['extra_readers'] = leader_params['extra_readers'] = 1
             if realtime:
-                leader_params.update(realtime=True, epoch_file=str(tmp / 'epoch'), period=float(scenario.dt))
+                leader_params.update(realtime=True, epoch_from_plant=True, period=float(scenario.dt))
             group.start('leader', node_argv('leader', leader_params))
-            start_agents(group, common, controller, realtime, ids, logs, tmp / 'epoch', scenario.dt, autostart=False)
+            start_agents(group, common, controller, realtime, ids, logs, scenario.dt, autostart=False)
             group.start('plant', node_argv('plant', plant_params))
             # The plant also waits for the start file: every node of the run discovered by name,
             # and none that is not ours, before step 0.

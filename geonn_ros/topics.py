@@ -16,6 +16,9 @@ LEADER_TOPICS = (LEADER_POSE, LEADER_TWIST, LEADER_ACCEL)
 #: topic (one key per topic), republished when a count changes; what an orchestrator waits on
 RECORDER_STATUS = '/recorder/status'
 RECORDER_STATUS_NAME = 'geonn_ros/recorder/matched_publishers'   # the DiagnosticStatus name in it
+#: rosgraph_msgs/Clock, transient local, depth 1: real time only, the scenario's t = 0 [system
+#: clock], published once by the plant when the run starts; leader and agents follow it
+PLANT_EPOCH = '/plant/epoch'
 #: lifecycle_msgs/TransitionEvent: every managed node publishes ``/<node>/transition_event``
 TRANSITION_EVENT_SUFFIX = '/transition_event'
 

@@ -21,7 +21,6 @@ from geonn_ros.realtime import (
     Samples,
     TickStats,
     WrenchHold,
-    read_epoch,
     substeps,
 )
 from geonn_ros.scenario import load_scenario
@@ -582,15 +581,6 @@ def test_publish_grid_once_per_point_reached():
     assert due == [0, 5 * DT, 10 * DT, 15 * DT, 20 * DT, 25 * DT] and g.published == 6
     g2 = PublishGrid(5 * DT)
     assert g2.due(0) and g2.due(17 * DT) and not g2.due(19 * DT) and g2.due(20 * DT)   # a late tick: once
-
-
-def test_read_epoch(tmp_path):
-    p = tmp_path / 'epoch'
-    assert read_epoch(str(p)) is None                                      # not there yet
-    p.write_text('')
-    assert read_epoch(str(p)) is None                                      # lockstep's empty start file
-    p.write_text('1797166204037714387\n')
-    assert read_epoch(str(p)) == 1797166204037714387
 
 
 def test_agent_core_steps_its_controller_at_the_control_period(sc):

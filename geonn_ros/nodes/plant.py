@@ -21,7 +21,6 @@ The summary's ``degraded`` section counts what makes a run not a clean lockstep 
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 
@@ -43,6 +42,7 @@ from ..realtime import NS, PublishGrid, TickStats, WrenchHold, substeps
 from ..sim import Plant, step_count, step_time
 from .common import (
     LOCKSTEP_QOS,
+    STATUS_QOS,
     ManagedNode,
     declare,
     declare_scenario,
@@ -53,8 +53,8 @@ from .common import (
 )
 
 TRUTH_LAYOUT = topics.TRUTH_LAYOUT
-#: [ns] real time: the scenario's t = 0 lies this far after the plant writes it (the leader and the
-#: agents poll the epoch file on their timers)
+#: [ns] real time: the scenario's t = 0 lies this far after the plant publishes it on /plant/epoch
+#: (time for the message to reach the leader and the agents)
 EPOCH_LEAD_NS = 200_000_000
 
 
@@ -71,8 +71,6 @@ class PlantNode(ManagedNode):
                                           'period [s] (<= 1 ms)', 1e-5, 0.001, read_only=True)
         self.max_substep = declare(self, 'max_substep', 0.001, 'real time: longest RKMK4 substep [s]',
                                    1e-6, 0.001, read_only=True)
-        self.epoch_file = declare(self, 'epoch_file', '', 'real time: write the scenario\'s epoch [ns, system '
-                                  'clock] here when starting (the leader and agents read it)', read_only=True)
         self.publish_period = declare(self, 'publish_period', 0.005, 'real time: publish the states every '
                                       'this long [s] (default: the agents\' 200 Hz)', 1e-4, 10.0, read_only=True)
         self.lost_after = declare(self, 'lost_after', 3, 'lockstep: stop waiting for an agent after this many '
@@ -115,6 +113,7 @@ class PlantNode(ManagedNode):
     def configure(self):
         # real time: the nodes run on the system clock (stamps epoch + t); nothing needs /clock
         self.pub_clock = None if self.realtime else self.create_publisher(Clock, topics.CLOCK, LOCKSTEP_QOS)
+        self.pub_epoch = self.create_publisher(Clock, topics.PLANT_EPOCH, STATUS_QOS) if self.realtime else None
         self.pub_pose, self.pub_twist, self.pub_truth, self.sub_wrench = [], [], [], []
         for i in self.ids:
             self.pub_pose.append(self.create_publisher(PoseStamped, topics.agent_pose(i), LOCKSTEP_QOS))
@@ -172,13 +171,9 @@ class PlantNode(ManagedNode):
                 self.started = time.perf_counter()
                 self._check_publishers()
                 if self.realtime:
-                    # t = 0 a little from now, written for the leader and the agents (same host)
+                    # t = 0 a little from now, for the leader and the agents (latched: late joiners get it)
                     self.epoch = time.time_ns() + EPOCH_LEAD_NS
-                    if self.epoch_file:
-                        tmp = f'{self.epoch_file}.tmp'
-                        with open(tmp, 'w') as f:
-                            f.write(f'{self.epoch}\n')
-                        os.replace(tmp, self.epoch_file)
+                    self.pub_epoch.publish(ma.ns_to_clock(self.epoch))
                     self._steady_at_epoch = time.monotonic_ns() - (time.time_ns() - self.epoch)
                     self._rt_timer = self.create_timer(self.integration_period, self._realtime_tick,
                                                        clock=RclClock(clock_type=ClockType.STEADY_TIME))

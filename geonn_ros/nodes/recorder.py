@@ -141,7 +141,10 @@ class RecorderNode(ManagedNode):
         self.matched: dict[str, int] = {}
 
     def configure(self):
-        for topic, type_name in known_topics(self.scenario.agent_ids).items():
+        known = known_topics(self.scenario.agent_ids)
+        if self.realtime:
+            known[topic_names.PLANT_EPOCH] = CLOCK_TYPE      # the run's t = 0, once
+        for topic, type_name in known.items():
             self._subscribe(topic, type_name, Qos())
         self._discover()
         self.create_timer(self.discovery_period, self._discover)
@@ -163,7 +166,7 @@ class RecorderNode(ManagedNode):
                          reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
         self.counts[topic] = 0
-        sub = self.create_subscription(cls, topic, self._callback(topic, type_name == CLOCK_TYPE), qos, raw=True)
+        sub = self.create_subscription(cls, topic, self._callback(topic, topic == topic_names.CLOCK), qos, raw=True)
         self.subs[topic] = (sub, type_name)
 
     def _publish_status(self) -> None:
