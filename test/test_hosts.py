@@ -22,6 +22,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import pytest
@@ -339,3 +340,101 @@ def test_agent_1s_host_sees_only_its_own_state_and_sigterm_leaves_nothing(tmp_pa
             run.wait(10)
         netns.remove_leftovers()
 
+
+
+# ---------------------------------------------------------------------------------------- faults across hosts
+
+def _late_in_recording(path, ids, dt_ns: int) -> dict[int, int]:
+    """Agent id -> its wrenches the recorder received after the /clock of a stamp two steps later
+    (the plant had gone on without them: a lockstep plant publishes /clock t_{k+2} only after every
+    wrench of t_{k+1}, so this never counts an answered step, whatever the hosts' ordering)."""
+    from geonn_ros.bag import open_bag
+    from geonn_ros.bag.common import cdr_leading_stamp_ns
+    reader, _ = open_bag(str(path))
+    try:
+        clock, late = -1, {i: 0 for i in ids}
+        for m in sorted(reader.messages(['/clock', *(f'/agent_{i}/wrench' for i in ids)]),
+                        key=lambda m: m.log_time_ns):
+            t = cdr_leading_stamp_ns(m.data)
+            if m.topic == '/clock':
+                clock = max(clock, t)
+            elif t < clock - dt_ns:
+                late[int(m.topic.split('/')[1][len('agent_'):])] += 1
+        return late
+    finally:
+        reader.close()
+
+
+@needs_hosts
+def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(tmp_path):
+    """agent 2's veth down for 1 s wall at sim t >= 0.3 s of a 1.5 s lockstep run (wrench_timeout
+    0.2 s, lost_after 3). PD controller: with the NN controller the 0.4 s of free fall that the
+    outage costs drives agent 2 to a non-finite state after it rejoins (measured; the run then
+    fails with exit 1, a property of the controller, not of the transport)."""
+    from geonn_ros import cli
+    from geonn_ros.recording import open_recording
+    from geonn_ros.run import describe_degradation, run_graph
+    from geonn_ros.scenario import scenario_from_args
+    config = write_config(tmp_path / 'outage.yaml', settle_time=0.1, duration=1.5)
+    args = cli.build_parser().parse_args(['run', '--config', str(config)])
+    args.agents = None
+    scenario = scenario_from_args(args)
+    logs, rec = tmp_path / 'logs', tmp_path / 'outage.mcap'
+    ev: dict = {}
+    timers = []
+
+    def progress(state):
+        if state.get('sim_t') is not None and state['sim_t'] >= 0.3 and 'down' not in ev:
+            ns = netns.live_namespace('agent2')
+            netns.set_namespace_link(ns, False)
+            ev.update(down=time.monotonic(), down_wall=time.time(), down_sim=state['sim_t'])
+
+            def up():
+                netns.set_namespace_link(ns, True)
+                ev.update(up=time.monotonic(), up_wall=time.time())
+            timers.append(threading.Timer(1.0, up))
+            timers[-1].start()
+    try:
+        summary = run_graph(scenario, str(config), controller='pd', record=str(rec), log_dir=str(logs), timeout=150,
+                            overrides={'wrench_timeout': 0.2, 'lost_after': 3}, progress=progress, hosts=True)
+    finally:
+        for t in timers:
+            t.join(5)
+        netns.remove_leftovers()
+    assert not _ours(os.getpid()), 'namespaces left'
+    assert 'down' in ev and 'up' in ev, f'the link was not cut/restored: {ev}'
+    outage = ev['up'] - ev['down']
+    assert 0.95 <= outage <= 1.5, outage
+    steps = 1500
+    assert summary['steps'] == steps and not summary['failed'] and not summary['diverged_agents'], summary
+    missed = {a['id']: a['missed_steps'] for a in summary['agents']}
+    assert missed[1] == missed[3] == 0 and missed[2] > 3, missed           # > lost_after: it was given up on
+    assert missed[2] < steps - round(ev['down_sim'] * 1000), missed       # it answered again before the end
+    deg = summary['degraded']                                              # exit 3 in `geonn-ros run`
+    assert deg['zero_wrench_steps'] == {'2': missed[2]} and deg['lost_agents'] == {'2': True}, deg
+    assert set(deg) <= {'zero_wrench_steps', 'late_wrenches', 'lost_agents'}, deg
+    assert 'agent' in describe_degradation(deg)
+    plant_log = (logs / 'plant.err').read_text()
+    assert 'agent_2: 3 wrench timeouts in a row' in plant_log and 'agent_2 answers again' in plant_log, plant_log
+    back = float(plant_log.split('agent_2 answers again')[0].rsplit('[INFO] [', 1)[1].split(']')[0])
+    assert back > ev['up_wall'], (back, ev)                                # rejoined after the link came back
+    for a in summary['agents']:
+        assert a['bad_input_steps'] == 0 and a['diverged'] is False
+    # The recording: every topic complete; nothing was lost on the wire (reliable history carried
+    # agent 2's backlog once the link was up: it answered every stamp, late); what was lost is the
+    # plant's: its late wrenches, which the recording shows as such, for agent 2 only.
+    recording = open_recording(str(rec))
+    try:
+        counts = recording.counts
+    finally:
+        recording.close()
+    for i in IDS:
+        published = json.loads((logs / f'agent_{i}.json').read_text())['published']
+        for topic in (f'/agent_{i}/pose', f'/agent_{i}/twist', '/clock'):
+            assert counts[topic] == steps, (topic, counts)
+        assert counts[f'/agent_{i}/wrench'] == published[f'/agent_{i}/wrench'] == steps, (i, counts, published)
+    late = _late_in_recording(rec, IDS, 1_000_000)
+    assert late[1] == late[3] == 0 and missed[2] - 5 <= late[2] <= missed[2], (late, missed)
+    print(f'\nlink down {outage:.3f} s wall from sim t={ev["down_sim"]:.3f} s; missed {missed}; rejoined '
+          f'{back - ev["up_wall"]:.3f} s after link up; late wrenches in the recording {late}; '
+          f'run {summary["wall_s"]} s')

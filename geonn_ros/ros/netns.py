@@ -40,7 +40,8 @@ from dataclasses import dataclass
 
 from .launcher import ProcessGroup
 
-__all__ = ['DDS_KEYS', 'Host', 'HostProcessGroup', 'Hosts', 'HostsError', 'free_subnet', 'remove_leftovers',
+__all__ = ['DDS_KEYS', 'Host', 'HostProcessGroup', 'Hosts', 'HostsError', 'free_subnet', 'live_namespace',
+           'remove_leftovers', 'set_namespace_link',
            'RunHosts', 'run_host_of', 'run_host_names', 'temporary_environ', 'unavailable']
 
 PREFIX = 'geonn-hosts-'
@@ -410,3 +411,18 @@ class RunHosts(Hosts):
                 entry[ifname] = {k: a[k] - b.get(k, 0) for k in a}
             out[host.name] = entry
         return out
+
+
+def live_namespace(host: str, pid: int | None = None) -> str:
+    """The namespace of ``host`` made by process ``pid`` (default: this one), e.g. of a running
+    `run --hosts`; HostsError if there is none or more than one (several Hosts of that process)."""
+    pid = os.getpid() if pid is None else pid
+    found = [ns for ns in list_namespaces() if ns.startswith(f'{PREFIX}{pid}-') and ns.endswith(f'-{host}')]
+    if len(found) != 1:
+        raise HostsError(f'{len(found)} namespaces of host {host!r} made by pid {pid}, expected one')
+    return found[0]
+
+
+def set_namespace_link(netns: str, up: bool) -> None:
+    """Cut (``up=False``) or restore the link to the bridge of the host in namespace ``netns`` (as Host.set_link)."""
+    _ip('-n', netns, 'link', 'set', HOST_IFNAME, 'up' if up else 'down')
