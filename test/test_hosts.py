@@ -344,27 +344,6 @@ def test_agent_1s_host_sees_only_its_own_state_and_sigterm_leaves_nothing(tmp_pa
 
 # ---------------------------------------------------------------------------------------- faults across hosts
 
-def _late_in_recording(path, ids, dt_ns: int) -> dict[int, int]:
-    """Agent id -> its wrenches the recorder received after the /clock of a stamp two steps later
-    (the plant had gone on without them: a lockstep plant publishes /clock t_{k+2} only after every
-    wrench of t_{k+1}, so this never counts an answered step, whatever the hosts' ordering)."""
-    from geonn_ros.bag import open_bag
-    from geonn_ros.bag.common import cdr_leading_stamp_ns
-    reader, _ = open_bag(str(path))
-    try:
-        clock, late = -1, {i: 0 for i in ids}
-        for m in sorted(reader.messages(['/clock', *(f'/agent_{i}/wrench' for i in ids)]),
-                        key=lambda m: m.log_time_ns):
-            t = cdr_leading_stamp_ns(m.data)
-            if m.topic == '/clock':
-                clock = max(clock, t)
-            elif t < clock - dt_ns:
-                late[int(m.topic.split('/')[1][len('agent_'):])] += 1
-        return late
-    finally:
-        reader.close()
-
-
 @needs_hosts
 def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(tmp_path):
     """agent 2's veth down for 1 s wall at sim t >= 0.3 s of a 1.5 s lockstep run (wrench_timeout
@@ -422,7 +401,9 @@ def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(t
         assert a['bad_input_steps'] == 0 and a['diverged'] is False
     # The recording: every topic complete; nothing was lost on the wire (reliable history carried
     # agent 2's backlog once the link was up: it answered every stamp, late); what was lost is the
-    # plant's: its late wrenches, which the recording shows as such, for agent 2 only.
+    # plant's (zero applied for its late wrenches), counted in the plant's summary above. (The
+    # recorder's receive order is no measure of lateness across hosts: a wrench of an agent that
+    # was never late was recorded after a later /clock in 588 of 1500 steps in one run.)
     recording = open_recording(str(rec))
     try:
         counts = recording.counts
@@ -433,8 +414,6 @@ def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(t
         for topic in (f'/agent_{i}/pose', f'/agent_{i}/twist', '/clock'):
             assert counts[topic] == steps, (topic, counts)
         assert counts[f'/agent_{i}/wrench'] == published[f'/agent_{i}/wrench'] == steps, (i, counts, published)
-    late = _late_in_recording(rec, IDS, 1_000_000)
-    assert late[1] == late[3] == 0 and missed[2] - 5 <= late[2] <= missed[2], (late, missed)
     print(f'\nlink down {outage:.3f} s wall from sim t={ev["down_sim"]:.3f} s; missed {missed}; rejoined '
-          f'{back - ev["up_wall"]:.3f} s after link up; late wrenches in the recording {late}; '
+          f'{back - ev["up_wall"]:.3f} s after link up; '
           f'run {summary["wall_s"]} s')
