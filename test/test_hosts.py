@@ -8,7 +8,9 @@
   counters show every topic's samples on the veth links (UDPv4 only, no shared memory);
 - agent 1's host: agent_1 subscribes to its own state only, no other agent's state topic has a
   subscriber there; SIGTERM ends the run with 130, no node and no namespace left behind;
-- without root: `run --hosts` is one line and exit 2.
+- without root: `run --hosts` is one line and exit 2;
+- faults across hosts: an agent's link down for 1 s (the plant applies zero, the agent rejoins);
+  a rogue host publishing garbage poses for agent 1 (rejected, the others equal `sim`).
 
 Needs root and iproute2; otherwise every test here skips with one line.
 """
@@ -417,3 +419,82 @@ def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(t
     print(f'\nlink down {outage:.3f} s wall from sim t={ev["down_sim"]:.3f} s; missed {missed}; rejoined '
           f'{back - ev["up_wall"]:.3f} s after link up; '
           f'run {summary["wall_s"]} s')
+
+
+_ROGUE = textwrap.dedent('''
+    # a host of its own in the run's domain: on /clock(t_k), for k in [100, 300) every 10 steps, it
+    # publishes a garbage pose for agent 1 stamped 20 steps ahead (NaN position up to k = 200, then a
+    # quaternion of norm 2), so it arrives before the plant's own pose of that step
+    import sys, time
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rosgraph_msgs.msg import Clock
+    from geonn_ros.nodes.common import LOCKSTEP_QOS
+    rclpy.init()
+    node = rclpy.create_node('rogue', enable_rosout=False)
+    pub = node.create_publisher(PoseStamped, '/agent_1/pose', LOCKSTEP_QOS)
+    sent = []
+    def on_clock(msg):
+        k = (msg.clock.sec * 10**9 + msg.clock.nanosec) // 10**6
+        if 100 <= k < 300 and k % 10 == 0 and k not in sent:
+            m = PoseStamped()
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod((k + 20) * 10**6, 10**9)
+            if k < 200:
+                m.pose.position.x = float('nan'); m.pose.orientation.w = 1.0
+            else:
+                m.pose.orientation.w = 2.0
+            pub.publish(m)
+            sent.append(k)
+    node.create_subscription(Clock, '/clock', on_clock, LOCKSTEP_QOS)
+    end = time.monotonic() + float(sys.argv[1])
+    while rclpy.ok() and time.monotonic() < end and len(sent) < 20:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    pub.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
+    print(len(sent))
+''')
+
+
+@needs_hosts
+def test_a_host_publishing_garbage_poses_for_agent_1_is_rejected_and_the_others_are_untouched(tmp_path):
+    """A rogue host joins the domain and sends NaN / non-unit-quaternion poses on /agent_1/pose:
+    agent 1 logs an ERROR and answers those steps with a zero wrench (no NaN reaches the plant),
+    flags the second publisher; agents 2 and 3 equal `sim` exactly."""
+    from geonn_ros.run import node_argv
+
+    config = write_config(tmp_path / 'rogue.yaml', settle_time=0.1, duration=0.6)
+    sim = subprocess.run([*CLI, 'sim', '--config', str(config), '--json'], capture_output=True, text=True,
+                         timeout=120, cwd=ROOT)
+    assert sim.returncode == 0, sim.stderr
+    ref = {a['id']: a for a in json.loads(sim.stdout)['agents']}
+    common = {'config': str(config)}
+    names = [netns.GROUND, *(f'agent{i}' for i in IDS), 'rogue']
+    with Hosts(names) as hosts:
+        env = dict(os.environ)                                   # the session's leased ROS_DOMAIN_ID
+        place = lambda child: 'rogue' if child == 'rogue' else netns.run_host_of(child)    # noqa: E731
+        with netns.HostProcessGroup(hosts, place, env=env, log_dir=tmp_path / 'logs') as group:
+            group.start('rogue', [sys.executable, '-c', _ROGUE, '60'], stdout='pipe')
+            group.start('leader', node_argv('leader', common))
+            for i in IDS:
+                group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i, 'metrics_out':
+                                                              str(tmp_path / f'agent_{i}.json')},
+                                                    remap_name=f'agent_{i}'))
+            group.start('plant', node_argv('plant', {**common, 'summary_out': str(tmp_path / 'plant.json')}))
+            assert group.wait_for('plant', timeout=120.0)['plant'] == 0
+            out, _ = group['rogue'].communicate(timeout=30)
+            codes = group.stop()
+        logs = {n: '\n'.join(p.read_text(errors='replace') for p in (c.stdout_path, c.stderr_path)
+                             if p and p.exists()) for n, c in group.children.items()}
+    assert int(out.decode().split()[-1]) == 20, logs['rogue']
+    assert all(rc == 0 for n, rc in codes.items() if n != 'rogue'), codes
+    plant = json.loads((tmp_path / 'plant.json').read_text())
+    assert plant['steps'] == 600 and plant['missed_steps'] == {'1': 0, '2': 0, '3': 0}, plant
+    assert plant['rejected_wrenches'] == {'1': 0, '2': 0, '3': 0}, plant      # no NaN wrench ever
+    a1 = json.loads((tmp_path / 'agent_1.json').read_text())
+    assert a1['bad_input_steps'] >= 15 and a1['degraded']['duplicate_publishers'] == ['/agent_1/pose'], a1
+    assert a1['degraded']['rejected_stamps']['duplicate'] >= 15, a1        # the plant's own pose came second
+    assert 'bad input' in logs['agent_1'] and 'Traceback' not in logs['agent_1'], logs['agent_1']
+    for i in (2, 3):
+        a = json.loads((tmp_path / f'agent_{i}.json').read_text())
+        assert a['bad_input_steps'] == 0 and not a['degraded']['duplicate_publishers'], a
+        for key in METRICS:
+            assert a[key] == ref[i][key], (i, key)
