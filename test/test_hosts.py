@@ -247,8 +247,8 @@ def test_run_across_hosts_equals_sim_and_every_topic_crosses_a_link(tmp_path):
     verify = subprocess.run([*CLI, 'verify', str(rec)], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert verify.returncode == 0, verify.stdout + verify.stderr
     # Every topic has its publisher and its subscribers on different hosts (the layout), and each
-    # host's samples show on its veth: per step an agent host receives its pose and twist, the
-    # leader's pose, twist and accel and /clock (>= 6 datagrams) and sends its wrench; the
+    # host's samples show on its veth: per step an agent host receives its pose and twist and the
+    # leader's pose, twist and accel (>= 5 datagrams; agents take no /clock) and sends its wrench; the
     # recorder's host receives every message of every topic. Nothing of that goes over lo.
     h = out['hosts']
     assert set(h) == {'ground', 'recorder', *(f'agent{i}' for i in IDS)}
@@ -257,7 +257,7 @@ def test_run_across_hosts_equals_sim_and_every_topic_crosses_a_link(tmp_path):
     for i in IDS:
         link, lo = h[f'agent{i}']['eth0'], h[f'agent{i}']['lo']
         assert h[f'agent{i}']['nodes'] == [f'agent_{i}']
-        assert link['rx_packets'] >= 6 * steps and link['tx_packets'] >= steps, (i, link)
+        assert link['rx_packets'] >= 5 * steps and link['tx_packets'] >= steps, (i, link)
         assert lo['rx_packets'] < steps / 10, (i, lo)
     rec_link = h['recorder']['eth0']
     # 3 agents x (pose, twist, wrench) + the leader's pose, twist, accel + /clock, every step
