@@ -43,6 +43,7 @@ from .common import (
     STATUS_QOS,
     ManagedNode,
     NodeConfigError,
+    Throttle,
     declare,
     declare_scenario,
     declare_sched_priority,
@@ -93,7 +94,7 @@ class AgentNode(ManagedNode):
         name = f'agent_{self.id}'
         self.frame = name
         self._waiting = (None, 0.0)                       # (pending stamp, since) for the watchdog
-        self._last_log = {}                               # throttle key -> monotonic time
+        self._throttle = Throttle()
         self.duplicate_publishers = []
         self.input_topics = [topics.agent_pose(self.id), topics.agent_twist(self.id), *topics.LEADER_TOPICS]
         self.published = dict.fromkeys((topics.agent_wrench(self.id), topics.agent_monitor(self.id),
@@ -234,9 +235,8 @@ class AgentNode(ManagedNode):
         return {k: v for k, v in self._rt_timing.items() if k != '_at'}
 
     def _log(self, key, text, warn=False):
-        now = time.monotonic()
-        if now - self._last_log.get(key, -float('inf')) >= 1.0:   # throttled here: rclpy's throttle_duration_sec
-            self._last_log[key] = now                               # inspects the caller's frame (~2 ms a call)
+        """At most once a second per key (:class:`~geonn_ros.nodes.common.Throttle`)."""
+        if self._throttle.due(key):
             if warn:                                                # one call site per severity (rclpy requires it)
                 self.get_logger().warning(text)
             else:

@@ -71,6 +71,23 @@ class NodeConfigError(ConfigError):
     pass
 
 
+class Throttle:
+    """At most one log line per key and ``period_s`` (rclpy's ``throttle_duration_sec`` inspects the
+    caller's frame: ~2 ms a call, too slow for a per-message path)."""
+
+    def __init__(self, period_s: float = 1.0):
+        self.period_s = float(period_s)
+        self._last: dict = {}
+
+    def due(self, key) -> bool:
+        """True (and the key's clock restarted) if ``key`` was not logged within the period."""
+        now = time.monotonic()
+        if now - self._last.get(key, -math.inf) >= self.period_s:
+            self._last[key] = now
+            return True
+        return False
+
+
 class ManagedNode(LifecycleNode):
     """A node of the graph as a ROS 2 managed (lifecycle) node.
 

@@ -27,6 +27,7 @@ from .common import (
     LOCKSTEP_QOS,
     STATUS_QOS,
     ManagedNode,
+    Throttle,
     declare,
     declare_scenario,
     declare_sched_priority,
@@ -55,7 +56,7 @@ class LeaderNode(ManagedNode):
         warm.advance(0.0, self.scenario.dt)
         self.dt_ns = self.scenario.dt_ns
         self.schedule = LeaderSchedule(self.dt_ns, self.lead_steps, max_jump=LOCKSTEP_QOS.depth)
-        self._last_log = -float('inf')
+        self._throttle = Throttle()
         self._pose, self._twist, self._accel = PoseStamped(), TwistStamped(), AccelStamped()
         # Step 0 waits until every agent's reader has matched each of the leader's writers: the
         # plant sees the agents in the graph before each pair has matched, and a state sent before
@@ -136,8 +137,7 @@ class LeaderNode(ManagedNode):
             return                                        # configured, not active: in the graph, not acting
         self._pending.extend(self.schedule.due(ma.clock_to_ns(msg)))
         self._flush()
-        if self.schedule.rejection is not None and time.monotonic() - self._last_log >= 1.0:
-            self._last_log = time.monotonic()
+        if self.schedule.rejection is not None and self._throttle.due('clock'):
             self.get_logger().warning(f'{self.schedule.rejection} ({self.schedule.rejected} so far)')
 
     def _flush(self) -> None:

@@ -44,6 +44,7 @@ from .common import (
     LOCKSTEP_QOS,
     STATUS_QOS,
     ManagedNode,
+    Throttle,
     declare,
     declare_scenario,
     declare_sched_priority,
@@ -101,7 +102,7 @@ class PlantNode(ManagedNode):
         else:
             self.barrier = WrenchBarrier(self.ids, self.wrench_timeout, self.lost_after)
         self.duplicate_publishers = []
-        self._last_log = {}
+        self._throttle = Throttle()
         self.done_future = Future()
         self.started = None
         self._paused = False
@@ -235,10 +236,8 @@ class PlantNode(ManagedNode):
         return cb
 
     def _log(self, key, text, level=1):
-        """Throttled per key (1 s); rclpy's throttle_duration_sec inspects the caller's frame (~2 ms a call)."""
-        now = time.monotonic()
-        if now - self._last_log.get(key, -float('inf')) >= 1.0:
-            self._last_log[key] = now
+        """At most once a second per key (:class:`~geonn_ros.nodes.common.Throttle`)."""
+        if self._throttle.due(key):
             if level == OK:                               # one call site per severity (rclpy requires it)
                 self.get_logger().info(text)
             else:
