@@ -28,6 +28,12 @@ import numpy as np
 
 NS = 1_000_000_000
 
+#: real-time counts that are timing, not faults: they never make a run degraded (a late wrench
+#: was overtaken by a newer one, a deadline missed by a control tick, a half-received state
+#: dropped, zero applied before an agent's first wrench, a plant tick that came late)
+TIMING_NOT_DEGRADATION = ('late_wrenches', 'missed_deadlines', 'dropped_steps', 'zero_before_first_wrench',
+                          'plant_stalls')
+
 
 def substeps(elapsed_ns: int, max_substep_ns: int) -> tuple[int, int]:
     """(n, h_ns): integrate ``elapsed_ns`` exactly in n equal substeps of at most ``max_substep_ns``.

@@ -41,6 +41,7 @@ from pathlib import Path
 
 from . import topics as topic_names
 from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK
+from .realtime import TIMING_NOT_DEGRADATION
 from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_env
 
 NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.agent',
@@ -54,7 +55,6 @@ PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check 
 CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt'}
 #: not degraded in --realtime: timing, not faults (a wrench overtaken by a newer one, a late control
 #: tick, a half-received state overtaken by a newer one)
-REALTIME_TIMING = ('late_wrenches', 'missed_deadlines', 'dropped_steps', 'zero_before_first_wrench')
 
 
 
@@ -299,7 +299,7 @@ def degradation(plant: dict, agents: list[dict], duplicate_publishers: dict, rea
     out: dict[str, dict] = {}
 
     def add(kind, name, n):
-        if realtime and kind in REALTIME_TIMING:
+        if realtime and kind in TIMING_NOT_DEGRADATION:
             return
         if n is True or (isinstance(n, (int, float)) and not isinstance(n, bool) and n > 0):
             entry = out.setdefault(kind, {})

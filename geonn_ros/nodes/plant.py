@@ -38,7 +38,7 @@ from .. import topics
 from ..errors import EXIT_FAILURE
 from ..lockstep import OK, WrenchBarrier
 from ..model import step_rkmk4
-from ..realtime import NS, PublishGrid, TickStats, WrenchHold, substeps
+from ..realtime import NS, TIMING_NOT_DEGRADATION, PublishGrid, TickStats, WrenchHold, substeps
 from ..sim import Plant, step_count, step_time
 from .common import (
     LOCKSTEP_QOS,
@@ -373,13 +373,13 @@ class PlantNode(ManagedNode):
         published = {topics.agent_pose(i): n_pub for i in self.ids}
         published.update({topics.agent_twist(i): n_pub for i in self.ids})
         published.update({topics.plant_truth(i): (n_pub + self.truth_every - 1) // self.truth_every for i in self.ids})
-        timing_keys = ('late_wrenches', 'zero_before_first_wrench', 'wrenches_received', 'plant_stalls')
+        not_faults = (*TIMING_NOT_DEGRADATION, 'wrenches_received')
         return {'mode': 'realtime', 'steps': n_pub, 'steps_planned': self.n_steps, 'sim_s': sim_s, 'wall_s': wall,
                 'realtime_factor': sim_s / wall if wall > 0 else None, 'achieved_rate_hz': timing['publish_rate_hz'],
                 'missed_steps': c['zero_wrench_ticks'], 'timing': timing, 'published': published,
                 'wrenches': c, 'diverged': [int(i) for i in getattr(self, 'diverged', [])],
                 'rejected_wrenches': c['rejected_wrenches'],
-                'degraded': {**{k: v for k, v in c.items() if k not in timing_keys},
+                'degraded': {**{k: v for k, v in c.items() if k not in not_faults},
                              'duplicate_publishers': list(self.duplicate_publishers)}}
 
     def finish(self):
