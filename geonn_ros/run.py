@@ -57,7 +57,6 @@ CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt'}
 #: tick, a half-received state overtaken by a newer one)
 
 
-
 class RunRefused(Exception):
     """Bad input, or a domain that is not this run's own: one line, exit 2; nothing was run."""
 
@@ -108,9 +107,6 @@ def start_recorder(group, record: str, common: dict, run_info: dict) -> None:
                                                    'autostart': False}))
 
 
-LEADER_TOPICS = topic_names.LEADER_TOPICS
-
-
 def start_agents(group, common, controller, realtime, ids, tmp: Path, control_period: float | None = None,
                  autostart: bool = True) -> None:
     for i in ids:
@@ -126,7 +122,7 @@ def start_agents(group, common, controller, realtime, ids, tmp: Path, control_pe
 def graph_topics(ids, realtime: bool = False) -> dict[str, int]:
     """Topic -> publishers the recorder must have matched before the plant takes step 0 (no /clock in
     real time; /plant/epoch instead)."""
-    topics = {topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in LEADER_TOPICS}}
+    topics = {topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in topic_names.LEADER_TOPICS}}
     if not realtime:
         topics[topic_names.CLOCK] = 1
     else:

@@ -36,7 +36,6 @@ from .recording import (  # noqa: F401 - iter_steps, open_recording, Step: re-ex
     open_recording,
 )
 
-LEADER_TOPICS = topic_names.LEADER_TOPICS
 EXIT_MISMATCH = EXIT_FAILURE                      # a recomputed wrench differs from the recorded one
 #: Steps at the very end without a wrench that are put down to the recording ending (a recorder
 #: stopped or killed between an agent's inputs and its answer); more than this is an agent that
@@ -95,7 +94,7 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
         raise RecordingError(f'{rec.path}: recorded with --realtime; verify needs a lockstep recording '
                              '(real-time agents act on the latest leader state, which the bag does not pin down)')
     ids = rec.agent_ids
-    rec.need(LEADER_TOPICS, 'verify')
+    rec.need(topic_names.LEADER_TOPICS, 'verify')
     rec.need([topic_names.agent(i, k) for i in ids for k in ('pose', 'twist', 'wrench')], 'verify')
     sc = rec.scenario
     # the agent node's step (no metrics); check_finite=False as there: msg_adapters decoded every value

@@ -36,7 +36,7 @@ import msg_adapters as ma
 from msg_adapters import cdr
 
 from .. import topics
-from ..lockstep import ERROR, MONITOR_LAYOUT, STREAMS, AgentCore, AgentSync  # noqa: F401 - MONITOR_LAYOUT re-exported
+from ..lockstep import ERROR, STREAMS, AgentCore, AgentSync
 from ..realtime import NS, ControlTiming
 from .common import (
     LOCKSTEP_QOS,

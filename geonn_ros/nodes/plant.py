@@ -53,7 +53,6 @@ from .common import (
     run_node,
 )
 
-TRUTH_LAYOUT = topics.TRUTH_LAYOUT
 #: [ns] real time: the scenario's t = 0 lies this far after the plant publishes it on /plant/epoch
 #: (time for the message to reach the leader and the agents)
 EPOCH_LEAD_NS = 200_000_000
