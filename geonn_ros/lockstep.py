@@ -358,10 +358,15 @@ class WrenchBarrier:
     the plant produced steps for it).
     """
 
-    def __init__(self, ids, timeout: float, lost_after: int):
+    def __init__(self, ids, timeout: float, lost_after: int, first_timeout: float | None = None):
         self.ids = list(ids)
         n = len(self.ids)
         self.timeout = float(timeout)
+        # step 0 may wait longer: a writer can see its reader matched before the reader has
+        # matched the writer, and then the first sample arrives only with the reliable repair
+        # (Fast DDS's heartbeat period is 3 s); seen across hosts under load
+        self.first_timeout = self.timeout if first_timeout is None else max(self.timeout, float(first_timeout))
+        self.closed_steps = 0
         self.lost_after = int(lost_after)
         self.u = np.zeros((n, 6))
         self.got = np.zeros(n, bool)
@@ -415,9 +420,10 @@ class WrenchBarrier:
         return bool((self.got | self.lost).all())
 
     def timed_out(self, now: float) -> bool:
-        if self.opened is None or now - self.opened <= self.timeout:
+        timeout = self.first_timeout if self.closed_steps == 0 else self.timeout
+        if self.opened is None or now - self.opened <= timeout:
             return False
-        if any(not self.got[idx] and not self.lost[idx] and now - self.progress[idx] <= self.timeout
+        if any(not self.got[idx] and not self.lost[idx] and now - self.progress[idx] <= timeout
                for idx in range(len(self.ids))):
             return False                             # still catching up: answers keep coming
         for idx, i in enumerate(self.ids):
@@ -440,6 +446,7 @@ class WrenchBarrier:
                 self.zero_wrench_steps[idx] += 1
                 self.u[idx] = 0.0
         self.opened = None
+        self.closed_steps += 1
         return self.u
 
     def counts(self) -> dict:

@@ -24,7 +24,6 @@ import socket
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 
 import pytest
@@ -346,23 +345,19 @@ def test_agent_1s_host_sees_only_its_own_state_and_sigterm_leaves_nothing(tmp_pa
 
 # ---------------------------------------------------------------------------------------- faults across hosts
 
-@needs_hosts
-def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(tmp_path):
-    """agent 2's veth down for 1 s wall at sim t >= 0.3 s of a 1.5 s lockstep run (wrench_timeout
-    0.2 s, lost_after 3). PD controller: with the NN controller the 0.4 s of free fall that the
-    outage costs drives agent 2 to a non-finite state after it rejoins (measured; the run then
-    fails with exit 1, a property of the controller, not of the transport)."""
+_OUTAGE = textwrap.dedent('''
+    # one `run --hosts --record` (PD agents) whose progress callback takes agent 2's link down for
+    # 1 s once the run is past sim t = 0.3 s; prints {summary, ev, pid} as one JSON line
+    import json, os, sys, threading, time
     from geonn_ros import cli
-    from geonn_ros.recording import open_recording
-    from geonn_ros.run import describe_degradation, run_graph
+    from geonn_ros.ros import netns
+    from geonn_ros.run import run_graph
     from geonn_ros.scenario import scenario_from_args
-    config = write_config(tmp_path / 'outage.yaml', settle_time=0.1, duration=1.5)
-    args = cli.build_parser().parse_args(['run', '--config', str(config)])
+    config, logs, rec = sys.argv[1:4]
+    args = cli.build_parser().parse_args(['run', '--config', config])
     args.agents = None
     scenario = scenario_from_args(args)
-    logs, rec = tmp_path / 'logs', tmp_path / 'outage.mcap'
-    ev: dict = {}
-    timers = []
+    ev, timers = {}, []
 
     def progress(state):
         if state.get('sim_t') is not None and state['sim_t'] >= 0.3 and 'down' not in ev:
@@ -376,13 +371,34 @@ def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(t
             timers.append(threading.Timer(1.0, up))
             timers[-1].start()
     try:
-        summary = run_graph(scenario, str(config), controller='pd', record=str(rec), log_dir=str(logs), timeout=150,
+        summary = run_graph(scenario, config, controller='pd', record=rec, log_dir=logs, timeout=150,
                             overrides={'wrench_timeout': 0.2, 'lost_after': 3}, progress=progress, hosts=True)
     finally:
         for t in timers:
             t.join(5)
         netns.remove_leftovers()
-    assert not _ours(os.getpid()), 'namespaces left'
+    print(json.dumps({'summary': summary, 'ev': ev, 'pid': os.getpid()}))
+''')
+
+
+@needs_hosts
+def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(tmp_path):
+    """agent 2's veth down for 1 s wall at sim t >= 0.3 s of a 1.5 s lockstep run (wrench_timeout
+    0.2 s, lost_after 3). PD controller: with the NN controller the 0.4 s of free fall that the
+    outage costs drives agent 2 to a non-finite state after it rejoins (measured; the run then
+    fails with exit 1, a property of the controller, not of the transport). The run is a process
+    of its own: its graph watch must be the first DDS participant of its process (this pytest
+    process has made others, with this machine's LOCALHOST settings)."""
+    config = write_config(tmp_path / 'outage.yaml', settle_time=0.1, duration=1.5)
+    logs, rec = tmp_path / 'logs', tmp_path / 'outage.mcap'
+    proc = subprocess.run([sys.executable, '-c', _OUTAGE, str(config), str(logs), str(rec)], capture_output=True,
+                          text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    summary, ev, child = out['summary'], out['ev'], out['pid']
+    assert not _ours(child), 'namespaces left'
+    from geonn_ros.recording import open_recording
+    from geonn_ros.run import describe_degradation
     assert 'down' in ev and 'up' in ev, f'the link was not cut/restored: {ev}'
     outage = ev['up'] - ev['down']
     assert 0.95 <= outage <= 1.5, outage

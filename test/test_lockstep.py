@@ -531,6 +531,19 @@ def test_wrench_hold_newest_wins_and_zero_before_first():
 
 
 
+
+def test_barrier_step_0_waits_first_timeout():
+    """The first step waits first_timeout (the first samples may come with the reliable repair), later ones timeout."""
+    b = WrenchBarrier([1, 2], timeout=0.2, lost_after=3, first_timeout=5.0)
+    b.open(0, now=0.0)
+    b.offer(0, 0, U1, now=0.0)
+    assert not b.timed_out(4.9) and b.timed_out(5.1) and b.missing() == [2]
+    b.close()
+    b.open(DT, now=6.0)
+    b.offer(0, DT, U1, now=6.0)
+    assert not b.timed_out(6.19) and b.timed_out(6.21)
+    assert WrenchBarrier([1], timeout=0.5, lost_after=3, first_timeout=0.1).first_timeout == 0.5
+
 def test_barrier_waits_while_a_resumed_agent_drains_its_backlog():
     """After a stall an agent answers its old steps one by one: each newer answer is progress
     and moves its deadline; once the answers stop coming, the timeout applies as before."""

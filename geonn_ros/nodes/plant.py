@@ -76,6 +76,9 @@ class PlantNode(ManagedNode):
         self.lost_after = declare(self, 'lost_after', 3, 'lockstep: stop waiting for an agent after this many '
                                   'wrench timeouts in a row, until it answers again', 1, 1000000)
         self.startup_timeout = declare(self, 'startup_timeout', 60.0, 'wait this long for the graph [s]', 0.1, 3600.0)
+        self.first_wrench_timeout = declare(self, 'first_wrench_timeout', 10.0, 'lockstep: step 0 waits this long '
+                                            'for a wrench (>= wrench_timeout): a state sent as discovery '
+                                            'completes can come only with the reliable repair [s]', 0.001, 3600.0)
         self.summary_out = declare(self, 'summary_out', '', 'write the run summary JSON here on exit')
         self.extra_readers = declare(self, 'extra_readers', 0, 'readers beyond the agents (a recorder) that must '
                                      'have matched each state and /clock writer before step 0', 0, 100)
@@ -99,7 +102,7 @@ class PlantNode(ManagedNode):
             self.integrated_substeps = 0
             self.published = {}
         else:
-            self.barrier = WrenchBarrier(self.ids, self.wrench_timeout, self.lost_after)
+            self.barrier = WrenchBarrier(self.ids, self.wrench_timeout, self.lost_after, self.first_wrench_timeout)
         self.duplicate_publishers = []
         self._throttle = Throttle()
         self.done_future = Future()
