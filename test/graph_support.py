@@ -85,6 +85,13 @@ def _lockstep_qos():
     return LOCKSTEP_QOS
 
 
+def latest_qos():
+    """Reliable, keep last 1: a probe that wants the plant's newest /clock, not a backlog (a FIFO
+    probe lags a loaded plant by hundreds of steps)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+
+
 def expected_subscriptions(i: int) -> set[str]:
     """docs/DESIGN.md 7.6: agent <i> subscribes to its own state and the leader's, nothing else (no /clock)."""
     return {f'/agent_{i}/pose', f'/agent_{i}/twist', '/leader/pose', '/leader/twist', '/leader/accel'}

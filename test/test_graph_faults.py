@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -31,6 +32,7 @@ from graph_support import (
     ROOT,
     UP_TIMEOUT,
     Probe,
+    latest_qos,
     log_of,
     start_graph,
     wait_stepping,
@@ -238,31 +240,38 @@ def test_silent_leader_agent_waits_and_warns(tmp_path):
 # (d) an agent SIGKILLed mid-run
 
 def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
-    config = write_config(tmp_path / 'kill.yaml', settle_time=0.3, duration=1.0)
+    steps = 1500
+    config = write_config(tmp_path / 'kill.yaml', settle_time=0.3, duration=steps / 1000)
     sim = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', str(config), '--json'],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert sim.returncode == 0, sim.stderr
     ref = {a['id']: a for a in json.loads(sim.stdout)['agents']}
     killed = 2
     with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
-        clock = probe.collect(Clock, '/clock')
+        clock = probe.collect(Clock, '/clock', qos=latest_qos())     # the plant's newest step, not a backlog
         probe.publisher(WrenchStamped, '/agent_3/wrench')      # a second (silent) publisher: flagged, harmless
-        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.2})
-        wait_stepping(probe, clock, group, min_t=0.2)
+        # 0.5 s, not 0.2: the SIGKILL of agent 2 can block its peers' Fast DDS shared-memory writers
+        # for a few hundred ms (the port health check of a dead reader; seen: agents 1 and 3 missed
+        # 3 steps each at 0.2 s under load), which is DDS's, not the plant's
+        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.5})
+        wait_stepping(probe, clock, group, min_t=0.1)
         group.children[f'agent_{killed}'].signal_group(signal.SIGKILL)
-        t_kill = ma.clock_to_ns(clock[-1][1]) / 1e9
         rc = group.wait_for('plant', timeout=60.0)['plant']
         assert rc == 0, log_of(group, 'plant')
         codes = group.stop()
     assert codes[f'agent_{killed}'] == -signal.SIGKILL
     assert all(rc == 0 for n, rc in codes.items() if n != f'agent_{killed}'), codes
     summary = json.loads((tmp_path / 'plant.json').read_text())
-    assert summary['steps'] == summary['steps_planned'] == 1000
+    assert summary['steps'] == summary['steps_planned'] == steps
     missed = summary['missed_steps']
     assert all(missed[str(i)] == 0 for i in IDS if i != killed), missed
-    # every step after the kill is missed (the probe had seen /clock up to t_kill; it may lag the plant a little)
-    assert 1000 - round(t_kill * 1000) - 50 <= missed[str(killed)] <= 1000 - round(t_kill * 1000), (missed, t_kill)
-    assert 'no wrench from agents [2]' in log_of(group, 'plant')
+    # every step from the first one it missed is missed (the plant's log names that step; the
+    # probe's /clock is no measure of when the kill came: it lags the plant by hundreds of steps
+    # on a loaded host)
+    plant_log = log_of(group, 'plant')
+    first = re.search(r't=([0-9.]+) s: no wrench from agents \[2\]', plant_log)
+    assert first, plant_log
+    assert missed[str(killed)] == steps - round(float(first.group(1)) * 1000), (missed, first.group(0))
     degraded = summary['degraded']                   # what `geonn-ros run` reports a degraded run by
     assert degraded['zero_wrench_steps'] == missed and degraded['lost_agents'] == [killed], degraded
     assert degraded['duplicate_publishers'] == ['/agent_3/wrench'], degraded      # the probe's, below
@@ -272,7 +281,7 @@ def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
         if i == killed:
             continue
         got = json.loads((tmp_path / f'agent_{i}.json').read_text())
-        assert got['steps'] == 1000 and got['bad_input_steps'] == 0
+        assert got['steps'] == steps and got['bad_input_steps'] == 0
         assert got['degraded'] == {'bad_input_steps': 0, 'rejected_stamps': dict.fromkeys(
             ('ahead', 'behind', 'stale', 'duplicate'), 0), 'dropped_steps': 0, 'resyncs': 0,
             'duplicate_publishers': []}, got['degraded']

@@ -275,6 +275,7 @@ def test_a_stopped_leader_degrades_the_run(runs, tmp_path):
     kids = run.wait_nodes(5)
     logs = run.wait_stepping()
     leader = next(p for p, c in kids.items() if 'geonn_ros.nodes.leader' in c)
+    time.sleep(0.3)                                           # past step 0 (it may wait first_wrench_timeout)
     os.kill(leader, signal.SIGSTOP)
     try:
         time.sleep(3.0)                                       # > the plant's wrench_timeout (2 s)
