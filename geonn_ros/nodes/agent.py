@@ -29,7 +29,6 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped, WrenchStamped
 from rclpy.clock import Clock, ClockType
-from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64MultiArray
 
 import msg_adapters as ma
@@ -40,9 +39,9 @@ from ..lockstep import ERROR, STREAMS, AgentCore, AgentSync
 from ..realtime import NS, ControlTiming
 from .common import (
     LOCKSTEP_QOS,
-    STATUS_QOS,
     ManagedNode,
     NodeConfigError,
+    PlantEpoch,
     Throttle,
     declare,
     declare_scenario,
@@ -65,9 +64,7 @@ class AgentNode(ManagedNode):
                                       '(the controller\'s step)', 1e-4, 1.0, read_only=True)
         self.state_timeout = declare(self, 'state_timeout', 0.1, 'real time: do not act on a state older '
                                      'than this [s]', 1e-3, 3600.0)
-        self.epoch_from_plant = declare(self, 'epoch_from_plant', False, 'real time: t = 0 is the plant\'s '
-                                        '/plant/epoch (it publishes it when the run starts); false: the '
-                                        'first state acted on', read_only=True)
+        self.plant_epoch = PlantEpoch(self, self.realtime, 'the first state acted on')
         self.sched_priority = declare_sched_priority(self, self.realtime)
         self.monitor_every = declare(self, 'monitor_every', 10, 'publish monitor/diagnostics every n steps', 1, 100000)
         self.leader_timeout = declare(self, 'leader_timeout', 2.0, 'warn when the leader is silent this long [s]',
@@ -102,7 +99,6 @@ class AgentNode(ManagedNode):
         if self.realtime:
             self.timing = ControlTiming(int(round(self.control_period * NS)))
             self.epoch = None
-            self._plant_epoch = None
             self._latest = None                           # (stamp, own, lead, received [steady ns])
             self._rt_timing = {}
 
@@ -120,10 +116,7 @@ class AgentNode(ManagedNode):
                 (True, topics.LEADER_TWIST, 'twist', TwistStamped, cdr.twist_stamped_cdr),
                 (True, topics.LEADER_ACCEL, 'accel', AccelStamped, cdr.accel_stamped_cdr)):
             self.create_subscription(typ, topic, self._input_cb(from_leader, kind, conv), LOCKSTEP_QOS, raw=True)
-        if self.realtime and self.epoch_from_plant:
-            def on_epoch(msg):
-                self._plant_epoch = ma.clock_to_ns(msg)
-            self.create_subscription(ClockMsg, topics.PLANT_EPOCH, on_epoch, STATUS_QOS)
+        self.plant_epoch.subscribe()
         if self.realtime:
             # the fallback timer (a quarter period: the deadline is checked with <= 25 % resolution)
             self.create_timer(self.control_period / 4, self._rt_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -202,7 +195,7 @@ class AgentNode(ManagedNode):
             return
         timing.ticks.acted(tick, by_state, received)
         if self.epoch is None:
-            self.epoch = self._plant_epoch or stamp      # the plant's t = 0 (else this state is t = 0)
+            self.epoch = self.plant_epoch.ns or stamp    # the plant's t = 0 (else this state is t = 0)
         self._act(stamp - self.epoch, own, lead, wrench_stamp=now)
         timing.acted_on(received, time.monotonic_ns(), age)
 

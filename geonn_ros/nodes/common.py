@@ -24,7 +24,11 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
+from rosgraph_msgs.msg import Clock as ClockMsg
 
+import msg_adapters as ma
+
+from .. import topics
 from ..backend import BackendError
 from ..errors import EXIT_BAD_INPUT, EXIT_OK
 from ..scenario import FLOAT_RANGES as _FLOAT_RANGES  # the ranges ROS enforces: the scenario's own table
@@ -86,6 +90,26 @@ class Throttle:
             self._last[key] = now
             return True
         return False
+
+
+class PlantEpoch:
+    """Real time: the run's t = 0 [ns, system clock] that the plant publishes once on
+    ``/plant/epoch`` (transient local), followed when the node's ``epoch_from_plant`` parameter is
+    true. Declare it in ``__init__``, :meth:`subscribe` on configure; ``ns`` is None until it came.
+    ``otherwise``: what the node takes as t = 0 without it (for the parameter's description)."""
+
+    def __init__(self, node, realtime: bool, otherwise: str):
+        self.node, self.realtime = node, realtime
+        self.enabled = declare(node, 'epoch_from_plant', False, 'real time: t = 0 is the plant\'s /plant/epoch '
+                               f'(it publishes it when the run starts); false: {otherwise}', read_only=True)
+        self.ns: int | None = None
+
+    def subscribe(self) -> None:
+        if self.realtime and self.enabled:
+            self.node.create_subscription(ClockMsg, topics.PLANT_EPOCH, self._on_epoch, STATUS_QOS)
+
+    def _on_epoch(self, msg) -> None:
+        self.ns = ma.clock_to_ns(msg)
 
 
 class ManagedNode(LifecycleNode):

@@ -25,8 +25,8 @@ from ..realtime import NS, TickStats, substeps
 from ..sim import Leader, step_time
 from .common import (
     LOCKSTEP_QOS,
-    STATUS_QOS,
     ManagedNode,
+    PlantEpoch,
     Throttle,
     declare,
     declare_scenario,
@@ -44,9 +44,7 @@ class LeaderNode(ManagedNode):
         self.realtime = declare(self, 'realtime', False, 'run on a wall-clock timer instead of /clock',
                                 read_only=True)
         self.period = declare(self, 'period', 0.005, 'real time: timer period [s]', 1e-4, 1.0, read_only=True)
-        self.epoch_from_plant = declare(self, 'epoch_from_plant', False, 'real time: t = 0 is the plant\'s '
-                                        '/plant/epoch (it publishes it when the run starts); false: the '
-                                        'first tick', read_only=True)
+        self.plant_epoch = PlantEpoch(self, self.realtime, 'the first tick')
         self.summary_out = declare(self, 'summary_out', '', 'write the published message counts here on exit')
         self.sched_priority = declare_sched_priority(self, self.realtime)
         self.scenario = declare_scenario(self, config)
@@ -70,7 +68,6 @@ class LeaderNode(ManagedNode):
         self.published = 0
         if self.realtime:
             self.epoch = None
-            self._plant_epoch = None
             self.t_ns = 0
             self.ticks = TickStats(int(round(self.period * NS)))
 
@@ -80,13 +77,9 @@ class LeaderNode(ManagedNode):
         self.pub_accel = self.create_publisher(AccelStamped, topics.LEADER_ACCEL, LOCKSTEP_QOS)
         if self.realtime:
             self.create_timer(self.period, self._rt_tick, clock=RclClock(clock_type=ClockType.STEADY_TIME))
-            if self.epoch_from_plant:
-                self.create_subscription(Clock, topics.PLANT_EPOCH, self._on_epoch, STATUS_QOS)
+            self.plant_epoch.subscribe()
         else:
             self.create_subscription(Clock, topics.CLOCK, self.on_clock, LOCKSTEP_QOS)
-
-    def _on_epoch(self, msg: Clock):
-        self._plant_epoch = ma.clock_to_ns(msg)
 
     def _all_matched(self) -> bool:
         if not self._matched:
@@ -102,7 +95,7 @@ class LeaderNode(ManagedNode):
         if self.epoch is None:
             if not self._all_matched():
                 return                                    # a state sent before its pair matched is lost
-            self.epoch = self._plant_epoch if self.epoch_from_plant else now
+            self.epoch = self.plant_epoch.ns if self.plant_epoch.enabled else now
             if self.epoch is None:
                 return                                    # the run has not started yet
             self.leader.control(0.0)                      # u0(0): held over the first interval
