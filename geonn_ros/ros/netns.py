@@ -200,7 +200,7 @@ class Host:
 
     def set_link(self, up: bool) -> None:
         """Cut (``up=False``) or restore this host's link to the bridge."""
-        _ip('-n', self.netns, 'link', 'set', HOST_IFNAME, 'up' if up else 'down')
+        set_namespace_link(self.netns, up)
 
 
 def _libc():
@@ -424,5 +424,6 @@ def live_namespace(host: str, pid: int | None = None) -> str:
 
 
 def set_namespace_link(netns: str, up: bool) -> None:
-    """Cut (``up=False``) or restore the link to the bridge of the host in namespace ``netns`` (as Host.set_link)."""
+    """Cut (``up=False``) or restore the link to the bridge of the host in namespace ``netns``
+    (:meth:`Host.set_link` for a host this process made; this one also for another process's run)."""
     _ip('-n', netns, 'link', 'set', HOST_IFNAME, 'up' if up else 'down')
