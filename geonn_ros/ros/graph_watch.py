@@ -140,49 +140,52 @@ class GraphWatch:
             self._clients[name] = self.node.create_client(srv_type, name)
         return self._clients[name]
 
+    def _call_all(self, srv_type, services: dict, request, timeout: float) -> dict:
+        """Call ``services`` (name -> service) with ``request()`` each, all at once; name -> the
+        response, or the string 'no service' / 'no answer' if there was none within ``timeout`` [s]."""
+        deadline = time.monotonic() + timeout
+        pending = {n: self._client(srv_type, srv) for n, srv in services.items()}
+        futures, out = {}, {}
+        while pending or futures:
+            for n, c in list(pending.items()):
+                if c.service_is_ready():
+                    futures[n] = c.call_async(request())
+                    del pending[n]
+            for n, f in list(futures.items()):
+                if f.done():
+                    del futures[n]
+                    out[n] = f.result() if f.result() is not None else 'no answer'
+            if time.monotonic() > deadline:
+                out.update({n: 'no service' for n in pending})
+                out.update({n: 'no answer' for n in futures})
+                break
+            self.spin(0.02)
+        return out
+
     def change_state(self, nodes, transition: str, timeout: float) -> list[str]:
         """Ask every node in ``nodes`` (names, e.g. 'agent_1') for ``transition`` ('configure',
         'activate', 'deactivate', 'shutdown') over its ``change_state`` service, all at once.
         Returns the nodes that did not succeed within ``timeout`` [s] (no service, refused, no
         answer), each as 'name (why)'; empty: all done."""
-        deadline = time.monotonic() + timeout
-        clients = {n: self._client(ChangeState, topics.change_state_service(n)) for n in nodes}
-        pending = dict(clients)
-        futures, failed = {}, {}
-        while pending or futures:
-            for n, c in list(pending.items()):
-                if c.service_is_ready():
-                    req = ChangeState.Request()
-                    req.transition.label = transition
-                    futures[n] = c.call_async(req)
-                    del pending[n]
-            for n, f in list(futures.items()):
-                if f.done():
-                    del futures[n]
-                    result = f.result()
-                    if result is None or not result.success:
-                        failed[n] = 'refused'
-            if time.monotonic() > deadline:
-                failed.update({n: 'no lifecycle service' for n in pending})
-                failed.update({n: 'no answer' for n in futures})
-                break
-            self.spin(0.02)
+        def request():
+            req = ChangeState.Request()
+            req.transition.label = transition
+            return req
+        got = self._call_all(ChangeState, {n: topics.change_state_service(n) for n in nodes}, request, timeout)
+        failed = {}
+        for n, r in got.items():
+            if r == 'no service':
+                failed[n] = 'no lifecycle service'
+            elif isinstance(r, str):
+                failed[n] = r
+            elif not r.success:
+                failed[n] = 'refused'
         return [f'{n} ({why})' for n, why in sorted(failed.items())]
 
     def state(self, node: str, timeout: float = 2.0) -> str | None:
         """The lifecycle state label of ``node`` ('unconfigured', 'inactive', 'active', ...), None if unknown."""
-        c = self._client(GetState, topics.get_state_service(node))
-        deadline = time.monotonic() + timeout
-        while not c.service_is_ready():
-            if time.monotonic() > deadline:
-                return None
-            self.spin(0.02)
-        f = c.call_async(GetState.Request())
-        while not f.done():
-            if time.monotonic() > deadline:
-                return None
-            self.spin(0.02)
-        return f.result().current_state.label if f.result() is not None else None
+        r = self._call_all(GetState, {node: topics.get_state_service(node)}, GetState.Request, timeout)[node]
+        return None if isinstance(r, str) else r.current_state.label
 
     def recorder_matched(self, expected: dict[str, int]) -> bool:
         """True once ``/recorder/status`` says every topic has at least ``expected[topic]`` publishers matched."""
