@@ -87,7 +87,7 @@ def echo_main(args=None):
 
 def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool, dt: float | None = None, record: bool = False) -> dict:
     from geonn_ros.ros.graph_watch import GraphWatch
-    from geonn_ros.run import graph_topics, start_recorder, wait_recorder_matched
+    from geonn_ros.run import bring_up, graph_topics, start_recorder, wait_recorder_matched
     from geonn_ros.scenario import load_scenario
     from geonn_ros.sim import simulate
 
@@ -115,14 +115,11 @@ def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool, dt: float | None 
             group.start(f'agent_{i}', node_argv('agent', params, remap_name=f'agent_{i}'))
         group.start('plant', node_argv('plant', plant_params))
         if record:
-            with GraphWatch(int(env['ROS_DOMAIN_ID'])) as watch:
-                for node in ('recorder', 'plant'):
-                    if node == 'plant':
-                        wait_recorder_matched(watch, (rec_group, group), graph_topics(sc.agent_ids, False))
-                    for transition in ('configure', 'activate'):
-                        failed = watch.change_state([node], transition, 60.0)
-                        if failed:
-                            raise RuntimeError(f'{transition} failed: {failed}; logs in {log_dir}')
+            with GraphWatch(int(env['ROS_DOMAIN_ID'])) as watch:       # run's order: plant last
+                bring_up(watch, ['recorder', 'plant'], 'configure', log_dir)
+                wait_recorder_matched(watch, (rec_group, group), graph_topics(sc.agent_ids, False))
+                bring_up(watch, ['recorder'], 'activate', log_dir)
+                bring_up(watch, ['plant'], 'activate', log_dir)
         plant_err = group.children['plant'].stderr_path
         deadline = time.monotonic() + 120
         while 'graph up' not in plant_err.read_text(errors='replace'):
