@@ -43,8 +43,9 @@ def build_parser():
     parser = _Parser(prog='geonn-ros', description='Geometric fault-tolerant NN formation control on SE(3).')
     sub = parser.add_subparsers(dest='command', required=True, parser_class=_Parser)
     _add_sim(sub)
-    from . import replay, report, run, verify
+    from . import kernels, replay, report, run, verify
     run.add_arguments(sub)
+    kernels.add_arguments(sub)
     report.add_arguments(sub)
     replay.add_arguments(sub)
     verify.add_arguments(sub)

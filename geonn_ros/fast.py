@@ -320,7 +320,8 @@ def nn_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
 def nn_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
     """nn_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
     S, law, rates = NNState(*rec[0:6]), NominalLaw(*rec[6:11]), NNRates(*rec[11:20])
-    for b in prange(S.W.shape[0]):
+    for j in prange(S.W.shape[0]):
+        b = np.int64(j)                  # prange counts in uint64: as int64 the serial per-agent code is reused
         _nn_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
 
 
@@ -476,7 +477,8 @@ def rkmk4_parallel(t, h, substeps, g, xi, u, inertia_diag, inertia_osc, inertia_
     """rkmk4_serial with the bodies spread over threads (same per-body code, same numbers)."""
     P = PlantParams(inertia_diag, inertia_osc, inertia_period, gravity, com, drag, dist_amp, dist_period, fault_mask,
                     fault_start, fault_base, fault_amp, fault_period)
-    for b in prange(g.shape[0]):
+    for j in prange(g.shape[0]):
+        b = np.int64(j)                  # prange counts in uint64: as int64 the serial per-body code is reused
         _rkmk4_body(t, h, substeps, g[b], xi[b], u[b], _body(P, b))
 
 

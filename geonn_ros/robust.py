@@ -25,6 +25,7 @@ from . import fast
 from .backend import PARALLEL_MIN_AGENTS, njit, njit_parallel, prange
 from .backend import announce_compile as _announce
 from .controller import NominalGains, RobustParams, init_nn, nn_monitor, nominal_law, tracking_errors
+from .fast import NominalLaw  # by name: a prange body is typed in this module's globals
 from .groups.se3 import exp_se3_elems_into, inv_mul_pose_into, mul_pose_into
 
 
@@ -242,7 +243,7 @@ def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
 @njit
 def robust_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
     """One RobustNNController.step for every agent b; rec = (*RobustState, *NominalLaw, *RobustRates)."""
-    S, law, rates = RobustState(*rec[0:5]), fast.NominalLaw(*rec[5:10]), RobustRates(*rec[10:16])
+    S, law, rates = RobustState(*rec[0:5]), NominalLaw(*rec[5:10]), RobustRates(*rec[10:16])
     for b in range(S.W.shape[0]):
         _robust_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
 
@@ -250,8 +251,9 @@ def robust_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
 @njit_parallel
 def robust_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
     """robust_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
-    S, law, rates = RobustState(*rec[0:5]), fast.NominalLaw(*rec[5:10]), RobustRates(*rec[10:16])
-    for b in prange(S.W.shape[0]):
+    S, law, rates = RobustState(*rec[0:5]), NominalLaw(*rec[5:10]), RobustRates(*rec[10:16])
+    for j in prange(S.W.shape[0]):
+        b = np.int64(j)                  # prange counts in uint64: as int64 the serial per-agent code is reused
         _robust_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
 
 
@@ -262,4 +264,4 @@ def robust_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, para
                                                                *S, *law, *rates)
 
 
-assert (len(RobustState._fields), len(fast.NominalLaw._fields), len(RobustRates._fields)) == (5, 5, 6)
+assert (len(RobustState._fields), len(NominalLaw._fields), len(RobustRates._fields)) == (5, 5, 6)

@@ -325,6 +325,17 @@ def _extend(flat: dict, p: Path, chain) -> dict:
     return {**base, **flat}
 
 
+def packaged_config(name: str = 'paper.yaml') -> str:
+    """A config file shipped with the package: the install's share directory (pip, colcon), else the
+    source tree's config/ (an editable install)."""
+    import sys
+    for p in (Path(sys.prefix) / 'share' / 'geonn_ros' / 'config' / name,
+              Path(__file__).resolve().parents[1] / 'config' / name):
+        if p.is_file():
+            return str(p)
+    return str(Path('config') / name)
+
+
 def load_scenario(path) -> Scenario:
     return scenario_from_params(read_params_file(path), source=str(path))
 

@@ -2,12 +2,13 @@
 import numpy as np
 import pytest
 
-from geonn_ros import backend, fast
+from geonn_ros import backend, fast, robust
 from geonn_ros.controller import NNController, model_based_control
 from geonn_ros.groups import SE3, so3
 from geonn_ros.metrics import Formation, error_norms
 from geonn_ros.model import step_rkmk4
 from geonn_ros.scenario import load_scenario
+from geonn_ros.sim import make_controller
 
 pytestmark = pytest.mark.skipif(not backend.HAVE_NUMBA, reason='numba not installed')
 
@@ -129,6 +130,27 @@ def test_parallel_kernels_give_the_serial_numbers(sc):
         fast.rkmk4_se3(5.0, 1e-3, 1, gg, xx, u, m.params(), parallel=parallel)
         outs.append((gg, xx))
     assert np.array_equal(outs[0][0], outs[1][0]) and np.array_equal(outs[0][1], outs[1][1])
+
+
+def test_robust_parallel_driver_gives_the_serial_numbers(sc):
+    """The robust variant's prange driver (teams of 16+) compiles and gives the serial bits (it
+    once failed to compile: a name its prange body used was not in robust's globals)."""
+    from dataclasses import replace
+
+    from geonn_ros.sim import simulate
+    big = sc.replace(nn=replace(sc.nn, variant='robust')).generated(20).with_overrides(duration=5 * sc.dt)
+    outs = []
+    for parallel in (False, True):
+        ctrl = make_controller('nn', big)
+        r = np.random.default_rng(4)
+        for _ in range(5):
+            args = [np.ascontiguousarray(a) for a in near_identity_inputs(r, len(big.agent_ids))]
+            robust.robust_step_se3(ctrl._state, *args, ctrl._law, ctrl._rates, ctrl._u, ctrl._mon,
+                                   parallel=parallel)
+        outs.append((ctrl.W.copy(), ctrl._u.copy(), ctrl._mon.copy()))
+    for x, y in zip(*outs):
+        assert np.array_equal(x, y)
+    assert simulate(big, 'nn').steps == 5                   # sim --agents 20 with the robust variant
 
 
 def test_single_quaternion_paths_are_bit_identical(monkeypatch):

@@ -33,7 +33,7 @@ from ..backend import BackendError
 from ..errors import EXIT_BAD_INPUT, EXIT_OK
 from ..scenario import FLOAT_RANGES as _FLOAT_RANGES  # the ranges ROS enforces: the scenario's own table
 from ..scenario import INT_RANGES as _INT_RANGES
-from ..scenario import ConfigError, read_params_file, scenario_from_params
+from ..scenario import ConfigError, packaged_config, read_params_file, scenario_from_params
 
 #: reliable, volatile, keep-last. The depth is the publisher's resend buffer: a sample the recorder
 #: missed is resent from it only while it is still there, and at a few hundred steps/s Fast DDS's
@@ -54,11 +54,7 @@ def default_config_path() -> str:
             return str(p)
     except Exception:                                     # noqa: BLE001 - not installed through ament
         pass
-    for p in (Path(sys.prefix) / 'share' / 'geonn_ros' / 'config' / 'paper.yaml',
-              Path(__file__).resolve().parents[2] / 'config' / 'paper.yaml'):
-        if p.is_file():
-            return str(p)
-    return 'config/paper.yaml'
+    return packaged_config('paper.yaml')
 
 
 def describe(description: str, lo=None, hi=None, read_only: bool = False, integer: bool = False):
