@@ -41,6 +41,7 @@ from pathlib import Path
 
 from . import topics as topic_names
 from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK
+from .bringup import STALL_S, StartupWatch
 from .realtime import TIMING_NOT_DEGRADATION
 from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_env
 
@@ -50,7 +51,6 @@ NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.ag
 
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
 AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped before giving up
-GRAPH_UP_TIMEOUT_S = 60.0         # [s] every node of the run discovered by name
 PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
 CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt'}
 #: not degraded in --realtime: timing, not faults (a wrench overtaken by a newer one, a late control
@@ -147,11 +147,38 @@ def wait_recorder_matched(watch, groups, topics: dict[str, int], timeout: float 
           'the first messages may be missing from the recording', file=sys.stderr)
 
 
-def bring_up(watch, names: list[str], transition: str, logs, timeout: float = 60.0) -> None:
-    """One lifecycle transition of every node in ``names``; RunFailed names those that did not make it."""
-    failed = watch.change_state(names, transition, timeout)
+def bring_up(watch, names: list[str], transition: str, logs, progress: 'StartupDeadline | None' = None) -> None:
+    """One lifecycle transition of every node in ``names``; RunFailed names those that did not make it.
+
+    With ``progress`` a node is waited for while it is alive and makes progress; one that exits or
+    stalls fails the run at once with what it was doing; the run's ``--timeout`` still holds.
+    Without, each node has 60 s."""
+    check, timeout = None, 60.0
+    if progress is not None:
+        def check(pending):
+            progress.check(pending, transition)
+        timeout = max(0.0, progress.deadline - time.monotonic()) + 1.0
+    failed = watch.change_state(names, transition, timeout, check)
     if failed:
         raise RunFailed(f'{transition} failed: {", ".join(failed)} (logs in {logs})')
+
+
+class StartupDeadline:
+    """The start-up's two limits: no node dies or stalls (:class:`geonn_ros.bringup.StartupWatch`),
+    and ``--timeout`` (``deadline``, monotonic) is not passed; :meth:`check` raises RunFailed."""
+
+    def __init__(self, startup: StartupWatch, deadline: float, timeout: float, logs):
+        self.startup, self.deadline, self.timeout, self.logs = startup, deadline, timeout, logs
+
+    def check(self, waiting, what: str) -> None:
+        from .bringup import StartupFailed
+        try:
+            self.startup.check(waiting, what)
+        except StartupFailed as exc:
+            raise RunFailed(f'{exc} (logs in {self.logs})') from None
+        if time.monotonic() > self.deadline:
+            raise RunFailed(f'gave up after --timeout {self.timeout:g} s of wall time waiting for {what}: '
+                            f'{self.startup.describe(waiting)}; nodes stopped, logs in {self.logs}')
 
 
 # ---------------------------------------------------------------------------------- inputs
@@ -166,6 +193,15 @@ def check_timeout(timeout: float | None, duration: float, realtime: bool) -> flo
         raise RunRefused(f'--timeout {timeout:g} s is shorter than --duration {duration:g} s: a --realtime run '
                          'takes its duration in wall time, plus the start-up')
     return timeout
+
+
+def check_startup_timeout(value: float | None) -> float:
+    """``--startup-timeout`` [s]: how long a starting node may make no progress (default STALL_S)."""
+    if value is None:
+        return STALL_S
+    if math.isnan(value) or value <= 0:
+        raise RunRefused(f'--startup-timeout must be a positive number of wall seconds, got {value:g}')
+    return float(value)
 
 
 def check_writable_dir(path: Path, what: str) -> None:
@@ -339,7 +375,7 @@ def describe_degradation(degraded: dict) -> str:
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None,
-              rt_priority: int = 0, hosts: bool = False) -> dict:
+              rt_priority: int = 0, hosts: bool = False, startup_timeout: float | None = None) -> dict:
     """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
     (docs/DESIGN.md section 8 + extras). ``hosts``: every node on a host of its own (network
     namespaces, docs/DESIGN.md section 7.10; RunRefused where they cannot be made).
@@ -352,6 +388,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     overrides = dict(overrides or {})
     t0 = time.monotonic()
     timeout = check_timeout(timeout, scenario.duration, realtime)
+    stall_s = check_startup_timeout(startup_timeout)
     if log_dir is not None:
         if not str(log_dir).strip():
             raise RunRefused('--log-dir needs a directory name')
@@ -369,7 +406,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
             lease, watch = open_domain(requested, common, overrides, tried, on_hosts)
             try:
                 return _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout,
-                                      overrides, progress, keep_logs, lease, watch, t0, on_hosts)
+                                      overrides, progress, keep_logs, lease, watch, t0, on_hosts, stall_s)
             except _LateForeign as exc:
                 if requested is not None or len(tried) + 1 >= AUTO_DOMAIN_TRIES:
                     raise RunRefused(str(exc)) from None
@@ -394,13 +431,13 @@ class _LateForeign(Exception):
 
 
 def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout, overrides, progress,
-                   keep_logs, lease, watch, t0, hosts=None) -> dict:
+                   keep_logs, lease, watch, t0, hosts=None, stall_s: float = STALL_S) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix='geonn_run_'))
     logs = log_dir or tmp / 'logs'
     keep = bool(keep_logs)
     try:
         summary = _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides,
-                       progress, lease, watch, t0, hosts)
+                       progress, lease, watch, t0, hosts, stall_s)
         keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'])
         summary['logs'] = str(logs) if keep or log_dir else None
         return summary
@@ -419,7 +456,7 @@ def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir,
 
 
 def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides, progress, lease, watch,
-         t0, hosts=None) -> dict:
+         t0, hosts=None, stall_s: float = STALL_S) -> dict:
     ids = scenario.agent_ids
     logs.mkdir(parents=True, exist_ok=True)
     for stale in [logs / 'plant.json', logs / 'leader.json', *(logs / f'agent_{i}.json' for i in ids)]:
@@ -439,6 +476,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             progress(state)
     def new_group():
         return ProcessGroup(env=env, log_dir=logs) if hosts is None else hosts.process_group(env=env, log_dir=logs)
+    compile_s = _compile_kernels(len(ids))               # before any node: nodes only load them
+    deadline = t0 + timeout + (compile_s or 0.0)
     rec_group = new_group()                              # stopped after the rest: it drains last
     links_before = hosts.counters() if hosts is not None else None
     extra_hosts: dict = {}
@@ -460,16 +499,15 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             group.start('leader', node_argv('leader', leader_params))
             start_agents(group, common, controller, realtime, ids, logs, scenario.dt, autostart=False)
             group.start('plant', node_argv('plant', plant_params))
-            # The plant also waits for the start file: every node of the run discovered by name,
-            # and none that is not ours, before step 0.
-            deadline = time.monotonic() + GRAPH_UP_TIMEOUT_S
-            while watch.missing_nodes(expected_nodes):
-                dead = {n: rc for g in (group, rec_group) for n, rc in g.poll().items() if rc is not None}
-                if dead:
-                    raise RunFailed(f'nodes exited during start-up: {dead} (logs in {logs})')
-                if time.monotonic() > deadline:
-                    raise RunFailed(f'nodes {watch.missing_nodes(expected_nodes)} not discovered within '
-                                    f'{GRAPH_UP_TIMEOUT_S:.0f} s (logs in {logs})')
+            # Every node of the run discovered by name, and none that is not ours, before step 0.
+            # A node that is alive and still starting is waited for (bringup.StartupWatch); one
+            # that died or stalled fails the run at once, naming what it was doing.
+            startup = StartupDeadline(StartupWatch((group, rec_group), stall_s), deadline, timeout, logs)
+            while True:
+                missing = [n.lstrip('/') for n in watch.missing_nodes(expected_nodes)]
+                if not missing:
+                    break
+                startup.check(missing, 'discovery')
                 watch.spin(0.1)
                 report(time.monotonic())
             foreign = watch.foreign_nodes(expected_nodes)
@@ -483,14 +521,13 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             # volatile subscription misses what comes before); leader and agents active; the
             # plant, which drives the run, last (it still checks its own matches before step 0).
             names = [n.lstrip('/') for n in expected_nodes]
-            bring_up(watch, names, 'configure', logs)
+            bring_up(watch, names, 'configure', logs, startup)
             if record_path is not None:
                 wait_recorder_matched(watch, (rec_group, group), graph_topics(ids, realtime))
-                bring_up(watch, ['recorder'], 'activate', logs)
-            bring_up(watch, [n for n in names if n not in ('plant', 'recorder')], 'activate', logs)
+                bring_up(watch, ['recorder'], 'activate', logs, startup)
+            bring_up(watch, [n for n in names if n not in ('plant', 'recorder')], 'activate', logs, startup)
             watch.follow_sim_time(topic_names.plant_truth(ids[0]))
-            bring_up(watch, ['plant'], 'activate', logs)
-            deadline = t0 + timeout
+            bring_up(watch, ['plant'], 'activate', logs, startup)
             next_check = 0.0
             while group['plant'].poll() is None:
                 now = time.monotonic()
@@ -534,6 +571,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             a['diverged'] = True                     # the plant stopped the run on a non-finite state
         agents.append(a)
     wall = plant.get('wall_s') or (time.monotonic() - t0)
+    # [s] from `run` starting to the first ground-truth sample (step 0), a first run's compile excluded
+    startup_s = round(watch.first_seen[0] - t0 - (compile_s or 0.0), 2) if watch.first_seen else None
     extra = {}
     if realtime:
         extra = {'plant': {k: plant.get(k) for k in ('timing', 'wrenches', 'sim_s')},
@@ -541,7 +580,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                  'published': published_counts(plant, _read_json(logs / 'leader.json'), agents)}
     extra.update(extra_hosts)
     return {**extra, 'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
-            'wall_s': round(wall, 4), 'realtime_factor': round(plant['realtime_factor'], 3)
+            'wall_s': round(wall, 4), 'startup_s': startup_s, 'compile_s': round(compile_s, 1) if compile_s else 0.0,
+            'realtime_factor': round(plant['realtime_factor'], 3)
             if plant.get('realtime_factor') else None, 'agents': agents,
             'mode': plant.get('mode', 'realtime' if realtime else 'lockstep'),
             'diverged_agents': plant.get('diverged', []),
@@ -549,6 +589,13 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             'degraded': degradation(plant, agents, duplicates, realtime),
             'missed_deadlines': sum(a.get('missed_deadlines') or 0 for a in agents) if realtime else 0,
             'ros_domain_id': lease.domain_id, 'logs': None}
+
+
+def _compile_kernels(n_agents: int) -> float | None:
+    """Compile, in this process and before any node starts, the kernels numba's cache does not hold
+    (a fresh install, changed sources, another Python): wall seconds, None if all were cached."""
+    from . import backend, kernels
+    return kernels.ensure_compiled('geonn-ros run', parallel=n_agents >= backend.PARALLEL_MIN_AGENTS)
 
 
 def published_counts(plant: dict, leader: dict, agents: list[dict]) -> dict:
@@ -599,7 +646,10 @@ def add_arguments(sub):
     p.add_argument('--json', action='store_true', help='print the metrics JSON object on stdout')
     p.add_argument('--log-dir', help='keep node logs (and the nodes\' summaries) here')
     p.add_argument('--timeout', type=float, help='give up after this many wall seconds, start-up included '
-                   '(default: 120 + 10 x duration; 120 + 2 x duration with --realtime)')
+                   '(a first run\'s kernel compile is not counted; default: 120 + 10 x duration; 120 + 2 x duration '
+                   'with --realtime)')
+    p.add_argument('--startup-timeout', type=float, metavar='S', help='fail the run when a starting node makes no '
+                   f'progress (no new line in its log) for S wall seconds (default {STALL_S:g})')
     p.add_argument('--quiet', action='store_true', help='no progress on stderr')
     p.add_argument('--hosts', action='store_true', help='every node on a host of its own: Linux network namespaces '
                    'joined by a bridge, DDS across them (needs root; docs/DESIGN.md section 7.10)')
@@ -693,7 +743,8 @@ def cmd_run(args):
                 raise RunRefused('--rt-priority needs --realtime')
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
                                 args.timeout, overrides, progress, overwrite=args.overwrite,
-                                rt_priority=args.rt_priority, hosts=args.hosts)
+                                rt_priority=args.rt_priority, hosts=args.hosts,
+                                startup_timeout=args.startup_timeout)
         except RunRefused as exc:
             progress.end()
             print(f'geonn-ros run: error: {exc}', file=sys.stderr)
@@ -734,8 +785,8 @@ def cmd_run(args):
     if summary['missed_deadlines']:
         print(f"geonn-ros run: {summary['missed_deadlines']} missed deadlines (agent control ticks later than "
               "one control period; the plant held the last wrench)", file=sys.stderr)
-    out = {k: summary[k] for k in ('controller', 'duration', 'dt', 'seed', 'wall_s', 'realtime_factor', 'agents',
-                                   'mode', 'steps')}
+    out = {k: summary[k] for k in ('controller', 'duration', 'dt', 'seed', 'wall_s', 'startup_s', 'compile_s',
+                                   'realtime_factor', 'agents', 'mode', 'steps')}
     for k in ('plant', 'leader', 'published', 'hosts'):  # --realtime: timing; --hosts: hosts and link counters
         if k in summary:
             out[k] = summary[k]

@@ -345,6 +345,54 @@ def test_gave_up_after_timeout_names_kept_logs(runs):
 
 
 # ----------------------------------------------------------------------------------------------
+# start-up: a node that dies or hangs before it is configured ends the run at once, named
+
+def _node_pid(run, name: str, timeout: float = UP_TIMEOUT) -> int:
+    """The pid of the run's node ``name`` (its -r __node:= remap or module), as soon as it exists."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for pid, cmd in run.children().items():
+            if f'__node:={name} ' in cmd + ' ' or (name in ('leader', 'plant') and f'geonn_ros.nodes.{name} ' in cmd):
+                return pid
+        assert run.popen.poll() is None, run.stderr()
+        time.sleep(0.01)
+    raise AssertionError(f'no {name} process within {timeout} s')
+
+
+def test_a_node_killed_during_start_up_fails_the_run_at_once_naming_it(runs):
+    run = runs(['--duration', 5, '--json', '--quiet'])
+    os.kill(_node_pid(run, 'agent_2'), signal.SIGKILL)         # before it could be configured
+    t = time.monotonic()
+    assert run.wait(120) == 1, run.stderr()
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: agent_2: was killed by SIGKILL while '
+                                                   'the run waited for '), lines
+    assert time.monotonic() - t < 30.0                          # not the --timeout (170 s)
+    deadline = time.monotonic() + 15.0
+    while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [p for p in run.seen if alive(p)]
+
+
+def test_a_node_that_hangs_before_configure_fails_the_run_naming_what_it_did(runs):
+    run = runs(['--duration', 5, '--json', '--quiet', '--startup-timeout', 8])
+    pid = _node_pid(run, 'agent_1')
+    os.kill(pid, signal.SIGSTOP)                                # hangs while it starts
+    try:
+        assert run.wait(120) == 1, run.stderr()
+    finally:
+        if alive(pid):
+            os.kill(pid, signal.SIGKILL)
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: agent_1: still '), lines
+    assert 'without progress (the run waited for ' in lines[0], lines
+    deadline = time.monotonic() + 15.0
+    while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [p for p in run.seen if alive(p)]
+
+
+# ----------------------------------------------------------------------------------------------
 # one line, exit 2, before any node starts
 
 BAD_INPUT = [  # (id, argv with {tmp} {existing} {file} filled in, what the one line must say)
@@ -360,6 +408,7 @@ BAD_INPUT = [  # (id, argv with {tmp} {existing} {file} filled in, what the one 
     ('duration-above-node-range', ['--duration', '1e9'], '--duration'),
     ('duration-below-node-range', ['--duration', '1e-9'], '--duration'),
     ('seed-above-node-range', ['--seed', '2147483648'], '--seed'),
+    ('startup-timeout-zero', ['--startup-timeout', '0'], '--startup-timeout must be a positive number'),
 ]
 
 

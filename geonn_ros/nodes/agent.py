@@ -84,6 +84,7 @@ class AgentNode(ManagedNode):
         # non-finite numbers and non-unit quaternions (as an error string: a bad-input step)
         self.core = AgentCore(sc, self.controller_name, self.id, check_finite=False,
                               dt=self.control_period if self.realtime else None)
+        self.starting('loading kernels')
         self._warm_up(sc)                                 # before the graph sees us (the plant waits for it)
         # lockstep: no /clock (a delivery per step saved); the input streams bound each other
         self.sync = AgentSync(self.realtime, int(round(self.stamp_tolerance * 1e9)),

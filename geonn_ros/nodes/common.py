@@ -30,6 +30,7 @@ import msg_adapters as ma
 
 from .. import topics
 from ..backend import BackendError
+from ..bringup import STARTING
 from ..errors import EXIT_BAD_INPUT, EXIT_OK
 from ..scenario import FLOAT_RANGES as _FLOAT_RANGES  # the ranges ROS enforces: the scenario's own table
 from ..scenario import INT_RANGES as _INT_RANGES
@@ -129,10 +130,17 @@ class ManagedNode(LifecycleNode):
 
     def __init__(self, name: str, **kwargs):
         super().__init__(name, enable_rosout=False, **kwargs)
+        self.starting('declaring parameters, reading the scenario')
         self.autostart = declare(self, 'autostart', True, 'configure and activate at once (false: wait for an '
                                  'orchestrator on the lifecycle services)', read_only=True)
         self.active = False
         self.exit_requested = False
+
+    def starting(self, what: str) -> None:
+        """Say on stderr what the node does while it starts (``<name>: starting: <what>``): an
+        orchestrator waits for a node that makes progress and names what a stalled one was doing
+        (geonn_ros/bringup.py reads these lines from the node's log)."""
+        print(f'{self.get_name()}{STARTING}{what}', file=sys.stderr, flush=True)
 
     # --- what a node defines ---------------------------------------------------------------
     def configure(self) -> None:
@@ -177,9 +185,9 @@ class ManagedNode(LifecycleNode):
     def start(self) -> bool:
         """Called once after construction: with ``autostart``, configure and activate now."""
         if not self.autostart:
-            self.get_logger().info(f'unconfigured: waiting for configure and activate on '
-                                   f'{self.get_fully_qualified_name()}/change_state')
+            self.starting(f'ready, waiting to be configured on {self.get_fully_qualified_name()}/change_state')
             return True
+        self.starting('ready, configuring and activating itself (autostart)')
         ok = TransitionCallbackReturn.SUCCESS
         return self.trigger_configure() == ok and self.trigger_activate() == ok
 

@@ -49,6 +49,7 @@ class LeaderNode(ManagedNode):
         self.sched_priority = declare_sched_priority(self, self.realtime)
         self.scenario = declare_scenario(self, config)
         self.leader = Leader(self.scenario)
+        self.starting('loading kernels')
         warm = Leader(self.scenario)                      # load the compiled kernels now, not in step 0
         warm.control(0.0)
         warm.advance(0.0, self.scenario.dt)

@@ -87,6 +87,7 @@ class PlantNode(ManagedNode):
         self.scenario = sc = declare_scenario(self, config)
         self.ids = sc.agent_ids
         self.plant = Plant(sc, self.ids)
+        self.starting('loading kernels')
         step_rkmk4(self.plant.model, 0.0, 1e-3, self.plant.g, self.plant.xi, np.zeros((len(self.ids), 6)), 1)  # warm-up
         self.dt_ns = sc.dt_ns
         self.n_steps = step_count(sc.duration, sc.dt_ns)

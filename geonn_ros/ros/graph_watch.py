@@ -140,13 +140,17 @@ class GraphWatch:
             self._clients[name] = self.node.create_client(srv_type, name)
         return self._clients[name]
 
-    def _call_all(self, srv_type, services: dict, request, timeout: float) -> dict:
+    def _call_all(self, srv_type, services: dict, request, timeout: float, check=None) -> dict:
         """Call ``services`` (name -> service) with ``request()`` each, all at once; name -> the
-        response, or the string 'no service' / 'no answer' if there was none within ``timeout`` [s]."""
+        response, or the string 'no service' / 'no answer' if there was none within ``timeout`` [s].
+        ``check(names)``, if given, is called while waiting with the names not answered yet (it
+        may raise: a node that died or stalled, geonn_ros/bringup.py)."""
         deadline = time.monotonic() + timeout
         pending = {n: self._client(srv_type, srv) for n, srv in services.items()}
         futures, out = {}, {}
         while pending or futures:
+            if check is not None:
+                check([*pending, *futures])
             for n, c in list(pending.items()):
                 if c.service_is_ready():
                     futures[n] = c.call_async(request())
@@ -162,16 +166,17 @@ class GraphWatch:
             self.spin(0.02)
         return out
 
-    def change_state(self, nodes, transition: str, timeout: float) -> list[str]:
+    def change_state(self, nodes, transition: str, timeout: float, check=None) -> list[str]:
         """Ask every node in ``nodes`` (names, e.g. 'agent_1') for ``transition`` ('configure',
         'activate', 'deactivate', 'shutdown') over its ``change_state`` service, all at once.
         Returns the nodes that did not succeed within ``timeout`` [s] (no service, refused, no
-        answer), each as 'name (why)'; empty: all done."""
+        answer), each as 'name (why)'; empty: all done. ``check``: as for :meth:`_call_all`."""
         def request():
             req = ChangeState.Request()
             req.transition.label = transition
             return req
-        got = self._call_all(ChangeState, {n: topics.change_state_service(n) for n in nodes}, request, timeout)
+        got = self._call_all(ChangeState, {n: topics.change_state_service(n) for n in nodes}, request, timeout,
+                             check)
         failed = {}
         for n, r in got.items():
             if r == 'no service':
