@@ -16,18 +16,22 @@ $(STAMP): setup.py setup.cfg package.xml
 	$(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q -U pip
 	$(VPY) -m pip install -q -e '.[ros,test,fast]'
+	$(VENV)/bin/geonn-ros compile     # every kernel into numba's cache, once: node processes only load them
 	touch $(STAMP)
 
 # The main job: the paper scenario as a ROS graph (leader, plant, 3 agents, recorder; lockstep),
 # checked by re-running the controllers on the recording, and the paper's figures drawn from it.
+# bench/main_job.py runs these steps, each timed, and checks every output (run = sim = report):
+#   geonn-ros compile --quiet          (nothing to do unless the kernel cache went cold)
+#   geonn-ros run --config config/paper.yaml --duration 30 --record out/paper.mcap --overwrite --json > out/run.json
+#   geonn-ros verify out/paper.mcap
+#   geonn-ros report out/paper.mcap --out out/report --json > out/report.json
+#   geonn-ros sim --config config/paper.yaml --duration 30 --json --quiet > out/sim.json
+#   geonn-ros sim --config config/robust.yaml --duration 30 --json --quiet > out/sim_robust.json
+DURATION ?= 30
 run: $(STAMP)
-	mkdir -p $(OUT)
-	$(VENV)/bin/geonn-ros run --config config/paper.yaml --duration 30 --record $(OUT)/paper.mcap --overwrite --json > $(OUT)/run.json
-	$(VENV)/bin/geonn-ros verify $(OUT)/paper.mcap
-	$(VENV)/bin/geonn-ros report $(OUT)/paper.mcap --out $(OUT)/report --json > $(OUT)/report.json
-	$(VENV)/bin/geonn-ros sim --config config/paper.yaml --json --quiet > $(OUT)/sim.json
-	$(VENV)/bin/geonn-ros sim --config config/robust.yaml --json --quiet > $(OUT)/sim_robust.json
-	@echo "metrics: $(OUT)/run.json (graph), $(OUT)/sim.json (in-process), $(OUT)/sim_robust.json (nn.variant robust); figures: $(OUT)/report/"
+	$(VPY) bench/main_job.py --out $(OUT) --duration $(DURATION) --venv $(VENV)
+	@echo "metrics: $(OUT)/run.json (graph), $(OUT)/sim.json (in-process), $(OUT)/sim_robust.json (nn.variant robust); figures: $(OUT)/report/; timings: $(OUT)/timings.json"
 	@cat $(OUT)/run.json
 
 test: $(STAMP)

@@ -153,6 +153,7 @@ def add_arguments(sub):
                    'hold, exit 1 if there are any')
     p.add_argument('--serial-only', action='store_true', help='skip the thread-parallel drivers (teams of '
                    f'{backend.PARALLEL_MIN_AGENTS}+ agents in sim)')
+    p.add_argument('--force', action='store_true', help='call every kernel even when the cache holds them all')
     p.add_argument('--quiet', action='store_true', help='no progress lines')
     p.set_defaults(func=cmd_compile)
 
@@ -169,6 +170,11 @@ def cmd_compile(args):
             print(name)
         return EXIT_FAILURE if missing else EXIT_OK
     before = set(cold(parallel))
+    if not before and not args.force:
+        if not args.quiet:
+            print('geonn-ros compile: every kernel is in numba\'s cache already (--force: load them all anyway)',
+                  file=sys.stderr)
+        return EXIT_OK
     t0 = time.perf_counter()
 
     def progress(label, i, n):

@@ -5,7 +5,8 @@ scenario from the metadata, and walk its lockstep steps as the agent nodes saw t
   ``warn``) and rebuilds the scenario from the recorded parameters; anything unusable raises
   :class:`RecordingError` with one line naming the file.
 - :func:`iter_steps` yields one :class:`Step` per **header stamp** (what each agent's
-  synchroniser pairs inputs by), decoded with rclpy and converted by msg_adapters. The file's
+  synchroniser pairs inputs by), decoded from the serialized bytes by the agent's own decoders
+  (msg_adapters.cdr; other topics with rclpy). The file's
   log times are the recorder's clock (see ``nodes/recorder.py``), so messages of one stamp can sit
   under neighbouring log times: a stamp's step is emitted once the log time has moved
   :data:`REORDER_WINDOW_NS` past the stamp's first message. A message whose stamp is far off (in
@@ -130,18 +131,30 @@ class Step:
     log_time: int = 0               # log time of the stamp's first message [ns]
 
 
-def _decoders():
-    import msg_adapters as ma
-    return {'pose': ma.pose_to_matrix, 'twist': ma.twist_to_xi, 'accel': ma.accel_to_dxi, 'wrench': ma.wrench_to_u}
+#: the inputs and wrenches: the serialized-CDR decoders the agent node itself uses (msg_adapters.cdr:
+#: the numbers and checks of the message-object path, without building rclpy objects)
+_RAW_TYPES = {'pose': 'geometry_msgs/msg/PoseStamped', 'twist': 'geometry_msgs/msg/TwistStamped',
+              'accel': 'geometry_msgs/msg/AccelStamped', 'wrench': 'geometry_msgs/msg/WrenchStamped'}
 
 
-def _convert(conv, msg):
-    """What agent.py's ``_decode`` keeps: the array, or a one-line error string."""
+def _raw_decoders():
+    from msg_adapters import cdr
+    return {'pose': cdr.pose_stamped_cdr, 'twist': cdr.twist_stamped_cdr, 'accel': cdr.accel_stamped_cdr,
+            'wrench': cdr.wrench_stamped_cdr}
+
+
+def _decode_raw(conv, data: bytes):
+    """What agent.py's ``_decode`` keeps: (stamp, array), or (stamp, one-line error string) for bad
+    content; None when not even the header can be read (the agent drops such a message)."""
     import msg_adapters as ma
+    from msg_adapters import cdr
     try:
-        return conv(msg)
+        return conv(data)
     except (ma.AdapterError, ValueError) as exc:
-        return f'{type(msg).__name__}: {exc}'
+        try:
+            return cdr.stamp_cdr(data), str(exc)
+        except ma.AdapterError:
+            return None
 
 
 def _first_line(exc: BaseException) -> str:
@@ -149,15 +162,18 @@ def _first_line(exc: BaseException) -> str:
     return (text.splitlines()[0] if text else type(exc).__name__)[:200]
 
 
-def decode_messages(rec: Recording, topics):
+def decode_messages(rec: Recording, topics, raw=()):
     """(BagMessage, decoded rclpy message) in log-time order; RecordingError naming topic and index
-    for a payload rclpy cannot decode (e.g. a Fast CDR ``NotEnoughMemoryException``)."""
+    for a payload rclpy cannot decode (e.g. a Fast CDR ``NotEnoughMemoryException``). Topics in
+    ``raw`` come undecoded (message None): the caller decodes their bytes."""
     from rclpy.serialization import deserialize_message
 
     from .bag import BagError, message_class
     types = rec.reader.topics()
     classes = {}
     for t in topics:
+        if t in raw:
+            continue
         try:
             classes[t] = message_class(types[t])
         except (ImportError, AttributeError, BagError, KeyError):
@@ -167,6 +183,9 @@ def decode_messages(rec: Recording, topics):
         for m in rec.reader.messages(topics):
             k = index[m.topic]
             index[m.topic] = k + 1
+            if m.topic in raw:
+                yield m, None
+                continue
             try:
                 msg = deserialize_message(m.data, classes[m.topic])
             except Exception as exc:                   # noqa: BLE001 - rclpy raises whatever Fast CDR threw
@@ -180,12 +199,12 @@ def decode_messages(rec: Recording, topics):
 def iter_steps(rec: Recording, ids=None, extra_topics=(), window_ns: int = REORDER_WINDOW_NS):
     """Yield a :class:`Step` per header stamp (see the module docstring).
 
-    Decodes the leader's and agents' topics with rclpy and msg_adapters; ``extra_topics`` come
+    Decodes the leader's and agents' topics with msg_adapters.cdr, as the agent does; ``extra_topics`` come
     decoded, unconverted, in ``Step.extra`` (topic -> message, the first of that stamp; a
     message without a header is filed under its log time).
     """
     ids = rec.agent_ids if ids is None else list(ids)
-    dec = _decoders()
+    dec = _raw_decoders()
     route = {topic_names.LEADER_POSE: ('leader', None, 'pose'), topic_names.LEADER_TWIST: ('leader', None, 'twist'),
              topic_names.LEADER_ACCEL: ('leader', None, 'accel')}
     for i in ids:
@@ -193,6 +212,12 @@ def iter_steps(rec: Recording, ids=None, extra_topics=(), window_ns: int = REORD
         route[topic_names.agent_twist(i)] = ('own', i, 'twist')
         route[topic_names.agent_wrench(i)] = ('wrench', i, 'wrench')
     topics = [t for t in (*route, *extra_topics) if rec.counts.get(t)]
+    types = rec.reader.topics()
+    for t in topics:
+        if t in route and types.get(t) != _RAW_TYPES[route[t][2]]:
+            raise RecordingError(f'{rec.path}: topic {t} is recorded as {types.get(t)!r}, not '
+                                 f'{_RAW_TYPES[route[t][2]]}')
+    index = dict.fromkeys(route, 0)
     pending: dict[int, Step] = {}
     opened: list[tuple[int, int]] = []               # heap of (first log time, stamp) of pending steps
 
@@ -203,20 +228,29 @@ def iter_steps(rec: Recording, ids=None, extra_topics=(), window_ns: int = REORD
         for stamp in sorted(ready):
             yield pending.pop(stamp)
 
-    for m, msg in decode_messages(rec, topics):
+    for m, msg in decode_messages(rec, topics, raw=route):
         yield from due(m.log_time_ns)
-        header = getattr(msg, 'header', None)
-        stamp = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec if header is not None else m.log_time_ns
+        r = route.get(m.topic)
+        if r is None:
+            header = getattr(msg, 'header', None)
+            stamp = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec if header is not None else m.log_time_ns
+            value = msg
+        else:
+            kind, i, what = r
+            decoded = _decode_raw(dec[what], m.data)
+            index[m.topic] += 1
+            if decoded is None:
+                raise RecordingError(f'{rec.path}: {m.topic} message #{index[m.topic] - 1} (log time '
+                                     f'{m.log_time_ns / 1e9:.6f} s) cannot be decoded as {types[m.topic]}: '
+                                     'no readable header')
+            stamp, value = decoded
         step = pending.get(stamp)
         if step is None:
             step = pending[stamp] = Step(stamp, {}, {}, {}, {}, m.log_time_ns)
             heapq.heappush(opened, (m.log_time_ns, stamp))
-        r = route.get(m.topic)
         if r is None:
-            step.extra.setdefault(m.topic, msg)
+            step.extra.setdefault(m.topic, value)
             continue
-        kind, i, what = r
-        value = _convert(dec[what], msg)
         if kind == 'leader':
             step.leader.setdefault(what, value)
         elif kind == 'own':
