@@ -22,8 +22,8 @@ $(STAMP): setup.py setup.cfg package.xml
 # The main job: the paper scenario as a ROS graph (leader, plant, 3 agents, recorder; lockstep),
 # checked by re-running the controllers on the recording, and the paper's figures drawn from it.
 # bench/main_job.py runs these steps, each timed, and checks every output (run = sim = report):
-#   geonn-ros compile --quiet          (nothing to do unless the kernel cache went cold)
-#   geonn-ros run --config config/paper.yaml --duration 30 --record out/paper.mcap --overwrite --json > out/run.json
+#   geonn-ros run --config config/paper.yaml --duration 30 --record out/paper.mcap --overwrite --json \
+#                 --log-dir out/logs > out/run.json   (it compiles first if the kernel cache went cold)
 #   geonn-ros verify out/paper.mcap
 #   geonn-ros report out/paper.mcap --out out/report --json > out/report.json
 #   geonn-ros sim --config config/paper.yaml --duration 30 --json --quiet > out/sim.json

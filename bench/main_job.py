@@ -1,10 +1,11 @@
 """The main job (`make run`), step by step, timed, with its outputs checked; or its cost on a fresh clone.
 
     python bench/main_job.py [--out out] [--duration 30] [--venv .venv]
-        runs what `make run` runs (the paper graph recorded, verify, report, the two sims), prints
-        where the time went, checks every output (out/paper.mcap, out/run.json, out/report/*.png,
-        out/report.json, verify OK, run = sim = report), writes out/timings.json; exit 1 on any
-        failed step or missing output (the step's own status is printed).
+        runs what `make run` runs (the paper graph recorded, node logs in out/logs, verify, report,
+        the two sims), prints where the time went, checks every output (out/paper.mcap,
+        out/run.json, out/report/*.png, out/report.json, verify OK, run = sim = report, no node
+        compiled a kernel itself), writes out/timings.json; exit 1 on any failed step or missing
+        output (the step's own status is printed).
 
     python bench/main_job.py --fresh-clone [--duration 30] [--runs 2] [--hog]
         `git clone` of this checkout's HEAD into a temporary directory (an empty numba cache, as on
@@ -74,6 +75,10 @@ def check_outputs(out: str) -> list[str]:
         p = os.path.join(out, name)
         if not os.path.isfile(p) or os.path.getsize(p) == 0:
             problems.append(f'{p} is missing or empty')
+    for log in glob.glob(os.path.join(out, 'logs', '*.err')):
+        with open(log, errors='replace') as f:
+            if 'compiling kernels' in f.read():
+                problems.append(f'{log}: the node compiled kernels itself (run should have, before it started)')
     pngs = glob.glob(os.path.join(out, 'report', '*.png'))
     if len(pngs) < len(FIGURES):
         problems.append(f'{out}/report/ has {len(pngs)} figures, expected {len(FIGURES)}')
@@ -105,9 +110,10 @@ def main_job(out: str, duration: float, venv: str, quiet: bool = False) -> dict:
     d = ['--duration', f'{duration:g}']
     times: dict = {}
     t0 = time.monotonic()
-    timed('compile (cold kernels only)', [cli, 'compile', '--quiet'], times, quiet=quiet)
+    shutil.rmtree(f'{out}/logs', ignore_errors=True)
     timed('run (the graph, recorded)', [cli, 'run', '--config', cfg, *d, '--record', f'{out}/paper.mcap',
-                                        '--overwrite', '--json'], times, stdout=f'{out}/run.json', quiet=quiet)
+                                        '--overwrite', '--json', '--log-dir', f'{out}/logs'], times,
+          stdout=f'{out}/run.json', quiet=quiet)
     timed('verify', [cli, 'verify', f'{out}/paper.mcap'], times, quiet=quiet)
     timed('report', [cli, 'report', f'{out}/paper.mcap', '--out', f'{out}/report', '--json'], times,
           stdout=f'{out}/report.json', quiet=quiet)
@@ -119,7 +125,7 @@ def main_job(out: str, duration: float, venv: str, quiet: bool = False) -> dict:
     with open(f'{out}/run.json') as f:
         run = json.load(f)
     times['run: start-up to step 0'] = run.get('startup_s')
-    times['run: kernels compiled by run'] = run.get('compile_s')
+    times['run: kernel compile (0: all cached)'] = run.get('compile_s')
     times['run: graph stepping'] = run.get('wall_s')
     times['run: real-time factor'] = run.get('realtime_factor')
     return times
