@@ -64,6 +64,31 @@ def timed(label: str, argv: list[str], times: dict, stdout=None, cwd=ROOT, quiet
     return times[label]
 
 
+def timed_all(steps: list, times: dict, jobs: int, cwd=ROOT, quiet=False) -> None:
+    """Run independent steps ``(label, argv, stdout file)``, at most ``jobs`` at once; each one's wall
+    time in ``times[label]``; StepFailed naming the first that failed (after all have ended)."""
+    queue, running, failed = list(steps), {}, []
+    while queue or running:
+        while queue and len(running) < jobs:
+            label, argv, stdout = queue.pop(0)
+            if not quiet:
+                print(f'main job: {label} ...', file=sys.stderr, flush=True)
+            out = open(stdout, 'w') if stdout else None
+            p = subprocess.Popen(argv, cwd=cwd, env=_env(), stdout=out, stdin=subprocess.DEVNULL)
+            running[p] = (label, argv, out, time.monotonic())
+        for p in list(running):
+            if p.poll() is not None:
+                label, argv, out, t0 = running.pop(p)
+                times[label] = round(time.monotonic() - t0, 1)
+                if out:
+                    out.close()
+                if p.returncode != 0:
+                    failed.append(f'{label} failed with exit status {p.returncode}: {" ".join(argv)}')
+        time.sleep(0.05)
+    if failed:
+        raise StepFailed(failed[0])
+
+
 def _agents(obj: dict) -> list[dict]:
     return [{k: a.get(k) for k in METRICS} for a in obj.get('agents', [])]
 
@@ -114,13 +139,15 @@ def main_job(out: str, duration: float, venv: str, quiet: bool = False) -> dict:
     timed('run (the graph, recorded)', [cli, 'run', '--config', cfg, *d, '--record', f'{out}/paper.mcap',
                                         '--overwrite', '--json', '--log-dir', f'{out}/logs'], times,
           stdout=f'{out}/run.json', quiet=quiet)
-    timed('verify', [cli, 'verify', f'{out}/paper.mcap'], times, quiet=quiet)
-    timed('report', [cli, 'report', f'{out}/paper.mcap', '--out', f'{out}/report', '--json'], times,
-          stdout=f'{out}/report.json', quiet=quiet)
-    timed('sim (paper)', [cli, 'sim', '--config', cfg, *d, '--json', '--quiet'], times, stdout=f'{out}/sim.json',
-          quiet=quiet)
-    timed('sim (robust)', [cli, 'sim', '--config', rcfg, *d, '--json', '--quiet'], times,
-          stdout=f'{out}/sim_robust.json', quiet=quiet)
+    t1 = time.monotonic()
+    # independent of each other: as many at once as there are cores (each is one process)
+    timed_all([('verify', [cli, 'verify', f'{out}/paper.mcap'], None),
+               ('report', [cli, 'report', f'{out}/paper.mcap', '--out', f'{out}/report', '--json'],
+                f'{out}/report.json'),
+               ('sim (paper)', [cli, 'sim', '--config', cfg, *d, '--json', '--quiet'], f'{out}/sim.json'),
+               ('sim (robust)', [cli, 'sim', '--config', rcfg, *d, '--json', '--quiet'], f'{out}/sim_robust.json')],
+              times, jobs=max(1, min(4, os.cpu_count() or 1)), quiet=quiet)
+    times[f'verify + report + sims ({max(1, min(4, os.cpu_count() or 1))} at once)'] = round(time.monotonic() - t1, 1)
     times['total'] = round(time.monotonic() - t0, 1)
     with open(f'{out}/run.json') as f:
         run = json.load(f)
@@ -147,8 +174,9 @@ def fresh_clone(duration: float, runs: int, hog: bool) -> int:
         subprocess.check_call(['git', 'clone', '-q', ROOT, clone])
         py = sys.executable
         t_all = time.monotonic()
-        timed('venv install', ['sh', '-c', f'{py} -m venv .venv && .venv/bin/python -m pip install -q -U pip && '
-                               ".venv/bin/python -m pip install -q -e '.[ros,test,fast]'"], rows, cwd=clone)
+        timed('venv install', ['sh', '-c', f'({py} -m venv .venv && .venv/bin/python -m pip install -q -U pip && '
+                               ".venv/bin/python -m pip install -q -e '.[ros,test,fast]') > pip.log 2>&1"],
+              rows, cwd=clone)
         timed('kernel compile (cold)', ['.venv/bin/geonn-ros', 'compile', '--quiet'], rows, cwd=clone)
         subprocess.check_call(['touch', os.path.join(clone, '.venv', '.installed')])   # what make setup ends with
         timed('kernel compile (warm: load only)', ['.venv/bin/geonn-ros', 'compile', '--quiet'], rows, cwd=clone)
@@ -166,8 +194,9 @@ def fresh_clone(duration: float, runs: int, hog: bool) -> int:
         if hog_p is not None:
             os.killpg(hog_p.pid, signal.SIGKILL)
             hog_p.wait()
-    print(f'fresh clone of {ROOT} at {subprocess.check_output(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True).strip()}'
-          f', DURATION={duration:g}{", one busy loop beside it" if hog else ""}:', file=sys.stderr)
+    head = subprocess.check_output(['git', 'rev-parse', '--short', 'HEAD'], cwd=ROOT, text=True).strip()
+    print(f'fresh clone of {ROOT} at {head}, DURATION={duration:g}{", one busy loop beside it" if hog else ""}:',
+          file=sys.stderr)
     print_table(rows)
     verdict = []
     first = rows.get('fresh clone to outputs (venv + compile + make run)')
@@ -178,8 +207,8 @@ def fresh_clone(duration: float, runs: int, hog: bool) -> int:
     if rows.get('  run: start-up to step 0') is not None:
         verdict.append(('run start-up to step 0 (warm)', rows['  run: start-up to step 0'], TARGETS['startup_s']))
     for what, got, want in verdict:
-        print(f'target {what}: {got:.0f} s (<= {want:.0f} s: {"met" if got <= want else "MISSED by %.0f s" % (got - want)})',
-              file=sys.stderr)
+        verdict_text = 'met' if got <= want else f'MISSED by {got - want:.0f} s'
+        print(f'target {what}: {got:.0f} s (<= {want:.0f} s: {verdict_text})', file=sys.stderr)
     for m in missing:
         print(f'missing: {m}', file=sys.stderr)
     shutil.rmtree(tmp, ignore_errors=True)

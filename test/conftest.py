@@ -21,7 +21,7 @@ GRAPH_MODULES = frozenset({'test_graph', 'test_graph_faults', 'test_recorder', '
 # Every other module is unit: e.g. test_lockstep (the nodes' decisions, no rclpy), test_bag (rclpy
 # serialization only, no context), test_one_source, test_layering.
 #: modules of paper-length closed-loop runs (minutes on 2 cores)
-SLOW_MODULES = frozenset({'test_acceptance'})
+SLOW_MODULES = frozenset({'test_acceptance', 'test_kernels'})
 
 
 def pytest_collection_modifyitems(config, items):

@@ -17,12 +17,12 @@ PACKAGES = ('geonn_ros', 'msg_adapters')
 #: its longest listed prefix (``geonn_ros.bag`` also covers a ``geonn_ros.bag`` package).
 LAYERS = (
     ('base', ('geonn_ros', 'geonn_ros.errors', 'geonn_ros.topics', 'geonn_ros.backend', 'geonn_ros.progress',
-              'geonn_ros.summary', 'geonn_ros.dds')),
+              'geonn_ros.summary', 'geonn_ros.dds', 'geonn_ros.bringup')),
     ('groups', ('geonn_ros.groups',)),
     ('math', ('geonn_ros.fast', 'geonn_ros.error_functions', 'geonn_ros.model', 'geonn_ros.controller',
               'geonn_ros.robust', 'geonn_ros.metrics')),
     ('scenario', ('geonn_ros.scenario', 'geonn_ros.sim')),
-    ('lockstep', ('geonn_ros.lockstep',)),            # what the nodes decide, without ROS
+    ('lockstep', ('geonn_ros.lockstep', 'geonn_ros.kernels')),   # what the nodes decide, without ROS; the kernel cache
     ('io', ('msg_adapters', 'geonn_ros.bag', 'geonn_ros.ros', 'geonn_ros.recording')),
     ('nodes', ('geonn_ros.nodes', 'geonn_ros.ros.graph_watch')),   # graph_watch: run's own node
     ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay')),
