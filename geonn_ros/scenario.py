@@ -31,6 +31,7 @@ from .errors import plain
 from .groups import SE3
 from .groups.se3 import exp_se3, exp_se3_into, inv_se3, make_pose
 from .model import RigidBodyModel
+from .realism import RealismSpec
 
 NS_PER_S = 1_000_000_000
 
@@ -49,9 +50,17 @@ FLOAT_RANGES = {
     'nn.robust.k_w': (1e-9, 1e12), 'nn.robust.k_d': (1e-9, 1e9), 'nn.robust.lam': (0.0, 1e6),
     'nn.robust.eps': (1e-9, 1e6), 'nn.robust.nu': (1e-9, 1e9), 'nn.robust.b_max': (1e-9, 1e9),
     'plant.inertia_osc': (0.0, 1e6), 'plant.inertia_period': (1e-6, 1e9), 'plant.disturbance_period': (1e-6, 1e9),
+    # plant realism (docs/DESIGN.md section 5.8): noise std per axis (a number: every axis; else a
+    # list, each entry in this range), per-axis wrench limits (0: unlimited)
+    'plant.noise.position': (0.0, 1e3), 'plant.noise.attitude': (0.0, math.pi), 'plant.noise.twist': (0.0, 1e6),
+    'plant.u_limit': (0.0, 1e12),
 }
 INT_RANGES = {'seed': (0, 2 ** 31 - 1), 'plant_substeps': (1, 1000), 'nn.hidden': (1, 10000),
-              'agents': (1, MAX_AGENTS)}
+              'agents': (1, MAX_AGENTS),
+              'plant.input_delay_steps': (0, 10000), 'plant.output_delay_steps': (0, 10000)}
+#: plant realism keys: (key, vector width); the noise keys also take one number for every axis
+REALISM_VECTORS = (('plant.noise.position', 3), ('plant.noise.attitude', 3), ('plant.noise.twist', 6),
+                   ('plant.u_limit', 6))
 
 #: every key of the `/**` section (``agent_<id>.`` keys in AGENT_KEYS); ``extends`` names a base file
 ROBUST_KEYS = ('k_w', 'k_d', 'lam', 'eps', 'nu', 'b_max')     # nn.robust.* (nn.variant: robust)
@@ -64,7 +73,8 @@ SCENARIO_KEYS = frozenset({
     'leader.inertia_diag', 'leader.initial_position', 'leader.initial_rotvec', 'leader.initial_twist',
     'leader.ref_offset', 'leader.ref_amplitude', 'leader.ref_omega', 'leader.ref_direction',
     'plant.inertia_base', 'plant.inertia_random', 'plant.inertia_osc', 'plant.inertia_period', 'plant.com_shift',
-    'plant.drag', 'plant.disturbance_amplitude', 'plant.disturbance_period', 'agent_ids'})
+    'plant.drag', 'plant.disturbance_amplitude', 'plant.disturbance_period', 'agent_ids',
+    *(k for k, _ in REALISM_VECTORS), 'plant.input_delay_steps', 'plant.output_delay_steps'})
 AGENT_KEYS = frozenset({'offset_position', 'offset_rotvec', 'initial_position', 'initial_rotvec', 'initial_twist',
                         'fault_axes', 'fault_start', 'fault_base', 'fault_amp', 'fault_period'})
 
@@ -151,6 +161,7 @@ class Scenario:
     dist_amp: np.ndarray
     dist_period: float
     agents: tuple
+    realism: RealismSpec = field(default_factory=RealismSpec)   # ideal plant unless plant.noise.* etc. are set
     params: dict = field(default_factory=dict, compare=False)   # the flat parameters it came from
     source: str = '<memory>'
 
@@ -421,6 +432,29 @@ def _vec(key, v, n, src, positive=False):
     return out
 
 
+def _realism(P: dict, src: str) -> RealismSpec:
+    """plant.noise.*, plant.u_limit, plant.{input,output}_delay_steps (absent: the ideal plant)."""
+    vecs = {}
+    for key, n in REALISM_VECTORS:
+        v = P.get(key, 0.0)
+        lo, hi = FLOAT_RANGES[key]
+        if isinstance(v, (list, tuple)):
+            if len(v) != n:
+                one = ' or one number' if key != 'plant.u_limit' else ''
+                raise ConfigError(f'{_where(key, src)} must be a list of {n} numbers{one}, got {plain(v)}')
+            vecs[key] = np.array([_float(f'{key}[{i}]', x, src, lo=lo, hi=hi) for i, x in enumerate(v)])
+        elif key == 'plant.u_limit' and not (v == 0 and not isinstance(v, bool)):
+            raise ConfigError(f'{_where(key, src)} must be a list of 6 numbers (torque then force; 0: unlimited), '
+                              f'got {plain(v)}')
+        else:
+            vecs[key] = np.full(n, _float(key, v, src, lo=lo, hi=hi))
+    return RealismSpec(
+        noise_position=vecs['plant.noise.position'], noise_attitude=vecs['plant.noise.attitude'],
+        noise_twist=vecs['plant.noise.twist'], u_limit=vecs['plant.u_limit'],
+        input_delay_steps=_ranged_int('plant.input_delay_steps', P.get('plant.input_delay_steps', 0), src),
+        output_delay_steps=_ranged_int('plant.output_delay_steps', P.get('plant.output_delay_steps', 0), src))
+
+
 def _dt_ns(dt, src):
     lo, hi = FLOAT_RANGES['dt']
     dt = _float('dt', dt, src, lo=lo, hi=hi)
@@ -548,4 +582,4 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
         drag=f('plant.drag'),
         dist_amp=_vec('plant.disturbance_amplitude', g('plant.disturbance_amplitude'), 6, s),
         dist_period=f('plant.disturbance_period'),
-        agents=tuple(agents), params=dict(P), source=s)
+        agents=tuple(agents), realism=_realism(P, s), params=dict(P), source=s)

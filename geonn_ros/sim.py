@@ -4,6 +4,13 @@ Each step k (t = k dt): the leader computes its known-model control from its own
 agents' controllers see their own pose and the leader's as they arrive over ROS (the
 PoseStamped quaternion round trip, :func:`wire_roundtrip_pose`); then leader and plant are
 integrated over [t, t + dt] with u held.
+
+Plant realism (``scenario.realism``, docs/DESIGN.md section 5.8; off by default): the controllers
+see the *measured* state (noise, output delay) and the plant integrates the *applied* wrench
+(input delay, saturation), both from :class:`geonn_ros.realism.PlantRealism`, the class the plant
+node uses. The headline metrics stay on the true state; with realism on the JSON adds, per
+agent, ``measured``: the same figures on the states the controller saw (what the agent nodes
+compute).
 """
 from __future__ import annotations
 
@@ -17,6 +24,7 @@ from .groups import SE3
 from .groups.so3 import wire_roundtrip_pose
 from .metrics import Formation, MetricsAccumulator
 from .model import step_rkmk4
+from .realism import PlantRealism
 from .robust import RobustNNController
 from .scenario import NS_PER_S, Scenario
 
@@ -65,7 +73,9 @@ class Leader:
 
 
 class Plant:
-    """The agents' true dynamics (faults, disturbances) for the given ids."""
+    """The agents' true dynamics (faults, disturbances) for the given ids, with the scenario's
+    realism: :meth:`measure` is what the sensors give, :meth:`advance` applies the commanded wrench
+    as the actuators do (delay, saturation; the fault efficiency is in the dynamics)."""
 
     def __init__(self, scenario: Scenario, ids=None):
         self.ids = scenario.agent_ids if ids is None else list(ids)
@@ -73,8 +83,16 @@ class Plant:
         self.substeps = scenario.substeps
         self.g = np.stack([scenario.agent(i).g0 for i in self.ids])
         self.xi = np.stack([scenario.agent(i).xi0 for i in self.ids])
+        self.realism = PlantRealism(scenario.realism, scenario.seed, self.ids)
+        self.u_applied = None                       # the wrenches of the last advance
+
+    def measure(self, k: int):
+        """(g, xi) as measured at step k (the true state itself on the ideal plant); once per step, in order."""
+        return self.realism.measure(k, self.g, self.xi)
 
     def advance(self, t, dt, u):
+        """Integrate over [t, t + dt] with the wrenches the actuators apply for commanded ``u``."""
+        self.u_applied = u = self.realism.apply(u)
         self.g, self.xi = step_rkmk4(self.model, t, dt, self.g, self.xi, u, self.substeps)
 
 
@@ -109,16 +127,21 @@ def step_time(k: int, dt_ns: int) -> float:
 def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_every: int = 0) -> SimResult:
     """Run the closed loop for scenario.duration; ``progress(fraction)`` is called now and then.
 
-    ``history_every`` > 0 keeps every n-th sample of errors, inputs and the nominal error.
+    ``history_every`` > 0 keeps every n-th sample of errors, inputs and the nominal error (with
+    realism on, ``g`` and ``xi_tilde`` are the true state's; ``g_meas``, ``xi_meas``: what the
+    controllers saw; ``u``: commanded, ``u_applied``: integrated).
     """
     ids = scenario.agent_ids
     leader, plant = Leader(scenario), Plant(scenario, ids)
     ctrl = make_controller(controller, scenario, ids)
     formation = Formation(np.stack([scenario.agent(i).offset for i in ids]))
     metrics = MetricsAccumulator(ids, scenario.settle_time, scenario.diverge_pos_err)
+    real = plant.realism.active
+    measured = MetricsAccumulator(ids, scenario.settle_time, scenario.diverge_pos_err) if real else None
     n_steps = step_count(scenario.duration, scenario.dt_ns)
     dt = scenario.dt
-    hist = {k: [] for k in ('t', 'g', 'g_d', 'xi_tilde', 'u', 'xi_star', 'g0')} if history_every else {}
+    keys = ('t', 'g', 'g_d', 'xi_tilde', 'u', 'xi_star', 'g0') + (('g_meas', 'xi_meas', 'u_applied') if real else ())
+    hist = {k: [] for k in keys} if history_every else {}
     report_every = max(1, n_steps // 100)
     t0 = time.perf_counter()
     k = 0
@@ -126,30 +149,57 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
         t = step_time(k, scenario.dt_ns)
         dxi0 = leader.control(t)
         g0_seen = wire_roundtrip_pose(leader.g)
-        g_seen = wire_roundtrip_pose(plant.g)
+        g_meas, xi_meas = plant.measure(k)
+        g_seen = wire_roundtrip_pose(g_meas)
         g_d, xi_d, dxi_d = formation.desired(g0_seen, leader.xi, dxi0)
-        u = ctrl.step(t, g_seen, plant.xi, g_d, xi_d, dxi_d)
-        ok = metrics.update(t, g_seen, plant.xi, g_d, xi_d, u)
+        u = ctrl.step(t, g_seen, xi_meas, g_d, xi_d, dxi_d)
+        # the metrics on the true state through the same wire (ideal plant: the state the controller saw)
+        g_true = wire_roundtrip_pose(plant.g) if real else g_seen
+        ok = metrics.update(t, g_true, plant.xi, g_d, xi_d, u)
+        if real:
+            measured.update(t, g_seen, xi_meas, g_d, xi_d, u)
         if history_every and k % history_every == 0:
             hist['t'].append(t)
-            hist['g'].append(g_seen.copy())
+            hist['g'].append(g_true.copy())
             hist['g_d'].append(g_d.copy())
             hist['g0'].append(g0_seen[0].copy())
-            hist['xi_tilde'].append(tracking_errors(SE3, g_seen, plant.xi, g_d, xi_d)[1])
+            hist['xi_tilde'].append(tracking_errors(SE3, g_true, plant.xi, g_d, xi_d)[1])
             hist['u'].append(u.copy())
             if isinstance(ctrl, (NNController, RobustNNController)):
                 hist['xi_star'].append(ctrl.xi_star.copy())
+            if real:
+                hist['g_meas'].append(g_seen.copy())
+                hist['xi_meas'].append(np.array(xi_meas))
         if not ok:
             break
         leader.advance(t, dt)
         plant.advance(t, dt, u)
+        if history_every and real and k % history_every == 0:
+            hist['u_applied'].append(plant.u_applied.copy())
         if progress is not None and k % report_every == 0:
             progress(k / n_steps)
     wall = time.perf_counter() - t0
     if progress is not None:
         progress(1.0)
     history = {key: np.array(v) for key, v in hist.items() if v}
-    return SimResult(controller, scenario.duration, dt, scenario.seed, wall, k + 1, metrics.agents(), history)
+    agents = metrics.agents()
+    if real:
+        with_measured(agents, measured.agents())
+    return SimResult(controller, scenario.duration, dt, scenario.seed, wall, k + 1, agents, history)
+
+
+#: the figures of an agent's metrics (docs/DESIGN.md section 8) that ``measured`` repeats
+METRIC_KEYS = ('pos_err_max_settled', 'pos_err_rms_settled', 'rot_err_max_settled', 'vel_err_rms_settled',
+               'u_max', 'diverged')
+
+
+def with_measured(agents: list, measured: list) -> list:
+    """Add to each agent's (true-state) metrics ``measured``: its figures on the measured states."""
+    by_id = {m['id']: m for m in measured}
+    for a in agents:
+        m = by_id.get(a['id'])
+        a['measured'] = {k: m.get(k) for k in METRIC_KEYS} if m is not None else None
+    return agents
 
 
 __all__ = ['simulate', 'SimResult', 'make_controller', 'Leader', 'Plant', 'CONTROLLERS', 'PDController',
