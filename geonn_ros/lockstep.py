@@ -8,6 +8,10 @@
   are input (too far ahead of the node's clock, at or before the last step, far behind the
   newest, or a second copy are rejected and counted; a run of consecutive stale stamps means
   the stream went back and resynchronises it, so no single message can stop the controller).
+- :class:`GroundTruth`: the plant's headline metrics on the true state when the scenario's plant
+  realism is on (the agents then only see measured states): the leader's state rebuilt in the
+  plant (its trajectory does not depend on the agents), the formation reference and the metrics
+  exactly as ``geonn-ros sim`` computes them.
 - :class:`WrenchBarrier`: the plant's lockstep barrier (every agent's wrench of step k, or zero
   after a timeout; an agent late ``lost_after`` times in a row is not waited for until it
   answers again). Real time (the plant's wrench hold, tick timing): :mod:`geonn_ros.realtime`.
@@ -27,8 +31,10 @@ import numpy as np
 from . import topics
 from .controller import tracking_errors
 from .groups import SE3
+from .groups.so3 import wire_roundtrip_pose
 from .metrics import Formation, MetricsAccumulator
-from .sim import make_controller
+from .model import step_rkmk4
+from .sim import Leader, make_controller, step_time
 
 OK, WARN, ERROR = 0, 1, 2                    # diagnostic levels (diagnostic_msgs/DiagnosticStatus)
 #: /agent_<id>/monitor Float64MultiArray layout (xi~ and xi* in [omega; v] order): topics.MONITOR_LAYOUT
@@ -145,6 +151,59 @@ class AgentCore:
         out = self.metrics.agents()[0] if self.metrics is not None else {'id': self.id}
         out.update(steps=self.steps, bad_input_steps=self.bad_input_steps)
         return out
+
+
+class GroundTruth:
+    """The plant's metrics on the true state (docs/DESIGN.md section 5.8), equal to `sim`'s.
+
+    With plant realism an agent's inputs are measured states, so the metrics it computes are on
+    them (its ``measured`` figures). The true ones need the formation reference of each step: the
+    plant rebuilds the leader's state with :class:`geonn_ros.sim.Leader` (the class the leader
+    node runs; the leader's trajectory does not depend on the agents), takes it through the wire
+    as the agents receive it, and feeds :class:`MetricsAccumulator` the true pose (through the wire
+    too), the true twist and the commanded wrench, in the simulator's order. Lockstep:
+    :meth:`step` once per step k, in order. Real time: :meth:`sample` at each published state,
+    integrating the leader to that time as the leader node's tick does (the leader node's own
+    ticks fall elsewhere: the reference is close to, not equal to, the one the agents saw).
+    """
+
+    def __init__(self, scenario, ids):
+        self.leader = Leader(scenario)
+        self.dt_ns, self.dt = scenario.dt_ns, scenario.dt
+        self.formation = Formation(np.stack([scenario.agent(i).offset for i in ids]))
+        self.metrics = MetricsAccumulator(list(ids), scenario.settle_time, scenario.diverge_pos_err)
+        self.k = 0
+        self.t_ns = None                        # real time: the leader replica's time [ns]
+
+    def _update(self, t, dxi0, g, xi, u) -> None:
+        lead = self.leader
+        g_d, xi_d, _ = self.formation.desired(wire_roundtrip_pose(lead.g), lead.xi, dxi0)
+        self.metrics.update(t, wire_roundtrip_pose(g), xi, g_d, xi_d, u)
+
+    def step(self, k: int, g, xi, u) -> None:
+        """Lockstep step k: the true state (g, xi) at t_k and the commanded wrenches u of step k."""
+        if k != self.k:
+            raise ValueError(f'GroundTruth.step: step {k} after step {self.k - 1} (steps must come in order)')
+        t = step_time(k, self.dt_ns)
+        self._update(t, self.leader.control(t), g, xi, u)
+        self.leader.advance(t, self.dt)
+        self.k += 1
+
+    def sample(self, t_ns: int, g, xi, u) -> None:
+        """Real time: the true state at plant time t_ns [ns] and the wrenches held then."""
+        lead = self.leader
+        if self.t_ns is None:
+            self.t_ns = 0
+            lead.control(0.0)
+        if t_ns > self.t_ns:
+            n = -(-(t_ns - self.t_ns) // 1_000_000)           # substeps of at most 1 ms, as the leader node
+            lead.g, lead.xi = step_rkmk4(lead.model, self.t_ns / 1e9, (t_ns - self.t_ns) / 1e9, lead.g, lead.xi,
+                                         lead.u, n)
+            self.t_ns = t_ns
+        self._update(t_ns / 1e9, lead.control(t_ns / 1e9), g, xi, u)
+
+    def agents(self) -> list:
+        return self.metrics.agents()
 
 
 # ============================================================================================

@@ -43,6 +43,7 @@ from . import topics as topic_names
 from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK
 from .realtime import TIMING_NOT_DEGRADATION
 from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_env
+from .summary import METRIC_KEYS
 
 NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.agent',
                 'plant': 'geonn_ros.nodes.plant', 'recorder': 'geonn_ros.nodes.recorder'}
@@ -524,11 +525,17 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             failed.append(name)
     plant = _read_json(logs / 'plant.json')
     agents = []
+    truth = {t.get('id'): t for t in plant.get('truth_metrics') or ()}
     for i in ids:
         a = _read_json(logs / f'agent_{i}.json')
         if not a:
             a = {'id': i, 'pos_err_max_settled': None, 'pos_err_rms_settled': None, 'rot_err_max_settled': None,
                  'vel_err_rms_settled': None, 'u_max': None, 'diverged': None, 'missing': True}
+        if truth:                                    # plant realism: the headline figures are the true state's,
+            t = truth.get(i) or {}                   # the agent's own are on what it measured (as in sim)
+            measured = {k: a.get(k) for k in METRIC_KEYS}
+            a.update({k: t.get(k) for k in METRIC_KEYS})
+            a['measured'] = measured
         a['missed_steps'] = plant.get('missed_steps', {}).get(str(i))
         if i in plant.get('diverged', []):
             a['diverged'] = True                     # the plant stopped the run on a non-finite state

@@ -27,6 +27,7 @@ from .model import step_rkmk4
 from .realism import PlantRealism
 from .robust import RobustNNController
 from .scenario import NS_PER_S, Scenario
+from .summary import METRIC_KEYS
 
 CONTROLLERS = ('nn', 'pd', 'oracle')
 
@@ -186,11 +187,6 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
     if real:
         with_measured(agents, measured.agents())
     return SimResult(controller, scenario.duration, dt, scenario.seed, wall, k + 1, agents, history)
-
-
-#: the figures of an agent's metrics (docs/DESIGN.md section 8) that ``measured`` repeats
-METRIC_KEYS = ('pos_err_max_settled', 'pos_err_rms_settled', 'rot_err_max_settled', 'vel_err_rms_settled',
-               'u_max', 'diverged')
 
 
 def with_measured(agents: list, measured: list) -> list:

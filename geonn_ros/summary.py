@@ -5,6 +5,8 @@ from __future__ import annotations
 SUMMARY_KEYS = ('controller', 'duration', 'dt', 'seed', 'wall_s', 'realtime_factor', 'agents')
 AGENT_SUMMARY_KEYS = ('id', 'pos_err_max_settled', 'pos_err_rms_settled', 'rot_err_max_settled', 'vel_err_rms_settled',
               'u_max', 'diverged')
+#: an agent's figures without its id: with plant realism, also its ``measured`` object (docs/DESIGN.md 5.8)
+METRIC_KEYS = AGENT_SUMMARY_KEYS[1:]
 
 
 def diverged_agents(summary: dict) -> list:

@@ -80,7 +80,9 @@ def agent_topics(i: int) -> tuple:
 
 # --- Float64MultiArray rows: field names in order, ``name[n]`` for an n-vector --------------------
 MONITOR_LAYOUT = ('t', 'xi_tilde[6]', 'xi_star[6]', 'W_norm', 'V_norm', 'psi', 'xi_dev_norm', 'r1')
-TRUTH_LAYOUT = ('t', 'disturbance[6]', 'efficiency[6]', 'inertia[6]')
+#: the plant's ground truth: its true pose (position [m], quaternion x y z w) and body twist follow
+#: the model's time-varying terms (with plant realism /agent_<id>/pose|twist are measured states)
+TRUTH_LAYOUT = ('t', 'disturbance[6]', 'efficiency[6]', 'inertia[6]', 'position[3]', 'quaternion[4]', 'twist[6]')
 
 
 def layout_slices(layout) -> dict:

@@ -14,6 +14,13 @@ wall time elapsed since the last tick, in RKMK4 substeps of at most ``max_subste
 states stamped with the system clock (``epoch + t``) every ``publish_period``; applies each agent's
 latest wrench (zero-order hold; zero before the first one and after ``wrench_timeout`` of silence).
 No /clock in real time. See :mod:`geonn_ros.realtime`.
+Plant realism (the scenario's ``plant.noise.*``, ``plant.u_limit``, ``plant.*_delay_steps``,
+docs/DESIGN.md section 5.8): /agent_<id>/pose|twist carry the *measured* state
+(:meth:`geonn_ros.sim.Plant.measure`), the wrenches are applied delayed and saturated
+(:class:`geonn_ros.realism.PlantRealism`); the true state stays here (truth topic, and the run's
+headline metrics, :class:`geonn_ros.lockstep.GroundTruth`, in the summary's ``truth_metrics``).
+Real time: delays count publish periods (output: published samples; input: ``d * publish_period``
+of wall time).
 The barrier, the timeouts and the lost-agent logic are :class:`geonn_ros.lockstep.WrenchBarrier`
 (real time: :class:`~geonn_ros.realtime.WrenchHold`); this node wires topics and timers to them.
 The summary's ``degraded`` section counts what makes a run not a clean lockstep run.
@@ -36,7 +43,8 @@ import msg_adapters as ma
 
 from .. import topics
 from ..errors import EXIT_FAILURE
-from ..lockstep import OK, WrenchBarrier
+from ..groups.so3 import quat_from_rot
+from ..lockstep import OK, GroundTruth, WrenchBarrier
 from ..model import step_rkmk4
 from ..realtime import NS, TIMING_NOT_DEGRADATION, PublishGrid, TickStats, WrenchHold, substeps
 from ..sim import Plant, step_count, step_time
@@ -87,6 +95,7 @@ class PlantNode(ManagedNode):
         self.scenario = sc = declare_scenario(self, config)
         self.ids = sc.agent_ids
         self.plant = Plant(sc, self.ids)
+        self.truth = GroundTruth(sc, self.ids) if self.plant.realism.active else None   # else: the agents' metrics
         step_rkmk4(self.plant.model, 0.0, 1e-3, self.plant.g, self.plant.xi, np.zeros((len(self.ids), 6)), 1)  # warm-up
         self.dt_ns = sc.dt_ns
         self.n_steps = step_count(sc.duration, sc.dt_ns)
@@ -101,6 +110,8 @@ class PlantNode(ManagedNode):
             self.epoch = None                             # scenario time origin [ns, system clock]
             self.integrated_substeps = 0
             self.published = {}
+            self._u_held = np.zeros((len(self.ids), 6))   # the commanded wrenches held at the last tick
+            self._input_delay_ns = sc.realism.input_delay_steps * self.grid.period_ns
         else:
             self.barrier = WrenchBarrier(self.ids, self.wrench_timeout, self.lost_after, self.first_wrench_timeout)
         self.duplicate_publishers = []
@@ -195,19 +206,26 @@ class PlantNode(ManagedNode):
     def _publish_step(self):
         k, stamp = self.k, self.k * self.dt_ns
         self.pub_clock.publish(ma.ns_to_clock(stamp, self._clock_msg))
-        for idx, i in enumerate(self.ids):
-            self.pub_pose[idx].publish(ma.matrix_to_pose_stamped(self.plant.g[idx], stamp, msg=self._pose))
-            self.pub_twist[idx].publish(ma.xi_to_twist_stamped(self.plant.xi[idx], stamp, f'agent_{i}',
-                                                               msg=self._twist))
+        self._publish_states(k, stamp)
         if k % self.truth_every == 0:
             self._publish_truth(step_time(k, self.dt_ns))
         self.barrier.open(stamp, time.monotonic())
 
+    def _publish_states(self, k, stamp):
+        """The measured state of sample k (the true one on the ideal plant) on /agent_<id>/pose|twist."""
+        g, xi = self.plant.measure(k)
+        for idx, i in enumerate(self.ids):
+            self.pub_pose[idx].publish(ma.matrix_to_pose_stamped(g[idx], stamp, msg=self._pose))
+            self.pub_twist[idx].publish(ma.xi_to_twist_stamped(xi[idx], stamp, f'agent_{i}', msg=self._twist))
+
     def _publish_truth(self, t):
-        m = self.plant.model
+        """topics.TRUTH_LAYOUT: t, d, E, inertia, and the true pose (position, quaternion x y z w) and twist."""
+        m, p = self.plant.model, self.plant
         d, E, inertia = m.disturbance(t), m.efficiency(t), m.inertia(t)
         for idx in range(len(self.ids)):
-            self.pub_truth[idx].publish(Float64MultiArray(data=[t, *d[idx], *E[idx], *inertia[idx]]))
+            g = p.g[idx]
+            self.pub_truth[idx].publish(Float64MultiArray(data=[t, *d[idx], *E[idx], *inertia[idx], *g[:3, 3],
+                                                                *quat_from_rot(g[:3, :3]), *p.xi[idx]]))
 
     def _wrench_cb(self, idx):
         barrier = self.barrier
@@ -273,7 +291,9 @@ class PlantNode(ManagedNode):
     def _advance(self):
         u = self.barrier.close()
         t = step_time(self.k, self.dt_ns)
-        self.plant.advance(t, self.scenario.dt, u)
+        if self.truth is not None:                        # true state of step k, the commanded wrenches
+            self.truth.step(self.k, self.plant.g, self.plant.xi, u)
+        self.plant.advance(t, self.scenario.dt, u)        # applied: delayed, saturated (realism)
         self.k += 1
         if self._diverged():
             return
@@ -298,6 +318,8 @@ class PlantNode(ManagedNode):
             if self.barrier.events:
                 self._flush_events()
             p = self.plant
+            self._u_held = u.copy() if self.truth is not None else u
+            u = p.realism.apply_at(target, u, self._input_delay_ns)   # delayed, saturated (realism)
             p.g, p.xi = step_rkmk4(p.model, self.t_ns / NS, elapsed / NS, p.g, p.xi, u, n)
             self.integrated_substeps += n
             self.t_ns = target
@@ -310,10 +332,9 @@ class PlantNode(ManagedNode):
 
     def _publish_rt_states(self):
         stamp = self.epoch + self.t_ns
-        for idx, i in enumerate(self.ids):
-            self.pub_pose[idx].publish(ma.matrix_to_pose_stamped(self.plant.g[idx], stamp, msg=self._pose))
-            self.pub_twist[idx].publish(ma.xi_to_twist_stamped(self.plant.xi[idx], stamp, f'agent_{i}',
-                                                               msg=self._twist))
+        self._publish_states(self.grid.published - 1, stamp)      # sample n: noise and output delay by n
+        if self.truth is not None:
+            self.truth.sample(self.t_ns, self.plant.g, self.plant.xi, self._u_held)
         if (self.grid.published - 1) % self.truth_every == 0:
             self._publish_truth(self.t_ns / NS)
         self.k = self.grid.published
@@ -353,8 +374,12 @@ class PlantNode(ManagedNode):
                 'achieved_rate_hz': steps / wall if wall > 0 else None,
                 'missed_steps': {str(i): int(n) for i, n in zip(self.ids, missed)},
                 'diverged': [int(i) for i in getattr(self, 'diverged', [])],
-                'rejected_wrenches': counts['rejected_wrenches'],
+                'rejected_wrenches': counts['rejected_wrenches'], **self._truth_summary(),
                 'degraded': {**counts, 'duplicate_publishers': list(self.duplicate_publishers)}}
+
+    def _truth_summary(self) -> dict:
+        """With plant realism: ``truth_metrics``, the agents' metrics on the true state (GroundTruth)."""
+        return {'truth_metrics': self.truth.agents()} if self.truth is not None else {}
 
     def _rt_summary(self, wall: float) -> dict:
         """Real time: the integration timer's jitter (tick lateness), achieved integration and publish
@@ -380,7 +405,7 @@ class PlantNode(ManagedNode):
                 'realtime_factor': sim_s / wall if wall > 0 else None, 'achieved_rate_hz': timing['publish_rate_hz'],
                 'missed_steps': c['zero_wrench_ticks'], 'timing': timing, 'published': published,
                 'wrenches': c, 'diverged': [int(i) for i in getattr(self, 'diverged', [])],
-                'rejected_wrenches': c['rejected_wrenches'],
+                'rejected_wrenches': c['rejected_wrenches'], **self._truth_summary(),
                 'degraded': {**{k: v for k, v in c.items() if k not in not_faults},
                              'duplicate_publishers': list(self.duplicate_publishers)}}
 
