@@ -16,8 +16,14 @@ import pytest
 from geonn_ros.groups.so3 import log_so3
 from geonn_ros.lockstep import AgentCore, GroundTruth
 from geonn_ros.realism import NoiseStream, PlantRealism, RealismSpec, noise_draws, noise_key
-from geonn_ros.scenario import FLOAT_RANGES, INT_RANGES, ConfigError, load_scenario, read_params_file, \
-    scenario_from_params
+from geonn_ros.scenario import (
+    FLOAT_RANGES,
+    INT_RANGES,
+    ConfigError,
+    load_scenario,
+    read_params_file,
+    scenario_from_params,
+)
 from geonn_ros.sim import Plant, simulate, step_time
 
 ROOT = Path(__file__).resolve().parents[1]
