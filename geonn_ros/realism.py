@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .backend import compiled
+from .groups.se3 import exp_se3_into
 from .groups.so3 import exp_so3
 
 #: third word of the noise generator's seed: (seed, id, 0) draws the inertia, (seed, id, 1) V_hat(0)
@@ -102,11 +104,24 @@ class NoiseStream:
         return self.gen.standard_normal(NOISE_WIDTH)
 
 
-def perturb(g, xi, z, spec: RealismSpec):
+def exp_rotations(w, backend: str = 'auto'):
+    """exp(w^) of B rotation vectors (B, 3) -> (B, 3, 3): exp_so3, or per vector its compiled twin
+    (the rotation block of exp_se3_into, same closed form; test_realism checks they agree)."""
+    if not compiled(backend):
+        return exp_so3(w)
+    out, xi, g = np.empty((len(w), 3, 3)), np.zeros(6), np.zeros((4, 4))
+    for b, wb in enumerate(w):
+        xi[:3] = wb
+        exp_se3_into(xi, g)
+        out[b] = g[:3, :3]
+    return out
+
+
+def perturb(g, xi, z, spec: RealismSpec, backend: str = 'auto'):
     """(g_m, xi_m) of eq. r-noise from the standard normals ``z`` (B, 12); g (B, 4, 4), xi (B, 6)."""
     g_m = np.array(g, dtype=float)
     if np.any(spec.noise_attitude > 0):
-        g_m[:, :3, :3] = g_m[:, :3, :3] @ exp_so3(spec.noise_attitude * z[:, 3:6])   # R exp(n_R^)
+        g_m[:, :3, :3] = g_m[:, :3, :3] @ exp_rotations(spec.noise_attitude * z[:, 3:6], backend)   # R exp(n_R^)
     g_m[:, :3, 3] += spec.noise_position * z[:, 0:3]                                # p + n_p (world)
     return g_m, np.asarray(xi, dtype=float) + spec.noise_twist * z[:, 6:12]
 

@@ -90,6 +90,14 @@ def test_noise_statistics_match_the_configured_std():
     assert abs(lag) < 0.06                                                       # white in time
 
 
+def test_compiled_and_numpy_noise_rotations_agree():
+    """exp_rotations' compiled path (exp_se3_into per vector) against its numpy twin exp_so3."""
+    from geonn_ros.realism import exp_rotations
+    rng = np.random.default_rng(2)
+    w = rng.normal(size=(60, 3)) * np.repeat([1e-9, 1e-5, 1e-3, 0.1, 1.0, 3.0], 10)[:, None]   # both branches
+    assert np.allclose(exp_rotations(w), exp_rotations(w, backend='numpy'), rtol=0, atol=1e-15)
+
+
 def test_measure_twice_in_one_step_gives_the_same_state():
     real = PlantRealism(spec(noise_twist=[0.1] * 6, output_delay_steps=2), 0, [1])
     g, xi = np.eye(4)[None], np.zeros((1, 6))
