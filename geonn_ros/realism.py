@@ -117,10 +117,11 @@ def exp_rotations(w, backend: str = 'auto'):
     return out
 
 
-def perturb(g, xi, z, spec: RealismSpec, backend: str = 'auto'):
-    """(g_m, xi_m) of eq. r-noise from the standard normals ``z`` (B, 12); g (B, 4, 4), xi (B, 6)."""
+def perturb(g, xi, z, spec: RealismSpec, backend: str = 'auto', attitude: bool | None = None):
+    """(g_m, xi_m) of eq. r-noise from the standard normals ``z`` (B, 12); g (B, 4, 4), xi (B, 6).
+    ``attitude``: whether any attitude std is > 0 (None: look)."""
     g_m = np.array(g, dtype=float)
-    if np.any(spec.noise_attitude > 0):
+    if np.any(spec.noise_attitude > 0) if attitude is None else attitude:
         g_m[:, :3, :3] = g_m[:, :3, :3] @ exp_rotations(spec.noise_attitude * z[:, 3:6], backend)   # R exp(n_R^)
     g_m[:, :3, 3] += spec.noise_position * z[:, 0:3]                                # p + n_p (world)
     return g_m, np.asarray(xi, dtype=float) + spec.noise_twist * z[:, 6:12]
@@ -140,6 +141,8 @@ class PlantRealism:
         self.active = spec.active
         self.streams = [NoiseStream(noise_key(seed, i)) for i in self.ids] if spec.noisy else None
         self.limit = np.where(spec.u_limit > 0, spec.u_limit, np.inf)
+        self.saturated = spec.saturated                                  # the spec's flags, once
+        self.attitude = bool(np.any(spec.noise_attitude > 0))
         n = len(self.ids)
         self._states = deque(maxlen=spec.output_delay_steps + 1)        # true states of steps k - d_out .. k
         self._wrenches = deque(np.zeros((n, 6)) for _ in range(spec.input_delay_steps))
@@ -159,13 +162,13 @@ class PlantRealism:
         self._states.append((np.array(g, dtype=float), np.array(xi, dtype=float)))
         g_m, xi_m = self._states[0]                                      # step max(k - d_out, 0)
         if self.streams is not None:
-            g_m, xi_m = perturb(g_m, xi_m, self.draws(k), self.spec)
+            g_m, xi_m = perturb(g_m, xi_m, self.draws(k), self.spec, attitude=self.attitude)
         self._last = (k, g_m, xi_m)
         return g_m, xi_m
 
     def saturate(self, u):
         """eq. r-sat: clip per axis to u_limit (0: unlimited); the fault efficiency acts after this."""
-        return np.clip(u, -self.limit, self.limit) if self.spec.saturated else u
+        return np.clip(u, -self.limit, self.limit) if self.saturated else u
 
     def apply(self, u):
         """The wrenches applied over this step: those commanded d_in steps ago, saturated (eqs. r-delay-in, r-sat)."""
