@@ -40,8 +40,9 @@ def test_row_layouts():
                               'W_norm': slice(13, 14), 'V_norm': slice(14, 15), 'psi': slice(15, 16),
                               'xi_dev_norm': slice(16, 17), 'r1': slice(17, 18)}
     assert topics.TRUTH == {'t': slice(0, 1), 'disturbance': slice(1, 7), 'efficiency': slice(7, 13),
-                            'inertia': slice(13, 19)}
-    assert topics.layout_width(topics.MONITOR_LAYOUT) == 18 and topics.layout_width(topics.TRUTH_LAYOUT) == 19
+                            'inertia': slice(13, 19), 'position': slice(19, 22), 'quaternion': slice(22, 26),
+                            'twist': slice(26, 32)}
+    assert topics.layout_width(topics.MONITOR_LAYOUT) == 18 and topics.layout_width(topics.TRUTH_LAYOUT) == 32
 
 
 def test_exit_codes_and_plain_numbers():
