@@ -25,7 +25,7 @@ class NominalGains:
 
 
 UPDATE_ORDERS = ('learn_first', 'act_first')
-VARIANTS = ('paper', 'robust')
+VARIANTS = ('paper', 'robust', 'adaptive')
 
 
 @dataclass(frozen=True)
@@ -49,6 +49,36 @@ class RobustParams:
 
 
 @dataclass(frozen=True)
+class AdaptiveParams:
+    """Gains of ``nn.variant: adaptive`` (geonn_ros/adaptive.py, docs/robust_variant.md part II): no input-gain
+    bound from the user. The gains are in acceleration units; the input gain b = |I^-1 E| is estimated online."""
+
+    k_w: float = 20000.0      # learning rate of W_hat (acceleration units) on s phi^T [1/s^2] (eq. r2-w)
+    k_d: float = 200.0        # damping on s [1/s] (eq. r2-u)
+    lam: float = 1.0          # weight of the configuration deviation in s [1/s] (eq. r2-s)
+    eps: float = 1.0          # normalization of the hidden layer (eq. r-phi)
+    nu: float = 1.0           # e-modification rate; ||W_hat|| <= k_w / nu at all times (eq. r2-wk)
+    c_d: float = 4.0          # sampled-loop margin of the damping (dimensionless, eq. r2-h)
+    c_w: float = 40.0         # sampled-loop margin of the learning loop (dimensionless, eq. r2-h)
+    dither: float = 0.05      # Nyquist-rate probe in acceleration units [m/s^2, rad/s^2] (eq. r2-u)
+    tau_b: float = 0.1        # time constant of the input-gain estimator [s] (eq. r2-lockin)
+    b_init: float = 1.0       # input gain assumed before the first estimate (3 steps) (eq. r2-b)
+    u_limit: float = 0.0      # per-axis actuator limit |u_i| <= u_limit (0: none); anti-windup (eq. r2-aw)
+    s_dead: float = 0.0       # dead zone on |s| for learning (0: none; set it to the noise level) (eq. r2-wk)
+    guard_n: float = 3.0      # guard: growing sign flips of s_i in a row that fire it (eq. r2-g)
+
+    def __post_init__(self):
+        for name in ('k_w', 'k_d', 'eps', 'nu', 'c_d', 'c_w', 'tau_b', 'b_init', 'guard_n'):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f'nn.adaptive.{name} must be a finite number > 0, got {v}')
+        for name in ('lam', 'dither', 'u_limit', 's_dead'):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f'nn.adaptive.{name} must be a finite number >= 0, got {v}')
+
+
+@dataclass(frozen=True)
 class NNParams:
     """NN sizes and learning rates (paper Section V-B values as defaults)."""
 
@@ -66,8 +96,9 @@ class NNParams:
     # 'learn_first': W_{k+1} = W_k + dt W'(t_k), then u_k = W_{k+1} sigma_k (symplectic-Euler
     #                ordering of the W / xi~ loop: no energy injected by the sampling; stable to 3 ms)
     update_order: str = 'learn_first'
-    variant: str = 'paper'    # 'paper': eqs. w3, v3, gradwg1 as printed; 'robust': RobustParams' law
+    variant: str = 'paper'    # 'paper': eqs. w3, v3, gradwg1 as printed; 'robust' / 'adaptive': their Params' law
     robust: RobustParams = RobustParams()
+    adaptive: AdaptiveParams = AdaptiveParams()
 
     def __post_init__(self):
         if self.update_order not in UPDATE_ORDERS:

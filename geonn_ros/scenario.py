@@ -25,7 +25,7 @@ import numpy as np
 import yaml
 
 from .backend import compiled
-from .controller import UPDATE_ORDERS, VARIANTS, NNParams, NominalGains, RobustParams, nn_input_size
+from .controller import UPDATE_ORDERS, VARIANTS, AdaptiveParams, NNParams, NominalGains, RobustParams, nn_input_size
 from .error_functions import SE3ErrorFunction
 from .errors import plain
 from .groups import SE3
@@ -48,6 +48,9 @@ FLOAT_RANGES = {
     'nn.varpi': (0.0, 1e9), 'plant.drag': (0.0, 1e6), 'plant.inertia_random': (0.0, 1e6),
     'nn.robust.k_w': (1e-9, 1e12), 'nn.robust.k_d': (1e-9, 1e9), 'nn.robust.lam': (0.0, 1e6),
     'nn.robust.eps': (1e-9, 1e6), 'nn.robust.nu': (1e-9, 1e9), 'nn.robust.b_max': (1e-9, 1e9),
+    **{f'nn.adaptive.{k}': (0.0 if k in ('lam', 'dither', 'u_limit', 's_dead') else 1e-9, 1e12)
+       for k in ('k_w', 'k_d', 'lam', 'eps', 'nu', 'c_d', 'c_w', 'dither', 'tau_b', 'b_init', 'u_limit', 's_dead',
+                 'guard_n')},
     'plant.inertia_osc': (0.0, 1e6), 'plant.inertia_period': (1e-6, 1e9), 'plant.disturbance_period': (1e-6, 1e9),
 }
 INT_RANGES = {'seed': (0, 2 ** 31 - 1), 'plant_substeps': (1, 1000), 'nn.hidden': (1, 10000),
@@ -56,11 +59,15 @@ INT_RANGES = {'seed': (0, 2 ** 31 - 1), 'plant_substeps': (1, 1000), 'nn.hidden'
 #: every key of the `/**` section (``agent_<id>.`` keys in AGENT_KEYS); ``extends`` names a base file
 ROBUST_KEYS = ('k_w', 'k_d', 'lam', 'eps', 'nu', 'b_max')     # nn.robust.* (nn.variant: robust)
 _ROBUST_DEFAULTS = RobustParams()
+ADAPTIVE_KEYS = ('k_w', 'k_d', 'lam', 'eps', 'nu', 'c_d', 'c_w', 'dither', 'tau_b', 'b_init', 'u_limit', 's_dead',
+                 'guard_n')                                  # nn.adaptive.* (nn.variant: adaptive)
+_ADAPTIVE_DEFAULTS = AdaptiveParams()
 SCENARIO_KEYS = frozenset({
     'extends', 'seed', 'dt', 'duration', 'plant_substeps', 'gravity', 'settle_time', 'diverge_pos_err',
     'gains.kp', 'gains.Gamma_diag', 'gains.K_diag', 'gains.A_diag',
     'nn.hidden', 'nn.varsigma', 'nn.rho1', 'nn.rho2', 'nn.gamma1', 'nn.gamma2', 'nn.alpha1', 'nn.alpha2',
     'nn.varpi', 'nn.update_order', 'nn.variant', *(f'nn.robust.{k}' for k in ROBUST_KEYS),
+    *(f'nn.adaptive.{k}' for k in ADAPTIVE_KEYS),
     'leader.inertia_diag', 'leader.initial_position', 'leader.initial_rotvec', 'leader.initial_twist',
     'leader.ref_offset', 'leader.ref_amplitude', 'leader.ref_omega', 'leader.ref_direction',
     'plant.inertia_base', 'plant.inertia_random', 'plant.inertia_osc', 'plant.inertia_period', 'plant.com_shift',
@@ -484,7 +491,8 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
         varpi=f('nn.varpi', 0.0),
         update_order=_choice('nn.update_order', P.get('nn.update_order', 'learn_first'), UPDATE_ORDERS, s),
         variant=_choice('nn.variant', P.get('nn.variant', 'paper'), VARIANTS, s),
-        robust=RobustParams(**{k: f(f'nn.robust.{k}', getattr(_ROBUST_DEFAULTS, k)) for k in ROBUST_KEYS}))
+        robust=RobustParams(**{k: f(f'nn.robust.{k}', getattr(_ROBUST_DEFAULTS, k)) for k in ROBUST_KEYS}),
+        adaptive=AdaptiveParams(**{k: f(f'nn.adaptive.{k}', getattr(_ADAPTIVE_DEFAULTS, k)) for k in ADAPTIVE_KEYS}))
     leader = LeaderSpec(
         inertia_diag=_vec('leader.inertia_diag', g('leader.inertia_diag'), 6, s, positive=True),
         g0=make_pose(p=_vec('leader.initial_position', g('leader.initial_position'), 3, s),

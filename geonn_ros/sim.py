@@ -17,6 +17,7 @@ from .groups import SE3
 from .groups.so3 import wire_roundtrip_pose
 from .metrics import Formation, MetricsAccumulator
 from .model import step_rkmk4
+from .adaptive import AdaptiveNNController
 from .robust import RobustNNController
 from .scenario import NS_PER_S, Scenario
 
@@ -32,6 +33,9 @@ def make_controller(name: str, scenario: Scenario, ids=None, dt=None):
         if scenario.nn.variant == 'robust':
             return RobustNNController(SE3, err_fn, scenario.gains, scenario.nn.robust,
                                       scenario.dt if dt is None else dt, V0)
+        if scenario.nn.variant == 'adaptive':
+            return AdaptiveNNController(SE3, err_fn, scenario.gains, scenario.nn.adaptive,
+                                        scenario.dt if dt is None else dt, V0)
         return NNController(SE3, err_fn, scenario.gains, scenario.nn, scenario.dt if dt is None else dt, V0)
     if name == 'pd':
         return PDController(SE3, err_fn, scenario.gains, len(ids))
@@ -137,7 +141,7 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
             hist['g0'].append(g0_seen[0].copy())
             hist['xi_tilde'].append(tracking_errors(SE3, g_seen, plant.xi, g_d, xi_d)[1])
             hist['u'].append(u.copy())
-            if isinstance(ctrl, (NNController, RobustNNController)):
+            if isinstance(ctrl, (NNController, RobustNNController, AdaptiveNNController)):
                 hist['xi_star'].append(ctrl.xi_star.copy())
         if not ok:
             break

@@ -1,0 +1,430 @@
+"""The adaptive variant of the NN controller (``nn.variant: adaptive``), docs/robust_variant.md part II.
+
+The robust law (geonn_ros/robust.py) written in acceleration units, with the input gain b = |I^-1 E|
+of each axis estimated online from the measured response instead of bounded by the user:
+
+    phi = sigma / sqrt(eps + |sigma|^2)                                   # eq. r-phi
+    s   = (xi~ - xi*) + lam_h (d^L psi((g*)^-1 g~))^T                    # eq. r2-s
+    z_k = xi_k - 2 xi_{k-1} + xi_{k-2},  du_k = u_{k-1} - u_{k-2}         # eq. r2-z   (u applied, per axis)
+    Z  <- (1 - beta) Z + beta p_k z_k,   U <- (1 - beta) U + beta p_k du_k,   p_k = (-1)^k   # eq. r2-lockin
+    b^ = clip(|Z| / (h |U|), B_LO, B_HI)         when |U| >= dither kappa / (2 b^)          # eq. r2-b
+    W_{k+1} = (W_k - h k_w,h dz(|s|) [not wound up] s phi^T) / (1 + h nu |s|)              # eq. r2-wk
+    nu_k = W_{k+1} phi - k_d,h s + dither p_k,   u_k = clip(kappa nu_k / b^, +-u_limit)   # eq. r2-u, r2-aw
+    k_d,h = k_d / (1 + c_d h k_d), lam_h = lam / (1 + c_d h k_d), k_w,h = k_w / (1 + c_w h^2 k_w)   # eq. r2-h
+
+and a guard (eq. r2-g): growing sign flips of s_i at the sampling rate (|s_i,k| > 1.1 |s_i,k-1|,
+opposite signs, guard_n steps in a row) halve kappa_i, freeze learning for tau_b, and count a firing;
+kappa_i recovers to 1 over 10 tau_b. The gains depend on h only through dimensionless margins, the
+loop gain on the vehicle only through rho = kappa b / b^ (-> 1): the sampled loop is scale-invariant.
+Tangent order [omega; v]; u = [torque; force].
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from . import fast
+from .backend import PARALLEL_MIN_AGENTS, njit, njit_parallel, prange
+from .backend import announce_compile as _announce
+from .controller import AdaptiveParams, NominalGains, init_nn, nn_monitor, nominal_law, tracking_errors
+from .fast import NominalLaw  # by name: a prange body is typed in this module's globals
+from .groups.se3 import exp_se3_elems_into, inv_mul_pose_into, mul_pose_into
+
+B_LO, B_HI = 1e-6, 1e6          # projection of the input-gain estimate (no vehicle knowledge: 12 decades)
+GROWTH = 1.1                    # guard: a flip counts when |s_i| grew by this factor over one step
+KAPPA_MIN = 1e-3                # guard: floor of the gain multiplier
+W_NEAR = 0.9                    # guard: ||W_hat|| above this fraction of k_w / nu is reported
+
+# rows of the per-axis estimator / guard state E (B, N_EST, 6)
+E_BHAT, E_KAPPA, E_Z, E_U, E_XI1, E_Y1, E_U1, E_U2, E_S1, E_FLIPS, E_SAT = range(11)
+N_EST = 11
+# entries of the per-agent counters C (B, 3)
+C_STEPS, C_FREEZE, C_FIRES = range(3)
+
+
+def discrete_gains(p: AdaptiveParams, h: float):
+    """(k_d,h, lam_h, k_w,h) at control period h (eq. r2-h); -> (k_d, lam, k_w) as h -> 0.
+
+    In acceleration units with rho = kappa b / b^ the sampled loops' gains are rho k_d,h h < rho / c_d
+    and rho k_w,h h^2 < rho / c_w at every h: c_d = 4, c_w = 40 keep the reduced loop stable for rho up to
+    2 with two periods of delay (reduced_loop_radius).
+    """
+    shrink = 1.0 + p.c_d * h * p.k_d
+    return p.k_d / shrink, p.lam / shrink, p.k_w / (1.0 + p.c_w * h * h * p.k_w)
+
+
+def reduced_loop_radius(p: AdaptiveParams, h: float, rho: float, delay: int = 0, q: float = 1.0, K: float = 5.0):
+    """Spectral radius of the one-axis sampled loop (docs/robust_variant.md II.4): position deviation delta,
+    velocity deviation Xi, U = W phi (|phi|^2 = q), exact zero-order hold of delta' = Xi, Xi' = rho u,
+    the controller's order (W first, then u), the measurement ``delay`` control periods old."""
+    kd, lm, kw = discrete_gains(p, h)
+    n = 3 + 2 * delay
+    A = np.zeros((n, n))
+    im = (0, 1) if delay == 0 else (3 + 2 * (delay - 1), 4 + 2 * (delay - 1))
+    srow = np.zeros(n)
+    srow[im[1]] += 1.0
+    srow[im[0]] += lm * K
+    Urow = -h * kw * q * srow
+    Urow[2] += 1.0
+    urow = Urow - kd * srow
+    A[0, 0], A[0, 1] = 1.0, h
+    A[0] += 0.5 * h * h * rho * urow
+    A[1, 1] = 1.0
+    A[1] += h * rho * urow
+    A[2] = Urow
+    for j in range(delay):
+        A[3 + 2 * j, 0 if j == 0 else 3 + 2 * (j - 1)] = 1.0
+        A[4 + 2 * j, 1 if j == 0 else 4 + 2 * (j - 1)] = 1.0
+    return float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+class AdaptiveNNController:
+    """``nn`` with ``nn.variant: adaptive``: eqs. r2-* at period ``dt``, batched over agents.
+
+    State per agent: W (n, m) [acceleration units], V (m, M) (fixed), nominal error (g*, xi*), the
+    estimator / guard rows E (N_EST, 6) and counters C (3,). ``monitor()``: MONITOR_COLUMNS and r1.
+    """
+
+    name = 'nn'
+
+    #: the columns of the compiled kernel's monitor rows, in order
+    MONITOR_COLUMNS = ('W_norm', 'V_norm', 'psi', 'xi_dev_norm', 's_norm', 'b_hat_min', 'b_hat_max', 'kappa_min',
+                       'guard_fires', 'guard_active')
+
+    def __init__(self, group, err_fn, gains: NominalGains, params: AdaptiveParams, dt: float, V0, backend='auto'):
+        init_nn(self, group, err_fn, gains, params, dt, V0, backend)
+        self.k_d_h, self.lam_h, self.k_w_h = discrete_gains(params, dt)
+        self.reset()
+
+    def reset(self):
+        B, n, m = self.batch, self.n, self.m
+        self.W = np.zeros((B, n, m))
+        self.V = self.V0.copy()
+        self.E = np.zeros((B, N_EST, n))
+        self.E[:, E_BHAT] = self.p.b_init
+        self.E[:, E_KAPPA] = 1.0
+        self.C = np.zeros((B, 3))
+        self.g_star = np.tile(np.eye(4), (B, 1, 1))
+        self.xi_star = np.zeros((B, n))
+        self.first = np.ones(B, np.bool_)
+        self.k = 0
+        self._last = {}
+        self._mon = np.zeros((B, len(self.MONITOR_COLUMNS)))
+        self._u = np.zeros((B, n))
+        if self.backend == 'numba':
+            self._state = AdaptiveState(self.W, self.V, self.g_star, self.xi_star, self.first, self.E, self.C)
+            self._law = nominal_law(self.gains, self.err_fn)
+            p = self.p
+            self._rates = AdaptiveRates(self.k_w_h, self.k_d_h, self.lam_h, p.eps, p.nu, float(self.dt), p.dither,
+                                        p.tau_b, p.u_limit, p.s_dead, p.guard_n, self.r1())
+
+    def r1(self) -> float:
+        return self.p.k_w / self.p.nu
+
+    @property
+    def b_hat(self):
+        """The input-gain estimate per agent and axis, (B, 6)."""
+        return self.E[:, E_BHAT].copy()
+
+    def step(self, t, g, xi, g_d, xi_d, dxi_d):
+        if self.backend == 'numba':
+            f64 = np.ascontiguousarray
+            _announce(adaptive_step_serial)
+            adaptive_step_se3(self._state, f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float),
+                              f64(dxi_d, float), self._law, self._rates, self._u, self._mon)
+            self.k += 1
+            self._last = None
+            return self._u.copy()
+        grp, ef, p, h = self.group, self.err_fn, self.p, self.dt
+        E, C = self.E, self.C
+        xi = np.asarray(xi, dtype=float)
+        g_tilde, xi_tilde = tracking_errors(grp, g, xi, g_d, xi_d)
+        first = self.first
+        self.g_star[first], self.xi_star[first] = g_tilde[first], xi_tilde[first]
+        self.first[:] = False
+        x = np.concatenate([grp.nn_features(g_tilde), xi_tilde, grp.nn_features(g_d), xi_d, dxi_d], axis=-1)
+        sigma = np.tanh(np.einsum('bij,bj->bi', self.V, x))                             # eq. sigma (tanh form)
+        phi = sigma / np.sqrt(p.eps + np.sum(sigma ** 2, axis=-1))[:, None]              # eq. r-phi
+        Xi = xi_tilde - self.xi_star
+        s = Xi + self.lam_h * ef.dpsi(grp.inv(self.g_star) @ g_tilde)                    # eq. r2-s
+        norm_s = np.linalg.norm(s, axis=-1)
+        W_norm = np.linalg.norm(self.W, axis=(-2, -1))
+        steps = C[:, C_STEPS]
+        par = np.where(steps % 2 == 0, 1.0, -1.0)                                        # p_k = (-1)^k
+        # input-gain estimator, eqs. r2-z, r2-lockin, r2-b
+        y = xi - E[:, E_XI1]
+        has2 = steps >= 2
+        z = y - E[:, E_Y1]
+        du = E[:, E_U1] - E[:, E_U2]
+        beta = np.maximum(h / p.tau_b, 1.0 / np.maximum(steps - 1.0, 1.0))[:, None]
+        Zn = (1 - beta) * E[:, E_Z] + beta * par[:, None] * z
+        Un = (1 - beta) * E[:, E_U] + beta * par[:, None] * du
+        E[:, E_Z] = np.where(has2[:, None], Zn, E[:, E_Z])
+        E[:, E_U] = np.where(has2[:, None], Un, E[:, E_U])
+        absU = np.abs(E[:, E_U])
+        upd = has2[:, None] & (absU > 0) & (np.abs(E[:, E_Z]) > 0) & \
+            (absU >= 0.5 * p.dither * E[:, E_KAPPA] / E[:, E_BHAT])
+        est = np.clip(np.abs(E[:, E_Z]) / (h * np.where(absU > 0, absU, 1.0)), B_LO, B_HI)
+        E[:, E_BHAT] = np.where(upd, est, E[:, E_BHAT])
+        E[:, E_Y1] = np.where((steps >= 1)[:, None], y, 0.0)
+        E[:, E_XI1] = xi
+        # guard, eq. r2-g
+        s1 = E[:, E_S1]
+        flip = (steps >= 1)[:, None] & (s * s1 < 0) & (np.abs(s) > GROWTH * np.abs(s1))
+        E[:, E_FLIPS] = np.where(flip, E[:, E_FLIPS] + 1.0, 0.0)
+        fire = E[:, E_FLIPS] >= p.guard_n
+        kap = np.where(fire, np.maximum(0.5 * E[:, E_KAPPA], KAPPA_MIN),
+                       np.minimum(1.0, E[:, E_KAPPA] * (1.0 + h / (10.0 * p.tau_b))))
+        E[:, E_KAPPA] = kap
+        E[:, E_FLIPS] = np.where(fire, 0.0, E[:, E_FLIPS])
+        fired = fire.any(axis=-1)
+        C[:, C_FIRES] += fire.sum(axis=-1)
+        C[:, C_FREEZE] = np.where(fired, np.ceil(p.tau_b / h), C[:, C_FREEZE])
+        E[:, E_S1] = s
+        # learning, eq. r2-wk, with anti-windup (eq. r2-aw) and dead zone
+        learn = C[:, C_FREEZE] <= 0
+        wound = ((E[:, E_SAT] > 0) & (s < 0)) | ((E[:, E_SAT] < 0) & (s > 0))
+        dz = np.ones_like(norm_s) if p.s_dead <= 0 else np.maximum(0.0, 1.0 - p.s_dead / np.maximum(norm_s, 1e-300))
+        gain = (h * self.k_w_h * dz)[:, None] * np.where(wound, 0.0, s)
+        Wn = (self.W - gain[:, :, None] * phi[:, None, :]) / (1.0 + h * p.nu * norm_s)[:, None, None]
+        self.W = np.where(learn[:, None, None], Wn, self.W)
+        nu_k = np.einsum('bij,bj->bi', self.W, phi) - self.k_d_h * s + p.dither * par[:, None]    # eq. r2-u
+        u = E[:, E_KAPPA] * nu_k / E[:, E_BHAT]
+        if p.u_limit > 0:                                                                # eq. r2-aw
+            E[:, E_SAT] = np.where(u > p.u_limit, 1.0, np.where(u < -p.u_limit, -1.0, 0.0))
+            u = np.clip(u, -p.u_limit, p.u_limit)
+        E[:, E_U2] = E[:, E_U1]
+        E[:, E_U1] = u
+        mon = self._mon
+        mon[:, 0] = W_norm
+        mon[:, 1] = np.linalg.norm(self.V, axis=(-2, -1))
+        mon[:, 2] = ef.psi(g_tilde)
+        mon[:, 3] = np.linalg.norm(Xi, axis=-1)
+        mon[:, 4] = norm_s
+        mon[:, 5] = E[:, E_BHAT].min(axis=-1)
+        mon[:, 6] = E[:, E_BHAT].max(axis=-1)
+        mon[:, 7] = E[:, E_KAPPA].min(axis=-1)
+        mon[:, 8] = C[:, C_FIRES]
+        mon[:, 9] = ((C[:, C_FREEZE] > 0) | (W_norm > W_NEAR * self.r1())).astype(float)
+        C[:, C_FREEZE] = np.maximum(C[:, C_FREEZE] - 1.0, 0.0)
+        C[:, C_STEPS] += 1.0
+        dxi_star = -self.xi_star @ self.gains.A.T - self.gains.kp * ef.dpsi(self.g_star)   # eq. ideal-error-dynamicsm2
+        self.g_star = self.g_star @ grp.exp(h * self.xi_star)                            # eq. ideal-error-dynamicsm1
+        self.xi_star = self.xi_star + h * dxi_star
+        self.k += 1
+        self._last = None
+        return u
+
+    def monitor(self):
+        """MONITOR_COLUMNS of the last step (||W|| before its update) and r1 = k_w / nu, per agent."""
+        if not self.k:
+            return {}
+        out = {name: self._mon[:, j].copy() for j, name in enumerate(self.MONITOR_COLUMNS)}
+        out['r1'] = np.full(self.batch, self.r1())
+        return out
+
+
+# --- compiled twin (SE(3), the eq. xx layout; same names and order as the numpy code) ----------
+
+class AdaptiveRates(NamedTuple):
+    """The gains of eq. r2-h at the control period dt and the other AdaptiveParams the kernel reads."""
+
+    k_w_h: float
+    k_d_h: float
+    lam_h: float
+    eps: float
+    nu: float
+    dt: float
+    dither: float
+    tau_b: float
+    u_limit: float
+    s_dead: float
+    guard_n: float
+    r1: float                     # k_w / nu, the bound of ||W_hat|| (eq. r2-wk)
+
+
+class AdaptiveState(NamedTuple):
+    """AdaptiveNNController's state, leading axis B: W, V, g_star, xi_star, first, E (N_EST, 6), C (3,)."""
+
+    W: np.ndarray
+    V: np.ndarray
+    g_star: np.ndarray
+    xi_star: np.ndarray
+    first: np.ndarray
+    E: np.ndarray
+    C: np.ndarray
+
+
+@njit
+def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
+    """AdaptiveNNController.step for agent b of the state S, in place (u_out (6,), mon_out (10,))."""
+    W, V, g_star, xi_star, E, C = S.W[b], S.V[b], S.g_star[b], S.xi_star[b], S.E[b], S.C[b]
+    kp, A, chi, K = law.kp, law.A, law.chi, law.K
+    h = rates.dt
+    n, m = W.shape
+    M = V.shape[1]
+    g_tilde = np.empty((3, 4))
+    bg = np.empty((3, 4))
+    ex = np.empty((3, 4))
+    gnew = np.empty((3, 4))
+    xi_tilde = np.empty(6)
+    x = np.empty(M)
+    e_g = np.empty(6)
+    d_s = np.empty(6)
+    H = np.empty((6, 6))
+    phi = np.empty(m)
+    s = np.empty(6)
+    fast._tracking_error(g[:3, :], xi, g_d[:3, :], xi_d, g_tilde, xi_tilde)
+    if S.first[b]:
+        g_star[:3, :] = g_tilde
+        xi_star[:] = xi_tilde
+        S.first[b] = False
+    k = 0                                                           # NN input, eq. xx
+    for j in range(4):
+        for i in range(3):
+            x[k] = g_tilde[i, j]
+            x[18 + k] = g_d[i, j]
+            k += 1
+    for i in range(6):
+        x[12 + i] = xi_tilde[i]
+        x[30 + i] = xi_d[i]
+        x[36 + i] = dxi_d[i]
+    nV2 = 0.0
+    sig2 = 0.0
+    for j in range(m):
+        acc = 0.0
+        for kk in range(M):
+            v = V[j, kk]
+            acc += v * x[kk]
+            nV2 += v * v
+        phi[j] = math.tanh(acc)
+        sig2 += phi[j] * phi[j]
+    scale = 1.0 / math.sqrt(rates.eps + sig2)
+    for j in range(m):                                              # eq. r-phi
+        phi[j] *= scale
+    inv_mul_pose_into(g_star[:3, :], g_tilde, bg)
+    fast._dpsi(bg, chi, K, e_g)
+    Xi2 = 0.0
+    s2 = 0.0
+    for i in range(6):                                              # eq. r2-s
+        Xi = xi_tilde[i] - xi_star[i]
+        Xi2 += Xi * Xi
+        s[i] = Xi + rates.lam_h * e_g[i]
+        s2 += s[i] * s[i]
+    norm_s = math.sqrt(s2)
+    W_norm = fast._fro(W)
+    steps = C[C_STEPS]
+    par = 1.0 if steps % 2 == 0 else -1.0                           # p_k = (-1)^k
+    beta = max(h / rates.tau_b, 1.0 / max(steps - 1.0, 1.0))
+    fires = 0.0
+    for i in range(6):
+        y = xi[i] - E[E_XI1, i]                                     # eqs. r2-z, r2-lockin, r2-b
+        if steps >= 2:
+            z = y - E[E_Y1, i]
+            du = E[E_U1, i] - E[E_U2, i]
+            E[E_Z, i] = (1 - beta) * E[E_Z, i] + beta * par * z
+            E[E_U, i] = (1 - beta) * E[E_U, i] + beta * par * du
+            absU = abs(E[E_U, i])
+            absZ = abs(E[E_Z, i])
+            if absU > 0 and absZ > 0 and absU >= 0.5 * rates.dither * E[E_KAPPA, i] / E[E_BHAT, i]:
+                E[E_BHAT, i] = min(max(absZ / (h * absU), B_LO), B_HI)
+        E[E_Y1, i] = y if steps >= 1 else 0.0
+        E[E_XI1, i] = xi[i]
+        s1 = E[E_S1, i]                                             # guard, eq. r2-g
+        if steps >= 1 and s[i] * s1 < 0 and abs(s[i]) > GROWTH * abs(s1):
+            E[E_FLIPS, i] += 1.0
+        else:
+            E[E_FLIPS, i] = 0.0
+        if E[E_FLIPS, i] >= rates.guard_n:
+            E[E_KAPPA, i] = max(0.5 * E[E_KAPPA, i], KAPPA_MIN)
+            E[E_FLIPS, i] = 0.0
+            fires += 1.0
+        else:
+            E[E_KAPPA, i] = min(1.0, E[E_KAPPA, i] * (1.0 + h / (10.0 * rates.tau_b)))
+        E[E_S1, i] = s[i]
+    C[C_FIRES] += fires
+    if fires > 0:
+        C[C_FREEZE] = math.ceil(rates.tau_b / h)
+    learn = C[C_FREEZE] <= 0
+    dz = 1.0
+    if rates.s_dead > 0:
+        dz = max(0.0, 1.0 - rates.s_dead / max(norm_s, 1e-300))
+    den = 1.0 + h * rates.nu * norm_s
+    for i in range(n):                                              # eqs. r2-wk, r2-u, r2-aw
+        sat = E[E_SAT, i]
+        gi = 0.0 if (sat > 0 and s[i] < 0) or (sat < 0 and s[i] > 0) else h * rates.k_w_h * dz * s[i]
+        acc = 0.0
+        for j in range(m):
+            w = W[i, j]
+            if learn:
+                w = (w - gi * phi[j]) / den
+                W[i, j] = w
+            acc += w * phi[j]
+        u = E[E_KAPPA, i] * (acc - rates.k_d_h * s[i] + rates.dither * par) / E[E_BHAT, i]
+        if rates.u_limit > 0:
+            E[E_SAT, i] = 1.0 if u > rates.u_limit else (-1.0 if u < -rates.u_limit else 0.0)
+            u = min(max(u, -rates.u_limit), rates.u_limit)
+        u_out[i] = u
+        E[E_U2, i] = E[E_U1, i]
+        E[E_U1, i] = u
+    bmin = E[E_BHAT, 0]
+    bmax = E[E_BHAT, 0]
+    kmin = E[E_KAPPA, 0]
+    for i in range(1, 6):
+        bmin = min(bmin, E[E_BHAT, i])
+        bmax = max(bmax, E[E_BHAT, i])
+        kmin = min(kmin, E[E_KAPPA, i])
+    mon_out[0] = W_norm
+    mon_out[1] = math.sqrt(nV2)
+    mon_out[2] = fast._hess(g_tilde, chi, K, H)
+    mon_out[3] = math.sqrt(Xi2)
+    mon_out[4] = norm_s
+    mon_out[5] = bmin
+    mon_out[6] = bmax
+    mon_out[7] = kmin
+    mon_out[8] = C[C_FIRES]
+    mon_out[9] = 1.0 if (C[C_FREEZE] > 0 or W_norm > W_NEAR * rates.r1) else 0.0
+    C[C_FREEZE] = max(C[C_FREEZE] - 1.0, 0.0)
+    C[C_STEPS] = steps + 1.0
+    fast._dpsi(g_star[:3, :], chi, K, d_s)
+    dxi_star = np.empty(6)
+    for i in range(6):                                              # eq. ideal-error-dynamicsm2
+        acc = 0.0
+        for q in range(6):
+            acc += A[i, q] * xi_star[q]
+        dxi_star[i] = -acc - kp * d_s[i]
+    exp_se3_elems_into(h * xi_star[0], h * xi_star[1], h * xi_star[2], h * xi_star[3], h * xi_star[4],
+                       h * xi_star[5], ex)
+    mul_pose_into(g_star[:3, :], ex, gnew)                          # eq. ideal-error-dynamicsm1
+    g_star[:3, :] = gnew
+    for i in range(6):
+        xi_star[i] = xi_star[i] + h * dxi_star[i]
+
+
+@njit
+def adaptive_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+    """One AdaptiveNNController.step for every agent b; rec = (*AdaptiveState, *NominalLaw, *AdaptiveRates)."""
+    S, law, rates = AdaptiveState(*rec[0:7]), NominalLaw(*rec[7:12]), AdaptiveRates(*rec[12:24])
+    for b in range(S.W.shape[0]):
+        _adaptive_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
+
+
+@njit_parallel
+def adaptive_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+    """adaptive_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
+    S, law, rates = AdaptiveState(*rec[0:7]), NominalLaw(*rec[7:12]), AdaptiveRates(*rec[12:24])
+    for j in prange(S.W.shape[0]):
+        b = np.int64(j)
+        _adaptive_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
+
+
+def adaptive_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, parallel=None):
+    """The adaptive step for every agent; large teams take the threaded driver (``parallel`` forces it)."""
+    parallel = S.W.shape[0] >= PARALLEL_MIN_AGENTS if parallel is None else parallel
+    (adaptive_step_parallel if parallel else adaptive_step_serial)(g, xi, g_d, xi_d, dxi_d, u_out, mon_out,
+                                                                   *S, *law, *rates)
+
+
+assert (len(AdaptiveState._fields), len(NominalLaw._fields), len(AdaptiveRates._fields)) == (7, 5, 12)
