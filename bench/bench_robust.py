@@ -30,8 +30,8 @@ from concurrent.futures import ProcessPoolExecutor
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STRESS = os.path.join(ROOT, 'config', 'stress')
-CONTROLLERS = ('paper', 'robust', 'pd', 'oracle')
-NN_VARIANTS = ('paper', 'robust')
+CONTROLLERS = ('paper', 'robust', 'adaptive', 'pd', 'oracle')
+NN_VARIANTS = ('paper', 'robust', 'adaptive')
 BOUND_MAX, BOUND_RMS, BOUND_U = 0.05, 0.01, 3.0          # issue 12, item 5
 PLANT_STEP = 0.001                                        # [s] the plant is integrated at <= this
 

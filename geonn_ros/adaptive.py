@@ -48,8 +48,8 @@ def discrete_gains(p: AdaptiveParams, h: float):
     """(k_d,h, lam_h, k_w,h) at control period h (eq. r2-h); -> (k_d, lam, k_w) as h -> 0.
 
     In acceleration units with rho = kappa b / b^ the sampled loops' gains are rho k_d,h h < rho / c_d
-    and rho k_w,h h^2 < rho / c_w at every h: c_d = 4, c_w = 40 keep the reduced loop stable for rho up to
-    2 with two periods of delay (reduced_loop_radius).
+    and rho k_w,h h^2 < rho / c_w at every h: c_d = 3, c_w = 20 keep the reduced loop stable from 0.25 to
+    20 ms for rho in [0.1, 3] without delay and rho in [0.8, 1.25] with two periods of delay (reduced_loop_radius).
     """
     shrink = 1.0 + p.c_d * h * p.k_d
     return p.k_d / shrink, p.lam / shrink, p.k_w / (1.0 + p.c_w * h * h * p.k_w)
