@@ -8,6 +8,7 @@ of each axis estimated online from the measured response instead of bounded by t
     z_k = xi_k - 2 xi_{k-1} + xi_{k-2},  du_k = u_{k-1} - u_{k-2}         # eq. r2-z   (u applied, per axis)
     Z  <- (1 - beta) Z + beta p_k z_k,   U <- (1 - beta) U + beta p_k du_k,   p_k = (-1)^k   # eq. r2-lockin
     b^ = clip(|Z| / (h |U|), B_LO, B_HI)         when |U| >= dither kappa / (2 b^)          # eq. r2-b
+         and, after 3 tau_b, b^_k >= (1 - h / tau_b) b^_{k-1}  (falls slowly: the safe side is high)
     W_{k+1} = (W_k - h k_w,h dz(|s|) [not wound up] s phi^T) / (1 + h nu |s|)              # eq. r2-wk
     nu_k = W_{k+1} phi - k_d,h s + dither p_k,   u_k = clip(kappa nu_k / b^, +-u_limit)   # eq. r2-u, r2-aw
     k_d,h = k_d / (1 + c_d h k_d), lam_h = lam / (1 + c_d h k_d), k_w,h = k_w / (1 + c_w h^2 k_w)   # eq. r2-h
@@ -167,6 +168,8 @@ class AdaptiveNNController:
         upd = has2[:, None] & (absU > 0) & (np.abs(E[:, E_Z]) > 0) & \
             (absU >= 0.5 * p.dither * E[:, E_KAPPA] / E[:, E_BHAT])
         est = np.clip(np.abs(E[:, E_Z]) / (h * np.where(absU > 0, absU, 1.0)), B_LO, B_HI)
+        warm = (steps > 3.0 * p.tau_b / h)[:, None]                                      # then b^ falls slowly
+        est = np.where(warm, np.maximum(est, E[:, E_BHAT] * (1.0 - h / p.tau_b)), est)
         E[:, E_BHAT] = np.where(upd, est, E[:, E_BHAT])
         E[:, E_Y1] = np.where((steps >= 1)[:, None], y, 0.0)
         E[:, E_XI1] = xi
@@ -329,7 +332,10 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
             absU = abs(E[E_U, i])
             absZ = abs(E[E_Z, i])
             if absU > 0 and absZ > 0 and absU >= 0.5 * rates.dither * E[E_KAPPA, i] / E[E_BHAT, i]:
-                E[E_BHAT, i] = min(max(absZ / (h * absU), B_LO), B_HI)
+                est = min(max(absZ / (h * absU), B_LO), B_HI)
+                if steps > 3.0 * rates.tau_b / h:                  # after warm-up b^ falls slowly
+                    est = max(est, E[E_BHAT, i] * (1.0 - h / rates.tau_b))
+                E[E_BHAT, i] = est
         E[E_Y1, i] = y if steps >= 1 else 0.0
         E[E_XI1, i] = xi[i]
         s1 = E[E_S1, i]                                             # guard, eq. r2-g

@@ -1,0 +1,227 @@
+"""nn.variant adaptive (geonn_ros/adaptive.py): the input-gain estimator against the plant's finite-difference
+sensitivity, the guard, anti-windup, the sampled-loop margins, both backends, and the light / heavy20 cases."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from geonn_ros.adaptive import (C_FIRES, E_BHAT, E_KAPPA, AdaptiveNNController, discrete_gains,
+                                reduced_loop_radius)
+from geonn_ros.backend import HAVE_NUMBA
+from geonn_ros.controller import AdaptiveParams
+from geonn_ros.groups import SE3
+from geonn_ros.model import step_rkmk4
+from geonn_ros.scenario import ConfigError, load_scenario, read_params_file, scenario_from_params
+from geonn_ros.sim import make_controller, simulate
+
+
+@pytest.fixture(scope='module')
+def paper():
+    return load_scenario('config/paper.yaml')
+
+
+def adaptive(sc, **kw):
+    return replace(sc, nn=replace(sc.nn, variant='adaptive', adaptive=replace(sc.nn.adaptive, **kw)))
+
+
+def ctrl(sc, dt, backend='numpy', **kw):
+    p = replace(sc.nn.adaptive, **kw)
+    V0 = np.stack([sc.initial_V(i) for i in sc.agent_ids])
+    return AdaptiveNNController(SE3, sc.error_function(), sc.gains, p, dt, V0, backend=backend)
+
+
+def close(x, y, tol):
+    return np.abs(x - y).max() <= tol * max(np.abs(x).max(), 1.0)
+
+
+# --- the sampled loop ---------------------------------------------------------------------
+
+def test_discrete_gains_tend_to_the_continuous_law():
+    p = AdaptiveParams()
+    k_d, lam, k_w = discrete_gains(p, 1e-9)
+    assert np.isclose(k_d, p.k_d, rtol=1e-5) and np.isclose(lam, p.lam, rtol=1e-5) and np.isclose(k_w, p.k_w)
+    for h in (1e-4, 1e-3, 1e-2, 0.1):
+        k_d, lam, k_w = discrete_gains(p, h)
+        assert k_d * h < 1 / p.c_d and k_w * h * h < 1 / p.c_w
+
+
+@pytest.mark.parametrize('h', [0.00025, 0.001, 0.005, 0.01, 0.02])
+def test_reduced_loop_is_stable_with_two_periods_of_delay(h):
+    """docs/robust_variant.md II.4: rho in [0.1, 3] without delay, [0.8, 1.25] with one or two periods."""
+    p = AdaptiveParams()
+    for q in (0.05, 0.3, 1.0):
+        assert all(reduced_loop_radius(p, h, r, 0, q) < 1 for r in np.geomspace(0.1, 3.0, 9))
+        for d in (1, 2):
+            assert all(reduced_loop_radius(p, h, r, d, q) < 1 for r in np.linspace(0.8, 1.25, 4))
+    assert reduced_loop_radius(p, h, 3.0, max(2, round(0.03 / h))) > 1    # the check can fail: 30 ms of delay
+
+
+def test_input_gain_estimate_is_the_plants_finite_difference_sensitivity(paper):
+    """b^ converges to d xi_{k+1} / d u_k / h of the true plant step, computed here by finite differences."""
+    sc = adaptive(paper).with_overrides(duration=0.4, dt=0.005)
+    sc = sc.replace(substeps=5)
+    c = make_controller('nn', sc)
+    c.backend = 'numpy'
+    c.reset()
+    model = sc.agent_model(sc.agent_ids)
+    g = np.stack([sc.agent(i).g0 for i in sc.agent_ids])
+    xi = np.stack([sc.agent(i).xi0 for i in sc.agent_ids])
+    h = sc.dt
+    gd, xid, dxid = np.tile(np.eye(4), (3, 1, 1)), np.zeros((3, 6)), np.zeros((3, 6))
+    for k in range(80):
+        t = k * h
+        u = c.step(t, g, xi, gd, xid, dxid)
+        g, xi = step_rkmk4(model, t, h, g, xi, u, sc.substeps)
+    t = 80 * h
+    du = 1e-3
+    fd = np.empty((3, 6))
+    for i in range(6):
+        e = np.zeros((3, 6))
+        e[:, i] = du
+        xp = step_rkmk4(model, t, h, g, xi, u + e, sc.substeps)[1]
+        xm = step_rkmk4(model, t, h, g, xi, u - e, sc.substeps)[1]
+        fd[:, i] = (xp - xm)[:, i] / (2 * du * h)
+    assert np.allclose(fd, model.input_gain(t), rtol=2e-2)          # the sensitivity is b (B diagonal)
+    assert np.allclose(c.b_hat, fd, rtol=5e-2), (c.b_hat, fd)
+
+
+# --- guard and anti-windup ------------------------------------------------------------------
+
+def _drive(c, s_of_k, n):
+    """Feed velocities whose deviation is s_of_k(k) (g = g_d = I, xi_d = 0): s = xi - xi*."""
+    eye = np.tile(np.eye(4), (c.batch, 1, 1))
+    z = np.zeros((c.batch, 6))
+    for k in range(n):
+        c.step(0.0, eye, s_of_k(k) + c.xi_star, eye, z, z)
+    return c.monitor()
+
+
+def test_guard_fires_on_a_growing_sampling_rate_oscillation(paper):
+    c = ctrl(paper, 0.005)
+    mon = _drive(c, lambda k: np.full((3, 6), 1e-3 * (-1.3) ** k), 12)
+    assert np.all(mon['guard_fires'] >= 1) and np.all(mon['guard_active'] == 1)
+    assert np.all(mon['kappa_min'] <= 0.5)
+    W = c.W.copy()
+    _drive(c, lambda k: np.full((3, 6), 1e-3), 3)                  # learning frozen after a firing
+    assert np.array_equal(W, c.W)
+
+
+def test_guard_stays_quiet_on_a_converging_loop(paper):
+    c = ctrl(paper, 0.005)
+    mon = _drive(c, lambda k: np.full((3, 6), 0.1 * (-0.8) ** k), 40)      # decaying alternation
+    assert np.all(mon['guard_fires'] == 0) and np.all(mon['kappa_min'] == 1.0)
+    sc = adaptive(paper).with_overrides(duration=3.0, dt=0.005).replace(substeps=5)
+    mon = {}
+    import geonn_ros.sim as sim_mod
+    made = []
+    orig = sim_mod.make_controller
+    try:
+        sim_mod.make_controller = lambda *a, **k: made.append(orig(*a, **k)) or made[-1]
+        res = simulate(sc, 'nn')
+    finally:
+        sim_mod.make_controller = orig
+    assert not any(a['diverged'] for a in res.agents)
+    assert np.all(made[0].monitor()['guard_fires'] == 0)
+
+
+def _saturating_run(c, n, push=5.0):
+    """A double integrator per axis, xi_{k+1} = xi_k + h (u_k - push e_0): axis 0 needs u_0 = push."""
+    eye = np.tile(np.eye(4), (c.batch, 1, 1))
+    z = np.zeros((c.batch, 6))
+    xi = np.zeros((c.batch, 6))
+    rows = []
+    for _ in range(n):
+        u = c.step(0.0, eye, xi, eye, z, z)
+        xi = xi + c.dt * u
+        xi[:, 0] -= c.dt * push
+        rows.append(np.linalg.norm(c.W[:, 0], axis=-1))
+    return np.array(rows), u
+
+
+def test_anti_windup_stops_learning_into_a_saturated_axis(paper):
+    """|u_0| held at the limit while s_0 asks for more: row 0 of W no longer grows (eq. r2-aw)."""
+    c = ctrl(paper, 0.001, u_limit=0.5)
+    rows, u = _saturating_run(c, 300)
+    assert np.allclose(u[:, 0], 0.5) and np.all(c.E[:, 10, 0] == 1.0)      # E_SAT: saturated high
+    assert np.allclose(c.b_hat, 1.0, rtol=1e-3)                            # the estimator sees b = 1
+    k_sat = 5
+    assert np.all(rows[-1] <= rows[k_sat] + 1e-12)                          # leakage only once saturated
+    free = ctrl(paper, 0.001)                                               # no limit: u_0 reaches push
+    rows_free, u_free = _saturating_run(free, 300)
+    assert u_free[:, 0].max() > 4.0 and rows_free[-1].min() > 10 * rows[-1].max()
+
+
+def test_w_stays_in_the_ball_k_w_over_nu(paper):
+    c = ctrl(paper, 1e-4, nu=50.0)
+    rng = np.random.default_rng(3)
+    r1 = c.p.k_w / c.p.nu
+    for _ in range(300):
+        _drive(c, lambda k: rng.normal(scale=3.0, size=(3, 6)), 1)
+        assert np.linalg.norm(c.W, axis=(-2, -1)).max() <= r1 * (1 + 1e-12)
+
+
+# --- both backends ------------------------------------------------------------------------
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason='numba not installed')
+@pytest.mark.parametrize('kw', [{}, {'u_limit': 2.0, 's_dead': 0.05}])
+def test_adaptive_kernel_matches_numpy_per_step(paper, kw):
+    a, b = ctrl(paper, 0.002, 'numpy', **kw), ctrl(paper, 0.002, 'numba', **kw)
+    assert b.backend == 'numba'
+    rng = np.random.default_rng(4)
+    for k in range(60):
+        g, gd = SE3.exp(rng.normal(scale=0.3, size=(3, 6))), SE3.exp(rng.normal(scale=0.3, size=(3, 6)))
+        scale = 1e-3 * 1.5 ** k if 20 <= k < 35 else 0.3                 # a stretch that fires the guard
+        xi = rng.normal(scale=scale, size=(3, 6)) * (-1) ** k
+        args = (g, xi, gd, rng.normal(scale=0.3, size=(3, 6)), rng.normal(scale=0.3, size=(3, 6)))
+        assert close(a.step(0.0, *args), b.step(0.0, *args), 1e-9)
+        ma, mb = a.monitor(), b.monitor()
+        assert set(ma) == set(mb)
+        for key in ma:
+            assert close(ma[key], mb[key], 1e-9), key
+    for x, y in ((a.W, b.W), (a.E, b.E), (a.C, b.C), (a.g_star, b.g_star), (a.xi_star, b.xi_star)):
+        assert close(x, y, 1e-9)
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason='numba not installed')
+def test_adaptive_kernel_matches_numpy_in_closed_loop(paper, monkeypatch):
+    import geonn_ros.sim as sim_mod
+    sc = adaptive(paper).with_overrides(duration=0.15)
+    results = {}
+    for backend in ('numpy', 'numba'):
+        def make(name, scenario, ids=None, dt=None, _b=backend):
+            return ctrl(scenario, scenario.dt, _b)
+        monkeypatch.setattr(sim_mod, 'make_controller', make)
+        results[backend] = simulate(sc, 'nn', history_every=1).history
+    for key in ('u', 'xi_star', 'xi_tilde'):
+        assert close(results['numpy'][key], results['numba'][key], 1e-8), key
+
+
+# --- configuration and the new stress cases -------------------------------------------------
+
+def test_adaptive_keys_parse_and_bad_values_are_one_line_errors():
+    P = read_params_file('config/paper.yaml')
+    sc = scenario_from_params({**P, 'nn.variant': 'adaptive', 'nn.adaptive.u_limit': 50.0})
+    assert sc.nn.variant == 'adaptive' and sc.nn.adaptive.u_limit == 50.0
+    assert isinstance(make_controller('nn', sc), AdaptiveNNController)
+    for key, value in (('nn.adaptive.c_d', 0.0), ('nn.adaptive.dither', -1.0), ('nn.adaptive.tau_b', float('nan'))):
+        with pytest.raises(ConfigError) as exc:
+            scenario_from_params({**P, key: value}, source='x.yaml')
+        assert key in str(exc.value) and '\n' not in str(exc.value)
+
+
+@pytest.mark.parametrize('case,lo,hi', [('light', 4.0, 12.0), ('heavy20', 0.035, 0.07)])
+def test_light_and_heavy20_input_gains(case, lo, hi):
+    sc = load_scenario(f'config/stress/{case}.yaml')
+    m = sc.agent_model(sc.agent_ids)
+    b = np.stack([m.input_gain(t) for t in np.linspace(0, 3.9, 40)])           # before the faults
+    assert lo <= b.min() and b.max() <= hi, (b.min(), b.max())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('case,dt', [('light', 0.005), ('light', 0.01), ('heavy20', 0.01), ('dt_1ms', 0.01)])
+def test_adaptive_holds_the_bounds_where_robust_needs_b_max(case, dt):
+    sc = adaptive(load_scenario(f'config/stress/{case}.yaml')).with_overrides(dt=dt, duration=12.0)
+    sc = sc.replace(substeps=round(dt / 0.001))
+    agents = simulate(sc, 'nn').agents
+    assert all(not a['diverged'] and a['pos_err_max_settled'] <= 0.05 and a['pos_err_rms_settled'] <= 0.01
+               for a in agents), agents
