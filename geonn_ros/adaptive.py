@@ -29,7 +29,7 @@ import numpy as np
 from . import fast
 from .backend import PARALLEL_MIN_AGENTS, njit, njit_parallel, prange
 from .backend import announce_compile as _announce
-from .controller import AdaptiveParams, NominalGains, init_nn, nn_monitor, nominal_law, tracking_errors
+from .controller import AdaptiveParams, NominalGains, init_nn, nominal_law, tracking_errors
 from .fast import NominalLaw  # by name: a prange body is typed in this module's globals
 from .groups.se3 import exp_se3_elems_into, inv_mul_pose_into, mul_pose_into
 

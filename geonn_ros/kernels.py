@@ -69,10 +69,10 @@ def _packaged_scenario():
 
 def _warm_paths(parallel: bool):
     """(label, thunk) for every path that calls kernels, with the types its callers use."""
-    from .lockstep import AgentCore
-    from .sim import Plant, simulate
     from .groups.so3 import quat_from_rot, rot_from_quat_checked
+    from .lockstep import AgentCore
     from .model import step_rkmk4
+    from .sim import Plant, simulate
     sc = _packaged_scenario()
     short = sc.with_overrides(duration=3 * sc.dt)          # three steps: every kernel of a step, once
     robust = short.replace(nn=replace(short.nn, variant='robust'))

@@ -136,14 +136,21 @@ class AgentCore:
         vals = {k: float(np.asarray(v)[0]) for k, v in mon.items()}
         row = [step.stamp / 1e9, *xi_tilde[0], *xi_star, *(vals.get(k, float('nan')) for k in MONITOR_KEYS)]
         row = [float(x) if math.isfinite(x) else 0.0 for x in row] if all(map(math.isfinite, row[:13])) else None
-        level = OK if vals.get('W_norm', 0.0) <= vals.get('r1', float('inf')) else WARN
-        return row, level, 'ok' if level == OK else '||W_hat|| above the Theorem 1 bound r1', \
+        over = vals.get('W_norm', 0.0) > vals.get('r1', float('inf'))
+        guard = vals.get('guard_active', 0.0) > 0                   # nn.variant adaptive: eq. r2-g fired
+        level = WARN if (over or guard) else OK
+        message = ('||W_hat|| above the Theorem 1 bound r1' if over else
+                   'stability guard: gain cut, learning frozen (or ||W_hat|| near k_w / nu)' if guard else 'ok')
+        return row, level, message, \
             {k: v for k, v in vals.items() if math.isfinite(v)}
 
     def summary(self) -> dict:
         """The metrics of this agent (docs/DESIGN.md section 5.6) plus its step counts."""
         out = self.metrics.agents()[0] if self.metrics is not None else {'id': self.id}
         out.update(steps=self.steps, bad_input_steps=self.bad_input_steps)
+        fires = (self.ctrl.monitor() or {}).get('guard_fires') if self.steps else None
+        if fires is not None:                                       # nn.variant adaptive: eq. r2-g firings
+            out['guard_fires'] = int(np.asarray(fires)[0])
         return out
 
 

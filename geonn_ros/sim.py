@@ -12,12 +12,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .adaptive import AdaptiveNNController
 from .controller import NNController, OracleController, PDController, model_based_control, tracking_errors
 from .groups import SE3
 from .groups.so3 import wire_roundtrip_pose
 from .metrics import Formation, MetricsAccumulator
 from .model import step_rkmk4
-from .adaptive import AdaptiveNNController
 from .robust import RobustNNController
 from .scenario import NS_PER_S, Scenario
 

@@ -5,8 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from geonn_ros.adaptive import (C_FIRES, E_BHAT, E_KAPPA, AdaptiveNNController, discrete_gains,
-                                reduced_loop_radius)
+from geonn_ros.adaptive import AdaptiveNNController, discrete_gains, reduced_loop_radius
 from geonn_ros.backend import HAVE_NUMBA
 from geonn_ros.controller import AdaptiveParams
 from geonn_ros.groups import SE3

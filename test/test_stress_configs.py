@@ -31,6 +31,10 @@ def _dt(dt):
 
 # file -> the flat parameters it sets, with their values; every other parameter must equal paper.yaml's
 CLAIMS = {
+    'light.yaml': {'plant.inertia_base': [0.12, 0.13, 0.11, 0.14], 'plant.inertia_random': 0.05,
+                   'plant.inertia_osc': 0.02},
+    'heavy20.yaml': {'plant.inertia_base': [18.0, 19.0, 17.0, 20.0], 'plant.inertia_random': 2.0,
+                     'plant.inertia_osc': 2.0, 'plant.com_shift': [0.15, 0.0, 0.0]},
     'heavy.yaml': {'plant.inertia_base': [2.1, 2.4, 1.8, 2.4], 'plant.inertia_random': 3.0,
                    'plant.inertia_osc': 1.5, 'plant.com_shift': [0.15, 0.0, 0.0]},
     'slots_yaw.yaml': _per_agent(offset_rotvec=[0.0, 0.0, 0.6]),
