@@ -24,7 +24,8 @@ import numpy as np
 from . import backend
 
 #: the modules that define compiled kernels (backend.njit / njit_parallel)
-KERNEL_MODULES = ('geonn_ros.fast', 'geonn_ros.robust', 'geonn_ros.groups.se3', 'geonn_ros.groups.so3')
+KERNEL_MODULES = ('geonn_ros.fast', 'geonn_ros.robust', 'geonn_ros.adaptive', 'geonn_ros.groups.se3',
+                  'geonn_ros.groups.so3')
 
 
 def dispatchers(parallel: bool | None = None) -> dict[str, object]:
@@ -62,20 +63,18 @@ def cold(parallel: bool = False) -> list[str]:
     return [n for n, d in dispatchers(None if parallel else False).items() if not cached(d)]
 
 
-def _packaged_scenario():
-    from .scenario import load_scenario, packaged_config
-    return load_scenario(packaged_config('paper.yaml'))
-
-
 def _warm_paths(parallel: bool):
     """(label, thunk) for every path that calls kernels, with the types its callers use."""
     from .groups.so3 import quat_from_rot, rot_from_quat_checked
     from .lockstep import AgentCore
     from .model import step_rkmk4
+    from .scenario import load_scenario, packaged_config
     from .sim import Plant, simulate
-    sc = _packaged_scenario()
+    sc = load_scenario(packaged_config('paper.yaml'))
     short = sc.with_overrides(duration=3 * sc.dt)          # three steps: every kernel of a step, once
     robust = short.replace(nn=replace(short.nn, variant='robust'))
+    adaptive = short.replace(nn=replace(short.nn, variant='adaptive'))
+    realistic = load_scenario(packaged_config('realism.yaml')).with_overrides(duration=3 * sc.dt)
     first = sc.agent_ids[0]
 
     def messages():                                          # msg_adapters' conversions of one message
@@ -88,18 +87,23 @@ def _warm_paths(parallel: bool):
 
     paths = [('sim nn (paper)', lambda: simulate(short, 'nn')),
              ('sim nn (robust)', lambda: simulate(robust, 'nn')),
+             ('sim nn (adaptive)', lambda: simulate(adaptive, 'nn')),
+             ('sim nn (robust, plant realism)', lambda: simulate(realistic, 'nn')),
              ('sim pd', lambda: simulate(short, 'pd')),
              ('sim oracle', lambda: simulate(short, 'oracle')),
              ('agent nn (paper)', lambda: AgentCore.warm_up(short, 'nn', first)),
              ('agent nn (robust)', lambda: AgentCore.warm_up(robust, 'nn', first)),
+             ('agent nn (adaptive)', lambda: AgentCore.warm_up(adaptive, 'nn', first)),
              ('agent pd', lambda: AgentCore.warm_up(short, 'pd', first)),
              ('plant', plant_node),
              ('messages', messages)]
     if parallel:
         big = short.generated(backend.PARALLEL_MIN_AGENTS)
         big_robust = robust.generated(backend.PARALLEL_MIN_AGENTS)
+        big_adaptive = adaptive.generated(backend.PARALLEL_MIN_AGENTS)
         paths += [('sim nn, 16+ agents (paper)', lambda: simulate(big, 'nn')),
-                  ('sim nn, 16+ agents (robust)', lambda: simulate(big_robust, 'nn'))]
+                  ('sim nn, 16+ agents (robust)', lambda: simulate(big_robust, 'nn')),
+                  ('sim nn, 16+ agents (adaptive)', lambda: simulate(big_adaptive, 'nn'))]
     return paths
 
 

@@ -20,7 +20,7 @@ LAYERS = (
               'geonn_ros.summary', 'geonn_ros.dds', 'geonn_ros.bringup')),
     ('groups', ('geonn_ros.groups',)),
     ('math', ('geonn_ros.fast', 'geonn_ros.error_functions', 'geonn_ros.model', 'geonn_ros.controller',
-              'geonn_ros.robust', 'geonn_ros.metrics', 'geonn_ros.realism')),
+              'geonn_ros.robust', 'geonn_ros.adaptive', 'geonn_ros.metrics', 'geonn_ros.realism')),
     ('scenario', ('geonn_ros.scenario', 'geonn_ros.sim')),
     ('lockstep', ('geonn_ros.lockstep', 'geonn_ros.kernels')),   # what the nodes decide, without ROS; the kernel cache
     ('io', ('msg_adapters', 'geonn_ros.bag', 'geonn_ros.ros', 'geonn_ros.recording')),
