@@ -92,26 +92,6 @@
       fault_amp: 0.0
       fault_period: 30.0
 
-# Per-node sections, for `--ros-args --params-file config/paper.yaml` (geonn-ros run passes
-# parameters with -p instead). Note ROS's precedence: a node's own section beats `-p` for the
-# same name, so drop a line here to set it from the command line.
-/plant:
-  ros__parameters:
-    wrench_timeout: 2.0        # [s] lockstep: a wrench missing this long is applied as zero
-    lost_after: 3              # timeouts in a row before an agent is no longer waited for
-    truth_every: 10            # publish /plant/agent_<id>/truth every n steps
-/leader:
-  ros__parameters:
-    lead_steps: 1              # publish the leader state this many steps ahead of /clock
-/agent_1:
-  ros__parameters:
-    id: 1
-    controller: nn             # nn | pd
-/agent_2:
-  ros__parameters:
-    id: 2
-    controller: nn
-/agent_3:
-  ros__parameters:
-    id: 3
-    controller: nn
+# Only the `/**` section: the scenario loader (sim, run, every node's `config`) refuses another
+# node's section, as it would not read it. Node parameters go on the command line, e.g. the
+# plant's `wrench_timeout` (lockstep default 2.0 s): `--ros-args -p wrench_timeout:=2.0`.

@@ -23,6 +23,10 @@ class UsageError(Exception):
     """Bad command-line input; the message is printed as one line and the exit status is 2."""
 
 
+PLAIN_ITEMS = 12          # items of a list shown in a message
+PLAIN_CHARS = 200         # characters of a string shown in a message
+
+
 def plain(x) -> str:
     """A number as a user reads it in a message: ``0.001``, ``1e+300``, ``[1.0, 2.0]``, never
     ``np.float64(0.001)`` (numpy >= 2 puts its type into repr)."""
@@ -31,7 +35,27 @@ def plain(x) -> str:
     if hasattr(x, 'tolist'):                              # numpy scalar or array -> Python numbers
         x = x.tolist()
     if isinstance(x, (list, tuple)):
+        if len(x) > PLAIN_ITEMS:                          # a message stays a line, not a megabyte
+            return '[' + ', '.join(plain(v) for v in x[:PLAIN_ITEMS]) + f', ... ({len(x)} items)]'
         return '[' + ', '.join(plain(v) for v in x) + ']'
+    if isinstance(x, str) and len(x) > PLAIN_CHARS:
+        return repr(x[:PLAIN_CHARS]) + f'... ({len(x)} characters)'
     if isinstance(x, (float, str)):
         return repr(x)                                    # shortest round-trip form: 0.1, 1e+300, nan; 'text'
-    return str(x)
+    if isinstance(x, dict):
+        return '{' + ', '.join(f'{plain(k)}: {plain(v)}' for k, v in list(x.items())[:PLAIN_ITEMS]) + \
+            (f', ... ({len(x)} items)}}' if len(x) > PLAIN_ITEMS else '}')
+    return one_line(str(x))
+
+
+def shown(text) -> str:
+    """A path or name as a message echoes it: unchanged when printable, else its repr (quoted, with
+    ``\\n``, ``\\x1b`` ... escaped), so that a newline in ``--config`` cannot split a one-line error."""
+    s = str(text)
+    return s if s.isprintable() else repr(s)
+
+
+def one_line(message: str) -> str:
+    """The message with every control character escaped: what an error line prints, always one line."""
+    s = str(message)
+    return s if s.isprintable() else ''.join(c if c.isprintable() else repr(c)[1:-1] for c in s)

@@ -12,6 +12,18 @@ Limits and why: a run is at most :data:`MAX_DURATION` s of simulated time and
 :data:`MAX_STEPS` control steps (1e8 steps is hours of wall time even on the compiled path); a
 team has at most :data:`MAX_AGENTS` agents (agent ids 1..MAX_AGENTS). Unknown keys are refused
 with the closest known key (a typo would otherwise run with the default).
+
+The file itself (docs/DESIGN.md section 5.3): at most :data:`MAX_CONFIG_BYTES` bytes, YAML nested
+at most :data:`MAX_YAML_DEPTH` levels, at most :data:`MAX_YAML_ITEMS` items in one list or
+mapping, an ``extends`` chain at most :data:`MAX_EXTENDS` files long; no anchors or aliases, no
+key given twice (in one mapping, or once nested and once dotted), and only the ``/**`` section:
+another node's section (``/plant: ros__parameters: ...``) is refused, because the scenario
+loader does not read it (and ``geonn-ros run`` passes node parameters with ``-p``). The paper's
+files are 0.3-5 KB, 5 levels deep, with lists of at most 6 items; the limits are far above any
+real scenario and keep a hostile file from costing minutes of parsing or a RecursionError.
+Every number, also each component of a vector and each agent's own keys, has a physical range
+(:data:`FLOAT_RANGES`, :data:`VECTOR_RANGES`, :data:`AGENT_FLOAT_RANGES`): nothing the
+downstream math can overflow on gets in.
 """
 from __future__ import annotations
 
@@ -27,7 +39,7 @@ import yaml
 from .backend import compiled
 from .controller import UPDATE_ORDERS, VARIANTS, NNParams, NominalGains, RobustParams, nn_input_size
 from .error_functions import SE3ErrorFunction
-from .errors import plain
+from .errors import plain, shown
 from .groups import SE3
 from .groups.se3 import exp_se3, exp_se3_into, inv_se3, make_pose
 from .model import RigidBodyModel
@@ -37,6 +49,11 @@ NS_PER_S = 1_000_000_000
 MAX_DURATION = 1e5          # [s] simulated time of one run
 MAX_STEPS = 10 ** 8         # control steps of one run (duration / dt)
 MAX_AGENTS = 100_000        # agents of one team, and the largest agent id
+
+MAX_CONFIG_BYTES = 1 << 20  # a scenario file [bytes]: 1 MiB (paper.yaml is 5 KB; ~2,500 agents written out)
+MAX_YAML_DEPTH = 32         # nesting of mappings and lists (paper.yaml: 5)
+MAX_YAML_ITEMS = MAX_AGENTS  # items of one list or mapping (an `agent_ids` of every allowed id fits)
+MAX_EXTENDS = 16            # files in one `extends` chain (config/stress/: 2)
 
 #: closed ranges [lo, hi] of the numeric scenario parameters: checked by :func:`scenario_from_params`
 #: (and so by sim, run, verify) and set as the nodes' ParameterDescriptor ranges (ROS enforces them)
@@ -49,9 +66,28 @@ FLOAT_RANGES = {
     'nn.robust.k_w': (1e-9, 1e12), 'nn.robust.k_d': (1e-9, 1e9), 'nn.robust.lam': (0.0, 1e6),
     'nn.robust.eps': (1e-9, 1e6), 'nn.robust.nu': (1e-9, 1e9), 'nn.robust.b_max': (1e-9, 1e9),
     'plant.inertia_osc': (0.0, 1e6), 'plant.inertia_period': (1e-6, 1e9), 'plant.disturbance_period': (1e-6, 1e9),
+    'leader.ref_amplitude': (-1e3, 1e3), 'leader.ref_omega': (-1e3, 1e3),
 }
 INT_RANGES = {'seed': (0, 2 ** 31 - 1), 'plant_substeps': (1, 1000), 'nn.hidden': (1, 10000),
               'agents': (1, MAX_AGENTS)}
+
+_ROT = (-2 * math.pi, 2 * math.pi)   # a rotation vector's component [rad]: every rotation, twice over
+_POS = (-1e6, 1e6)                   # a position [m]: 1000 km
+_VEL = (-1e3, 1e3)                   # a body twist's component [rad/s, m/s]
+#: closed range [lo, hi] of every component of a vector parameter (``agent_<id>.`` keys by their
+#: suffix); a 6-vector [omega; v] may give two ranges, rotation part then translation part
+VECTOR_RANGES = {
+    'gravity': (-1e3, 1e3), 'plant.com_shift': (-1e3, 1e3), 'plant.disturbance_amplitude': (-1e6, 1e6),
+    'gains.Gamma_diag': (1e-9, 1e9), 'gains.K_diag': (1e-9, 1e9), 'gains.A_diag': (1e-9, 1e9),
+    'plant.inertia_base': (1e-6, 1e9), 'leader.inertia_diag': (1e-6, 1e9),
+    'leader.initial_position': _POS, 'leader.initial_rotvec': _ROT, 'leader.initial_twist': _VEL,
+    'leader.ref_offset': (_ROT, _POS), 'leader.ref_direction': (-1e3, 1e3),
+    'offset_position': _POS, 'offset_rotvec': _ROT, 'initial_position': _POS, 'initial_rotvec': _ROT,
+    'initial_twist': _VEL,
+}
+#: closed ranges of each agent's scalar keys (``agent_<id>.fault_*``); fault_base is also > 0
+AGENT_FLOAT_RANGES = {'fault_start': (0.0, MAX_DURATION), 'fault_base': (0.0, 1.0), 'fault_amp': (0.0, 1.0),
+                      'fault_period': (1e-6, 1e9)}
 
 #: every key of the `/**` section (``agent_<id>.`` keys in AGENT_KEYS); ``extends`` names a base file
 ROBUST_KEYS = ('k_w', 'k_d', 'lam', 'eps', 'nu', 'b_max')     # nn.robust.* (nn.variant: robust)
@@ -81,7 +117,7 @@ def _where(key: str, src: str) -> str:
     """Who the message blames: ``option --duration`` or ``config.yaml: parameter `duration```."""
     if src == COMMAND_LINE:
         return f'option {OPTION_NAMES.get(key, key)}'
-    return f'{src}: parameter `{key}`'
+    return f'{shown(src)}: parameter `{shown(key)}`'
 
 
 @dataclass(frozen=True)
@@ -259,21 +295,130 @@ class Scenario:
 
 # --- loading and validation ------------------------------------------------------------------
 
-def flatten(d: dict, prefix: str = '') -> dict:
-    """Nested dict -> {'a.b.c': value} as ROS 2 flattens a params file."""
+def flatten(d: dict, prefix: str = '', src: str | None = None) -> dict:
+    """Nested dict -> {'a.b.c': value} as ROS 2 flattens a params file. A key given twice, once
+    nested (``nn: {rho1: ...}``) and once dotted (``nn.rho1: ...``), is a ConfigError."""
     out = {}
     for k, v in d.items():
         key = f'{prefix}{k}'
-        if isinstance(v, dict):
-            out.update(flatten(v, key + '.'))
-        else:
-            out[key] = v
+        items = flatten(v, key + '.', src).items() if isinstance(v, dict) else ((key, v),)
+        for kk, vv in items:
+            if kk in out:
+                raise ConfigError(f'{shown(src or "<memory>")}: parameter `{shown(kk)}` is given twice '
+                                  '(once nested, once as a dotted key)')
+            out[kk] = vv
     return out
 
 
+_YAML_BASE = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)      # libyaml when PyYAML has it: 5x faster
+
+
+class DuplicateKeyError(yaml.YAMLError):
+    def __init__(self, key, line: int, first: int):
+        super().__init__(f'line {line}: key `{shown(key)}` is given twice (first at line {first}); '
+                         'YAML would keep the last one silently')
+
+
+class ScenarioLoader(_YAML_BASE):
+    """PyYAML's safe loader, refusing a key given twice in one mapping (PyYAML keeps the last)."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen: dict = {}
+            for key_node, _value in node.value:
+                if key_node.tag == 'tag:yaml.org,2002:merge':
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                line = key_node.start_mark.line + 1
+                try:
+                    if key in seen:
+                        raise DuplicateKeyError(key, line, seen[key])
+                    seen[key] = line
+                except TypeError:                         # unhashable key: the base class says so
+                    break
+        return super().construct_mapping(node, deep)
+
+
+def _yaml_shape_error(root, path) -> str | None:
+    """What makes the composed document unusable (too deep, too long, an alias), or None."""
+    stack, seen = [(root, 1)], set()
+    while stack:
+        node, depth = stack.pop()
+        if id(node) in seen:
+            return (f'line {node.start_mark.line + 1}: YAML aliases (`*name`) are not supported in a scenario '
+                    'file; write the value out')
+        seen.add(id(node))
+        if isinstance(node, yaml.ScalarNode):
+            continue
+        line = node.start_mark.line + 1
+        if depth > MAX_YAML_DEPTH:
+            return f'line {line}: YAML nested deeper than {MAX_YAML_DEPTH} levels (the limit of a scenario file)'
+        if len(node.value) > MAX_YAML_ITEMS:
+            what = 'list' if isinstance(node, yaml.SequenceNode) else 'mapping'
+            return (f'line {line}: a {what} of {len(node.value)} items (a scenario file allows at most '
+                    f'{MAX_YAML_ITEMS} in one list or mapping)')
+        children = node.value if isinstance(node, yaml.SequenceNode) else [n for kv in node.value for n in kv]
+        stack.extend((c, depth + 1) for c in children)
+    return None
+
+
+def load_yaml(text: str, path) -> object:
+    """The YAML document of a scenario file, with the limits of the module docstring; ConfigError
+    (one line, naming the file and the line) for anything malformed or beyond them."""
+    where = shown(path)
+    loader = ScenarioLoader(text)
+    try:
+        root = loader.get_single_node()
+        if root is None:
+            return None
+        problem = _yaml_shape_error(root, path)
+        if problem:
+            raise ConfigError(f'{where}: {problem}')
+        return loader.construct_document(root)
+    except ConfigError:
+        raise
+    except DuplicateKeyError as exc:
+        raise ConfigError(f'{where}: {exc}') from None
+    except RecursionError:                                # the pure-Python composer, without libyaml
+        raise ConfigError(f'{where}: YAML nested deeper than {MAX_YAML_DEPTH} levels '
+                          '(the limit of a scenario file)') from None
+    except ValueError:                                    # int() of a scalar past Python's 4300 digits
+        raise ConfigError(f'{where}: malformed YAML: a number too long to read') from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        line = f' at line {mark.line + 1}' if mark is not None else ''
+        if 'nesting depth' in str(getattr(exc, 'problem', '')):       # libyaml's own limit (1000)
+            raise ConfigError(f'{where}:{line.replace(" at", "")}: YAML nested deeper than {MAX_YAML_DEPTH} levels '
+                              '(the limit of a scenario file)') from None
+        raise ConfigError(f'{where}: malformed YAML{line}') from None
+    finally:
+        loader.dispose()
+
+
+def _node_section_error(doc: dict) -> str | None:
+    """A section the scenario loader would not read: another node's, or a key beside `ros__parameters`."""
+    why = ('a scenario file is read from its `/**: ros__parameters:` section only; give a node\'s own '
+           'parameters with -p (`--ros-args -p name:=value`) or a --params-file of their own')
+    if '/**' in doc:
+        for k in doc:
+            if k != '/**':
+                return f'section `{shown(k)}` is not read: {why}'
+        section = doc['/**']
+        if isinstance(section, dict) and 'ros__parameters' in section:
+            for k in section:
+                if k != 'ros__parameters':
+                    return f'`/**` holds `{shown(k)}` beside `ros__parameters`; it is not read: {why}'
+        return None
+    for k, v in doc.items():
+        if k != 'ros__parameters' and isinstance(v, dict) and 'ros__parameters' in v:
+            return f'section `{shown(k)}` is not read: {why}'
+    return None
+
+
 def read_params_file(path, _chain=()) -> dict:
-    """The flat parameters of a ROS 2 params file: the `/**` section, then any other node sections
-    are ignored here (nodes read their own). A plain mapping without `ros__parameters` also works.
+    """The flat parameters of a ROS 2 params file: its `/**: ros__parameters:` section (a plain
+    mapping without `ros__parameters` also works). Any other node's section is refused (see the
+    module docstring), as are the YAML limits there.
 
     ``extends: <path>`` in that section (relative to the directory of the file that names it)
     makes the file a set of changes over another scenario file: the named file's parameters are
@@ -282,29 +427,36 @@ def read_params_file(path, _chain=()) -> dict:
     ``extends`` names a file, not a parameter: it is not in the result.
     """
     p = Path(path)
+    where = shown(path)
     if not p.is_file():
-        raise ConfigError(f'config file not found: {path}')
+        raise ConfigError(f'config file not found: {where}')
     try:
-        text = p.read_bytes().decode('utf-8')
+        size = p.stat().st_size
+        if size > MAX_CONFIG_BYTES:
+            raise ConfigError(f'{where}: {size} bytes, larger than a scenario file may be '
+                              f'({MAX_CONFIG_BYTES} bytes = {MAX_CONFIG_BYTES >> 20} MiB)')
+        with p.open('rb') as f:
+            data = f.read(MAX_CONFIG_BYTES + 1)
+        if len(data) > MAX_CONFIG_BYTES:
+            raise ConfigError(f'{where}: larger than a scenario file may be ({MAX_CONFIG_BYTES} bytes)')
+        text = data.decode('utf-8')
     except OSError as exc:
-        raise ConfigError(f'{path}: cannot read: {exc.strerror}') from None
+        raise ConfigError(f'{where}: cannot read: {exc.strerror}') from None
     except UnicodeDecodeError as exc:
-        raise ConfigError(f'{path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})') \
+        raise ConfigError(f'{where}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start})') \
             from None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        where = getattr(exc, 'problem_mark', None)
-        line = f' at line {where.line + 1}' if where is not None else ''
-        raise ConfigError(f'{path}: malformed YAML{line}') from None
+    doc = load_yaml(text, path)
     if not isinstance(doc, dict):
-        raise ConfigError(f'{path}: expected a mapping at top level')
+        raise ConfigError(f'{where}: expected a mapping at top level')
+    problem = _node_section_error(doc)
+    if problem:
+        raise ConfigError(f'{where}: {problem}')
     section = doc.get('/**', doc)
     if isinstance(section, dict) and 'ros__parameters' in section:
         section = section['ros__parameters']
     if not isinstance(section, dict):
-        raise ConfigError(f'{path}: `/**: ros__parameters:` must be a mapping')
-    flat = flatten(section)
+        raise ConfigError(f'{where}: `/**: ros__parameters:` must be a mapping')
+    flat = flatten(section, src=where)
     return _extend(flat, p, _chain) if 'extends' in flat else flat
 
 
@@ -312,12 +464,14 @@ def _extend(flat: dict, p: Path, chain) -> dict:
     """``flat`` (the parameters of file p, with its `extends`) merged over the file it extends."""
     ext = flat.pop('extends')
     if not isinstance(ext, str) or not ext.strip():
-        raise ConfigError(f'{p}: `extends` must be the path of a scenario file, got {ext!r}')
+        raise ConfigError(f'{shown(p)}: `extends` must be the path of a scenario file, got {plain(ext)}')
     base_path, chain = p.parent / ext, (*chain, p.resolve())
+    if len(chain) >= MAX_EXTENDS:
+        raise ConfigError(f'{shown(p)}: `extends` chain longer than {MAX_EXTENDS} files')
     if base_path.resolve() in chain:
-        raise ConfigError(f'{p}: `extends: {ext}` makes a cycle')
+        raise ConfigError(f'{shown(p)}: `extends: {shown(ext)}` makes a cycle')
     if not base_path.is_file():
-        raise ConfigError(f'{p}: `extends` file not found: {ext} (looked for {base_path})')
+        raise ConfigError(f'{shown(p)}: `extends` file not found: {shown(ext)} (looked for {shown(base_path)})')
     base = read_params_file(base_path, chain)
     for k in flat:                 # a key set here replaces the base's whole subtree and its parents' values
         for b in [b for b in base if b.startswith(k + '.') or k.startswith(b + '.')]:
@@ -337,7 +491,7 @@ def packaged_config(name: str = 'paper.yaml') -> str:
 
 
 def load_scenario(path) -> Scenario:
-    return scenario_from_params(read_params_file(path), source=str(path))
+    return scenario_from_params(read_params_file(path), source=shown(path))
 
 
 def scenario_from_args(args) -> Scenario:
@@ -412,13 +566,34 @@ def _choice(key, v, choices, src):
     return v
 
 
+def _component_ranges(key: str, n: int):
+    """[(lo, hi)] * n for a vector parameter from VECTOR_RANGES (by its suffix for agent keys)."""
+    ak = _agent_key(key)
+    rng = VECTOR_RANGES.get(ak[1] if ak is not None else key)
+    if rng is None:
+        return [None] * n
+    if isinstance(rng[0], tuple):                          # (rotation part, translation part)
+        return [rng[0]] * (n // 2) + [rng[1]] * (n - n // 2)
+    return [rng] * n
+
+
 def _vec(key, v, n, src, positive=False):
     if not isinstance(v, (list, tuple)) or len(v) != n:
         raise ConfigError(f'{_where(key, src)} must be a list of {n} numbers, got {plain(v)}')
     out = np.array([_float(f'{key}[{i}]', x, src) for i, x in enumerate(v)])
     if positive and np.any(out <= 0):
         raise ConfigError(f'{_where(key, src)} must be positive, got {plain(out)}')
+    for i, (x, rng) in enumerate(zip(out, _component_ranges(key, n))):
+        if rng is not None and not rng[0] <= x <= rng[1]:
+            raise ConfigError(f'{_where(f"{key}[{i}]", src)} = {plain(x)} is out of range '
+                              f'(must be in [{plain(rng[0])}, {plain(rng[1])}])')
     return out
+
+
+def _agent_float(a: int, key: str, P: dict, default: float, src: str, open_lo: bool = False) -> float:
+    lo, hi = AGENT_FLOAT_RANGES[key]
+    name = f'agent_{a}.{key}'
+    return _float(name, P.get(name, default), src, lo=lo, hi=hi, open_lo=open_lo)
 
 
 def _dt_ns(dt, src):
@@ -462,7 +637,7 @@ def check_known_keys(params: dict, src: str) -> None:
             pool = sorted(SCENARIO_KEYS - {'extends'})
         close = difflib.get_close_matches(key, pool, n=1, cutoff=0.5)
         hint = f' (did you mean `{close[0]}`?)' if close else ''
-        raise ConfigError(f'{src}: unknown parameter `{key}`{hint}')
+        raise ConfigError(f'{shown(src)}: unknown parameter `{shown(key)}`{hint}')
 
 
 def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
@@ -491,15 +666,14 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
                      rotvec=_vec('leader.initial_rotvec', g('leader.initial_rotvec'), 3, s)),
         xi0=_vec('leader.initial_twist', g('leader.initial_twist'), 6, s),
         ref_offset=_vec('leader.ref_offset', g('leader.ref_offset'), 6, s),
-        ref_amplitude=_float('leader.ref_amplitude', g('leader.ref_amplitude'), s),
-        ref_omega=_float('leader.ref_omega', g('leader.ref_omega'), s),
+        ref_amplitude=f('leader.ref_amplitude'), ref_omega=f('leader.ref_omega'),
         ref_direction=_vec('leader.ref_direction', g('leader.ref_direction'), 6, s))
     ids = g('agent_ids')
     if not isinstance(ids, (list, tuple)) or not ids:
         raise ConfigError(f'{s}: parameter `agent_ids` must be a non-empty list of integers')
     ids = [_int('agent_ids', a, s, lo=1, hi=MAX_AGENTS) for a in ids]
     if len(set(ids)) != len(ids):
-        raise ConfigError(f'{s}: parameter `agent_ids` has duplicates: {ids}')
+        raise ConfigError(f'{s}: parameter `agent_ids` has duplicates: {plain(ids)}')
     agents = []
     for a in ids:
         pre = f'agent_{a}.'
@@ -507,8 +681,8 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
         if not isinstance(axes, (list, tuple)):
             raise ConfigError(f'{s}: parameter `{pre}fault_axes` must be a list of axis indices 0..5')
         axes = tuple(_int(pre + 'fault_axes', x, s, lo=0, hi=5) for x in axes)
-        base = _float(pre + 'fault_base', P.get(pre + 'fault_base', 1.0), s, lo=0, open_lo=True, hi=1.0)
-        amp = _float(pre + 'fault_amp', P.get(pre + 'fault_amp', 0.0), s, lo=0)
+        base = _agent_float(a, 'fault_base', P, 1.0, s, open_lo=True)
+        amp = _agent_float(a, 'fault_amp', P, 0.0, s)
         if base + amp > 1.0 + 1e-12:
             raise ConfigError(f'{s}: agent_{a} fault efficiency base + amp = {plain(base + amp)} exceeds 1')
         agents.append(AgentSpec(
@@ -519,9 +693,9 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
                          rotvec=_vec(pre + 'initial_rotvec', P.get(pre + 'initial_rotvec', [0, 0, 0]), 3, s)),
             xi0=_vec(pre + 'initial_twist', P.get(pre + 'initial_twist', [0] * 6), 6, s),
             fault_axes=axes,
-            fault_start=_float(pre + 'fault_start', P.get(pre + 'fault_start', 0.0), s),
+            fault_start=_agent_float(a, 'fault_start', P, 0.0, s),
             fault_base=base, fault_amp=amp,
-            fault_period=_float(pre + 'fault_period', P.get(pre + 'fault_period', 30.0), s, lo=0, open_lo=True)))
+            fault_period=_agent_float(a, 'fault_period', P, 30.0, s)))
     A = np.diag(_vec('gains.A_diag', g('gains.A_diag'), 6, s, positive=True))
     inertia_base = _vec('plant.inertia_base', g('plant.inertia_base'), 4, s, positive=True)
     inertia_osc = f('plant.inertia_osc')

@@ -160,3 +160,132 @@ def test_node_subcommands_reject_bad_parameters(node, args, needle):
     """geonn-ros leader|agent|plant hand --ros-args to rclpy; bad parameters: one line, exit 2."""
     r = run(node, '--ros-args', *args)
     assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 17 item 7: hostile scenario files. Each gave a traceback, minutes of parsing, numpy warnings
+# or a silently different scenario; now: exit 2, one line naming the problem, nothing run.
+
+def _hostile(kind: str) -> str:
+    """The text of a hostile scenario file (paper.yaml with one change, or built from scratch)."""
+    head = '/**:\n  ros__parameters:\n'
+    if kind == 'deep':                               # 3,000 levels: RecursionError in PyYAML's composer
+        return head + '    seed: ' + '[' * 3000 + ']' * 3000 + '\n'
+    if kind == 'deep-block':                         # 40 levels of block mappings (below libyaml's own limit)
+        return head + ''.join('    ' + '  ' * i + f'k{i}:\n' for i in range(40)) + '    ' + '  ' * 40 + 'x: 1\n'
+    if kind == 'huge-file':                          # 2 MiB (a comment): was parsed for minutes, then run
+        return PAPER + '#' + 'x' * (2 << 20) + '\n'
+    if kind == 'long-list':                          # 300,000 items
+        return PAPER.replace('agent_ids: [1, 2, 3]', 'agent_ids: [' + ','.join(['1'] * 300_000) + ']')
+    if kind == 'long-int':
+        return PAPER.replace('seed: 0 ', 'seed: ' + '1' * 5000 + ' ', 1)
+    if kind == 'duplicate-key':                      # PyYAML keeps the last silently
+        return PAPER.replace('      rho2: 2.0\n', '      rho2: 2.0\n      rho1: 5.0\n', 1)
+    if kind == 'duplicate-dotted':                   # nn: {rho1} and nn.rho1: the same parameter twice
+        return PAPER.replace('    agent_ids: [1, 2, 3]\n', '    agent_ids: [1, 2, 3]\n    nn.rho1: 5.0\n', 1)
+    if kind == 'duplicate-section':
+        return PAPER + '/**:\n  ros__parameters:\n    seed: 3\n'
+    if kind == 'node-section':                       # was silently ignored by sim and run
+        return PAPER + '/plant:\n  ros__parameters:\n    wrench_timeout: 0.5\n'
+    if kind == 'beside-ros-parameters':
+        return PAPER.replace('/**:\n  ros__parameters:\n', '/**:\n  remap: 1\n  ros__parameters:\n', 1)
+    if kind == 'alias':
+        return PAPER.replace('gravity: [0.0, 0.0, -10.0]', 'gravity: &g [0.0, 0.0, -10.0]', 1).replace(
+            'com_shift: [0.05, 0.0, 0.0]', 'com_shift: *g', 1)
+    raise KeyError(kind)
+
+
+def _changed(old: str, new: str) -> str:
+    assert old in PAPER, old
+    return PAPER.replace(old, new, 1)
+
+
+HOSTILE = [
+    # (id, file text, what the one line says)
+    ('deep', _hostile('deep'), 'line 3: YAML nested deeper than 32 levels'),
+    ('deep-block', _hostile('deep-block'), 'YAML nested deeper than 32 levels'),
+    ('huge-file', _hostile('huge-file'), 'bytes, larger than a scenario file may be (1048576 bytes = 1 MiB)'),
+    ('long-list', _hostile('long-list'), 'a list of 300000 items (a scenario file allows at most 100000'),
+    ('long-int', _hostile('long-int'), 'malformed YAML: a number too long to read'),
+    ('duplicate-key', _hostile('duplicate-key'), 'line 25: key `rho1` is given twice (first at line 23)'),
+    ('duplicate-dotted', _hostile('duplicate-dotted'), 'parameter `nn.rho1` is given twice'),
+    ('duplicate-section', _hostile('duplicate-section'), 'key `/**` is given twice (first at line 4)'),
+    ('node-section', _hostile('node-section'), 'section `/plant` is not read: a scenario file is read from its '
+                                               '`/**: ros__parameters:` section only'),
+    ('beside-ros-parameters', _hostile('beside-ros-parameters'), '`/**` holds `remap` beside `ros__parameters`'),
+    ('alias', _hostile('alias'), 'YAML aliases (`*name`) are not supported'),
+    # every per-agent key, and the leader's, has a physical range: nothing downstream overflows
+    ('initial-rotvec', _changed('initial_rotvec: [0.2, -0.2, 0.2]', 'initial_rotvec: [1e300, 0, 0]'),
+     '`agent_2.initial_rotvec[0]` = 1e+300 is out of range (must be in [-6.283185307179586, 6.283185307179586])'),
+    ('offset-rotvec', _changed('offset_rotvec: [0.0, 0.0, 0.0]', 'offset_rotvec: [0.0, 0.0, -40.0]'),
+     '`agent_1.offset_rotvec[2]` = -40.0 is out of range'),
+    ('initial-position', _changed('initial_position: [0.0, 1.0, 4.0]', 'initial_position: [0.0, 1.0, 1e200]'),
+     '`agent_1.initial_position[2]` = 1e+200 is out of range (must be in [-1000000.0, 1000000.0])'),
+    ('offset-position', _changed('offset_position: [-10.0, 0.0, 0.0]', 'offset_position: [-1e7, 0.0, 0.0]'),
+     '`agent_2.offset_position[0]` = -10000000.0 is out of range'),
+    ('initial-twist', _changed('initial_twist: [0.0, 1.0, 0.0, 0.0, 0.0, 1.0]', 'initial_twist: [0, 1, 0, 0, 0, 1e300]'),
+     '`agent_3.initial_twist[5]` = 1e+300 is out of range (must be in [-1000.0, 1000.0])'),
+    ('fault-period', _changed('fault_period: 30.0', 'fault_period: 1e-300'),
+     '`agent_1.fault_period` = 1e-300 is out of range (must be in [1e-06, 1000000000.0])'),
+    ('fault-start', _changed('fault_start: 4.0', 'fault_start: 1e300'), '`agent_1.fault_start` = 1e+300 is out of range'),
+    ('fault-amp', _changed('fault_amp: 0.4', 'fault_amp: 1e300'), '`agent_1.fault_amp` = 1e+300 is out of range'),
+    ('leader-rotvec', _changed('      initial_rotvec: [0.0, 0.0, 0.0]\n      initial_twist: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]',
+                               '      initial_rotvec: [0.0, 1e300, 0.0]\n      initial_twist: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]'),
+     '`leader.initial_rotvec[1]` = 1e+300 is out of range'),
+    ('leader-ref-omega', _changed('ref_omega: 0.1', 'ref_omega: 1e200'), '`leader.ref_omega` = 1e+200 is out of range'),
+    ('leader-ref-offset', _changed('ref_offset: [0.0, 1.0, 0.0, 0.0, 0.0, 0.0]', 'ref_offset: [0, 1, 0, 0, 0, 1e300]'),
+     '`leader.ref_offset[5]` = 1e+300 is out of range (must be in [-1000000.0, 1000000.0])'),
+    ('gravity', _changed('gravity: [0.0, 0.0, -10.0]', 'gravity: [0.0, 0.0, -1e300]'), '`gravity[2]` = -1e+300 is out'),
+    ('inertia-base', _changed('inertia_base: [0.7, 0.8, 0.6, 0.8]', 'inertia_base: [0.7, 0.8, 0.6, 1e-300]'),
+     '`plant.inertia_base[3]` = 1e-300 is out of range (must be in [1e-06, 1000000000.0])'),
+]
+
+
+@pytest.fixture(scope='module')
+def hostile_files(tmp_path_factory):
+    out = tmp_path_factory.mktemp('hostile')
+    files = {}
+    for name, text, _ in HOSTILE:
+        files[name] = out / f'{name}.yaml'
+        files[name].write_text(text)
+    return files
+
+
+def _one_line_exit_2(r, needle):
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and r.stdout == '', (r.returncode, r.stdout[-500:], r.stderr[-2000:])
+    assert len(lines) == 1 and 'Traceback' not in r.stderr, r.stderr[-2000:]
+    assert needle in lines[0] and 'np.float64' not in lines[0], lines[0]
+    return lines[0]
+
+
+@pytest.mark.parametrize('command', ['sim', 'run'])
+@pytest.mark.parametrize('name, needle', [(c[0], c[2]) for c in HOSTILE], ids=[c[0] for c in HOSTILE])
+def test_hostile_config_one_line_exit_2(hostile_files, command, name, needle):
+    """sim and run (run refuses before it leases a domain or starts a node) read the file alike."""
+    import time
+    t0 = time.monotonic()
+    r = run(command, '--config', str(hostile_files[name]), '--duration', '0.01')
+    line = _one_line_exit_2(r, needle)
+    assert line.startswith('geonn-ros: error: ') and str(hostile_files[name]) in line, line
+    assert time.monotonic() - t0 < 60, 'refused in seconds, not minutes'
+
+
+@pytest.mark.parametrize('command', ['sim', 'run'])
+def test_control_characters_in_config_path_stay_on_one_line(tmp_path, command):
+    """A newline (or an escape sequence) in --config is echoed as a repr, never as a line break."""
+    for name in ('no\nsuch.yaml', 'no\x1b[2Jsuch.yaml'):
+        r = run(command, '--config', str(tmp_path / name))
+        line = _one_line_exit_2(r, 'config file not found: ')
+        assert repr(str(tmp_path / name)) in line and '\x1b' not in r.stderr, line
+    bad = tmp_path / 'a\nb.yaml'                        # an existing file with a newline in its name
+    bad.write_text(_hostile('node-section'))
+    r = run(command, '--config', str(bad))
+    assert repr(str(bad)) in _one_line_exit_2(r, 'section `/plant` is not read')
+
+
+def test_paper_config_has_only_the_scenario_section():
+    """The shipped configs load (their node sections are gone: the loader would refuse them)."""
+    from geonn_ros.scenario import load_scenario
+    for p in sorted((ROOT / 'config').rglob('*.yaml')):
+        load_scenario(p)
