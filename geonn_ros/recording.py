@@ -21,7 +21,7 @@ import json
 from dataclasses import dataclass, field
 
 from . import topics as topic_names
-from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK  # noqa: F401 - re-exported (defined in errors only)
+from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, one_line, plain, shown  # noqa: F401 - re-exported (defined in errors only)
 from .topics import CLOCK as CLOCK_TOPIC
 from .topics import LEADER_TOPICS  # noqa: F401 - re-exported (defined in topics only)
 
@@ -29,6 +29,8 @@ from .topics import LEADER_TOPICS  # noqa: F401 - re-exported (defined in topics
 #: the log time of a stamp's messages lies within a step or two of it (the leader publishes one
 #: step ahead); in real time it is the receive time.
 REORDER_WINDOW_NS = 1_000_000_000
+#: controller names a recording may carry in its metadata (the agent node's and the simulator's)
+RECORDED_CONTROLLERS = ('nn', 'pd', 'oracle')
 
 
 class RecordingError(Exception):
@@ -84,15 +86,17 @@ def open_recording(path: str, warn=None) -> Recording:
     ``warn(line)``.
     """
     from .bag import BagError
-    from .scenario import ConfigError, flatten, scenario_from_params
+    from .scenario import ConfigError, flatten, load_yaml, scenario_from_params
     reader, warnings = open_bag_or_fail(path, warn)
     meta = reader.metadata()
+    where = shown(path)
     try:
         if 'parameters' in meta:
             params = json.loads(meta['parameters'])
+            if not isinstance(params, dict):
+                raise ValueError(f'metadata `parameters` is not a JSON object (got {type(params).__name__})')
         elif 'config_yaml' in meta:
-            import yaml
-            doc = yaml.safe_load(meta['config_yaml'])
+            doc = load_yaml(meta['config_yaml'], f'{path} (metadata config_yaml)')
             section = doc.get('/**', doc) if isinstance(doc, dict) else None
             section = section.get('ros__parameters', section) if isinstance(section, dict) else None
             if not isinstance(section, dict):
@@ -100,17 +104,27 @@ def open_recording(path: str, warn=None) -> Recording:
             params = flatten(section)
         else:
             reader.close()
-            raise RecordingError(f'{path}: no run parameters in the metadata (not recorded by the geonn_ros recorder)')
-        scenario = scenario_from_params(params, source=f'{path} (recorded parameters)')
-    except (ValueError, ConfigError, AttributeError) as exc:
+            raise RecordingError(f'{where}: no run parameters in the metadata (not recorded by the geonn_ros recorder)')
+        scenario = scenario_from_params(params, source=f'{where} (recorded parameters)')
+        controller = meta.get('controller', '')
+        if controller not in ('', *RECORDED_CONTROLLERS):
+            raise ValueError(f'metadata `controller` is {plain(controller)}, not one of '
+                             f'{", ".join(RECORDED_CONTROLLERS)}')
+        if 'agent_ids' in meta:
+            ids = json.loads(meta['agent_ids'])
+            if ids != list(scenario.agent_ids):
+                raise ValueError(f'metadata `agent_ids` {plain(ids)} is not the recorded parameters\' '
+                                 f'{plain(list(scenario.agent_ids))}')
+    except (ValueError, ConfigError, AttributeError, TypeError) as exc:
         reader.close()
-        raise RecordingError(f'{path}: recorded parameters are unusable: {str(exc).splitlines()[0]}') from None
+        raise RecordingError(f'{where}: recorded parameters are unusable: {one_line(str(exc).splitlines()[0])}') \
+            from None
     try:
         counts = reader.message_counts()
     except BagError as exc:
         reader.close()
         raise RecordingError(str(exc)) from None
-    return Recording(path, reader, meta, scenario, meta.get('controller', ''),
+    return Recording(path, reader, meta, scenario, controller,
                      meta.get('realtime', 'false') == 'true', counts, warnings[0] if warnings else None)
 
 
@@ -128,6 +142,7 @@ class Step:
     wrench: dict                    # agent id -> u (6,) recorded
     extra: dict                     # other requested topics -> decoded message
     log_time: int = 0               # log time of the stamp's first message [ns]
+    duplicates: dict = field(default_factory=dict)   # topic -> messages of this stamp beyond the first
 
 
 def _decoders():
@@ -216,13 +231,12 @@ def iter_steps(rec: Recording, ids=None, extra_topics=(), window_ns: int = REORD
             step.extra.setdefault(m.topic, msg)
             continue
         kind, i, what = r
-        value = _convert(dec[what], msg)
-        if kind == 'leader':
-            step.leader.setdefault(what, value)
-        elif kind == 'own':
-            step.own.setdefault(i, {}).setdefault(what, value)
-        else:
-            step.wrench.setdefault(i, value)
+        slot = step.leader if kind == 'leader' else step.own.setdefault(i, {}) if kind == 'own' else step.wrench
+        key = what if kind != 'wrench' else i
+        if key in slot:                              # a second message of this stamp: kept out, counted
+            step.duplicates[m.topic] = step.duplicates.get(m.topic, 0) + 1
+            continue
+        slot[key] = _convert(dec[what], msg)
     yield from due(None)
 
 

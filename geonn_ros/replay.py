@@ -12,10 +12,12 @@ Publishers are reliable, volatile, KEEP_LAST ``--qos-depth``; before exiting the
 (up to 5 s) until every subscriber acknowledged everything. DDS stays on this host
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``; the caller's ``ROS_DOMAIN_ID`` or ``--domain-id``).
 
-Exit status: 0 when done (also after SIGINT/SIGTERM), 2 for a file or option that cannot be
-used (one line on stderr): ``--rate`` outside [0.001, 1000], a ``--start-offset`` that is not a
-finite number >= 0 or lies past the last message, ``--qos-depth`` outside [1, 1000000], a
-``--remap`` whose names are not valid ROS topic names.
+Exit status: 0 when done; 130 when interrupted (SIGINT, SIGTERM, SIGHUP: publishing stops, the
+subscribers get up to 5 s to acknowledge what was sent, one line on stderr says how much), as
+``run``; 2 for a file or option that cannot be used (one line on stderr): ``--rate`` outside
+[0.001, 1000], a ``--start-offset`` that is not a finite number >= 0 or lies past the last
+message, ``--qos-depth`` outside [1, 1000000], a ``--remap`` whose names are not valid ROS topic
+names.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ import signal
 import sys
 import time
 
-from .errors import EXIT_BAD_INPUT, EXIT_OK
+from .errors import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, one_line, plain, shown
 from .recording import RecordingError, open_bag_or_fail
 from .topics import CLOCK as CLOCK_TOPIC
 from .topics import CLOCK_TYPE
@@ -36,6 +38,13 @@ QOS_DEPTH_RANGE = (1, 1_000_000)         # --qos-depth: the recorder's own upper
 
 class ReplayError(Exception):
     """Unusable bag or options; one line."""
+
+
+class ReplayInterrupted(Exception):
+    """SIGINT, SIGTERM or SIGHUP stopped the replay; the message is the one line to print."""
+
+#: the signals that stop a replay (exit 130)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 def check_topic_name(name: str, what: str) -> None:
@@ -96,19 +105,38 @@ def plan(reader, topics=None, clock=False, remaps=None) -> tuple[dict[str, str],
 class _Stop:
     def __init__(self):
         self.requested = False
+        self.signal = None
 
     def __call__(self, signum, frame):
         self.requested = True
+        self.signal = self.signal or signal.Signals(signum).name
 
 
 def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps=None, clock: bool = False,
            start_offset: float = 0.0, wait_for_subscribers: float = 0.0, qos_depth: int = 1000,
            domain_id: int | None = None, log=None) -> int:
-    """Publish the bag's messages; returns the number published."""
+    """Publish the bag's messages; returns the number published. ReplayInterrupted (after the
+    same cleanup) when a stop signal came."""
+    check_options(rate, start_offset, qos_depth)
+    stop = _Stop()                                       # from here on a signal stops, never a traceback
+    old = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
+    try:
+        n, topics_n, seconds = _replay(path, rate, loop, topics, remaps, clock, start_offset, wait_for_subscribers,
+                                       qos_depth, domain_id, log, stop)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if stop.requested:
+        raise ReplayInterrupted(f'interrupted by {stop.signal}: published {n} messages on {topics_n} topics in '
+                                f'{seconds:.2f} s')
+    return n
+
+
+def _replay(path, rate, loop, topics, remaps, clock, start_offset, wait_for_subscribers, qos_depth, domain_id, log,
+            stop) -> tuple[int, int, float]:
     from .bag import BagError, message_class
     from .ros.launcher import ros_env
-    log = log or (lambda line: print(line, file=sys.stderr))
-    check_options(rate, start_offset, qos_depth)
+    log = log or (lambda line: print(one_line(line), file=sys.stderr))
     try:
         reader, _warnings = open_bag_or_fail(path, lambda line: log(f'replay: {line}'))
     except RecordingError as exc:
@@ -123,7 +151,7 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
             try:
                 classes[t] = message_class(ty)
             except (ImportError, AttributeError, BagError):
-                raise ReplayError(f'{path}: no message class for {ty} (topic {t})') from None
+                raise ReplayError(f'{shown(path)}: no message class for {ty} (topic {t})') from None
         starts = [m.log_time_ns for m in _first(reader)]
         t_first = min(starts) if starts else 0
         t_start = t_first + int(round(start_offset * 1e9))
@@ -131,7 +159,8 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
         if span is not None and t_start > span[1]:
             raise ReplayError(f'--start-offset {start_offset:g} s is past the last message '
                               f'({(span[1] - t_first) / 1e9:.6g} s after the first)')
-
+        if stop.requested:
+            return 0, 0, 0.0
         if domain_id is None and not os.environ.get('ROS_DOMAIN_ID', '').strip():
             log(f'replay: ROS_DOMAIN_ID is not set; publishing in domain {ros_env()["ROS_DOMAIN_ID"]}')
         os.environ.update(ros_env(domain_id))            # DDS on this host, before rclpy.init
@@ -141,8 +170,6 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
                          durability=DurabilityPolicy.VOLATILE)
         context = rclpy.Context()
         rclpy.init(context=context, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-        stop = _Stop()
-        old = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
         node = rclpy.create_node('replay', context=context, enable_rosout=False)
         try:
             pubs = {t: node.create_publisher(classes[t], names[t], qos) for t in classes}
@@ -152,8 +179,8 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
                         any(p.get_subscription_count() < 1 for p in pubs.values()):
                     time.sleep(0.02)
                 lonely = [names.get(t, t) for t, p in pubs.items() if p.get_subscription_count() < 1]
-                if lonely:
-                    log(f'replay: no subscriber on {", ".join(lonely)} after {wait_for_subscribers} s; '
+                if lonely and not stop.requested:
+                    log(f'replay: no subscriber on {", ".join(lonely)} after {plain(wait_for_subscribers)} s; '
                         'publishing anyway')
             n = 0
             t_wall0 = time.monotonic()
@@ -163,14 +190,13 @@ def replay(path: str, rate: float = 1.0, loop: bool = False, topics=None, remaps
                     break
             for p in pubs.values():
                 p.wait_for_all_acked(rclpy.duration.Duration(seconds=5.0))
-            log(f'replay: published {n} messages on {len(pubs)} topics in {time.monotonic() - t_wall0:.2f} s'
-                + (' (interrupted)' if stop.requested else ''))
-            return n
+            seconds = time.monotonic() - t_wall0
+            if not stop.requested:
+                log(f'replay: published {n} messages on {len(pubs)} topics in {seconds:.2f} s')
+            return n, len(pubs), seconds
         finally:
             node.destroy_node()
             context.try_shutdown()
-            for s, h in old.items():
-                signal.signal(s, h)
     except BagError as exc:
         raise ReplayError(str(exc)) from None
     finally:
@@ -236,6 +262,9 @@ def cmd_replay(args):
         replay(args.bag, args.rate, args.loop, args.topics, parse_remaps(args.remap), args.clock, args.start_offset,
                args.wait_for_subscribers, args.qos_depth, args.domain_id)
     except ReplayError as exc:
-        print(f'geonn-ros replay: error: {exc}', file=sys.stderr)
+        print(f'geonn-ros replay: error: {one_line(exc)}', file=sys.stderr)
         return EXIT_BAD_INPUT
+    except ReplayInterrupted as exc:
+        print(f'geonn-ros replay: {exc}', file=sys.stderr)
+        return EXIT_INTERRUPTED
     return EXIT_OK

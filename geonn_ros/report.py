@@ -16,7 +16,10 @@ green, red):
 :class:`geonn_ros.metrics.MetricsAccumulator` on exactly the numbers the agents used, so it equals
 the run's own metrics. ``--json`` prints it on stdout. Its ``duration`` is what the data covers
 (first to last stamp with a complete set of inputs, plus one step), not the configured duration:
-a run cut short says so (and a warning on stderr names both).
+a run cut short says so (and a warning on stderr names both). Steps whose inputs the agent node
+would refuse (a NaN or non-unit pose, an unreadable wrench) are left out of the metrics as the
+agent leaves them, counted in ``bad_input_steps`` (agent id -> steps, present only when there are
+any) and named in a warning on stderr.
 
 The files are written into a temporary directory beside ``--out`` and moved into place at the
 end, so a failure (unwritable directory, full disk) leaves no half-written report; the error is
@@ -36,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from . import topics as topic_names
-from .errors import EXIT_BAD_INPUT, EXIT_OK
+from .errors import EXIT_BAD_INPUT, EXIT_OK, one_line
 from .recording import (
     RecordingError,
     clock_span,
@@ -88,7 +91,7 @@ def _rotation_angle(R) -> float:
 
 def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     """One pass over the recording: metrics on every step, plotted series every ``plot_every`` steps."""
-    from .lockstep import AgentCore
+    from .lockstep import AgentCore, input_problem
     from .metrics import error_norms
     sc = rec.scenario
     ids = rec.agent_ids
@@ -102,6 +105,7 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     leader_t, leader_theta = [], []
     k = 0
     missing: dict[int, int] = {}                    # agent id -> steps with inputs but no recorded wrench
+    bad: dict[int, list] = {}                       # agent id -> [(stamp, problem)]: bad input, no metrics
     span: list[int] = []                            # first and last stamp with a complete set of inputs [ns]
     for step in iter_steps(rec, ids, extra):
         t = step.stamp / 1e9
@@ -128,11 +132,15 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
             u = step.wrench.get(i)
             if inputs is not None and u is None:
                 missing[i] = missing.get(i, 0) + 1
-            if inputs is None or u is None or isinstance(u, str):
+            if inputs is None or u is None:
+                continue
+            problem = f'recorded wrench unreadable: {u}' if isinstance(u, str) else input_problem(*inputs, False)
+            if problem is not None:                 # the agent took no step (zero wrench): no metrics, counted
+                bad.setdefault(i, []).append((step.stamp, problem))
                 continue
             obs = core[i].observe(step.stamp, *inputs, u)
             if obs is None:
-                continue                            # the agent took no step (zero wrench), no metrics
+                continue
             g, xi, g_d, xi_d = obs.g, obs.xi, obs.g_d, obs.xi_d
             if plot:
                 g0 = inputs[1]['pose']
@@ -155,6 +163,14 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
              f'{sc.duration:.6g} s')
     summary = {'controller': rec.controller or None, 'duration': duration, 'dt': float(sc.dt),
                'seed': int(sc.seed), 'wall_s': None, 'realtime_factor': None, 'agents': agents}
+    if bad:
+        summary['bad_input_steps'] = {str(i): len(v) for i, v in sorted(bad.items())}
+        if warn is not None:
+            first = min((v[0] + (i,) for i, v in bad.items()))
+            counts = ', '.join(f'agent {i}: {len(v)}' for i, v in sorted(bad.items()))
+            warn(f'warning: {rec.path}: steps with bad input ({counts}) are left out of the metrics, as the agent '
+                 f'node leaves them (zero wrench, no step); the first: agent {first[2]} at '
+                 f't={first[0] / 1e9:.6f} s: {first[1]}')
     wall = clock_span(rec)
     if wall is not None:
         sim_s, wall_s = wall
@@ -205,7 +221,8 @@ def figures(run: RunData, out: Path, other: RunData | None = None, focus: int | 
                                  label=f'agent {i} E[{j}]')
     ax1.set_ylabel('disturbance d(t) [m/s², rad/s²]')
     ax1.set_title(f'Unknown time-dependent external disturbance (agent {focus}){tag}')
-    ax1.legend(fontsize=7, ncol=3)
+    if ax1.get_legend_handles_labels()[0]:
+        ax1.legend(fontsize=7, ncol=3)
     ax1.grid(alpha=0.3)
     ax2.set_ylabel('actuator efficiency')
     ax2.set_xlabel('t [s]')
@@ -335,7 +352,7 @@ def add_arguments(sub):
 
 def _load(path: str, plot_every: int) -> RunData:
     def warn(line):
-        print(f'report: {line}', file=sys.stderr)
+        print(f'report: {one_line(line)}', file=sys.stderr)
     rec = open_recording(path, warn)
     try:
         return collect(rec, plot_every, warn)
@@ -400,10 +417,10 @@ def cmd_report(args):
             doc['compare'] = other.summary
         written = _write_report(out, run, other, args.agent, doc)
     except RecordingError as exc:
-        print(f'geonn-ros report: error: {exc}', file=sys.stderr)
+        print(f'geonn-ros report: error: {one_line(exc)}', file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.json:
         print(json.dumps(doc))
     else:
-        print(f'report: {len(written)} files in {out}: ' + ', '.join(Path(w).name for w in written))
+        print(f'report: {len(written)} files in {one_line(out)}: ' + ', '.join(Path(w).name for w in written))
     return EXIT_OK

@@ -256,14 +256,17 @@ def test_verify_fails_when_an_agent_stops_answering(recorded, tmp_path):
 
 
 def test_report_duration_is_what_the_data_covers(recorded, tmp_path):
-    """A recording whose data ends at 0.2 s of a 0.3 s run: report says 0.2 s (and warns), verify passes."""
+    """A recording whose data ends at 0.2 s of a 0.3 s run: report says 0.2 s (and warns); verify
+    fails (the run planned 300 steps) unless --partial."""
     short = drop(recorded, tmp_path, 'short.mcap', lambda m: m.log_time_ns < 200_000_000)
     r = cli('report', short, '--out', tmp_path / 'rep', '--json')
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)['duration'] == pytest.approx(0.2, abs=2e-3)
     assert 'the data covers' in r.stderr and 'configured for 0.3 s' in r.stderr, r.stderr
     r = cli('verify', short)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.returncode == 1 and 'of the 300 planned steps (steps 200-299)' in r.stdout, r.stdout + r.stderr
+    r = cli('verify', short, '--partial')
+    assert r.returncode == 0 and 'OK (partial)' in r.stdout, r.stdout + r.stderr
 
 
 # ------------------------------------------------------------------------------------- bad-input table
