@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 
-from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, UsageError
+from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, UsageError, one_line
 from .scenario import MAX_AGENTS, MAX_DURATION, ConfigError, scenario_from_args
 from .summary import diverged_agents, format_table
 
@@ -93,7 +93,7 @@ def cmd_sim(args):
 
 
 def _print_error(exc) -> None:
-    msg = str(exc)
+    msg = one_line(exc)                                   # control characters escaped: always one line
     print(msg if msg.startswith('geonn-ros') else f'geonn-ros: error: {msg}', file=sys.stderr)
 
 

@@ -2,13 +2,14 @@
 
 - ``EXIT_OK`` (0): done, and the result is what was asked for.
 - ``EXIT_FAILURE`` (1): the command ran but its result is bad: a diverged closed loop, a failed
-  node, a wrench that does not match its recording.
+  node, a wrench that does not match its recording, a recording that does not hold its planned run.
 - ``EXIT_BAD_INPUT`` (2): an option, parameter or file that cannot be used; one line on stderr
   names it, nothing was run.
 - ``EXIT_DEGRADED`` (3): ``geonn-ros run`` finished, but the run (lockstep or real time) was
   degraded (a zero or rejected wrench, a bad-input step, a lost agent, a duplicate publisher): its metrics are not
   the closed loop's; the counts are on stderr and the logs are kept.
-- ``EXIT_INTERRUPTED`` (130): stopped by SIGINT before the end (128 + SIGINT, as shells report it).
+- ``EXIT_INTERRUPTED`` (130): stopped by SIGINT before the end (128 + SIGINT, as shells report it);
+  ``run`` and ``replay`` also on SIGTERM and SIGHUP.
 """
 from __future__ import annotations
 
