@@ -46,8 +46,12 @@ def bags(tmp_path_factory):
     write_recording(full, DURATION, 'pd')
     b = {'full': full}
     data = full.read_bytes()
-    b['cut'] = out / 'cut.mcap'                         # 95 % of the file gone (a killed recorder, a bad copy)
-    b['cut'].write_bytes(data[:len(data) // 20])
+    b['cut'] = out / 'cut.mcap'                         # ~95 % of the file gone (a killed recorder, a bad copy):
+    wrench = [m.data for m in BagReader(full).messages('/agent_3/wrench')][10]      # cut after step 10
+    at = data.find(wrench)
+    assert at > 0
+    b['cut'].write_bytes(data[:at + len(wrench) + 1])
+    assert b['cut'].stat().st_size < 0.1 * len(data)
     b['short'] = out / 'short.mcap'                     # a clean file that stops at 0.2 s of 0.3 s
     copy_recording(full, b['short'], keep=lambda m: m.log_time_ns < 200_000_000)
     b['hole'] = out / 'hole.mcap'                       # steps 100-119 gone, every topic
@@ -110,7 +114,7 @@ def test_verify_fails_on_a_truncated_file(bags):
     """Was "OK: 34 wrenches over 0.011 s"; now: which steps of the plan are missing, and exit 1."""
     r = cli('verify', bags['cut'])
     assert r.returncode == 1, r.stdout + r.stderr
-    assert 'agents [1, 2, 3]: no wrench for ' in r.stdout and 'of the 300 planned steps (steps ' in r.stdout
+    assert 'agents [1, 2, 3]: no wrench for 289 of the 300 planned steps (steps 11-299)' in r.stdout, r.stdout
     assert 'the recording does not hold the run it planned: 300 steps planned' in r.stdout, r.stdout
     assert 'truncated' in r.stdout and 'truncated' in r.stderr and 'Traceback' not in r.stderr
     assert 'OK' not in r.stdout
