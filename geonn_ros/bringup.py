@@ -67,6 +67,44 @@ def doing(name: str, line: str) -> str:
     return repr(line[:160])
 
 
+def process_state(pid: int) -> str | None:
+    """The kernel's one-letter state of a process ('R', 'S', 'T' stopped, 'Z' zombie...), None if gone."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
+
+
+class RunWatch:
+    """While the graph steps: a node that exits before the plant, or stays stopped (SIGSTOP, a
+    debugger) for ``stopped_s``, ends the run at once (:meth:`check` raises StartupFailed with the
+    line). ``groups``: ProcessGroup-like with ``poll()`` and ``children`` (name -> child with
+    ``popen.pid``); ``driver``: the node whose exit ends the run normally (the plant)."""
+
+    def __init__(self, groups, driver: str = 'plant', stopped_s: float = 5.0, clock=time.monotonic):
+        self.groups, self.driver, self.stopped_s, self.clock = list(groups), driver, float(stopped_s), clock
+        self._stopped_since: dict[str, float] = {}
+
+    def check(self, at: str) -> None:
+        """``at``: where the run is ('at sim time 3.2 s'), for the message."""
+        now = self.clock()
+        for g in self.groups:
+            for name, rc in g.poll().items():
+                if name == self.driver:
+                    continue
+                if rc is not None:
+                    raise StartupFailed(f'{name} {describe_status(rc)} {at}, before the run ended')
+                state = process_state(g.children[name].popen.pid)
+                if state == 'T':
+                    since = self._stopped_since.setdefault(name, now)
+                    if now - since >= self.stopped_s:
+                        raise StartupFailed(f'{name} has been stopped (SIGSTOP or a debugger) for {now - since:.0f} s '
+                                            f'{at}; the graph cannot step without it')
+                else:
+                    self._stopped_since.pop(name, None)
+
+
 class StartupWatch:
     """Follows the start-up of the nodes of ``groups`` (ProcessGroup-like: ``poll()`` -> name ->
     return code or None, ``log_dir``). Call :meth:`check` while waiting; it raises StartupFailed."""

@@ -40,7 +40,7 @@ from collections import Counter
 from pathlib import Path
 
 from . import topics as topic_names
-from .bringup import STALL_S, StartupWatch
+from .bringup import STALL_S, RunWatch, StartupFailed, StartupWatch
 from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK
 from .realtime import TIMING_NOT_DEGRADATION
 from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_env
@@ -172,7 +172,6 @@ class StartupDeadline:
         self.startup, self.deadline, self.timeout, self.logs = startup, deadline, timeout, logs
 
     def check(self, waiting, what: str) -> None:
-        from .bringup import StartupFailed
         try:
             self.startup.check(waiting, what)
         except StartupFailed as exc:
@@ -196,12 +195,13 @@ def check_timeout(timeout: float | None, duration: float, realtime: bool) -> flo
     return timeout
 
 
-def check_startup_timeout(value: float | None) -> float:
-    """``--startup-timeout`` [s]: how long a starting node may make no progress (default STALL_S)."""
+def check_stall_timeout(value: float | None) -> float:
+    """``--stall-timeout`` [s]: how long a starting node, or the stepping graph, may make no
+    progress (default STALL_S)."""
     if value is None:
         return STALL_S
     if math.isnan(value) or value <= 0:
-        raise RunRefused(f'--startup-timeout must be a positive number of wall seconds, got {value:g}')
+        raise RunRefused(f'--stall-timeout must be a positive number of wall seconds, got {value:g}')
     return float(value)
 
 
@@ -224,6 +224,8 @@ def check_record(record: str, overwrite: bool) -> Path:
     path = Path(record).expanduser().resolve()
     if path.is_dir():
         raise RunRefused(f'--record {record} is a directory; give a file name (FILE.mcap)')
+    if path.exists() and not path.is_file():
+        raise RunRefused(f'--record {record} is not a regular file (a device, a socket, a pipe?); give a file name')
     if path.exists() and not overwrite:
         raise RunRefused(f'--record {record} exists; pass --overwrite to replace it')
     check_writable_dir(path.parent, f'--record {record}')
@@ -376,7 +378,7 @@ def describe_degradation(degraded: dict) -> str:
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None,
-              rt_priority: int = 0, hosts: bool = False, startup_timeout: float | None = None) -> dict:
+              rt_priority: int = 0, hosts: bool = False, stall_timeout: float | None = None) -> dict:
     """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
     (docs/DESIGN.md section 8 + extras). ``hosts``: every node on a host of its own (network
     namespaces, docs/DESIGN.md section 7.10; RunRefused where they cannot be made).
@@ -389,12 +391,12 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     overrides = dict(overrides or {})
     t0 = time.monotonic()
     timeout = check_timeout(timeout, scenario.duration, realtime)
-    stall_s = check_startup_timeout(startup_timeout)
+    stall_s = check_stall_timeout(stall_timeout)
     if log_dir is not None:
         if not str(log_dir).strip():
             raise RunRefused('--log-dir needs a directory name')
         log_dir = Path(log_dir).expanduser().resolve()
-    record_path = check_record(record, overwrite) if record else None
+    record_path = check_record(record, overwrite) if record is not None else None
     if log_dir is not None:
         check_writable_dir(log_dir, f'--log-dir {log_dir}')
     common = {'config': str(Path(config_path).resolve()), **overrides}
@@ -439,7 +441,8 @@ def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir,
     try:
         summary = _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides,
                        progress, lease, watch, t0, hosts, stall_s)
-        keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'])
+        short = summary['steps_planned'] is not None and summary['steps'] != summary['steps_planned']
+        keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'] or short)
         summary['logs'] = str(logs) if keep or log_dir else None
         return summary
     except (RunRefused, RunInterrupted, _LateForeign):
@@ -530,8 +533,20 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             watch.follow_sim_time(topic_names.plant_truth(ids[0]))
             bring_up(watch, ['plant'], 'activate', logs, startup)
             next_check = 0.0
+            stepping = RunWatch((group, rec_group), driver='plant')
+            last_step = (time.monotonic(), watch.sim_t)
             while group['plant'].poll() is None:
                 now = time.monotonic()
+                at = f'at sim time {watch.sim_t:.3f} s' if watch.sim_t is not None else 'before the first step'
+                try:
+                    stepping.check(at)
+                except StartupFailed as exc:
+                    raise RunFailed(f'{exc}; nodes stopped, logs in {logs}') from None
+                if watch.sim_t != last_step[1]:
+                    last_step = (now, watch.sim_t)
+                elif now - last_step[0] > stall_s:
+                    raise RunFailed(f'the graph made no step for {now - last_step[0]:.0f} s {at} (--stall-timeout '
+                                    f'{stall_s:g} s; is a node deactivated?); nodes stopped, logs in {logs}')
                 if now > deadline:
                     at = f'sim time {watch.sim_t:.3f} s' if watch.sim_t is not None else 'before the first step'
                     rtf = watch.realtime_factor()
@@ -539,11 +554,6 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                         if rtf else ''
                     raise RunFailed(f'gave up after --timeout {timeout:g} s of wall time at {at} of '
                                     f'{scenario.duration:g} s{need}; nodes stopped, logs in {logs}')
-                dead = [n for g in (group, rec_group) for n, rc in g.poll().items() if rc not in (None, 0)
-                        and n != 'plant']
-                for n in dead:
-                    if n not in failed:
-                        failed.append(n)
                 if now >= next_check:
                     for topic, n in watch.excess_publishers(expected_pubs).items():
                         duplicates[topic] = max(duplicates.get(topic, 0), n)
@@ -560,6 +570,7 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
     for name, rc in codes.items():
         if rc != 0 and name not in failed:
             failed.append(name)
+    from .sim import step_count
     plant = _read_json(logs / 'plant.json')
     agents = []
     truth = {t.get('id'): t for t in plant.get('truth_metrics') or ()}
@@ -592,7 +603,9 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             if plant.get('realtime_factor') else None, 'agents': agents,
             'mode': plant.get('mode', 'realtime' if realtime else 'lockstep'),
             'diverged_agents': plant.get('diverged', []),
-            'steps': plant.get('steps'), 'exit_codes': codes, 'failed': failed,
+            'steps': plant.get('steps'), 'steps_planned': None if realtime else step_count(scenario.duration,
+                                                                                         scenario.dt_ns),
+            'exit_codes': codes, 'failed': failed,
             'degraded': degradation(plant, agents, duplicates, realtime),
             'missed_deadlines': sum(a.get('missed_deadlines') or 0 for a in agents) if realtime else 0,
             'ros_domain_id': lease.domain_id, 'logs': None}
@@ -655,8 +668,9 @@ def add_arguments(sub):
     p.add_argument('--timeout', type=float, help='give up after this many wall seconds, start-up included '
                    '(a first run\'s kernel compile is not counted; default: 120 + 10 x duration; 120 + 2 x duration '
                    'with --realtime)')
-    p.add_argument('--startup-timeout', type=float, metavar='S', help='fail the run when a starting node makes no '
-                   f'progress (no new line in its log) for S wall seconds (default {STALL_S:g})')
+    p.add_argument('--stall-timeout', type=float, metavar='S', help='fail the run when a starting node makes no '
+                   'progress (no new line in its log), or the running graph takes no step, for S wall seconds '
+                   f'(default {STALL_S:g})')
     p.add_argument('--quiet', action='store_true', help='no progress on stderr')
     p.add_argument('--hosts', action='store_true', help='every node on a host of its own: Linux network namespaces '
                    'joined by a bridge, DDS across them (needs root; docs/DESIGN.md section 7.10)')
@@ -751,7 +765,7 @@ def cmd_run(args):
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
                                 args.timeout, overrides, progress, overwrite=args.overwrite,
                                 rt_priority=args.rt_priority, hosts=args.hosts,
-                                startup_timeout=args.startup_timeout)
+                                stall_timeout=args.stall_timeout)
         except RunRefused as exc:
             progress.end()
             print(f'geonn-ros run: error: {exc}', file=sys.stderr)
@@ -780,6 +794,10 @@ def cmd_run(args):
     if summary['diverged_agents']:
         print(f"geonn-ros run: the closed loop diverged (agents {summary['diverged_agents']}) after "
               f"{summary['steps']} steps; the plant stopped the run (logs in {summary['logs']})", file=sys.stderr)
+        code = EXIT_FAILURE
+    elif summary['steps_planned'] is not None and summary['steps'] != summary['steps_planned']:
+        print(f"geonn-ros run: error: the plant ended after {summary['steps']} of {summary['steps_planned']} steps "
+              f"(shut down or stopped from outside the run?); logs in {summary['logs']}", file=sys.stderr)
         code = EXIT_FAILURE
     elif summary['failed']:
         print(f"geonn-ros run: nodes failed: {', '.join(summary['failed'])} (exit codes {summary['exit_codes']}; "

@@ -375,7 +375,7 @@ def test_a_node_killed_during_start_up_fails_the_run_at_once_naming_it(runs):
 
 
 def test_a_node_that_hangs_before_configure_fails_the_run_naming_what_it_did(runs):
-    run = runs(['--duration', 5, '--json', '--quiet', '--startup-timeout', 8])
+    run = runs(['--duration', 5, '--json', '--quiet', '--stall-timeout', 8])
     pid = _node_pid(run, 'agent_1')
     os.kill(pid, signal.SIGSTOP)                                # hangs while it starts
     try:
@@ -390,6 +390,59 @@ def test_a_node_that_hangs_before_configure_fails_the_run_naming_what_it_did(run
     while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not [p for p in run.seen if alive(p)]
+
+
+# ----------------------------------------------------------------------------------------------
+# while stepping: a node that dies or stays stopped, a plant shut down from outside: exit 1 at once
+
+def _wait_gone(run):
+    deadline = time.monotonic() + 15.0
+    while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [p for p in run.seen if alive(p)]
+
+
+def test_an_agent_killed_mid_run_ends_the_run_at_once_naming_it(runs):
+    run = runs(['--duration', 30, '--json', '--quiet'])
+    run.wait_stepping()
+    os.kill(_node_pid(run, 'agent_3'), signal.SIGKILL)
+    t = time.monotonic()
+    assert run.wait(120) == 1, run.stderr()
+    assert time.monotonic() - t < 20.0                          # not the rest of the 30 s run
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: agent_3 was killed by SIGKILL at sim '
+                                                   'time '), lines
+    _wait_gone(run)
+
+
+def test_a_node_stopped_mid_run_ends_the_run_within_seconds(runs):
+    run = runs(['--duration', 30, '--json', '--quiet'])
+    run.wait_stepping()
+    pid = _node_pid(run, 'leader')
+    os.kill(pid, signal.SIGSTOP)
+    t = time.monotonic()
+    try:
+        assert run.wait(120) == 1, run.stderr()
+    finally:
+        if alive(pid):
+            os.kill(pid, signal.SIGKILL)
+    assert time.monotonic() - t < 20.0
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and 'leader has been stopped (SIGSTOP or a debugger) for 5 s' in lines[0], lines
+    _wait_gone(run)
+
+
+def test_a_plant_shut_down_from_outside_is_a_failure_not_a_short_clean_run(runs):
+    from geonn_ros.ros.graph_watch import GraphWatch
+    run = runs(['--duration', 30, '--json', '--quiet'])
+    run.wait_stepping()
+    with GraphWatch(run.domain(), name='_foreign_orchestrator') as foreign:
+        assert foreign.change_state(['plant'], 'shutdown', 30.0) == []
+    assert run.wait(120) == 1, run.stderr()
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: the plant ended after '), lines
+    assert ' of 30000 steps' in lines[0], lines
+    _wait_gone(run)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -408,7 +461,9 @@ BAD_INPUT = [  # (id, argv with {tmp} {existing} {file} filled in, what the one 
     ('duration-above-node-range', ['--duration', '1e9'], '--duration'),
     ('duration-below-node-range', ['--duration', '1e-9'], '--duration'),
     ('seed-above-node-range', ['--seed', '2147483648'], '--seed'),
-    ('startup-timeout-zero', ['--startup-timeout', '0'], '--startup-timeout must be a positive number'),
+    ('stall-timeout-zero', ['--stall-timeout', '0'], '--stall-timeout must be a positive number'),
+    ('record-empty-name', ['--record', ''], '--record needs a file name'),
+    ('record-a-device', ['--record', '/dev/full', '--overwrite'], 'is not a regular file'),
 ]
 
 
