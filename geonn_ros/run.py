@@ -41,7 +41,7 @@ from pathlib import Path
 
 from . import topics as topic_names
 from .bringup import STALL_S, RunWatch, StartupFailed, StartupWatch
-from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK
+from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, one_line
 from .realtime import TIMING_NOT_DEGRADATION
 from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_env
 from .summary import METRIC_KEYS
@@ -768,11 +768,11 @@ def cmd_run(args):
                                 stall_timeout=args.stall_timeout)
         except RunRefused as exc:
             progress.end()
-            print(f'geonn-ros run: error: {exc}', file=sys.stderr)
+            print(one_line(f'geonn-ros run: error: {exc}'), file=sys.stderr)
             return EXIT_BAD_INPUT
         except RunFailed as exc:
             progress.end()
-            print(f'geonn-ros run: error: {exc}', file=sys.stderr)
+            print(one_line(f'geonn-ros run: error: {exc}'), file=sys.stderr)
             return EXIT_FAILURE
         except (RunInterrupted, RuntimeError) as exc:
             # the signal handler's KeyboardInterrupt, raised while rclpy was inside a C++ call, can
