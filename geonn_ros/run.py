@@ -168,10 +168,13 @@ class StartupDeadline:
     """The start-up's two limits: no node dies or stalls (:class:`geonn_ros.bringup.StartupWatch`),
     and ``--timeout`` (``deadline``, monotonic) is not passed; :meth:`check` raises RunFailed."""
 
-    def __init__(self, startup: StartupWatch, deadline: float, timeout: float, logs):
+    def __init__(self, startup: StartupWatch, deadline: float, timeout: float, logs, tick=None):
         self.startup, self.deadline, self.timeout, self.logs = startup, deadline, timeout, logs
+        self.tick = tick                                 # called on every check (the run's progress report)
 
     def check(self, waiting, what: str) -> None:
+        if self.tick is not None:
+            self.tick()
         try:
             self.startup.check(waiting, what)
         except StartupFailed as exc:
@@ -506,7 +509,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             # Every node of the run discovered by name, and none that is not ours, before step 0.
             # A node that is alive and still starting is waited for (bringup.StartupWatch); one
             # that died or stalled fails the run at once, naming what it was doing.
-            startup = StartupDeadline(StartupWatch((group, rec_group), stall_s), deadline, timeout, logs)
+            startup = StartupDeadline(StartupWatch((group, rec_group), stall_s), deadline, timeout, logs,
+                                      tick=lambda: report(time.monotonic()))
             while True:
                 missing = [n.lstrip('/') for n in watch.missing_nodes(expected_nodes)]
                 if not missing:
@@ -695,6 +699,14 @@ class _StopOnSignals:
             self.received = signal.Signals(signum).name
             raise KeyboardInterrupt
 
+    def recheck(self) -> None:
+        """Called from the run's waiting loops (about ten times a second): a signal already received
+        means its KeyboardInterrupt was swallowed (an asynchronous exception can be, e.g. in
+        ``logging``'s lock release while ``run`` forks a node), so raise it again here, where it
+        cannot be lost."""
+        if self.received is not None:
+            raise KeyboardInterrupt
+
     def __enter__(self):
         for sig in self.SIGNALS:
             old = signal.getsignal(sig)
@@ -762,8 +774,11 @@ def cmd_run(args):
                 raise RunRefused(f'--rt-priority must be in 0..99, got {args.rt_priority}')
             if args.rt_priority and not args.realtime:
                 raise RunRefused('--rt-priority needs --realtime')
+            def progress_and_signals(state):
+                signals.recheck()
+                progress(state)
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
-                                args.timeout, overrides, progress, overwrite=args.overwrite,
+                                args.timeout, overrides, progress_and_signals, overwrite=args.overwrite,
                                 rt_priority=args.rt_priority, hosts=args.hosts,
                                 stall_timeout=args.stall_timeout)
         except RunRefused as exc:

@@ -26,7 +26,7 @@ import pytest
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
 from geonn_ros.ros.launcher import LEASE_ENV, DomainLease
-from geonn_ros.run import _ProgressLine, degradation, describe_degradation
+from geonn_ros.run import _ProgressLine, _StopOnSignals, degradation, describe_degradation
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper.yaml'
@@ -572,3 +572,19 @@ def test_a_foreign_node_seen_only_once_the_graph_is_up_moves_an_automatic_run(mo
     assert not summary['failed'] and not summary['degraded'] and summary['logs'] is None
     err = capsys.readouterr().err
     assert f'ROS_DOMAIN_ID={domain} has nodes' in err or f'ROS domains [{domain}]' in err, err
+
+
+def test_a_swallowed_stop_signal_is_raised_again_at_the_next_check():
+    """SIGTERM's KeyboardInterrupt can be lost (e.g. inside logging's lock release while run forks):
+    the run's waiting loops call recheck(), which raises it again; repeats never go unheard."""
+    with _StopOnSignals() as signals:
+        signals.recheck()                                     # nothing received: nothing raised
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.1)
+        except KeyboardInterrupt:
+            pass                                              # swallowed, as a library might
+        assert signals.received == 'SIGTERM'
+        with pytest.raises(KeyboardInterrupt):
+            signals.recheck()
+    assert signal.getsignal(signal.SIGTERM) is not signals._handler   # restored on exit
