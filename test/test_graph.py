@@ -123,6 +123,16 @@ def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
         group.start('plant', node_argv('plant', common))
         for n in names:
             assert watch.state(n, timeout=UP_TIMEOUT) == 'unconfigured', n
+        # every parameter is read once, at start-up: a later set is refused, not silently ignored
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+        for node, name, value in (('agent_1', 'gains.kp', 1.0), ('agent_1', 'metrics_out', '/tmp/x.json'),
+                                  ('plant', 'wrench_timeout', 0.5), ('leader', 'nn.rho1', 1.0)):
+            def request(name=name, value=value):
+                return SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+            got = watch._call_all(SetParameters, {node: f'/{node}/set_parameters'}, request, 30.0)[node]
+            assert not isinstance(got, str), got
+            assert not got.results[0].successful and 'read-only' in got.results[0].reason, (node, name, got)
         assert watch.change_state(names, 'configure', 30.0) == []
         assert {n: watch.state(n) for n in names} == dict.fromkeys(names, 'inactive')
         probe.spin_for(1.0)

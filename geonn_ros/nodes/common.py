@@ -192,8 +192,11 @@ class ManagedNode(LifecycleNode):
         return self.trigger_configure() == ok and self.trigger_activate() == ok
 
 
-def declare(node, name, default, description, lo=None, hi=None, read_only=False):
-    """Declare one parameter with a descriptor; a rejected value becomes a one-line NodeConfigError."""
+def declare(node, name, default, description, lo=None, hi=None, read_only=True):
+    """Declare one parameter with a descriptor; a rejected value becomes a one-line NodeConfigError.
+
+    Read-only unless said otherwise: a node reads its parameters once, while it starts, so a
+    later ``ros2 param set`` would be accepted and silently ignored; ROS refuses it instead."""
     integer = isinstance(default, int) and not isinstance(default, bool)
     try:
         return node.declare_parameter(name, default, describe(description, lo, hi, read_only, integer)).value
