@@ -518,18 +518,15 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                 startup.check(missing, 'discovery')
                 watch.spin(0.1)
                 report(time.monotonic())
-            foreign = watch.foreign_nodes(expected_nodes)
-            excess = watch.excess_publishers(expected_pubs)
-            if foreign or excess:
-                what = _names(foreign) if foreign else ', '.join(f'{t} ({n} publishers)' for t, n in excess.items())
-                raise _LateForeign(f'ROS_DOMAIN_ID={lease.domain_id} has nodes or publishers that are not this '
-                                   f'run\'s ({what}); stopped before the first step, refusing to share the domain')
+            _refuse_foreign(watch, expected_nodes, expected_pubs, lease.domain_id)
             # Bring-up over the lifecycle services, in order: every node configured (in the graph,
             # matched, not acting); the recorder active once it has matched every publisher (a
             # volatile subscription misses what comes before); leader and agents active; the
             # plant, which drives the run, last (it still checks its own matches before step 0).
             names = [n.lstrip('/') for n in expected_nodes]
             bring_up(watch, names, 'configure', logs, startup)
+            # configured: the run's own publishers exist now, so one more on a graph topic is not ours
+            _refuse_foreign(watch, expected_nodes, expected_pubs, lease.domain_id)
             if record_path is not None:
                 wait_recorder_matched(watch, (rec_group, group), graph_topics(ids, realtime))
                 bring_up(watch, ['recorder'], 'activate', logs, startup)
@@ -613,6 +610,17 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             'degraded': degradation(plant, agents, duplicates, realtime),
             'missed_deadlines': sum(a.get('missed_deadlines') or 0 for a in agents) if realtime else 0,
             'ros_domain_id': lease.domain_id, 'logs': None}
+
+
+def _refuse_foreign(watch, expected_nodes, expected_pubs, domain_id) -> None:
+    """_LateForeign (stop before step 0, try another domain or refuse) on a node that is not the
+    run's or a publisher beyond the run's own on a topic of its graph."""
+    foreign = watch.foreign_nodes(expected_nodes)
+    excess = watch.excess_publishers(expected_pubs)
+    if foreign or excess:
+        what = _names(foreign) if foreign else ', '.join(f'{t} ({n} publishers)' for t, n in excess.items())
+        raise _LateForeign(f'ROS_DOMAIN_ID={domain_id} has nodes or publishers that are not this '
+                           f'run\'s ({what}); stopped before the first step, refusing to share the domain')
 
 
 def _compile_kernels(n_agents: int) -> float | None:

@@ -267,6 +267,27 @@ def test_a_domain_with_a_foreign_node_is_refused(runs):
         intruder.close()
 
 
+def test_a_node_named_like_a_ros2cli_daemon_that_publishes_is_foreign(runs):
+    """Only a daemon that just listens is passive: the name alone does not let a publisher in."""
+    from geometry_msgs.msg import PoseStamped
+    domain = free_domain()
+    evil = Intruder(domain, name='_ros2cli_daemon_evil')
+    evil.node.create_publisher(PoseStamped, '/leader/pose', 10)
+    try:
+        r = runs(['--duration', 0.2, '--json', '--quiet'], run_env(domain))
+        assert r.wait() == 2, r.stderr()
+        lines = error_lines(r.stderr())
+        assert len(lines) == 1 and '_ros2cli_daemon_evil' in lines[0] and 'refusing to share' in lines[0], lines
+    finally:
+        evil.close()
+    daemon = Intruder(domain, name='_ros2cli_daemon_0_1')   # listens only: not foreign
+    try:
+        r = runs(['--duration', 0.2, '--json', '--quiet'], run_env(domain))
+        assert r.wait() == 0, r.stderr()
+    finally:
+        daemon.close()
+
+
 # ----------------------------------------------------------------------------------------------
 # 9.3: a degraded lockstep run says so, keeps its logs, exits 3
 

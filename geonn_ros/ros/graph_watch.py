@@ -39,6 +39,7 @@ from ..nodes.common import STATUS_QOS, declare_scenario
 
 #: hidden (leading underscore) like every ros2cli daemon; passive ros2cli daemons are not foreign
 PASSIVE_PREFIXES = ('_ros2cli_daemon',)
+PASSIVE_TOPICS = frozenset({'/rosout', '/parameter_events'})
 LATEST_ONLY = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE)
 
@@ -113,10 +114,19 @@ class GraphWatch:
         """Counter of '/ns/name' of every other node in the domain (a name twice: two nodes)."""
         found = Counter()
         for name, ns in self.node.get_node_names_and_namespaces():
-            if name == self.name or name.startswith(PASSIVE_PREFIXES):
+            if name == self.name or (name.startswith(PASSIVE_PREFIXES) and self._passive(name, ns)):
                 continue
             found[(ns.rstrip('/') + '/' + name)] += 1
         return found
+
+    def _passive(self, name: str, ns: str) -> bool:
+        """A ros2cli daemon only listens: one that publishes beyond /rosout and /parameter_events is
+        not a daemon, whatever its name."""
+        try:
+            pubs = {t for t, _ in self.node.get_publisher_names_and_types_by_node(name, ns)}
+        except Exception:                                   # noqa: BLE001 - gone meanwhile
+            return True
+        return pubs <= PASSIVE_TOPICS
 
     def foreign_nodes(self, expected: Counter) -> list[str]:
         """Nodes beyond ``expected`` ('/ns/name' -> count), sorted; a name once per extra node."""
