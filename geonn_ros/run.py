@@ -53,7 +53,7 @@ NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.ag
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
 AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped before giving up
 PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
-CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt'}
+CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt', 'agents': '--agents'}
 #: not degraded in --realtime: timing, not faults (a wrench overtaken by a newer one, a late control
 #: tick, a half-received state overtaken by a newer one)
 
@@ -671,6 +671,8 @@ def add_arguments(sub):
     p.add_argument('--duration', type=float, help='simulated time [s] (default: the config)')
     p.add_argument('--seed', type=int, help='seed (default: the config)')
     p.add_argument('--dt', type=float, help='control period [s] (default: the config)')
+    p.add_argument('--agents', type=int, help='team size: the first N agents of the config, or a generated ring of '
+                   'N if N is larger (as `geonn-ros sim --agents N`)')
     p.add_argument('--record', metavar='FILE.mcap', help='record every topic to this MCAP file (not an existing '
                    'file unless --overwrite)')
     p.add_argument('--overwrite', action='store_true', help='let --record replace an existing file')
@@ -766,7 +768,6 @@ class _ProgressLine:
 def cmd_run(args):
     from .scenario import scenario_from_args
     from .summary import format_table
-    args.agents = None
     sc = scenario_from_args(args)
     overrides = {}
     if args.duration is not None:
@@ -775,6 +776,8 @@ def cmd_run(args):
         overrides['seed'] = int(sc.seed)
     if args.dt is not None:
         overrides['dt'] = sc.dt
+    if args.agents is not None:
+        overrides['agents'] = len(sc.agent_ids)     # every node builds the same team (Scenario.generated)
     progress = _ProgressLine(enabled=not args.quiet)
     with _StopOnSignals() as signals:
         try:

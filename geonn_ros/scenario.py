@@ -108,7 +108,7 @@ ADAPTIVE_KEYS = ('k_w', 'k_d', 'lam', 'eps', 'nu', 'c_d', 'c_w', 'dither', 'tau_
                  'guard_n')                                  # nn.adaptive.* (nn.variant: adaptive)
 _ADAPTIVE_DEFAULTS = AdaptiveParams()
 SCENARIO_KEYS = frozenset({
-    'extends', 'seed', 'dt', 'duration', 'plant_substeps', 'gravity', 'settle_time', 'diverge_pos_err',
+    'extends', 'agents', 'seed', 'dt', 'duration', 'plant_substeps', 'gravity', 'settle_time', 'diverge_pos_err',
     'gains.kp', 'gains.Gamma_diag', 'gains.K_diag', 'gains.A_diag',
     'nn.hidden', 'nn.varsigma', 'nn.rho1', 'nn.rho2', 'nn.gamma1', 'nn.gamma2', 'nn.alpha1', 'nn.alpha2',
     'nn.varpi', 'nn.update_order', 'nn.variant', *(f'nn.robust.{k}' for k in ROBUST_KEYS),
@@ -290,14 +290,14 @@ class Scenario:
         """The leader's known model: constant inertia, no gravity, drag, disturbance or fault."""
         return RigidBodyModel(inertia_diag=self.leader.inertia_diag[None, :], inertia_osc=np.zeros(1))
 
-    def generated(self, n_agents: int) -> 'Scenario':
+    def generated(self, n_agents: int, source: str = COMMAND_LINE) -> 'Scenario':
         """A team of n agents: the first n of the file, or (n larger) a ring of n generated agents.
 
         Generated agent k copies agent ((k-1) mod K)+1 of the file (fault, initial error relative
         to its slot, initial twist); slots lie on a ring in the leader's x-y plane with neighbours
         at least 5 m apart (radius >= 10 m).
         """
-        n = _ranged_int('agents', n_agents, COMMAND_LINE)
+        n = _ranged_int('agents', n_agents, source)
         if n <= len(self.agents):
             return replace(self, agents=self.agents[:n])
         radius = max(10.0, 5.0 * n / (2 * math.pi))
@@ -750,7 +750,7 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
     dt_ns = _dt_ns(g('dt'), s)
     duration = f('duration')
     _check_steps(duration, dt_ns, s)
-    return Scenario(
+    sc = Scenario(
         seed=i('seed'), dt_ns=dt_ns, duration=duration, substeps=i('plant_substeps', 1),
         gravity=_vec('gravity', g('gravity'), 3, s),
         settle_time=f('settle_time', 3.0), diverge_pos_err=f('diverge_pos_err', 1000.0),
@@ -765,3 +765,5 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
         dist_amp=_vec('plant.disturbance_amplitude', g('plant.disturbance_amplitude'), 6, s),
         dist_period=f('plant.disturbance_period'),
         agents=tuple(agents), realism=_realism(P, s), params=dict(P), source=s)
+    # `agents: N` (`run --agents N` passes it to every node): the team of Scenario.generated
+    return sc.generated(P['agents'], s) if P.get('agents') else sc

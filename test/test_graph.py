@@ -153,3 +153,26 @@ def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
         assert ran['steps'] == 300
         for key in METRICS:
             assert ran[key] == pytest.approx(ref[i][key], rel=0, abs=1e-9), (i, key)
+
+
+def test_run_agents_n_equals_sim_agents_n_and_verifies(tmp_path):
+    """`run --agents N` gives every node the same generated team: = `sim --agents N` bit for bit."""
+    import os
+    env = {k: v for k, v in os.environ.items() if k != 'ROS_DOMAIN_ID'}        # run leases a domain of its own
+    env.pop('GEONN_ROS_DOMAIN_LEASE', None)
+    args = ['--config', str(ROOT / 'config' / 'paper.yaml'), '--agents', '4', '--duration', '0.3', '--json',
+            '--quiet']
+    sim = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', *args], capture_output=True, text=True,
+                         timeout=120, cwd=ROOT)
+    assert sim.returncode == 0, sim.stderr
+    bag = tmp_path / 'four.mcap'
+    run = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'run', *args, '--record', str(bag)],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
+    assert run.returncode == 0, run.stderr
+    got, want = json.loads(run.stdout)['agents'], json.loads(sim.stdout)['agents']
+    assert [a['id'] for a in got] == [1, 2, 3, 4]
+    for a, b in zip(got, want):
+        assert {k: a[k] for k in METRICS} == {k: b[k] for k in METRICS}
+    ver = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'verify', str(bag)], capture_output=True, text=True,
+                         timeout=120, cwd=ROOT)
+    assert ver.returncode == 0 and 'agents [1, 2, 3, 4]' in ver.stdout, ver.stdout + ver.stderr

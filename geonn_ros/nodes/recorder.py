@@ -111,6 +111,8 @@ class RecorderNode(ManagedNode):
             raise NodeConfigError(f'recorder: parameter `run_info` must be a JSON object ({exc})') from None
         self.scenario = sc = declare_scenario(self, config)
         flat = {k: self.get_parameter(k).value for k in read_params_file(config)}
+        if 'agents' not in flat and self.get_parameter('agents').value:
+            flat['agents'] = self.get_parameter('agents').value       # a generated team (`run --agents N`)
         params = {k: (list(v) if isinstance(v, (list, tuple)) or type(v).__name__ == 'array' else v)
                   for k, v in flat.items()}
         try:
