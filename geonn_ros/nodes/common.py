@@ -130,17 +130,19 @@ class ManagedNode(LifecycleNode):
 
     def __init__(self, name: str, **kwargs):
         super().__init__(name, enable_rosout=False, **kwargs)
-        self.starting('declaring parameters, reading the scenario')
         self.autostart = declare(self, 'autostart', True, 'configure and activate at once (false: wait for an '
                                  'orchestrator on the lifecycle services)', read_only=True)
+        self.starting('declaring parameters, reading the scenario')
         self.active = False
         self.exit_requested = False
 
     def starting(self, what: str) -> None:
-        """Say on stderr what the node does while it starts (``<name>: starting: <what>``): an
-        orchestrator waits for a node that makes progress and names what a stalled one was doing
-        (geonn_ros/bringup.py reads these lines from the node's log)."""
-        print(f'{self.get_name()}{STARTING}{what}', file=sys.stderr, flush=True)
+        """Under an orchestrator (``autostart:=false``), say on stderr what the node does while it
+        starts (``<name>: starting: <what>``): it waits for a node that makes progress and names what
+        a stalled one was doing (geonn_ros/bringup.py reads these lines from the node's log). A node
+        started alone keeps stderr for errors (one line on bad input)."""
+        if not self.autostart:
+            print(f'{self.get_name()}{STARTING}{what}', file=sys.stderr, flush=True)
 
     # --- what a node defines ---------------------------------------------------------------
     def configure(self) -> None:
@@ -187,7 +189,6 @@ class ManagedNode(LifecycleNode):
         if not self.autostart:
             self.starting(f'ready, waiting to be configured on {self.get_fully_qualified_name()}/change_state')
             return True
-        self.starting('ready, configuring and activating itself (autostart)')
         ok = TransitionCallbackReturn.SUCCESS
         return self.trigger_configure() == ok and self.trigger_activate() == ok
 
