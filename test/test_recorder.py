@@ -176,6 +176,9 @@ def test_recorder_standalone_fields_and_discovery(tmp_path):
             # a header stamp 1e9 s in the future is data: logged at the recorder's clock
             rogue = ma.matrix_to_pose_stamped(np.eye(4), 1_000_000_000 * 1_000_000_000 + 1_049_000_000)
             rogue.header.frame_id = 'rogue'
+            # so is a rogue /clock 1e6 s ahead: recorded, not taken as the log time
+            rogue_clock = ma.ns_to_clock(1_000_000 * 1_000_000_000)
+            pubs['/clock'].publish(rogue_clock)
             pubs['/agent_1/pose'].publish(rogue)
             for p in pubs.values():
                 p.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
@@ -191,6 +194,9 @@ def test_recorder_standalone_fields_and_discovery(tmp_path):
         got = [(m.log_time_ns, deserialize_message(m.data, type(items[0][1]))) for m in reader.messages(t)]
         if t == '/agent_1/pose':
             assert got[-1][1] == rogue and got[-1][0] in clock             # the rogue stamp: data, not time
+            got = got[:-1]
+        if t == '/clock':
+            assert got[-1][1] == rogue_clock and got[-1][0] == max(clock)  # the rogue clock: data, not time
             got = got[:-1]
         assert [d for _, d in got] == [d for _, d in items], t      # every field of every message
         # log times are the recorder's clock: the latest /clock when the message came (0 before one)

@@ -11,8 +11,11 @@
   latest ``/clock`` value received (sim time, what rosbag2 records with ``--use-sim-time``; 0
   before the first ``/clock``), with ``realtime:=true`` the wall-clock receive time [ns since the
   epoch]. A header stamp is data: one message stamped far in the future (or in the past, or
-  invalid) is recorded as it came and does not move the file's timeline. ``publish_time`` is the
-  wall-clock receive time [ns since the epoch].
+  invalid) is recorded as it came and does not move the file's timeline. A ``/clock`` value moves
+  the log time only forward and by at most :data:`CLOCK_MAX_JUMP_NS` (the first one is taken as
+  it comes): a rogue ``/clock`` publisher at +1e6 s (or back at 0) is recorded as data, counted
+  (``clock_rejected`` in the closing metadata) and warned about, and the timeline stays the run's.
+  ``publish_time`` is the wall-clock receive time [ns since the epoch].
 - Metadata (``geonn_ros`` record, written when the file opens): the config YAML text, the
   effective scenario parameters (JSON, after ``-p`` overrides), the recorder's parameters,
   ``controller``, ``realtime`` and ``run_info`` (JSON from the orchestrator). A second record at
@@ -67,6 +70,10 @@ def known_topics(agent_ids) -> dict[str, str]:
                        topic_names.plant_truth(i): 'std_msgs/msg/Float64MultiArray'})
     return topics
 
+
+
+#: [ns] the most a /clock value may move the log time forward at once (lockstep steps by dt <= 0.1 s)
+CLOCK_MAX_JUMP_NS = 1_000_000_000
 
 class _StopRequest:
     """What run_node polls as ``done_future``: set by SIGINT/SIGTERM, never raises in a callback."""
@@ -135,6 +142,8 @@ class RecorderNode(ManagedNode):
         except BagError as exc:
             raise NodeConfigError(f'recorder: {exc}') from None
         self.latest_clock = 0
+        self.clock_seen = False
+        self.clock_rejected = 0
         self.counts: dict[str, int] = {}
         self.subs = {}                                    # topic -> (subscription, type name)
         self.skipped: set[str] = {topic_names.RECORDER_STATUS}
@@ -219,7 +228,15 @@ class RecorderNode(ManagedNode):
             def cb(data):
                 stamp = cdr_leading_stamp_ns(data)
                 if stamp is not None and stamp >= 0:
-                    self.latest_clock = stamp
+                    if not self.clock_seen or self.latest_clock <= stamp <= self.latest_clock + CLOCK_MAX_JUMP_NS:
+                        self.latest_clock, self.clock_seen = stamp, True
+                    else:
+                        self.clock_rejected += 1
+                        if self.clock_rejected == 1 or self.clock_rejected % 1000 == 0:
+                            self.get_logger().warning(
+                                f'/clock {stamp / 1e9:.6f} s is not within [{self.latest_clock / 1e9:.6f}, '
+                                f'+{CLOCK_MAX_JUMP_NS / 1e9:g} s] of the timeline: recorded as data, not taken as '
+                                f'the log time ({self.clock_rejected} so far; a second /clock publisher?)')
                 write(topic, data, self.latest_clock, time_ns())
                 counts[topic] += 1
         else:
@@ -258,7 +275,8 @@ class RecorderNode(ManagedNode):
             self.bag.add_metadata({'finished_utc': datetime.now(timezone.utc).isoformat(timespec='seconds'),
                                    'recorder_wall_s': f'{time.time() - self.t_wall0:.3f}',
                                    'message_counts': json.dumps(self.counts),
-                                   'dropped_inactive': str(self.dropped_inactive)})
+                                   'dropped_inactive': str(self.dropped_inactive),
+                                   'clock_rejected': str(self.clock_rejected)})
             self.bag.close()
         except BagError as exc:
             print(f'recorder: error: {exc}', file=sys.stderr)
