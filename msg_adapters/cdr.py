@@ -1,4 +1,4 @@
-"""Serialized (CDR) stamped messages -> numpy, without building rclpy message objects.
+"""Serialized (CDR) stamped messages <-> numpy, without building rclpy message objects.
 
 The agent subscribes with ``raw=True`` and decodes its five inputs here: the same numbers, the
 same validation and the same quaternion path (``pose_from_parts``) as
@@ -14,7 +14,17 @@ import struct
 
 import numpy as np
 
-from . import AdapterError, pose_from_parts
+from . import (
+    _INT32_MAX,
+    _INT32_MIN,
+    DEFAULT_FRAME_ID,
+    AdapterError,
+    _checked_pose_matrix,
+    _checked_vector,
+    ns_to_stamp,
+    pose_from_parts,
+    quat_from_rot,
+)
 
 _NS_PER_S = 1_000_000_000
 
@@ -82,6 +92,91 @@ def wrench_stamped_cdr(data: bytes) -> tuple[int, np.ndarray]:
     return _six_stamped(data, 'WrenchStamped', 'wrench', 'force', 'torque', swap=True)
 
 
+def clock_cdr(data: bytes) -> int:
+    """Serialized rosgraph_msgs/Clock -> int nanoseconds; as ``clock_to_ns``."""
+    if len(data) < 12 or data[0] != 0 or data[1] not in (0, 1):
+        raise AdapterError(f'Clock: not a CDR-encoded message ({len(data)} bytes)')
+    sec, nsec = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
+    if nsec >= _NS_PER_S:
+        raise AdapterError(f'Time.nanosec out of range [0, 1e9): {nsec}')
+    return sec * _NS_PER_S + nsec
+
+
 def stamp_cdr(data: bytes) -> int:
     """Stamp [ns] of any serialized message that starts with a std_msgs/Header."""
     return _header(data, 'message')[1]
+
+
+# --------------------------------------------------------------- numpy -> serialized (publish_raw)
+# The same numbers and checks as msg_adapters.matrix_to_pose_stamped & co. (a non-finite value is
+# refused, the quaternion is quat_from_rot's), laid out as rmw_fastrtps serializes them (little
+# endian, XCDR1); the padding bytes are zero (Fast CDR leaves them as they were). A node publishes
+# these bytes with ``Publisher.publish(bytes)``: no rclpy message object is built per message.
+
+_ENCAPSULATION = b'\x00\x01\x00\x00'                  # CDR, little endian
+_HEADERS: dict = {}                                     # frame_id -> (struct, frame bytes, padding)
+
+
+def _header_struct(frame_id: str):
+    got = _HEADERS.get(frame_id)
+    if got is None:
+        frame = frame_id.encode('utf-8') + b'\0'
+        pad = (-(12 + len(frame))) % 8                  # the body's doubles align to 8 (from byte 4)
+        got = _HEADERS[frame_id] = (struct.Struct(f'<iII{len(frame)}s{pad}x'), frame)
+    return got
+
+
+def _stamp_parts(stamp_ns) -> tuple[int, int]:
+    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, (int, np.integer)):
+        ns_to_stamp(stamp_ns)                             # raises the message-object path's AdapterError
+    sec, nanosec = divmod(int(stamp_ns), _NS_PER_S)
+    if not _INT32_MIN <= sec <= _INT32_MAX:
+        raise AdapterError(f'time stamp {stamp_ns} ns does not fit builtin_interfaces/Time (int32 sec)')
+    return sec, nanosec
+
+
+def _stamped(stamp_ns, frame_id: str, body: bytes) -> bytes:
+    head, frame = _header_struct(frame_id)
+    sec, nanosec = _stamp_parts(stamp_ns)
+    return _ENCAPSULATION + head.pack(sec, nanosec, len(frame), frame) + body
+
+
+_SEVEN = struct.Struct('<7d')
+_SIX_D = struct.Struct('<6d')
+_TIME = struct.Struct('<iI')
+
+
+def pose_stamped_to_cdr(g, stamp_ns: int, frame_id: str = DEFAULT_FRAME_ID) -> bytes:
+    """g (4, 4) and a stamp [ns] -> serialized PoseStamped (as ``matrix_to_pose_stamped``)."""
+    g = _checked_pose_matrix(g)
+    q = quat_from_rot(g[:3, :3])
+    if not np.all(np.isfinite(q)):
+        raise AdapterError('pose: rotation block gives a non-finite quaternion, refusing to publish it')
+    p = g[:3, 3]
+    return _stamped(stamp_ns, frame_id, _SEVEN.pack(p[0], p[1], p[2], q[0], q[1], q[2], q[3]))
+
+
+def _six_cdr(x, stamp_ns, frame_id, what) -> bytes:
+    """[a; b] (6,) -> the body ``b, a`` (Twist/Accel store linear first, Wrench force first)."""
+    x = _checked_vector(x, 6, what)
+    return _stamped(stamp_ns, frame_id, _SIX_D.pack(x[3], x[4], x[5], x[0], x[1], x[2]))
+
+
+def twist_stamped_to_cdr(xi, stamp_ns: int, frame_id: str = DEFAULT_FRAME_ID) -> bytes:
+    """xi = [omega; v] -> serialized TwistStamped (as ``xi_to_twist_stamped``)."""
+    return _six_cdr(xi, stamp_ns, frame_id, 'twist xi = [omega; v]')
+
+
+def accel_stamped_to_cdr(dxi, stamp_ns: int, frame_id: str = DEFAULT_FRAME_ID) -> bytes:
+    """dxi = [d omega; d v] -> serialized AccelStamped (as ``dxi_to_accel_stamped``)."""
+    return _six_cdr(dxi, stamp_ns, frame_id, 'accel dxi = [d omega; d v]')
+
+
+def wrench_stamped_to_cdr(u, stamp_ns: int, frame_id: str = DEFAULT_FRAME_ID) -> bytes:
+    """u = [torque; force] -> serialized WrenchStamped (as ``u_to_wrench_stamped``)."""
+    return _six_cdr(u, stamp_ns, frame_id, 'wrench u = [torque; force]')
+
+
+def clock_to_cdr(ns: int) -> bytes:
+    """int nanoseconds -> serialized rosgraph_msgs/Clock (as ``ns_to_clock``)."""
+    return _ENCAPSULATION + _TIME.pack(*_stamp_parts(ns))

@@ -107,7 +107,6 @@ class AgentNode(ManagedNode):
         self.pub_wrench = self.create_publisher(WrenchStamped, topics.agent_wrench(self.id), LOCKSTEP_QOS)
         self.pub_monitor = self.create_publisher(Float64MultiArray, topics.agent_monitor(self.id), LOCKSTEP_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, LOCKSTEP_QOS)
-        self._wrench = WrenchStamped()
         # raw=True: the inputs are decoded straight from CDR (msg_adapters.cdr: same numbers and
         # checks as the message-object path, without building rclpy message objects each step)
         for from_leader, topic, kind, typ, conv in (
@@ -203,7 +202,7 @@ class AgentNode(ManagedNode):
     def _act(self, stamp, own, lead, wrench_stamp=None):
         step = self.core.step(stamp, own, lead)
         header = stamp if wrench_stamp is None else wrench_stamp      # real time: the node's clock
-        self.pub_wrench.publish(ma.u_to_wrench_stamped(step.u, header, self.frame, msg=self._wrench))
+        self.pub_wrench.publish(cdr.wrench_stamped_to_cdr(step.u, header, self.frame))   # serialized here
         self.published[self.pub_wrench.topic_name] += 1
         if step.bad is not None:
             t = stamp / 1e9

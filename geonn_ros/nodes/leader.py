@@ -17,6 +17,7 @@ from rclpy.clock import ClockType
 from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
+from msg_adapters import cdr
 
 from .. import topics
 from ..lockstep import LeaderSchedule
@@ -56,7 +57,6 @@ class LeaderNode(ManagedNode):
         self.dt_ns = self.scenario.dt_ns
         self.schedule = LeaderSchedule(self.dt_ns, self.lead_steps, max_jump=LOCKSTEP_QOS.depth)
         self._throttle = Throttle()
-        self._pose, self._twist, self._accel = PoseStamped(), TwistStamped(), AccelStamped()
         # Step 0 waits until every agent's reader has matched each of the leader's writers: the
         # plant sees the agents in the graph before each pair has matched, and a state sent before
         # that is lost (volatile QoS), which would cost the agent its first steps.
@@ -80,7 +80,7 @@ class LeaderNode(ManagedNode):
             self.create_timer(self.period, self._rt_tick, clock=RclClock(clock_type=ClockType.STEADY_TIME))
             self.plant_epoch.subscribe()
         else:
-            self.create_subscription(Clock, topics.CLOCK, self.on_clock, LOCKSTEP_QOS)
+            self.create_subscription(Clock, topics.CLOCK, self.on_clock, LOCKSTEP_QOS, raw=True)   # msg_adapters.cdr
 
     def _all_matched(self) -> bool:
         if not self._matched:
@@ -112,9 +112,9 @@ class LeaderNode(ManagedNode):
             self.t_ns = target
         dxi0 = self.leader.control(self.t_ns / NS)
         stamp = self.epoch + self.t_ns
-        self.pub_pose.publish(ma.matrix_to_pose_stamped(self.leader.g[0], stamp, msg=self._pose))
-        self.pub_twist.publish(ma.xi_to_twist_stamped(self.leader.xi[0], stamp, msg=self._twist))
-        self.pub_accel.publish(ma.dxi_to_accel_stamped(dxi0[0], stamp, msg=self._accel))
+        self.pub_pose.publish(cdr.pose_stamped_to_cdr(self.leader.g[0], stamp))   # serialized here (msg_adapters.cdr)
+        self.pub_twist.publish(cdr.twist_stamped_to_cdr(self.leader.xi[0], stamp))
+        self.pub_accel.publish(cdr.accel_stamped_to_cdr(dxi0[0], stamp))
         self.published += 1
 
     def finish(self):
@@ -126,10 +126,16 @@ class LeaderNode(ManagedNode):
             with open(self.summary_out, 'w') as f:
                 json.dump(out, f)
 
-    def on_clock(self, msg: Clock):
+    def on_clock(self, data: bytes):
         if not self.active:
             return                                        # configured, not active: in the graph, not acting
-        self._pending.extend(self.schedule.due(ma.clock_to_ns(msg)))
+        try:
+            now = cdr.clock_cdr(data)
+        except ma.AdapterError as exc:
+            if self._throttle.due('bad clock'):
+                self.get_logger().warning(f'dropped an unreadable /clock: {exc}')
+            return
+        self._pending.extend(self.schedule.due(now))
         self._flush()
         if self.schedule.rejection is not None and self._throttle.due('clock'):
             self.get_logger().warning(f'{self.schedule.rejection} ({self.schedule.rejected} so far)')
@@ -151,9 +157,9 @@ class LeaderNode(ManagedNode):
         t = step_time(k, self.dt_ns)
         stamp = k * self.dt_ns
         dxi0 = self.leader.control(t)
-        self.pub_pose.publish(ma.matrix_to_pose_stamped(self.leader.g[0], stamp, msg=self._pose))
-        self.pub_twist.publish(ma.xi_to_twist_stamped(self.leader.xi[0], stamp, msg=self._twist))
-        self.pub_accel.publish(ma.dxi_to_accel_stamped(dxi0[0], stamp, msg=self._accel))
+        self.pub_pose.publish(cdr.pose_stamped_to_cdr(self.leader.g[0], stamp))   # serialized here (msg_adapters.cdr)
+        self.pub_twist.publish(cdr.twist_stamped_to_cdr(self.leader.xi[0], stamp))
+        self.pub_accel.publish(cdr.accel_stamped_to_cdr(dxi0[0], stamp))
         self.published += 1
         self.leader.advance(t, self.scenario.dt)
 

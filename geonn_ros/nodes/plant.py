@@ -40,6 +40,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 
 import msg_adapters as ma
+from msg_adapters import cdr
 
 from .. import topics
 from ..errors import EXIT_FAILURE
@@ -120,7 +121,6 @@ class PlantNode(ManagedNode):
         self.done_future = Future()
         self.started = None
         self._paused = False
-        self._clock_msg, self._pose, self._twist = Clock(), PoseStamped(), TwistStamped()
         self._wrench_topics = [topics.agent_wrench(i) for i in self.ids]
         self._ready_since = None
         self._wait_timer = self._timeout_timer = self._rt_timer = None
@@ -135,7 +135,8 @@ class PlantNode(ManagedNode):
             self.pub_twist.append(self.create_publisher(TwistStamped, topics.agent_twist(i), LOCKSTEP_QOS))
             self.pub_truth.append(self.create_publisher(Float64MultiArray, topics.plant_truth(i), LOCKSTEP_QOS))
             self.sub_wrench.append(self.create_subscription(WrenchStamped, topics.agent_wrench(i),
-                                                            self._wrench_cb(len(self.pub_pose) - 1), LOCKSTEP_QOS))
+                                                            self._wrench_cb(len(self.pub_pose) - 1), LOCKSTEP_QOS,
+                                                            raw=True))   # decoded by msg_adapters.cdr
         self.create_timer(0.5, self._check_publishers, clock=RclClock(clock_type=ClockType.STEADY_TIME))
 
     def activate(self):
@@ -206,7 +207,7 @@ class PlantNode(ManagedNode):
     # --- stepping -----------------------------------------------------------------------
     def _publish_step(self):
         k, stamp = self.k, self.k * self.dt_ns
-        self.pub_clock.publish(ma.ns_to_clock(stamp, self._clock_msg))
+        self.pub_clock.publish(cdr.clock_to_cdr(stamp))          # serialized here: no message object per step
         self._publish_states(k, stamp)
         if k % self.truth_every == 0:
             self._publish_truth(step_time(k, self.dt_ns))
@@ -216,8 +217,8 @@ class PlantNode(ManagedNode):
         """The measured state of sample k (the true one on the ideal plant) on /agent_<id>/pose|twist."""
         g, xi = self.plant.measure(k)
         for idx, i in enumerate(self.ids):
-            self.pub_pose[idx].publish(ma.matrix_to_pose_stamped(g[idx], stamp, msg=self._pose))
-            self.pub_twist[idx].publish(ma.xi_to_twist_stamped(xi[idx], stamp, f'agent_{i}', msg=self._twist))
+            self.pub_pose[idx].publish(cdr.pose_stamped_to_cdr(g[idx], stamp))
+            self.pub_twist[idx].publish(cdr.twist_stamped_to_cdr(xi[idx], stamp, f'agent_{i}'))
 
     def _publish_truth(self, t):
         """topics.TRUTH_LAYOUT: t, d, E, inertia, and the true pose (position, quaternion x y z w) and twist."""
@@ -231,16 +232,16 @@ class PlantNode(ManagedNode):
     def _wrench_cb(self, idx):
         barrier = self.barrier
 
-        def cb(msg):
+        def cb(data):
             try:
-                stamp = ma.header_ns(msg)
-            except (ma.AdapterError, ValueError) as exc:     # no step to apply it to: dropped, counted
-                barrier.rejected_wrenches[idx] += 1          # degraded, like an unusable payload
-                self._log('rejected', f'agent_{self.ids[idx]}: dropped a wrench with an unreadable stamp ({exc})')
-                return
-            try:
-                u = ma.wrench_to_u(msg)
+                stamp, u = cdr.wrench_stamped_cdr(data)
             except (ma.AdapterError, ValueError) as exc:
+                try:
+                    stamp = cdr.stamp_cdr(data)
+                except (ma.AdapterError, ValueError) as exc2:   # no step to apply it to: dropped, counted
+                    barrier.rejected_wrenches[idx] += 1          # degraded, like an unusable payload
+                    self._log('rejected', f'agent_{self.ids[idx]}: dropped a wrench with an unreadable stamp ({exc2})')
+                    return
                 self._log('rejected', f'agent_{self.ids[idx]}: rejected wrench ({exc}); applying zero')
                 u = None
             if self.realtime:
