@@ -94,7 +94,10 @@ class RunWatch:
                 if name == self.driver:
                     continue
                 if rc is not None:
-                    raise StartupFailed(f'{name} {describe_status(rc)} {at}, before the run ended')
+                    log = Path(g.log_dir) / f'{name}.err' if getattr(g, 'log_dir', None) is not None else None
+                    line = last_line(log) if log is not None else ''
+                    raise StartupFailed(f'{name} {describe_status(rc)} {at}, before the run ended'
+                                        + (f' (its last line: {line[:200]})' if line else ''))
                 state = process_state(g.children[name].popen.pid)
                 if state == 'T':
                     since = self._stopped_since.setdefault(name, now)

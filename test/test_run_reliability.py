@@ -609,3 +609,22 @@ def test_a_swallowed_stop_signal_is_raised_again_at_the_next_check():
         with pytest.raises(KeyboardInterrupt):
             signals.recheck()
     assert signal.getsignal(signal.SIGTERM) is not signals._handler   # restored on exit
+
+
+def test_a_full_disk_under_the_recording_ends_the_run_with_one_line(runs, tmp_path):
+    """ENOSPC while recording: the recorder says so in one line and exits 1; run names it at once."""
+    full = tmp_path / 'full'
+    full.mkdir()
+    mounted = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=1m', 'tmpfs', str(full)], capture_output=True)
+    if mounted.returncode != 0:
+        pytest.skip(f'cannot mount a small tmpfs here: {mounted.stderr.decode(errors="replace").strip()}')
+    try:
+        run = runs(['--duration', 30, '--record', full / 'x.mcap', '--json', '--quiet'])
+        assert run.wait(180) == 1, run.stderr()
+        lines = error_lines(run.stderr())
+        assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: recorder exited with status 1 at sim '
+                                                       'time '), lines
+        assert 'No space left on device' in lines[0] and 'Traceback' not in run.stderr(), lines
+        _wait_gone(run)
+    finally:
+        subprocess.run(['umount', '-l', str(full)], capture_output=True)

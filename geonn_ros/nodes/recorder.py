@@ -49,7 +49,7 @@ import msg_adapters as ma
 
 from .. import topics as topic_names
 from ..bag import BagError, BagWriter, Qos, cdr_leading_stamp_ns, message_class, normalize_type_name
-from ..errors import EXIT_FAILURE
+from ..errors import EXIT_FAILURE, EXIT_OK
 from ..scenario import read_params_file
 from .common import STATUS_QOS, ManagedNode, NodeConfigError, declare, declare_scenario, default_config_path, run_node
 
@@ -142,6 +142,7 @@ class RecorderNode(ManagedNode):
         except BagError as exc:
             raise NodeConfigError(f'recorder: {exc}') from None
         self.latest_clock = 0
+        self.write_error = False
         self.clock_seen = False
         self.clock_rejected = 0
         self.counts: dict[str, int] = {}
@@ -213,10 +214,21 @@ class RecorderNode(ManagedNode):
 
         def cb(data):
             if self.active or self.closed:               # closed: taking what was queued at shutdown
-                inner(data)
+                try:
+                    inner(data)
+                except OSError as exc:                    # e.g. ENOSPC: one line, stop, exit 1 (run names it)
+                    self._write_failed(exc)
             else:
                 self.dropped_inactive += 1
         return cb
+
+    def _write_failed(self, exc: OSError) -> None:
+        if getattr(self, 'exit_code', EXIT_OK) != EXIT_FAILURE:
+            print(f'recorder: error: cannot write {self.output}: {exc.strerror or exc} '
+                  f'({sum(self.counts.values())} messages written); stopping', file=sys.stderr, flush=True)
+        self.exit_code = EXIT_FAILURE
+        self.write_error = True
+        self.done_future.requested = True
 
     def _inner_callback(self, topic, is_clock, write, counts, time_ns):
         if self.realtime:
@@ -278,10 +290,13 @@ class RecorderNode(ManagedNode):
                                    'dropped_inactive': str(self.dropped_inactive),
                                    'clock_rejected': str(self.clock_rejected)})
             self.bag.close()
-        except BagError as exc:
-            print(f'recorder: error: {exc}', file=sys.stderr)
+        except (BagError, OSError) as exc:
+            text = exc if isinstance(exc, BagError) else f'cannot finalize {self.output}: {exc.strerror or exc}'
+            print(f'recorder: error: {text}', file=sys.stderr)
             self.exit_code = EXIT_FAILURE
             return
+        if self.write_error:
+            return                                        # said once, in _write_failed
         total = sum(self.counts.values())
         print(f'recorder: wrote {total} messages on {len(self.counts)} topics to {self.output} '
               f'({drained} taken at shutdown)', file=sys.stderr)
