@@ -7,27 +7,44 @@ file as a script to print the graph: ``python test/test_layering.py``.
 from __future__ import annotations
 
 import ast
+import re
 import sys
+from collections import Counter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ('geonn_ros', 'msg_adapters')
 
-#: lowest first; a module may import its own layer or a lower one. A module is in the layer of
-#: its longest listed prefix (``geonn_ros.bag`` also covers a ``geonn_ros.bag`` package).
+#: lowest first; a module may import its own layer or a lower one. Every module of PACKAGES is
+#: listed by its full name in exactly one layer (a package by its own name: its ``__init__``), so a
+#: new module fails test_every_module_has_exactly_one_layer until it is given its real layer.
 LAYERS = (
-    ('base', ('geonn_ros', 'geonn_ros.errors', 'geonn_ros.topics', 'geonn_ros.backend', 'geonn_ros.progress',
-              'geonn_ros.summary', 'geonn_ros.dds', 'geonn_ros.bringup')),
-    ('groups', ('geonn_ros.groups',)),
+    # the bottom: imports nothing of the project but other base modules
+    ('base', ('geonn_ros', 'geonn_ros.errors', 'geonn_ros.topics', 'geonn_ros.backend',
+              'geonn_ros.progress', 'geonn_ros.summary')),
+    ('groups', ('geonn_ros.groups', 'geonn_ros.groups.base', 'geonn_ros.groups.so3', 'geonn_ros.groups.se3')),
     ('math', ('geonn_ros.fast', 'geonn_ros.error_functions', 'geonn_ros.model', 'geonn_ros.controller',
               'geonn_ros.robust', 'geonn_ros.adaptive', 'geonn_ros.metrics', 'geonn_ros.realism')),
     ('scenario', ('geonn_ros.scenario', 'geonn_ros.sim')),
-    ('lockstep', ('geonn_ros.lockstep', 'geonn_ros.kernels')),   # what the nodes decide, without ROS; the kernel cache
-    ('io', ('msg_adapters', 'geonn_ros.bag', 'geonn_ros.ros', 'geonn_ros.recording')),
-    ('nodes', ('geonn_ros.nodes', 'geonn_ros.ros.graph_watch')),   # graph_watch: run's own node
+    # what the nodes and run decide, without ROS: lockstep, real time, bring-up; the kernel cache
+    ('decisions', ('geonn_ros.lockstep', 'geonn_ros.realtime', 'geonn_ros.bringup', 'geonn_ros.kernels')),
+    # messages, recordings and rclpy's argv: the lowest layer that may import ROS (ROS_FREE_BELOW)
+    ('io', ('msg_adapters', 'msg_adapters.cdr', 'geonn_ros.bag', 'geonn_ros.bag.common', 'geonn_ros.bag.definitions',
+            'geonn_ros.bag.qos', 'geonn_ros.bag.reader', 'geonn_ros.bag.writer', 'geonn_ros.recording',
+            'geonn_ros.dds')),
+    # processes and hosts (no ROS import: they set the ROS environment of their children). The `ros`
+    # package spans two layers: its graph_watch is run's own rclpy node, built on nodes.common.
+    ('process', ('geonn_ros.ros', 'geonn_ros.ros.launcher', 'geonn_ros.ros.netns')),
+    ('nodes', ('geonn_ros.nodes', 'geonn_ros.nodes.common', 'geonn_ros.nodes.leader', 'geonn_ros.nodes.agent',
+               'geonn_ros.nodes.plant', 'geonn_ros.nodes.recorder', 'geonn_ros.ros.graph_watch')),
     ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay')),
     ('cli', ('geonn_ros.cli',)),
 )
+#: the layers below this one import no ROS package, not even inside a function (the math core,
+#: the scenario and the nodes' decisions run and are tested without ROS)
+ROS_FREE_BELOW = 'io'
+#: top-level names of ROS packages (rclpy, message and rosidl packages)
+ROS_PACKAGE = re.compile(r'^(rclpy|rcl_\w+|rosidl_\w+|rosbag2_\w+|rosgraph_msgs|builtin_interfaces|\w+_msgs|\w+_srvs)$')
 
 
 def modules(root: Path = ROOT) -> dict[str, tuple[Path, bool]]:
@@ -41,12 +58,12 @@ def modules(root: Path = ROOT) -> dict[str, tuple[Path, bool]]:
     return out
 
 
-def import_graph(root: Path = ROOT) -> dict[str, list[str]]:
-    """Module -> the package modules it imports anywhere in its body (sorted)."""
+def _imports(root: Path = ROOT) -> dict[str, tuple[set, set]]:
+    """Module -> (the package modules, the top-level names of other packages) it imports anywhere in its body."""
     mods = modules(root)
-    graph = {}
+    out = {}
     for name, (path, is_pkg) in mods.items():
-        deps = set()
+        deps, external = set(), set()
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             if isinstance(node, ast.Import):
                 deps.update(a.name for a in node.names)
@@ -60,8 +77,14 @@ def import_graph(root: Path = ROOT) -> dict[str, list[str]]:
                 for a in node.names:                 # `from . import fast` imports the module geonn_ros.fast
                     sub = f'{target}.{a.name}'
                     deps.add(sub if sub in mods else target)
-        graph[name] = sorted(d for d in deps if d in mods and d != name)
-    return graph
+        external = {d.split('.')[0] for d in deps if d.split('.')[0] not in PACKAGES}
+        out[name] = ({d for d in deps if d in mods and d != name}, external)
+    return out
+
+
+def import_graph(root: Path = ROOT) -> dict[str, list[str]]:
+    """Module -> the package modules it imports anywhere in its body (sorted)."""
+    return {name: sorted(deps) for name, (deps, _) in _imports(root).items()}
 
 
 def cycles(graph: dict[str, list[str]]) -> list[list[str]]:
@@ -95,12 +118,18 @@ def cycles(graph: dict[str, list[str]]) -> list[list[str]]:
 
 
 def layer_of(module: str):
-    best = None
-    for rank, (_, prefixes) in enumerate(LAYERS):
-        for p in prefixes:
-            if (module == p or module.startswith(p + '.')) and (best is None or len(p) > len(best[1])):
-                best = (rank, p)
-    return None if best is None else best[0]
+    """The rank of the one layer that lists ``module`` (None if none does)."""
+    ranks = [rank for rank, (_, names) in enumerate(LAYERS) if module in names]
+    return ranks[0] if len(ranks) == 1 else None
+
+
+def layer_problems(root: Path = ROOT) -> list[str]:
+    """Modules in no layer or in several, and listed names that are no module."""
+    mods = modules(root)
+    listed = Counter(n for _, names in LAYERS for n in names)
+    return ([f'{m}: in no layer' for m in sorted(mods) if m not in listed]
+            + [f'{m}: in {c} layers' for m, c in sorted(listed.items()) if c > 1]
+            + [f'{m}: listed, but there is no such module' for m in sorted(listed) if m not in mods])
 
 
 def test_the_graph_sees_function_level_imports(tmp_path):
@@ -120,9 +149,34 @@ def test_no_import_cycles():
     assert cycles(import_graph()) == []
 
 
-def test_every_module_has_a_layer():
-    missing = [m for m in import_graph() if layer_of(m) is None]
-    assert not missing, f'add these modules to LAYERS in {Path(__file__).name}: {missing}'
+def test_every_module_has_exactly_one_layer():
+    problems = layer_problems()
+    assert not problems, f'fix LAYERS in {Path(__file__).name}: ' + '; '.join(problems)
+
+
+def test_a_new_module_fails_until_it_is_listed(tmp_path):
+    """The checker itself: no prefix catches an undeclared module, a package's __init__ included."""
+    for name in ('geonn_ros/groups/new_group.py', 'geonn_ros/newpkg/__init__.py', 'msg_adapters/extra.py'):
+        tree = tmp_path / name.replace('/', '_')
+        for m, (path, _) in modules().items():
+            dest = tree / path.relative_to(ROOT)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_text('')
+        (tree / name).parent.mkdir(parents=True, exist_ok=True)
+        (tree / name).write_text('')
+        new = name.removesuffix('.py').removesuffix('/__init__').replace('/', '.')
+        assert layer_problems(tree) == [f'{new}: in no layer'], name
+
+
+def test_no_ros_import_below_the_io_layer():
+    """The math core, the scenario and the decisions import no ROS package, even in a function."""
+    floor = [n for n, _ in LAYERS].index(ROS_FREE_BELOW)
+    bad = [f'{m} ({LAYERS[layer_of(m)][0]}) imports {", ".join(sorted(e for e in ext if ROS_PACKAGE.match(e)))}'
+           for m, (_, ext) in _imports().items()
+           if layer_of(m) is not None and layer_of(m) < floor and any(ROS_PACKAGE.match(e) for e in ext)]
+    assert not bad, '; '.join(bad)
+    users = {m for m, (_, ext) in _imports().items() if any(ROS_PACKAGE.match(e) for e in ext)}
+    assert {'geonn_ros.dds', 'msg_adapters', 'geonn_ros.nodes.common'} <= users     # the pattern sees them
 
 
 def test_imports_point_down_the_layers():
@@ -141,7 +195,7 @@ def main() -> int:
     g = import_graph()
     for m in sorted(g, key=lambda m: (layer_of(m) if layer_of(m) is not None else -1, m)):
         layer = LAYERS[layer_of(m)][0] if layer_of(m) is not None else '?'
-        print(f'[{layer:8}] {m} -> {", ".join(g[m]) or "-"}')
+        print(f'[{layer:9}] {m} -> {", ".join(g[m]) or "-"}')
     found = cycles(g)
     print('cycles: ' + ('; '.join(' <-> '.join(c) for c in found) if found else 'none'))
     return 1 if found else 0
