@@ -12,7 +12,7 @@ import json
 import sys
 
 from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, UsageError, one_line
-from .scenario import MAX_AGENTS, MAX_DURATION, ConfigError, scenario_from_args
+from .scenario import MAX_AGENTS, MAX_DURATION, OPTION_NAMES, ConfigError, scenario_from_args
 from .summary import diverged_agents, format_table
 
 NODE_COMMANDS = ('leader', 'agent', 'plant')
@@ -27,11 +27,11 @@ def _add_sim(sub):
     p = sub.add_parser('sim', help='in-process closed loop of a scenario, no ROS')
     p.add_argument('--config', required=True, help='scenario YAML (ROS params format)')
     p.add_argument('--controller', default='nn', choices=['nn', 'pd', 'oracle'])
-    p.add_argument('--duration', type=float,
+    p.add_argument(OPTION_NAMES['duration'], type=float,
                    help=f'simulated time [s], at most {MAX_DURATION:g} (default: the config)')
-    p.add_argument('--seed', type=int, help='seed for inertia draws and V_hat(0) (default: the config)')
-    p.add_argument('--dt', type=float, help='control period [s] (default: the config)')
-    p.add_argument('--agents', type=int,
+    p.add_argument(OPTION_NAMES['seed'], type=int, help='seed for inertia draws and V_hat(0) (default: the config)')
+    p.add_argument(OPTION_NAMES['dt'], type=float, help='control period [s] (default: the config)')
+    p.add_argument(OPTION_NAMES['agents'], type=int,
                    help='team size: the first N agents of the config, or a generated ring of N if N is larger '
                         f'(at most {MAX_AGENTS})')
     p.add_argument('--json', action='store_true', help='print the metrics JSON object on stdout')

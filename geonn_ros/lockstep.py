@@ -35,8 +35,9 @@ from .groups.so3 import wire_roundtrip_pose
 from .metrics import Formation, MetricsAccumulator
 from .model import step_rkmk4
 from .sim import Leader, make_controller, step_time
+from .topics import ERROR, OK, WARN  # noqa: F401 - ERROR re-exported for the agent node (levels: topics only)
+from .units import NS_PER_S, NS_PER_S_FLOAT
 
-OK, WARN, ERROR = 0, 1, 2                    # diagnostic levels (diagnostic_msgs/DiagnosticStatus)
 #: /agent_<id>/monitor Float64MultiArray layout (xi~ and xi* in [omega; v] order): topics.MONITOR_LAYOUT
 MONITOR_LAYOUT = topics.MONITOR_LAYOUT
 MONITOR_KEYS = MONITOR_LAYOUT[3:]          # the scalars after t, xi_tilde[6], xi_star[6]
@@ -104,7 +105,7 @@ class AgentCore:
     def step(self, stamp: int, own: dict, lead: dict) -> AgentStep:
         """Act on one stamp's inputs (``own``: pose, twist; ``lead``: pose, twist, accel)."""
         self.steps += 1
-        t = stamp / 1e9
+        t = stamp / NS_PER_S_FLOAT
         bad = input_problem(own, lead, self.check_finite)
         if bad is None:
             g, xi = own['pose'][None], own['twist'][None]
@@ -125,7 +126,7 @@ class AgentCore:
         """
         if input_problem(own, lead, self.check_finite) is not None:
             return None
-        t = stamp / 1e9
+        t = stamp / NS_PER_S_FLOAT
         g, xi = own['pose'][None], own['twist'][None]
         g_d, xi_d, _ = self.formation.desired(lead['pose'], lead['twist'], lead['accel'])
         u = np.asarray(u, dtype=float)
@@ -140,7 +141,7 @@ class AgentCore:
         xi_star = getattr(self.ctrl, 'xi_star', None)
         xi_star = np.zeros(6) if xi_star is None else xi_star[0]
         vals = {k: float(np.asarray(v)[0]) for k, v in mon.items()}
-        row = [step.stamp / 1e9, *xi_tilde[0], *xi_star, *(vals.get(k, float('nan')) for k in MONITOR_KEYS)]
+        row = [step.stamp / NS_PER_S_FLOAT, *xi_tilde[0], *xi_star, *(vals.get(k, float('nan')) for k in MONITOR_KEYS)]
         row = [float(x) if math.isfinite(x) else 0.0 for x in row] if all(map(math.isfinite, row[:13])) else None
         over = vals.get('W_norm', 0.0) > vals.get('r1', float('inf'))
         guard = vals.get('guard_active', 0.0) > 0                   # nn.variant adaptive: eq. r2-g fired
@@ -204,10 +205,10 @@ class GroundTruth:
             lead.control(0.0)
         if t_ns > self.t_ns:
             n = -(-(t_ns - self.t_ns) // 1_000_000)           # substeps of at most 1 ms, as the leader node
-            lead.g, lead.xi = step_rkmk4(lead.model, self.t_ns / 1e9, (t_ns - self.t_ns) / 1e9, lead.g, lead.xi,
-                                         lead.u, n)
+            lead.g, lead.xi = step_rkmk4(lead.model, self.t_ns / NS_PER_S_FLOAT, (t_ns - self.t_ns) / NS_PER_S_FLOAT,
+                                         lead.g, lead.xi, lead.u, n)
             self.t_ns = t_ns
-        self._update(t_ns / 1e9, lead.control(t_ns / 1e9), g, xi, u)
+        self._update(t_ns / NS_PER_S_FLOAT, lead.control(t_ns / NS_PER_S_FLOAT), g, xi, u)
 
     def agents(self) -> list:
         return self.metrics.agents()
@@ -246,7 +247,7 @@ class AgentSync:
     the queue, or more than ``max_pending`` are waiting) are dropped (``dropped``).
     """
 
-    def __init__(self, realtime: bool = False, tolerance_ns: int = 1_000_000_000, clock=None,
+    def __init__(self, realtime: bool = False, tolerance_ns: int = NS_PER_S, clock=None,
                  resync_after: int = 10, max_pending: int = 1000):
         self.realtime = realtime
         self.tolerance_ns = int(tolerance_ns)
@@ -296,9 +297,9 @@ class AgentSync:
                 return self._due()
         self.rejected[reason] += 1
         src = 'leader' if from_leader else 'own'
-        self.rejection = f'rejected {src} {kind} stamped t={stamp / 1e9:.9g} s ({reason}'
-        tol = self.tolerance_ns / 1e9
-        self.rejection += {'ahead': f': more than {tol:g} s past the clock t={self._now / 1e9:.9g} s)',
+        self.rejection = f'rejected {src} {kind} stamped t={stamp / NS_PER_S_FLOAT:.9g} s ({reason}'
+        tol = self.tolerance_ns / NS_PER_S_FLOAT
+        self.rejection += {'ahead': f': more than {tol:g} s past the clock t={self._now / NS_PER_S_FLOAT:.9g} s)',
                            'behind': f': more than {tol:g} s before the newest)',
                            'stale': ': at or before the last step)',
                            'duplicate': ': a second copy; kept the first)'}[reason]
@@ -401,8 +402,8 @@ class AgentSync:
 # ============================================================================================
 
 def _ahead_event(agent_id: int, idx: int, stamp: int, step_stamp: int):
-    return (WARN, ('ahead', idx), f'agent_{agent_id}: wrench stamped t={stamp / 1e9:.9g} s, ahead of the step '
-                                  f't={step_stamp / 1e9:.9g} s; ignored')
+    return (WARN, ('ahead', idx), f'agent_{agent_id}: wrench stamped t={stamp / NS_PER_S_FLOAT:.9g} s, '
+                                  f'ahead of the step t={step_stamp / NS_PER_S_FLOAT:.9g} s; ignored')
 
 
 class WrenchBarrier:
@@ -475,7 +476,8 @@ class WrenchBarrier:
         if self.got[idx]:
             self.duplicate_wrenches[idx] += 1
             self.events.append((WARN, ('duplicate', idx), f'agent_{self.ids[idx]}: a second wrench for '
-                                                          f't={stamp / 1e9:.9g} s (two publishers?); kept the first'))
+                                                          f't={stamp / NS_PER_S_FLOAT:.9g} s (two publishers?); '
+                                                          'kept the first'))
             return False
         if u is None:
             self.rejected_wrenches[idx] += 1
@@ -550,7 +552,7 @@ class LeaderSchedule:
         if clock_ns < 0 or last - self.next_k >= self.max_jump:
             self.rejected += 1
             what = 'negative' if clock_ns < 0 else f'more than {self.max_jump} steps past step {self.next_k}'
-            self.rejection = f'rejected /clock t={clock_ns / 1e9:.9g} s: {what}'
+            self.rejection = f'rejected /clock t={clock_ns / NS_PER_S_FLOAT:.9g} s: {what}'
             return range(0)
         steps = range(self.next_k, last + 1)
         self.next_k = max(self.next_k, last + 1)

@@ -26,7 +26,8 @@ import math
 
 import numpy as np
 
-NS = 1_000_000_000
+from .topics import OK, WARN
+from .units import NS_PER_S
 
 #: real-time counts that are timing, not faults: they never make a run degraded (a late wrench
 #: was overtaken by a newer one, a deadline missed by a control tick, a half-received state
@@ -107,7 +108,7 @@ class TickStats:
         """Achieved tick rate over the ticks so far (None before two ticks)."""
         if self.ticks < 2 or self.last == self.start:
             return None
-        return (self.ticks - 1) * NS / (self.last - self.start)
+        return (self.ticks - 1) * NS_PER_S / (self.last - self.start)
 
     def summary(self, prefix: str = '') -> dict:
         p50, p99 = self.lateness_ms.percentile(50), self.lateness_ms.percentile(99)
@@ -136,7 +137,7 @@ class WrenchHold:
     every agent's silence starts again at that tick (``plant_stalls`` counts these).
     """
 
-    def __init__(self, ids, timeout_ns: int, tolerance_ns: int = NS):
+    def __init__(self, ids, timeout_ns: int, tolerance_ns: int = NS_PER_S):
         self.ids = list(ids)
         n = len(self.ids)
         self.timeout_ns = int(timeout_ns)
@@ -164,8 +165,8 @@ class WrenchHold:
         name = f'agent_{self.ids[idx]}'
         if stamp > now_ns + self.tolerance_ns:
             self.ahead_wrenches[idx] += 1
-            self.events.append((1, ('ahead', idx), f'{name}: wrench stamped t={stamp / NS:.9g} s, more than '
-                                                   f'{self.tolerance_ns / NS:g} s past the clock; ignored'))
+            self.events.append((WARN, ('ahead', idx), f'{name}: wrench stamped t={stamp / NS_PER_S:.9g} s, more than '
+                                                      f'{self.tolerance_ns / NS_PER_S:g} s past the clock; ignored'))
             return False
         if held is not None and stamp <= held:
             if stamp == held:
@@ -182,7 +183,7 @@ class WrenchHold:
         self.wrenches_received[idx] += 1
         if self.silent[idx]:
             self.silent[idx] = False
-            self.events.append((0, None, f'{name} answers again'))
+            self.events.append((OK, None, f'{name} answers again'))
         return True
 
     def wrenches(self, now_ns: int) -> np.ndarray:
@@ -200,7 +201,7 @@ class WrenchHold:
                 if not self.silent[idx]:
                     self.silent[idx] = True
                     self.timeouts[idx] += 1
-                    self.events.append((1, None, f'agent_{self.ids[idx]}: no wrench for more than '
+                    self.events.append((WARN, None, f'agent_{self.ids[idx]}: no wrench for more than '
                                                  f'{self.timeout_ns / 1e6:g} ms; applying zero until it answers'))
                 self.zero_ticks[idx] += 1
                 out[idx] = 0.0
@@ -299,7 +300,7 @@ class ControlGate:
     def rate_hz(self) -> float | None:
         if self.ticks < 2 or self.last == self.first:
             return None
-        return (self.ticks - 1) * NS / (self.last - self.first)
+        return (self.ticks - 1) * NS_PER_S / (self.last - self.first)
 
 
 class ControlTiming:

@@ -25,11 +25,12 @@ from . import topics as topic_names
 from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, one_line, plain, shown  # noqa: F401 - re-exported (defined in errors only)
 from .topics import CLOCK as CLOCK_TOPIC
 from .topics import LEADER_TOPICS  # noqa: F401 - re-exported (defined in topics only)
+from .units import NS_PER_S, NS_PER_S_FLOAT
 
 #: How far [ns of log time] the recorder's clock may run ahead of a stamp's messages. In lockstep
 #: the log time of a stamp's messages lies within a step or two of it (the leader publishes one
 #: step ahead); in real time it is the receive time.
-REORDER_WINDOW_NS = 1_000_000_000
+REORDER_WINDOW_NS = NS_PER_S
 #: controller names a recording may carry in its metadata (the agent node's and the simulator's)
 RECORDED_CONTROLLERS = ('nn', 'pd', 'oracle')
 
@@ -204,8 +205,9 @@ def decode_messages(rec: Recording, topics, raw=()):
             try:
                 msg = deserialize_message(m.data, classes[m.topic])
             except Exception as exc:                   # noqa: BLE001 - rclpy raises whatever Fast CDR threw
-                raise RecordingError(f'{rec.path}: {m.topic} message #{k} (log time {m.log_time_ns / 1e9:.6f} s) '
-                                     f'cannot be decoded as {types[m.topic]}: {_first_line(exc)}') from None
+                raise RecordingError(f'{rec.path}: {m.topic} message #{k} '
+                                     f'(log time {m.log_time_ns / NS_PER_S_FLOAT:.6f} s) cannot be decoded as '
+                                     f'{types[m.topic]}: {_first_line(exc)}') from None
             yield m, msg
     except BagError as exc:
         raise RecordingError(str(exc)) from None
@@ -248,7 +250,7 @@ def iter_steps(rec: Recording, ids=None, extra_topics=(), window_ns: int = REORD
         r = route.get(m.topic)
         if r is None:
             header = getattr(msg, 'header', None)
-            stamp = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec if header is not None else m.log_time_ns
+            stamp = header.stamp.sec * NS_PER_S + header.stamp.nanosec if header is not None else m.log_time_ns
             value = msg
         else:
             kind, i, what = r
@@ -256,7 +258,7 @@ def iter_steps(rec: Recording, ids=None, extra_topics=(), window_ns: int = REORD
             index[m.topic] += 1
             if decoded is None:
                 raise RecordingError(f'{rec.path}: {m.topic} message #{index[m.topic] - 1} (log time '
-                                     f'{m.log_time_ns / 1e9:.6f} s) cannot be decoded as {types[m.topic]}: '
+                                     f'{m.log_time_ns / NS_PER_S_FLOAT:.6f} s) cannot be decoded as {types[m.topic]}: '
                                      'no readable header')
             stamp, value = decoded
         step = pending.get(stamp)
@@ -302,4 +304,4 @@ def clock_span(rec: Recording):
         raise RecordingError(str(exc)) from None
     if first is None or last == first:
         return None
-    return (last[0] - first[0]) / 1e9, (last[1] - first[1]) / 1e9
+    return (last[0] - first[0]) / NS_PER_S_FLOAT, (last[1] - first[1]) / NS_PER_S_FLOAT

@@ -31,6 +31,7 @@ from .errors import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, one_line, plain, 
 from .recording import RecordingError, open_bag_or_fail
 from .topics import CLOCK as CLOCK_TOPIC
 from .topics import CLOCK_TYPE
+from .units import NS_PER_S, NS_PER_S_FLOAT
 
 RATE_RANGE = (1e-3, 1e3)                 # --rate: slower would never end, faster is no longer paced
 QOS_DEPTH_RANGE = (1, 1_000_000)         # --qos-depth: the recorder's own upper bound
@@ -154,11 +155,11 @@ def _replay(path, rate, loop, topics, remaps, clock, start_offset, wait_for_subs
                 raise ReplayError(f'{shown(path)}: no message class for {ty} (topic {t})') from None
         starts = [m.log_time_ns for m in _first(reader)]
         t_first = min(starts) if starts else 0
-        t_start = t_first + int(round(start_offset * 1e9))
+        t_start = t_first + int(round(start_offset * NS_PER_S_FLOAT))
         span = reader.time_range()
         if span is not None and t_start > span[1]:
             raise ReplayError(f'--start-offset {start_offset:g} s is past the last message '
-                              f'({(span[1] - t_first) / 1e9:.6g} s after the first)')
+                              f'({(span[1] - t_first) / NS_PER_S_FLOAT:.6g} s after the first)')
         if stop.requested:
             return 0, 0, 0.0
         if domain_id is None and not os.environ.get('ROS_DOMAIN_ID', '').strip():
@@ -220,7 +221,7 @@ def _play_once(reader, topics, pubs, t_start, rate, stop, synth_clock, classes) 
             break
         if t0 is None:
             t0 = m.log_time_ns
-        target = wall0 + (m.log_time_ns - t0) / 1e9 / rate
+        target = wall0 + (m.log_time_ns - t0) / NS_PER_S_FLOAT / rate
         while not stop.requested:
             dt = target - time.monotonic()
             if dt <= 0:
@@ -230,7 +231,7 @@ def _play_once(reader, topics, pubs, t_start, rate, stop, synth_clock, classes) 
             break
         if synth_clock and m.log_time_ns != last_clock:
             msg = classes[CLOCK_TOPIC]()
-            msg.clock.sec, msg.clock.nanosec = divmod(m.log_time_ns, 1_000_000_000)
+            msg.clock.sec, msg.clock.nanosec = divmod(m.log_time_ns, NS_PER_S)
             pubs[CLOCK_TOPIC].publish(msg)
             last_clock = m.log_time_ns
         pubs[m.topic].publish(m.data)

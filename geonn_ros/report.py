@@ -47,6 +47,7 @@ from .recording import (
     iter_steps,
     open_recording,
 )
+from .units import NS_PER_S_FLOAT
 
 COLORS = {0: 'black', 1: 'tab:blue', 2: 'tab:green', 3: 'tab:red'}
 AXES6 = ('omega_x', 'omega_y', 'omega_z', 'v_x', 'v_y', 'v_z')
@@ -108,7 +109,7 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     bad: dict[int, list] = {}                       # agent id -> [(stamp, problem)]: bad input, no metrics
     span: list[int] = []                            # first and last stamp with a complete set of inputs [ns]
     for step in iter_steps(rec, ids, extra):
-        t = step.stamp / 1e9
+        t = step.stamp / NS_PER_S_FLOAT
         if any(complete_inputs(step, i) is not None for i in ids):
             span[:] = [min(span[0], step.stamp), max(span[1], step.stamp)] if span else [step.stamp, step.stamp]
         plot = k % plot_every == 0
@@ -157,7 +158,7 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     if missing and warn is not None:
         warn(f'warning: {rec.path}: steps with inputs but no recorded wrench (agent: steps) {missing}; '
              'the metrics leave them out')
-    duration = (span[1] - span[0] + sc.dt_ns) / 1e9 if span else 0.0
+    duration = (span[1] - span[0] + sc.dt_ns) / NS_PER_S_FLOAT if span else 0.0
     if warn is not None and abs(duration - sc.duration) > 0.5 * sc.dt:
         warn(f'warning: {rec.path}: the data covers {duration:.6g} s of inputs; the run was configured for '
              f'{sc.duration:.6g} s')
@@ -170,7 +171,7 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
             counts = ', '.join(f'agent {i}: {len(v)}' for i, v in sorted(bad.items()))
             warn(f'warning: {rec.path}: steps with bad input ({counts}) are left out of the metrics, as the agent '
                  f'node leaves them (zero wrench, no step); the first: agent {first[2]} at '
-                 f't={first[0] / 1e9:.6f} s: {first[1]}')
+                 f't={first[0] / NS_PER_S_FLOAT:.6f} s: {first[1]}')
     wall = clock_span(rec)
     if wall is not None:
         sim_s, wall_s = wall

@@ -53,7 +53,6 @@ NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.ag
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
 AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped before giving up
 PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
-CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt'}
 #: not degraded in --realtime: timing, not faults (a wrench overtaken by a newer one, a late control
 #: tick, a half-received state overtaken by a newer one)
 
@@ -246,11 +245,12 @@ def _requested_domain(domain_id) -> int | None:
 
 def _refusal_for(exc, overrides: dict) -> RunRefused:
     """A parameter the nodes would reject, named by the option it came from."""
+    from .scenario import OPTION_NAMES
     msg = str(exc)
     detail = msg.split(': ', 1)[1] if msg.startswith('_geonn_run_') else msg
     for key, value in overrides.items():
         if f'`{key}`' in msg:
-            name = CLI_OPTIONS.get(key, f'parameter `{key}`')
+            name = OPTION_NAMES.get(key, f'parameter `{key}`')
             shown = f'{value:g}' if isinstance(value, float) else value
             rng = re.search(r'\(allowed range (\[[^]]*\])\)', msg)
             if rng:
@@ -639,13 +639,15 @@ other run holds it. Either way a domain with nodes that are not this run's is re
 
 def add_arguments(sub):
     import argparse
+
+    from .scenario import OPTION_NAMES
     p = sub.add_parser('run', help='the node suite, every node its own process (lockstep on /clock)',
                        epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--config', required=True, help='scenario YAML (ROS params format)')
     p.add_argument('--controller', default='nn', choices=['nn', 'pd'])
-    p.add_argument('--duration', type=float, help='simulated time [s] (default: the config)')
-    p.add_argument('--seed', type=int, help='seed (default: the config)')
-    p.add_argument('--dt', type=float, help='control period [s] (default: the config)')
+    p.add_argument(OPTION_NAMES['duration'], type=float, help='simulated time [s] (default: the config)')
+    p.add_argument(OPTION_NAMES['seed'], type=int, help='seed (default: the config)')
+    p.add_argument(OPTION_NAMES['dt'], type=float, help='control period [s] (default: the config)')
     p.add_argument('--record', metavar='FILE.mcap', help='record every topic to this MCAP file (not an existing '
                    'file unless --overwrite)')
     p.add_argument('--overwrite', action='store_true', help='let --record replace an existing file')

@@ -44,8 +44,7 @@ from .groups import SE3
 from .groups.se3 import exp_se3, exp_se3_into, inv_se3, make_pose
 from .model import RigidBodyModel
 from .realism import RealismSpec
-
-NS_PER_S = 1_000_000_000
+from .units import NS_PER_S
 
 MAX_DURATION = 1e5          # [s] simulated time of one run
 MAX_STEPS = 10 ** 8         # control steps of one run (duration / dt)

@@ -27,8 +27,9 @@ from .metrics import Formation, MetricsAccumulator
 from .model import step_rkmk4
 from .realism import PlantRealism
 from .robust import RobustNNController
-from .scenario import NS_PER_S, Scenario
+from .scenario import Scenario
 from .summary import METRIC_KEYS
+from .units import NS_PER_S
 
 CONTROLLERS = ('nn', 'pd', 'oracle')
 

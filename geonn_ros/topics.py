@@ -5,6 +5,10 @@ name remap does not move the topics the other nodes expect.
 """
 from __future__ import annotations
 
+#: the levels of a diagnostic_msgs/DiagnosticStatus, as the nodes' decisions report them
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+LEVEL_NAMES = {'OK': OK, 'WARN': WARN, 'ERROR': ERROR, 'STALE': STALE}
+
 CLOCK = '/clock'                     # rosgraph_msgs/Clock, published by the plant (lockstep)
 CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
 DIAGNOSTICS = '/diagnostics'         # diagnostic_msgs/DiagnosticArray, every agent

@@ -43,6 +43,7 @@ from .recording import (  # noqa: F401 - iter_steps, open_recording, Step: re-ex
     iter_steps,
     open_recording,
 )
+from .units import NS_PER_S_FLOAT
 
 EXIT_MISMATCH = EXIT_FAILURE                      # a recomputed wrench differs from the recorded one
 #: Steps at the very end without a wrench that are put down to the recording ending (a recorder
@@ -65,7 +66,7 @@ class Mismatch:
     detail: str
 
     def line(self) -> str:
-        return (f'verify: mismatch on {self.topic} at t={self.stamp / 1e9:.6f} s: '
+        return (f'verify: mismatch on {self.topic} at t={self.stamp / NS_PER_S_FLOAT:.6f} s: '
                 f'max |difference| = {self.difference:.3e} ({self.detail})')
 
 
@@ -94,7 +95,8 @@ class VerifyResult:
         for topic in dup_topics[:RANGES_SHOWN]:
             dups = self.duplicates[topic]
             stamp, extra = dups[0]
-            lines.append(f'{topic} has {extra + 1} messages stamped t={stamp / 1e9:.6f} s (step {stamp // dt_ns})'
+            lines.append(f'{topic} has {extra + 1} messages stamped t={stamp / NS_PER_S_FLOAT:.6f} s '
+                         f'(step {stamp // dt_ns})'
                          + (f' and duplicates at {len(dups) - 1} more stamps' if len(dups) > 1 else '')
                          + '; a step has exactly one per topic')
         if len(dup_topics) > RANGES_SHOWN:
@@ -102,7 +104,8 @@ class VerifyResult:
                          + ', '.join(dup_topics[RANGES_SHOWN:]))
         for i, n in sorted(self.off_plan.items()):
             lines.append(f'agent {i}: {n} wrenches at stamps outside the planned {self.planned_steps} steps '
-                         f'(0 .. {(self.planned_steps - 1) * dt_ns / 1e9:.6f} s, every {dt_ns / 1e9:g} s)')
+                         f'(0 .. {(self.planned_steps - 1) * dt_ns / NS_PER_S_FLOAT:.6f} s, '
+                         f'every {dt_ns / NS_PER_S_FLOAT:g} s)')
         missing = self.missing_steps()
         if partial and missing:
             last = max((int(np.flatnonzero(a)[-1]) for a in self.answered.values() if a.any()), default=-1)
@@ -125,11 +128,12 @@ class VerifyResult:
             if len(stamps) <= TAIL_STEPS_ALLOWED:
                 continue
             others = {j: t for j, t in self.last_wrench.items() if j != i and t > stamps[0]}
-            answered = (f'; agents {sorted(others)} answered until t={max(others.values()) / 1e9:.6f} s'
+            answered = (f'; agents {sorted(others)} answered until t={max(others.values()) / NS_PER_S_FLOAT:.6f} s'
                         if others else '; no other agent answered after it either')
-            lines.append(f'agent {i}\'s wrenches stop at step {stamps[0] // dt_ns} (t={stamps[0] / 1e9:.6f} s): '
+            lines.append(f'agent {i}\'s wrenches stop at step {stamps[0] // dt_ns} '
+                         f'(t={stamps[0] / NS_PER_S_FLOAT:.6f} s): '
                          f'no /agent_{i}/wrench for its inputs of the last {len(stamps)} steps '
-                         f'(to t={stamps[-1] / 1e9:.6f} s){answered}')
+                         f'(to t={stamps[-1] / NS_PER_S_FLOAT:.6f} s){answered}')
         return lines
 
 
@@ -184,7 +188,7 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
     for step in iter_steps(rec, ids):
         for topic, extra in step.duplicates.items():
             duplicates.setdefault(topic, []).append((step.stamp, extra))
-        t = step.stamp / 1e9
+        t = step.stamp / NS_PER_S_FLOAT
         if any(complete_inputs(step, i) is not None for i in ids):
             t_end = max(t_end, t)
         for i in ids:
@@ -229,7 +233,7 @@ def _check_plan(rec: Recording) -> int:
     metadata contradicts itself."""
     import json
     sc = rec.scenario
-    planned = int(round(sc.duration * 1e9 / sc.dt_ns))
+    planned = int(round(sc.duration * NS_PER_S_FLOAT / sc.dt_ns))
     try:
         info = json.loads(rec.metadata.get('run_info', '{}'))
     except ValueError:
@@ -309,7 +313,7 @@ def cmd_verify(args):
         n = min(int(np.flatnonzero(~a)[0]) for a in res.answered.values() if not a.all())
         print(f'verify: OK (partial): {total} wrenches of agents {sorted(res.compared)} match to {args.tolerance:g} '
               f'(max |difference| {res.max_difference:.3e}) over steps 0-{n - 1} of {plan}; the recording ends '
-              f'before step {n} (t={n * dt_ns / 1e9:.6f} s) of {bag}')
+              f'before step {n} (t={n * dt_ns / NS_PER_S_FLOAT:.6f} s) of {bag}')
         return EXIT_OK
     print(f'verify: OK: {total} wrenches of agents {sorted(res.compared)} match to {args.tolerance:g} '
           f'(max |difference| {res.max_difference:.3e}) over {res.t_end:.3f} s of {bag}: all {plan}')

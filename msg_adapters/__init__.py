@@ -39,6 +39,8 @@ from geometry_msgs.msg import (
 from rosgraph_msgs.msg import Clock
 
 from geonn_ros.groups.so3 import QuaternionError, quat_from_rot, rot_from_quat_checked
+from geonn_ros.topics import ERROR, LEVEL_NAMES, OK, STALE, WARN
+from geonn_ros.units import NS_PER_S
 
 __all__ = [
     'DEFAULT_FRAME_ID',
@@ -67,7 +69,6 @@ __all__ = [
 ]
 
 DEFAULT_FRAME_ID = 'world'
-_NS_PER_S = 1_000_000_000
 _INT32_MIN, _INT32_MAX = -2 ** 31, 2 ** 31 - 1
 
 
@@ -140,9 +141,9 @@ def _fill_header(msg, stamp_ns: int, frame_id: str):
 
 def stamp_to_ns(stamp: Time) -> int:
     """builtin_interfaces/Time -> int nanoseconds; AdapterError if ``nanosec`` >= 1e9."""
-    if not 0 <= stamp.nanosec < _NS_PER_S:
+    if not 0 <= stamp.nanosec < NS_PER_S:
         raise AdapterError(f'Time.nanosec out of range [0, 1e9): {stamp.nanosec}')
-    return stamp.sec * _NS_PER_S + stamp.nanosec
+    return stamp.sec * NS_PER_S + stamp.nanosec
 
 
 def ns_to_stamp(ns: int, stamp: Time | None = None) -> Time:
@@ -153,7 +154,7 @@ def ns_to_stamp(ns: int, stamp: Time | None = None) -> Time:
     """
     if isinstance(ns, bool) or not isinstance(ns, Integral):
         raise AdapterError(f'time stamp must be an integer number of nanoseconds, got {ns!r}')
-    sec, nanosec = divmod(int(ns), _NS_PER_S)
+    sec, nanosec = divmod(int(ns), NS_PER_S)
     if not _INT32_MIN <= sec <= _INT32_MAX:
         raise AdapterError(f'time stamp {ns} ns does not fit builtin_interfaces/Time (int32 sec)')
     if stamp is None:
@@ -321,14 +322,13 @@ def dxi_to_accel_stamped(dxi, stamp_ns: int, frame_id: str = DEFAULT_FRAME_ID,
 
 # ---------------------------------------------------------------- diagnostics
 
-_LEVELS = {0: DiagnosticStatus.OK, 1: DiagnosticStatus.WARN, 2: DiagnosticStatus.ERROR,
-           3: DiagnosticStatus.STALE}
-_LEVEL_NAMES = {'OK': 0, 'WARN': 1, 'ERROR': 2, 'STALE': 3}
+_LEVELS = {OK: DiagnosticStatus.OK, WARN: DiagnosticStatus.WARN, ERROR: DiagnosticStatus.ERROR,
+           STALE: DiagnosticStatus.STALE}
 
 
 def _level_byte(level) -> bytes:
     if isinstance(level, str):
-        level = _LEVEL_NAMES.get(level.upper(), level)
+        level = LEVEL_NAMES.get(level.upper(), level)
     if isinstance(level, (bytes, bytearray)) and len(level) == 1:
         level = level[0]
     if isinstance(level, Integral) and int(level) in _LEVELS:

@@ -14,9 +14,9 @@ import struct
 
 import numpy as np
 
-from . import AdapterError, pose_from_parts
+from geonn_ros.units import NS_PER_S
 
-_NS_PER_S = 1_000_000_000
+from . import AdapterError, pose_from_parts
 
 
 def _header(data: bytes, what: str):
@@ -25,11 +25,11 @@ def _header(data: bytes, what: str):
         raise AdapterError(f'{what}: not a CDR-encoded message ({len(data)} bytes)')
     bo = '<' if data[1] == 1 else '>'
     sec, nsec, n = struct.unpack_from(bo + 'iII', data, 4)
-    if nsec >= _NS_PER_S:
+    if nsec >= NS_PER_S:
         raise AdapterError(f'{what}.header.stamp.nanosec = {nsec} is out of range')
     rel = 12 + n                                           # end of frame_id, relative to byte 4
     rel = (rel + 7) & ~7
-    return bo, sec * _NS_PER_S + nsec, 4 + rel
+    return bo, sec * NS_PER_S + nsec, 4 + rel
 
 
 def _doubles(data: bytes, bo: str, off: int, count: int, what: str):

@@ -164,3 +164,131 @@ def test_sim_json_has_the_documented_keys():
     assert set(SUMMARY_KEYS) <= set(out), set(SUMMARY_KEYS) - set(out)
     for agent in out['agents']:
         assert set(AGENT_SUMMARY_KEYS) <= set(agent), set(AGENT_SUMMARY_KEYS) - set(agent)
+
+
+
+def _with_parents(tree):
+    for node in ast.walk(tree):
+        for child in ast.iter_child_nodes(node):
+            child.parent = node
+    return tree
+
+
+def _package_trees():
+    """(relative path, AST with ``parent`` links) of every module of geonn_ros and msg_adapters."""
+    root = Path(__file__).resolve().parents[1]
+    for pkg in ('geonn_ros', 'msg_adapters'):
+        for path in sorted((root / pkg).rglob('*.py')):
+            rel = path.relative_to(root).as_posix()
+            yield rel, _with_parents(ast.parse(path.read_text(), rel))
+
+
+def _number(node, value) -> bool:
+    return (isinstance(node, ast.Constant) and not isinstance(node.value, bool)
+            and isinstance(node.value, (int, float)) and node.value == value)
+
+
+def ns_per_s_outside_units(trees) -> list[str]:
+    """1e9 / 1_000_000_000 anywhere but units.py, except as a bound in a (lo, hi) range tuple."""
+    return [f'{rel}:{n.lineno}' for rel, tree in trees if rel != 'geonn_ros/units.py' for n in ast.walk(tree)
+            if _number(n, 1_000_000_000) and not isinstance(n.parent, ast.Tuple)]
+
+
+def option_names_outside_scenario(trees, names) -> list[str]:
+    return [f'{rel}:{line} {text!r}' for rel, tree in trees if rel != 'geonn_ros/scenario.py'
+            for line, text in _literals(tree) if text in names]
+
+
+LEVELS = ('OK', 'WARN', 'ERROR', 'STALE')
+
+
+def levels_outside_topics(trees) -> list[str]:
+    """A level bound outside topics.py, or spelled as a number: an event tuple's first item, a
+    ``level`` default, a ``level`` compared with a number."""
+    found = []
+    for rel, tree in trees:
+        for n in ast.walk(tree):
+            if isinstance(n, ast.Name) and n.id in LEVELS and isinstance(n.ctx, ast.Store) \
+                    and rel != 'geonn_ros/topics.py':
+                found.append(f'{rel}:{n.lineno} binds {n.id}')
+            elif isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute) and n.func.attr == 'append' \
+                    and isinstance(n.func.value, ast.Attribute) and n.func.value.attr == 'events' and n.args \
+                    and isinstance(n.args[0], ast.Tuple) and isinstance(n.args[0].elts[0], ast.Constant):
+                found.append(f'{rel}:{n.lineno} an event with level {n.args[0].elts[0].value!r}')
+            elif isinstance(n, ast.arguments):
+                named = n.posonlyargs + n.args
+                for arg, default in zip(named[len(named) - len(n.defaults):], n.defaults):
+                    if 'level' in arg.arg and isinstance(default, ast.Constant) and default.value is not None:
+                        found.append(f'{rel}:{default.lineno} default {arg.arg}={default.value!r}')
+            elif isinstance(n, ast.Compare) and isinstance(n.left, ast.Name) and 'level' in n.left.id \
+                    and any(isinstance(c, ast.Constant) and isinstance(c.value, int) for c in n.comparators):
+                found.append(f'{rel}:{n.lineno} {n.left.id} compared with a number')
+    return found
+
+
+def test_the_checkers_find_the_old_duplicates():
+    """The scans below, on the code they were written against (each line once stood in the package)."""
+    def tree(src):
+        return [('geonn_ros/m.py', _with_parents(ast.parse(src)))]
+    for src in ('NS = 1_000_000_000', 't = stamp / 1e9', 'sec, ns = divmod(t, 1_000_000_000)',
+                'def f(tolerance_ns: int = 1_000_000_000): pass'):
+        assert ns_per_s_outside_units(tree(src)) == ['geonn_ros/m.py:1'], src
+    assert ns_per_s_outside_units(tree("R = {'nn.rho1': (0.0, 1e9)}")) == []          # a range bound
+    assert option_names_outside_scenario(tree("CLI_OPTIONS = {'duration': '--duration'}"), ('--duration',)) != []
+    assert option_names_outside_scenario(tree("h = 'use --duration S'"), ('--duration',)) == []
+    for src in ('OK, WARN, ERROR = 0, 1, 2', "self.events.append((1, None, 'x'))",
+                'def _log(self, key, text, level=1): pass', 'ok = level == 0'):
+        assert len(levels_outside_topics(tree(src))) >= 1, src
+    assert levels_outside_topics(tree("self.events.append((WARN, None, 'x'))")) == []
+
+
+def test_nanoseconds_per_second_are_written_down_once():
+    """units.py is the one place that says 1 s = 1e9 ns: no other module writes the number (as 1e9 or
+    1_000_000_000) in arithmetic, a default, a name or a comparison. Only a (lo, hi) range tuple may
+    hold 1e9 as a bound (scenario's parameter ranges)."""
+    from geonn_ros import scenario, units
+    assert units.NS_PER_S == 1_000_000_000 and type(units.NS_PER_S) is int
+    assert units.NS_PER_S_FLOAT == 1e9 and type(units.NS_PER_S_FLOAT) is float
+    assert scenario.NS_PER_S is units.NS_PER_S
+    # why two: beyond 2**53 ns (system-clock stamps) int / int and float(int) / 1e9 can differ in the last bit
+    stamp = 1_765_958_400_123_456_789
+    assert stamp / units.NS_PER_S_FLOAT == float(stamp) / 1e9
+    found = ns_per_s_outside_units(_package_trees())
+    assert not found, 'nanoseconds per second outside geonn_ros/units.py (use NS_PER_S / NS_PER_S_FLOAT): ' + \
+        '; '.join(found)
+
+
+def test_cli_option_names_are_written_down_once():
+    """scenario.OPTION_NAMES names the options that override scenario keys; the parsers of `sim` and `run`
+    take their names from it, and the messages blaming an option use it (no second table)."""
+    from geonn_ros import run
+    from geonn_ros.cli import build_parser
+    from geonn_ros.scenario import OPTION_NAMES
+    assert not hasattr(run, 'CLI_OPTIONS')
+    found = option_names_outside_scenario(_package_trees(), set(OPTION_NAMES.values()))
+    assert not found, 'option names outside scenario.OPTION_NAMES: ' + '; '.join(found)
+    sub = next(a for a in build_parser()._actions if a.dest == 'command').choices
+    for command, keys in (('sim', OPTION_NAMES), ('run', ('duration', 'seed', 'dt'))):
+        options = {s: a.dest for a in sub[command]._actions for s in a.option_strings}
+        assert {OPTION_NAMES[k]: k for k in keys}.items() <= options.items(), command
+
+
+def test_diagnostic_levels_are_written_down_once():
+    """topics.OK/WARN/ERROR/STALE are the levels: no other module binds them, and none spells a level
+    as a number."""
+    assert (topics.OK, topics.WARN, topics.ERROR, topics.STALE) == (0, 1, 2, 3)
+    assert topics.LEVEL_NAMES == {name: getattr(topics, name) for name in LEVELS}
+    from geonn_ros import lockstep, realtime
+    assert (lockstep.OK, lockstep.WARN, lockstep.ERROR) == (realtime.OK, realtime.WARN, topics.ERROR)
+    found = levels_outside_topics(_package_trees())
+    assert not found, 'diagnostic levels outside geonn_ros/topics.py: ' + '; '.join(found)
+
+
+def test_diagnostic_levels_are_the_messages_levels():
+    pytest.importorskip('diagnostic_msgs')
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    import msg_adapters as ma
+    for name in LEVELS:
+        assert getattr(DiagnosticStatus, name) == bytes([getattr(topics, name)]), name
+        assert ma.monitor_to_diagnostic_status('n', 'h', name, '', {}).level == getattr(DiagnosticStatus, name)

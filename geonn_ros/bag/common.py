@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import struct
 
+from ..units import NS_PER_S
+
 PROFILE = 'ros2'
 SCHEMA_ENCODING = 'ros2msg'
 MESSAGE_ENCODING = 'cdr'
@@ -43,6 +45,6 @@ def cdr_leading_stamp_ns(data: bytes | memoryview) -> int | None:
     if len(data) < 12:
         return None
     sec, nanosec = (_STAMP_LE if data[1] & 1 else _STAMP_BE).unpack_from(data, 4)
-    if nanosec >= 1_000_000_000:
+    if nanosec >= NS_PER_S:
         return None
-    return sec * 1_000_000_000 + nanosec
+    return sec * NS_PER_S + nanosec

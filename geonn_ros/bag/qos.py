@@ -7,6 +7,8 @@ from typing import Any
 
 import yaml
 
+from ..units import NS_PER_S
+
 #: RMW_DURATION_INFINITE as (sec, nsec), what Jazzy's rmw reports for an unbounded duration.
 DURATION_INFINITE = (9223372036, 854775807)
 
@@ -36,7 +38,7 @@ class Qos:
 
         def duration(d: Any) -> tuple[int, int]:
             ns = int(d.nanoseconds)
-            return (ns // 1_000_000_000, ns % 1_000_000_000)
+            return (ns // NS_PER_S, ns % NS_PER_S)
 
         return cls(
             history=profile.history.name.lower(),

@@ -36,7 +36,8 @@ from msg_adapters import cdr
 
 from .. import topics
 from ..lockstep import ERROR, STREAMS, AgentCore, AgentSync
-from ..realtime import NS, ControlTiming
+from ..realtime import ControlTiming
+from ..units import NS_PER_S, NS_PER_S_FLOAT
 from .common import (
     LOCKSTEP_QOS,
     ManagedNode,
@@ -87,7 +88,7 @@ class AgentNode(ManagedNode):
         self.starting('loading kernels')
         self._warm_up(sc)                                 # before the graph sees us (the plant waits for it)
         # lockstep: no /clock (a delivery per step saved); the input streams bound each other
-        self.sync = AgentSync(self.realtime, int(round(self.stamp_tolerance * 1e9)),
+        self.sync = AgentSync(self.realtime, int(round(self.stamp_tolerance * NS_PER_S_FLOAT)),
                               clock=time.time_ns if self.realtime else STREAMS)
         name = f'agent_{self.id}'
         self.frame = name
@@ -98,7 +99,7 @@ class AgentNode(ManagedNode):
         self.published = dict.fromkeys((topics.agent_wrench(self.id), topics.agent_monitor(self.id),
                                         topics.DIAGNOSTICS), 0)
         if self.realtime:
-            self.timing = ControlTiming(int(round(self.control_period * NS)))
+            self.timing = ControlTiming(int(round(self.control_period * NS_PER_S)))
             self.epoch = None
             self._latest = None                           # (stamp, own, lead, received [steady ns])
             self._rt_timing = {}
@@ -189,9 +190,10 @@ class AgentNode(ManagedNode):
         stamp, own, lead, received = latest
         now = time.time_ns()                              # the node's clock (system time in real time)
         age = now - stamp
-        if age > self.state_timeout * NS:                 # the plant stopped (or stalled): nothing to control
+        if age > self.state_timeout * NS_PER_S:           # the plant stopped (or stalled): nothing to control
             timing.stale_skipped += 1
-            self._log('stale', f'latest state t={stamp / 1e9:.6f} s is {age / 1e6:.1f} ms old (> state_timeout '
+            self._log('stale', f'latest state t={stamp / NS_PER_S_FLOAT:.6f} s is {age / 1e6:.1f} ms old '
+                      '(> state_timeout '
                       f'{self.state_timeout * 1e3:g} ms): no wrench', warn=True)
             return
         timing.ticks.acted(tick, by_state, received)
@@ -206,7 +208,7 @@ class AgentNode(ManagedNode):
         self.pub_wrench.publish(ma.u_to_wrench_stamped(step.u, header, self.frame, msg=self._wrench))
         self.published[self.pub_wrench.topic_name] += 1
         if step.bad is not None:
-            t = stamp / 1e9
+            t = stamp / NS_PER_S_FLOAT
             self._diagnose(header, ERROR, f'bad input at t={t:.6f} s, zero wrench: {step.bad}', {})
             self._log('bad', f'bad input at t={t:.6f} s (zero wrench): {step.bad}')
         elif self.core.steps % self.monitor_every == 1 or self.monitor_every == 1:
@@ -248,7 +250,7 @@ class AgentNode(ManagedNode):
             self._waiting = (pending, now)
         elif pending is not None and now - self._waiting[1] > self.leader_timeout:
             self.get_logger().warning(
-                f'no leader state for t={pending / 1e9:.6f} s after {now - self._waiting[1]:.1f} s; '
+                f'no leader state for t={pending / NS_PER_S_FLOAT:.6f} s after {now - self._waiting[1]:.1f} s; '
                 'waiting (no wrench published)', throttle_duration_sec=5.0)
         for topic in duplicate_publishers(self, self.input_topics, self.duplicate_publishers):
             self.get_logger().error(f'{topic} has {self.count_publishers(topic)} publishers (expected 1): '

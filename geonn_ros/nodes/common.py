@@ -35,6 +35,7 @@ from ..errors import EXIT_BAD_INPUT, EXIT_OK
 from ..scenario import FLOAT_RANGES as _FLOAT_RANGES  # the ranges ROS enforces: the scenario's own table
 from ..scenario import INT_RANGES as _INT_RANGES
 from ..scenario import ConfigError, packaged_config, read_params_file, scenario_from_params
+from ..units import NS_PER_S_FLOAT
 
 #: reliable, volatile, keep-last. The depth is the publisher's resend buffer: a sample the recorder
 #: missed is resent from it only while it is still there, and at a few hundred steps/s Fast DDS's
@@ -311,7 +312,7 @@ def flush_publishers(node, timeout: float = FLUSH_TIMEOUT) -> bool:
     ok = True
     for pub in list(node.publishers):
         left = deadline - time.monotonic()
-        if left <= 0 or not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+        if left <= 0 or not pub.wait_for_all_acked(Duration(nanoseconds=int(left * NS_PER_S_FLOAT))):
             ok = False
     return ok
 

@@ -21,8 +21,9 @@ import msg_adapters as ma
 from .. import topics
 from ..lockstep import LeaderSchedule
 from ..model import step_rkmk4
-from ..realtime import NS, TickStats, substeps
+from ..realtime import TickStats, substeps
 from ..sim import Leader, step_time
+from ..units import NS_PER_S
 from .common import (
     LOCKSTEP_QOS,
     ManagedNode,
@@ -70,7 +71,7 @@ class LeaderNode(ManagedNode):
         if self.realtime:
             self.epoch = None
             self.t_ns = 0
-            self.ticks = TickStats(int(round(self.period * NS)))
+            self.ticks = TickStats(int(round(self.period * NS_PER_S)))
 
     def configure(self):
         self.pub_pose = self.create_publisher(PoseStamped, topics.LEADER_POSE, LOCKSTEP_QOS)
@@ -107,10 +108,10 @@ class LeaderNode(ManagedNode):
         n, _ = substeps(target - self.t_ns, 1_000_000)
         if n:
             lead = self.leader
-            lead.g, lead.xi = step_rkmk4(lead.model, self.t_ns / NS, (target - self.t_ns) / NS, lead.g, lead.xi,
-                                         lead.u, n)
+            lead.g, lead.xi = step_rkmk4(lead.model, self.t_ns / NS_PER_S, (target - self.t_ns) / NS_PER_S,
+                                         lead.g, lead.xi, lead.u, n)
             self.t_ns = target
-        dxi0 = self.leader.control(self.t_ns / NS)
+        dxi0 = self.leader.control(self.t_ns / NS_PER_S)
         stamp = self.epoch + self.t_ns
         self.pub_pose.publish(ma.matrix_to_pose_stamped(self.leader.g[0], stamp, msg=self._pose))
         self.pub_twist.publish(ma.xi_to_twist_stamped(self.leader.xi[0], stamp, msg=self._twist))

@@ -44,10 +44,11 @@ import msg_adapters as ma
 from .. import topics
 from ..errors import EXIT_FAILURE
 from ..groups.so3 import quat_from_rot
-from ..lockstep import OK, GroundTruth, WrenchBarrier
+from ..lockstep import OK, WARN, GroundTruth, WrenchBarrier
 from ..model import step_rkmk4
-from ..realtime import NS, TIMING_NOT_DEGRADATION, PublishGrid, TickStats, WrenchHold, substeps
+from ..realtime import TIMING_NOT_DEGRADATION, PublishGrid, TickStats, WrenchHold, substeps
 from ..sim import Plant, step_count, step_time
+from ..units import NS_PER_S, NS_PER_S_FLOAT
 from .common import (
     LOCKSTEP_QOS,
     STATUS_QOS,
@@ -102,11 +103,11 @@ class PlantNode(ManagedNode):
         self.n_steps = step_count(sc.duration, sc.dt_ns)
         self.k = 0
         if self.realtime:
-            self.barrier = WrenchHold(self.ids, int(round(self.wrench_timeout * NS)))
-            self.rt_ticks = TickStats(int(round(self.integration_period * NS)))
-            self.grid = PublishGrid(int(round(self.publish_period * NS)))
-            self.max_substep_ns = int(round(self.max_substep * NS))
-            self.end_ns = int(round(sc.duration * NS))
+            self.barrier = WrenchHold(self.ids, int(round(self.wrench_timeout * NS_PER_S)))
+            self.rt_ticks = TickStats(int(round(self.integration_period * NS_PER_S)))
+            self.grid = PublishGrid(int(round(self.publish_period * NS_PER_S)))
+            self.max_substep_ns = int(round(self.max_substep * NS_PER_S))
+            self.end_ns = int(round(sc.duration * NS_PER_S))
             self.t_ns = 0                                 # scenario time of the state [ns]
             self.epoch = None                             # scenario time origin [ns, system clock]
             self.integrated_substeps = 0
@@ -146,7 +147,7 @@ class PlantNode(ManagedNode):
                 self._wait_timer = self.create_timer(0.05, self._wait_for_graph)
         elif self._paused:
             self._paused = False
-            self.get_logger().info(f'active again: resuming at t={self.k * self.dt_ns / 1e9:.6f} s')
+            self.get_logger().info(f'active again: resuming at t={self.k * self.dt_ns / NS_PER_S_FLOAT:.6f} s')
             self._publish_step()
 
     def deactivate(self):
@@ -256,7 +257,7 @@ class PlantNode(ManagedNode):
                 self._advance()
         return cb
 
-    def _log(self, key, text, level=1):
+    def _log(self, key, text, level=WARN):
         """At most once a second per key (:class:`~geonn_ros.nodes.common.Throttle`)."""
         if self._throttle.due(key):
             if level == OK:                               # one call site per severity (rclpy requires it)
@@ -283,7 +284,7 @@ class PlantNode(ManagedNode):
         if self.done_future.done():
             return
         if self.barrier.timed_out(time.monotonic()):
-            self.get_logger().warning(f't={self.k * self.dt_ns / 1e9:.6f} s: no wrench from agents '
+            self.get_logger().warning(f't={self.k * self.dt_ns / NS_PER_S_FLOAT:.6f} s: no wrench from agents '
                                       f'{self.barrier.missing()} within {self.wrench_timeout} s; applying zero '
                                       'and going on', throttle_duration_sec=2.0)
             self._flush_events()
@@ -321,7 +322,7 @@ class PlantNode(ManagedNode):
             p = self.plant
             self._u_held = u.copy() if self.truth is not None else u
             u = p.realism.apply_at(target, u, self._input_delay_ns)   # delayed, saturated (realism)
-            p.g, p.xi = step_rkmk4(p.model, self.t_ns / NS, elapsed / NS, p.g, p.xi, u, n)
+            p.g, p.xi = step_rkmk4(p.model, self.t_ns / NS_PER_S, elapsed / NS_PER_S, p.g, p.xi, u, n)
             self.integrated_substeps += n
             self.t_ns = target
             if self._diverged():
@@ -337,7 +338,7 @@ class PlantNode(ManagedNode):
         if self.truth is not None:
             self.truth.sample(self.t_ns, self.plant.g, self.plant.xi, self._u_held)
         if (self.grid.published - 1) % self.truth_every == 0:
-            self._publish_truth(self.t_ns / NS)
+            self._publish_truth(self.t_ns / NS_PER_S)
         self.k = self.grid.published
 
     def _diverged(self) -> bool:
@@ -346,8 +347,8 @@ class PlantNode(ManagedNode):
         if ok.all():
             return False
         bad = [i for i, good in zip(self.ids, ok) if not good]
-        self.get_logger().error(f't={self.k * self.dt_ns / 1e9:.6f} s: the state of agents {bad} is not finite '
-                                '(the closed loop diverged); stopping the run')
+        self.get_logger().error(f't={self.k * self.dt_ns / NS_PER_S_FLOAT:.6f} s: the state of agents {bad} is not '
+                                'finite (the closed loop diverged); stopping the run')
         self.diverged = bad
         self.exit_code = EXIT_FAILURE
         self._finish_run()
@@ -366,7 +367,7 @@ class PlantNode(ManagedNode):
         if self.realtime:
             return self._rt_summary(wall)
         steps = self.k
-        sim_s = steps * self.dt_ns / 1e9
+        sim_s = steps * self.dt_ns / NS_PER_S_FLOAT
         b = self.barrier
         counts = b.counts()
         missed = b.zero_wrench_steps
@@ -387,10 +388,10 @@ class PlantNode(ManagedNode):
         rates, the wrench hold's counts. ``missed_steps``: ticks applied as zero after a wrench timeout."""
         b = self.barrier
         c = b.counts()
-        sim_s = self.t_ns / NS
+        sim_s = self.t_ns / NS_PER_S
         if self.rt_ticks.ticks:                           # the run's wall time: epoch to the last tick
-            wall = (self.rt_ticks.last - self._steady_at_epoch) / NS
-        span = (self.rt_ticks.last - self.rt_ticks.start) / NS if self.rt_ticks.ticks > 1 else 0.0
+            wall = (self.rt_ticks.last - self._steady_at_epoch) / NS_PER_S
+        span = (self.rt_ticks.last - self.rt_ticks.start) / NS_PER_S if self.rt_ticks.ticks > 1 else 0.0
         n_pub = self.grid.published
         timing = {**self.rt_ticks.summary('tick_'),
                   'integration_rate_hz': round(self.integrated_substeps / span, 3) if span > 0 else None,
