@@ -14,25 +14,40 @@ elif os.environ.get(LEASE_ENV, '').strip() != os.environ['ROS_DOMAIN_ID'].strip(
 
 import pytest  # noqa: E402  (after the environment above, which must be set before anything imports rclpy)
 
-# Markers (registered in pytest.ini): `make test-unit` runs -m "not graph and not slow".
-#: modules whose tests start node processes, child processes of the launcher, or an rclpy context
+# Markers (registered in pytest.ini): `make test-unit` runs -m "not graph and not slow". They are
+# set here and only here (test_suite.py checks that no test module marks itself): a whole module by
+# its file's stem, or one test of an otherwise unit module as ``module::function``.
+#: tests that start node processes, child processes of the launcher, or an rclpy context (a DDS participant)
 GRAPH_MODULES = frozenset({'test_graph', 'test_graph_faults', 'test_recorder', 'test_replay_verify_report',
-                           'test_colcon', 'test_launcher', 'test_run_reliability', 'test_graph_realism'})
-# Every other module is unit: e.g. test_lockstep (the nodes' decisions, no rclpy), test_bag (rclpy
+                           'test_colcon', 'test_launcher', 'test_run_reliability', 'test_graph_realism',
+                           'test_hosts', 'test_realtime'})
+GRAPH_TESTS = frozenset({'test_cli::test_node_subcommands_reject_bad_parameters',
+                         'test_recording_checks::test_replay_interrupted_exits_130_with_one_line',
+                         'test_stress_configs::test_stress_file_is_a_ros_params_file'})
+# Every other test is unit: e.g. test_lockstep (the nodes' decisions, no rclpy), test_bag (rclpy
 # serialization only, no context), test_one_source, test_layering.
-#: modules of paper-length closed-loop runs (minutes on 2 cores)
+#: paper-length closed-loop runs (minutes on 2 cores)
 SLOW_MODULES = frozenset({'test_acceptance', 'test_kernels'})
+SLOW_TESTS = frozenset({'test_adaptive::test_adaptive_holds_the_bounds_where_robust_needs_b_max',
+                        'test_robust::test_robust_meets_the_issue_12_bounds',
+                        'test_robust::test_robust_rms_at_a_quarter_ms_within_twice_the_1_ms_rms',
+                        'test_robust::test_the_paper_law_misses_the_same_bounds'})
+
+
+def marked(module: str, function: str, modules: frozenset, tests: frozenset) -> bool:
+    return module in modules or f'{module}::{function}' in tests
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        module = item.path.stem
-        if module in GRAPH_MODULES:
+        module, function = item.path.stem, getattr(item, 'originalname', item.name)
+        graph = marked(module, function, GRAPH_MODULES, GRAPH_TESTS)
+        if graph:
             item.add_marker(pytest.mark.graph)
-        if module in SLOW_MODULES:
-            item.add_marker(pytest.mark.slow)
-        if item.get_closest_marker('graph') is None:
+        else:
             item.add_marker(pytest.mark.unit)
+        if marked(module, function, SLOW_MODULES, SLOW_TESTS):
+            item.add_marker(pytest.mark.slow)
 
 
 @pytest.fixture

@@ -93,3 +93,27 @@ def header_stamp(m) -> int:
     """Header stamp [ns] of a recorded message with a std_msgs/Header first (CDR, little endian)."""
     sec, nanosec = int.from_bytes(m.data[4:8], 'little', signed=True), int.from_bytes(m.data[8:12], 'little')
     return sec * 1_000_000_000 + nanosec
+
+
+def wait_for_messages(path, n: int, timeout: float, alive=lambda: True) -> int:
+    """Poll a growing MCAP file (its writer still open) until it holds at least ``n`` messages up to
+    its last flush; returns the count. AssertionError after ``timeout`` [s] or once ``alive()`` is false."""
+    import time
+    import warnings
+    from pathlib import Path
+
+    from geonn_ros.bag import BagError, BagReader
+    path, deadline = Path(path), time.monotonic() + timeout
+    while True:
+        got = 0
+        if path.exists():
+            with warnings.catch_warnings():
+                warnings.simplefilter('ignore')              # BagTruncatedWarning: no footer yet
+                try:
+                    got = sum(1 for _ in BagReader(path).messages())
+                except BagError:                             # not even the header flushed yet
+                    got = 0
+        if got >= n:
+            return got
+        assert alive() and time.monotonic() < deadline, f'{path}: {got} of {n} messages after {timeout} s'
+        time.sleep(0.02)

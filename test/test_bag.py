@@ -11,7 +11,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 import warnings
 from pathlib import Path
 
@@ -19,6 +18,7 @@ import pytest
 import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from support import wait_for_messages
 
 from geonn_ros.bag import (
     BagError,
@@ -466,7 +466,7 @@ def test_sigkilled_writer_process(tmp_path):
     proc = subprocess.Popen([sys.executable, '-c', script], stdout=subprocess.PIPE, env=env)
     try:
         assert proc.stdout.readline().strip() == b'ready'
-        time.sleep(0.3)
+        wait_for_messages(path, 2000, 60, alive=lambda: proc.poll() is None)   # flushed past message 2000
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)

@@ -150,7 +150,6 @@ def test_nan_in_config_parameter(tmp_path):
     assert r.returncode == 2 and 'nn.rho1' in r.stderr and 'finite' in r.stderr
 
 
-@pytest.mark.graph                                        # each starts a node (rclpy, DDS)
 @pytest.mark.parametrize('node,args,needle', [
     ('agent', ['-p', 'id:=9'], '`id` = 9'),
     ('plant', ['-p', 'nn.rho1:=-1.0'], 'nn.rho1'),

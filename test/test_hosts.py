@@ -32,8 +32,6 @@ from graph_support import IDS, METRICS, ROOT, expected_subscriptions, write_conf
 from geonn_ros.ros import netns
 from geonn_ros.ros.netns import Hosts
 
-pytestmark = pytest.mark.graph
-
 _REASON = netns.unavailable()
 needs_hosts = pytest.mark.skipif(_REASON is not None, reason=_REASON or '')
 CLI = [sys.executable, '-m', 'geonn_ros.cli']

@@ -25,8 +25,6 @@ import pytest
 from geonn_ros import topics
 from geonn_ros.recording import open_recording
 
-pytestmark = pytest.mark.graph
-
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'realtime.yaml'
 DURATION = 8.0

@@ -177,13 +177,12 @@ def test_recorder_standalone_fields_and_discovery(tmp_path):
             rogue = ma.matrix_to_pose_stamped(np.eye(4), 1_000_000_000 * 1_000_000_000 + 1_049_000_000)
             rogue.header.frame_id = 'rogue'
             pubs['/agent_1/pose'].publish(rogue)
-            for p in pubs.values():
-                p.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
+            for t, p in pubs.items():                   # in the recorder's queues (it drains them at exit)
+                assert p.wait_for_all_acked(rclpy.duration.Duration(seconds=30)), t
             node.destroy_node()
         finally:
             ctx.try_shutdown()
-        time.sleep(0.3)
-        codes = group.stop()
+        codes = group.stop()                  # every sample acknowledged: the recorder drains its queues at exit
     assert codes['recorder'] == 0
     reader = BagReader(bag)
     clock = {s for s, _ in sent['/clock']}

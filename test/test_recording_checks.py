@@ -13,7 +13,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 from support import copy_recording, header_stamp, write_recording
@@ -201,16 +200,15 @@ def test_control_characters_in_a_bag_path_stay_on_one_line(tmp_path, command):
 
 # ------------------------------------------------------------------------------------- replay: interrupted
 
-@pytest.mark.graph                                     # publishes (DDS on this host, the session's domain)
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
 def test_replay_interrupted_exits_130_with_one_line(bags, probe, sig):
     """replay exited 0 when interrupted; now 130 as run, and one line saying how much it published."""
     proc = subprocess.Popen(CLI + ['replay', str(bags['full']), '--loop'], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=ros_env(), start_new_session=True)
     try:
-        probe.spin_until(lambda: (probe.topics_of('replay') or (set(), set()))[1] >= {'/agent_1/pose'}, 60,
-                         'replay publishing')
-        time.sleep(0.5)
+        from geometry_msgs.msg import PoseStamped
+        poses = probe.collect(PoseStamped, '/agent_1/pose')
+        probe.spin_until(lambda: poses, 60, 'a pose from replay')          # it is publishing
         proc.send_signal(sig)
         out, err = proc.communicate(timeout=30)
     finally:

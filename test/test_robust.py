@@ -188,7 +188,6 @@ def _within_bounds(agents, u_oracle):
                and a['pos_err_rms_settled'] <= 0.01 and a['u_max'] <= 3 * u_oracle for a in agents)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize('case,dt', [('paper', 0.00025), ('paper', 0.005), ('heavy', 0.005), ('heavy', 0.01),
                                      ('slots_yaw', 0.001), ('faults_wide', 0.002)])
 @pytest.mark.parametrize('seed', [0, 1])
@@ -197,13 +196,11 @@ def test_robust_meets_the_issue_12_bounds(paper, case, dt, seed):
     assert _within_bounds(agents, oracle_u_max(paper, case, seed)), agents
 
 
-@pytest.mark.slow
 def test_robust_rms_at_a_quarter_ms_within_twice_the_1_ms_rms(paper):
     rms = {dt: max(a['pos_err_rms_settled'] for a in _run(paper, 'paper', dt, 0, 'robust')) for dt in (0.00025, 0.001)}
     assert rms[0.00025] <= 2 * rms[0.001], rms
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize('dt', [0.00025, 0.005])
 def test_the_paper_law_misses_the_same_bounds(paper, dt):
     """The test above can fail: the paper's law, same cases, misses them (dt -> 0 limit, 5 ms divergence)."""

@@ -275,10 +275,12 @@ def test_a_stopped_leader_degrades_the_run(runs, tmp_path):
     kids = run.wait_nodes(5)
     logs = run.wait_stepping()
     leader = next(p for p, c in kids.items() if 'geonn_ros.nodes.leader' in c)
-    time.sleep(0.3)                                           # past step 0 (it may wait first_wrench_timeout)
     os.kill(leader, signal.SIGSTOP)
-    try:
-        time.sleep(3.0)                                       # > the plant's wrench_timeout (2 s)
+    try:                                                      # until the plant timed out on a wrench (2 s;
+        deadline = time.monotonic() + 60                      # first_wrench_timeout, 10 s, if at step 0)
+        while 'no wrench from agents' not in _read(logs / 'plant.err'):
+            assert run.popen.poll() is None and time.monotonic() < deadline, run.stderr()
+            time.sleep(0.05)
     finally:
         os.kill(leader, signal.SIGCONT)
     assert run.wait() == 3, run.stderr()
