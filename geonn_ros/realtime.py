@@ -11,8 +11,9 @@ Real time: nothing waits for anything. Every node runs on its own wall-clock tim
   leader state (the bounds of :class:`geonn_ros.lockstep.AgentSync`, realtime=True);
 - the leader integrates its known model to the wall time on its own timer (``period``).
 
-Times: every node shares the scenario time origin ``epoch`` [ns, system clock] (the run writes it
-into the start file; a node started by hand takes its own start). Stamps are system time
+Times: every node shares the scenario time origin ``epoch`` [ns, system clock]: the plant publishes
+it once on ``/plant/epoch`` (transient local) when it starts, and leader and agents started with
+``epoch_from_plant:=true`` take it from there (a node started by hand takes its own start). Stamps are system time
 (``epoch + t``), so an agent's clock bounds them (AgentSync's *ahead*), and the age of a state is
 the agent's clock minus its stamp.
 

@@ -13,11 +13,18 @@ the `geonn-ros sim` schema, computed by the same code inside each agent. In orde
    another run holds it). Either way the domain must have no node that is not this run's: checked
    before the first node starts and again, by name, once the graph is up and before the plant takes
    step 0 (a domain with foreign nodes is refused; an automatic one is skipped for the next).
-3. Run. SIGTERM (and SIGHUP) stop the run like SIGINT: the nodes in order, the recorder last, so the
+3. Bring up. Every node is a managed (lifecycle) node started with ``autostart:=false``; once all
+   are discovered, the run's own node (``ros.graph_watch``) drives them over their
+   ``/<node>/change_state`` services: configure all; with ``--record``, activate the recorder once
+   its ``/recorder/status`` shows every publisher matched; activate leader and agents; the plant
+   last. No file coordinates the nodes (in real time the plant publishes t = 0 on
+   ``/plant/epoch``); a node that dies or stops making progress while starting fails the run at
+   once, named (``bringup.StartupWatch``).
+4. Run. SIGTERM (and SIGHUP) stop the run like SIGINT: the nodes in order, the recorder last, so the
    recording is finalized; exit status 130. Every node gets SIGTERM from the kernel if this process
    dies, even by SIGKILL (launcher), so no node outlives its run. Progress (sim time, real-time
    factor) goes to stderr.
-4. Judge. A lockstep run with any zero (timed-out) wrench, bad-input step, rejected wrench, lost
+5. Judge. A lockstep run with any zero (timed-out) wrench, bad-input step, rejected wrench, lost
    agent or duplicate publisher on the graph's topics is *degraded*: its metrics are not those of
    `geonn-ros sim`. It says so on stderr with the counts, keeps its logs and exits with 3.
 
@@ -53,8 +60,6 @@ NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.ag
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
 AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped before giving up
 PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
-#: not degraded in --realtime: timing, not faults (a wrench overtaken by a newer one, a late control
-#: tick, a half-received state overtaken by a newer one)
 
 
 class RunRefused(Exception):

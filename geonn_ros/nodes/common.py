@@ -331,7 +331,7 @@ def declare_sched_priority(node, realtime: bool) -> int:
 
 
 def run_node(node_factory, args=None, prog='node'):
-    """The STYLE.md main(): init, build, spin until done or signalled, clean up.
+    """Every node's main(): init, build, spin until done or signalled, flush, clean up.
 
     ``node_factory(executor) -> node``; the node may expose ``done_future`` (spin stops when it
     completes) and ``finish()`` (called on every exit path). Bad parameters: one line, exit 2.
