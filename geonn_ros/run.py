@@ -13,11 +13,18 @@ the `geonn-ros sim` schema, computed by the same code inside each agent. In orde
    another run holds it). Either way the domain must have no node that is not this run's: checked
    before the first node starts and again, by name, once the graph is up and before the plant takes
    step 0 (a domain with foreign nodes is refused; an automatic one is skipped for the next).
-3. Run. SIGTERM (and SIGHUP) stop the run like SIGINT: the nodes in order, the recorder last, so the
+3. Bring up. Every node is a managed (lifecycle) node started with ``autostart:=false``; once all
+   are discovered, the run's own node (``ros.graph_watch``) drives them over their
+   ``/<node>/change_state`` services: configure all; with ``--record``, activate the recorder once
+   its ``/recorder/status`` shows every publisher matched; activate leader and agents; the plant
+   last. No file coordinates the nodes (in real time the plant publishes t = 0 on
+   ``/plant/epoch``); a node that dies or stops making progress while starting fails the run at
+   once, named (``bringup.StartupWatch``).
+4. Run. SIGTERM (and SIGHUP) stop the run like SIGINT: the nodes in order, the recorder last, so the
    recording is finalized; exit status 130. Every node gets SIGTERM from the kernel if this process
    dies, even by SIGKILL (launcher), so no node outlives its run. Progress (sim time, real-time
    factor) goes to stderr.
-4. Judge. A lockstep run with any zero (timed-out) wrench, bad-input step, rejected wrench, lost
+5. Judge. A lockstep run with any zero (timed-out) wrench, bad-input step, rejected wrench, lost
    agent or duplicate publisher on the graph's topics is *degraded*: its metrics are not those of
    `geonn-ros sim`. It says so on stderr with the counts, keeps its logs and exits with 3.
 
@@ -53,9 +60,6 @@ NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.ag
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
 AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped before giving up
 PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
-CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt', 'agents': '--agents'}
-#: not degraded in --realtime: timing, not faults (a wrench overtaken by a newer one, a late control
-#: tick, a half-received state overtaken by a newer one)
 
 
 class RunRefused(Exception):
@@ -251,11 +255,12 @@ def _requested_domain(domain_id) -> int | None:
 
 def _refusal_for(exc, overrides: dict) -> RunRefused:
     """A parameter the nodes would reject, named by the option it came from."""
+    from .scenario import OPTION_NAMES
     msg = str(exc)
     detail = msg.split(': ', 1)[1] if msg.startswith('_geonn_run_') else msg
     for key, value in overrides.items():
         if f'`{key}`' in msg:
-            name = CLI_OPTIONS.get(key, f'parameter `{key}`')
+            name = OPTION_NAMES.get(key, f'parameter `{key}`')
             shown = f'{value:g}' if isinstance(value, float) else value
             rng = re.search(r'\(allowed range (\[[^]]*\])\)', msg)
             if rng:
@@ -664,15 +669,17 @@ other run holds it. Either way a domain with nodes that are not this run's is re
 
 def add_arguments(sub):
     import argparse
+
+    from .scenario import OPTION_NAMES
     p = sub.add_parser('run', help='the node suite, every node its own process (lockstep on /clock)',
                        epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--config', required=True, help='scenario YAML (ROS params format)')
     p.add_argument('--controller', default='nn', choices=['nn', 'pd'])
-    p.add_argument('--duration', type=float, help='simulated time [s] (default: the config)')
-    p.add_argument('--seed', type=int, help='seed (default: the config)')
-    p.add_argument('--dt', type=float, help='control period [s] (default: the config)')
-    p.add_argument('--agents', type=int, help='team size: the first N agents of the config, or a generated ring of '
-                   'N if N is larger (as `geonn-ros sim --agents N`)')
+    p.add_argument(OPTION_NAMES['duration'], type=float, help='simulated time [s] (default: the config)')
+    p.add_argument(OPTION_NAMES['seed'], type=int, help='seed (default: the config)')
+    p.add_argument(OPTION_NAMES['dt'], type=float, help='control period [s] (default: the config)')
+    p.add_argument(OPTION_NAMES['agents'], type=int, help='team size: the first N agents of the config, or a '
+                   'generated ring of N if N is larger (as `geonn-ros sim --agents N`)')
     p.add_argument('--record', metavar='FILE.mcap', help='record every topic to this MCAP file (not an existing '
                    'file unless --overwrite)')
     p.add_argument('--overwrite', action='store_true', help='let --record replace an existing file')

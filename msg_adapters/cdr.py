@@ -14,6 +14,8 @@ import struct
 
 import numpy as np
 
+from geonn_ros.units import NS_PER_S
+
 from . import (
     _INT32_MAX,
     _INT32_MIN,
@@ -26,8 +28,6 @@ from . import (
     quat_from_rot,
 )
 
-_NS_PER_S = 1_000_000_000
-
 
 def _header(data: bytes, what: str):
     """(byte order '<' or '>', stamp [ns], offset of the first 8-aligned field after the header)."""
@@ -35,11 +35,11 @@ def _header(data: bytes, what: str):
         raise AdapterError(f'{what}: not a CDR-encoded message ({len(data)} bytes)')
     bo = '<' if data[1] == 1 else '>'
     sec, nsec, n = struct.unpack_from(bo + 'iII', data, 4)
-    if nsec >= _NS_PER_S:
+    if nsec >= NS_PER_S:
         raise AdapterError(f'{what}.header.stamp.nanosec = {nsec} is out of range')
     rel = 12 + n                                           # end of frame_id, relative to byte 4
     rel = (rel + 7) & ~7
-    return bo, sec * _NS_PER_S + nsec, 4 + rel
+    return bo, sec * NS_PER_S + nsec, 4 + rel
 
 
 def _doubles(data: bytes, bo: str, off: int, count: int, what: str):
@@ -97,9 +97,9 @@ def clock_cdr(data: bytes) -> int:
     if len(data) < 12 or data[0] != 0 or data[1] not in (0, 1):
         raise AdapterError(f'Clock: not a CDR-encoded message ({len(data)} bytes)')
     sec, nsec = struct.unpack_from('<iI' if data[1] == 1 else '>iI', data, 4)
-    if nsec >= _NS_PER_S:
+    if nsec >= NS_PER_S:
         raise AdapterError(f'Time.nanosec out of range [0, 1e9): {nsec}')
-    return sec * _NS_PER_S + nsec
+    return sec * NS_PER_S + nsec
 
 
 def stamp_cdr(data: bytes) -> int:
@@ -129,7 +129,7 @@ def _header_struct(frame_id: str):
 def _stamp_parts(stamp_ns) -> tuple[int, int]:
     if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, (int, np.integer)):
         ns_to_stamp(stamp_ns)                             # raises the message-object path's AdapterError
-    sec, nanosec = divmod(int(stamp_ns), _NS_PER_S)
+    sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
     if not _INT32_MIN <= sec <= _INT32_MAX:
         raise AdapterError(f'time stamp {stamp_ns} ns does not fit builtin_interfaces/Time (int32 sec)')
     return sec, nanosec

@@ -35,6 +35,7 @@ from ..errors import EXIT_BAD_INPUT, EXIT_OK
 from ..scenario import FLOAT_RANGES as _FLOAT_RANGES  # the ranges ROS enforces: the scenario's own table
 from ..scenario import INT_RANGES as _INT_RANGES
 from ..scenario import ConfigError, packaged_config, read_params_file, scenario_from_params
+from ..units import NS_PER_S_FLOAT
 
 #: reliable, volatile, keep-last. The depth is the publisher's resend buffer: a sample the recorder
 #: missed is resent from it only while it is still there, and at a few hundred steps/s Fast DDS's
@@ -320,7 +321,7 @@ def flush_publishers(node, timeout: float = FLUSH_TIMEOUT) -> bool:
     ok = True
     for pub in list(node.publishers):
         left = deadline - time.monotonic()
-        if left <= 0 or not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+        if left <= 0 or not pub.wait_for_all_acked(Duration(nanoseconds=int(left * NS_PER_S_FLOAT))):
             ok = False
     return ok
 
@@ -339,7 +340,7 @@ def declare_sched_priority(node, realtime: bool) -> int:
 
 
 def run_node(node_factory, args=None, prog='node'):
-    """The STYLE.md main(): init, build, spin until done or signalled, clean up.
+    """Every node's main(): init, build, spin until done or signalled, flush, clean up.
 
     ``node_factory(executor) -> node``; the node may expose ``done_future`` (spin stops when it
     completes) and ``finish()`` (called on every exit path). Bad parameters: one line, exit 2.

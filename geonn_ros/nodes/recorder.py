@@ -51,6 +51,7 @@ from .. import topics as topic_names
 from ..bag import BagError, BagWriter, Qos, cdr_leading_stamp_ns, message_class, normalize_type_name
 from ..errors import EXIT_FAILURE, EXIT_OK
 from ..scenario import read_params_file
+from ..units import NS_PER_S
 from .common import STATUS_QOS, ManagedNode, NodeConfigError, declare, declare_scenario, default_config_path, run_node
 
 CLOCK_TYPE = topic_names.CLOCK_TYPE
@@ -73,7 +74,7 @@ def known_topics(agent_ids) -> dict[str, str]:
 
 
 #: [ns] the most a /clock value may move the log time forward at once (lockstep steps by dt <= 0.1 s)
-CLOCK_MAX_JUMP_NS = 1_000_000_000
+CLOCK_MAX_JUMP_NS = NS_PER_S
 
 class _StopRequest:
     """What run_node polls as ``done_future``: set by SIGINT/SIGTERM, never raises in a callback."""
@@ -246,8 +247,8 @@ class RecorderNode(ManagedNode):
                         self.clock_rejected += 1
                         if self.clock_rejected == 1 or self.clock_rejected % 1000 == 0:
                             self.get_logger().warning(
-                                f'/clock {stamp / 1e9:.6f} s is not within [{self.latest_clock / 1e9:.6f}, '
-                                f'+{CLOCK_MAX_JUMP_NS / 1e9:g} s] of the timeline: recorded as data, not taken as '
+                                f'/clock {stamp / NS_PER_S:.6f} s is not within [{self.latest_clock / NS_PER_S:.6f}, '
+                                f'+{CLOCK_MAX_JUMP_NS / NS_PER_S:g} s] of the timeline: recorded as data, not taken as '
                                 f'the log time ({self.clock_rejected} so far; a second /clock publisher?)')
                 write(topic, data, self.latest_clock, time_ns())
                 counts[topic] += 1
