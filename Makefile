@@ -37,7 +37,7 @@ run: $(STAMP)
 test: $(STAMP)
 	$(VPY) -m pytest -q test
 
-# The fast subset (about a minute): no node processes, no DDS, no paper-length runs (markers: pytest.ini).
+# The fast subset (about 4 min of CPU; 7.5 min on 2 shared cores): no node processes, no DDS, no paper-length runs (markers: pytest.ini).
 test-unit: $(STAMP)
 	$(VPY) -m pytest -q -m "not graph and not slow" test
 
