@@ -15,7 +15,7 @@ setup(
         ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
         ('share/' + PACKAGE + '/config/stress', glob('config/stress/*.yaml')),   # `extends: ../paper.yaml`
     ],
-    package_data={PACKAGE: ['data/*.yaml']},
+    package_data={PACKAGE: ['data/*.yaml', 'data/share/tf2_msgs/msg/*']},   # TFMessage: no tf2_msgs wheel
     python_requires='>=3.10',
     install_requires=[
         'numpy>=1.24',
@@ -33,6 +33,7 @@ setup(
             'ros-jazzy-rosgraph-msgs',
             'ros-jazzy-diagnostic-msgs',
             'ros-jazzy-std-msgs',
+            'ros-jazzy-visualization-msgs',   # the viz node's MarkerArray
             'ros-jazzy-domain-coordinator',   # free ROS_DOMAIN_IDs, as the ROS 2 test tools take them
         ],
         'plot': ['matplotlib>=3.7'],
@@ -59,6 +60,7 @@ setup(
             'agent = geonn_ros.nodes.agent:main',
             'plant = geonn_ros.nodes.plant:main',
             'recorder = geonn_ros.nodes.recorder:main',
+            'viz = geonn_ros.nodes.viz:main',
         ],
     },
 )

@@ -47,7 +47,7 @@ from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_
 from .summary import METRIC_KEYS
 
 NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.agent',
-                'plant': 'geonn_ros.nodes.plant', 'recorder': 'geonn_ros.nodes.recorder'}
+                'plant': 'geonn_ros.nodes.plant', 'recorder': 'geonn_ros.nodes.recorder', 'viz': 'geonn_ros.nodes.viz'}
 
 
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
@@ -99,9 +99,10 @@ def yaml_string(text: str) -> str:
     return "'" + text.replace("'", "''") + "'"
 
 
-def start_recorder(group, record: str, common: dict, run_info: dict) -> None:
+def start_recorder(group, record: str, common: dict, run_info: dict, viz: bool = True) -> None:
     """Start the recorder as a managed node that waits to be configured (autostart false)."""
     group.start('recorder', node_argv('recorder', {**common, 'output': str(Path(record).resolve()),
+                                                   'viz_topics': bool(viz),
                                                    'controller': run_info['controller'],
                                                    'realtime': bool(run_info['realtime']),
                                                    'run_info': yaml_string(json.dumps(run_info)),
@@ -120,10 +121,13 @@ def start_agents(group, common, controller, realtime, ids, tmp: Path, control_pe
                                             remap_name=topic_names.agent_node(i)))
 
 
-def graph_topics(ids, realtime: bool = False) -> dict[str, int]:
+def graph_topics(ids, realtime: bool = False, viz: bool = False) -> dict[str, int]:
     """Topic -> publishers the recorder must have matched before the plant takes step 0 (no /clock in
-    real time; /plant/epoch instead)."""
+    real time; /plant/epoch instead; with ``viz`` the viz node's markers and error rows)."""
     topics = {topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in topic_names.LEADER_TOPICS}}
+    if viz:
+        topics[topic_names.VIZ_MARKERS] = 1
+        topics.update({topic_names.viz_errors(i): 1 for i in ids})
     if not realtime:
         topics[topic_names.CLOCK] = 1
     else:
@@ -376,7 +380,8 @@ def describe_degradation(degraded: dict) -> str:
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None,
-              rt_priority: int = 0, hosts: bool = False, startup_timeout: float | None = None) -> dict:
+              rt_priority: int = 0, hosts: bool = False, startup_timeout: float | None = None,
+              viz: bool = True) -> dict:
     """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
     (docs/DESIGN.md section 8 + extras). ``hosts``: every node on a host of its own (network
     namespaces, docs/DESIGN.md section 7.10; RunRefused where they cannot be made).
@@ -384,7 +389,8 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     Raises RunRefused (bad input, a shared domain: nothing run), RunFailed (could not finish) or
     RunInterrupted (SIGINT...). ``progress(state)`` is called about ten times a second with
     ``{'wall_s', 'sim_t' (None before the first step), 'duration', 'realtime_factor'}``.
-    ``domain_id`` (default: the caller's ROS_DOMAIN_ID, else a free one).
+    ``domain_id`` (default: the caller's ROS_DOMAIN_ID, else a free one). ``viz``: start the viz node
+    (markers and error rows for viewers, docs/DESIGN.md section 7.11; read-only for the run).
     """
     overrides = dict(overrides or {})
     t0 = time.monotonic()
@@ -407,7 +413,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
             lease, watch = open_domain(requested, common, overrides, tried, on_hosts)
             try:
                 return _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout,
-                                      overrides, progress, keep_logs, lease, watch, t0, on_hosts, stall_s)
+                                      overrides, progress, keep_logs, lease, watch, t0, on_hosts, stall_s, viz)
             except _LateForeign as exc:
                 if requested is not None or len(tried) + 1 >= AUTO_DOMAIN_TRIES:
                     raise RunRefused(str(exc)) from None
@@ -432,13 +438,13 @@ class _LateForeign(Exception):
 
 
 def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout, overrides, progress,
-                   keep_logs, lease, watch, t0, hosts=None, stall_s: float = STALL_S) -> dict:
+                   keep_logs, lease, watch, t0, hosts=None, stall_s: float = STALL_S, viz: bool = True) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix='geonn_run_'))
     logs = log_dir or tmp / 'logs'
     keep = bool(keep_logs)
     try:
         summary = _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides,
-                       progress, lease, watch, t0, hosts, stall_s)
+                       progress, lease, watch, t0, hosts, stall_s, viz)
         keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'])
         summary['logs'] = str(logs) if keep or log_dir else None
         return summary
@@ -457,7 +463,7 @@ def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir,
 
 
 def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides, progress, lease, watch,
-         t0, hosts=None, stall_s: float = STALL_S) -> dict:
+         t0, hosts=None, stall_s: float = STALL_S, viz: bool = True) -> dict:
     ids = scenario.agent_ids
     logs.mkdir(parents=True, exist_ok=True)
     for stale in [logs / 'plant.json', logs / 'leader.json', *(logs / f'agent_{i}.json' for i in ids)]:
@@ -465,8 +471,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
     env = {**ros_env(lease.domain_id), LEASE_ENV: str(lease.domain_id)}
     env.setdefault('PYTHONUNBUFFERED', '1')
     expected_nodes = Counter(['/leader', '/plant', *('/' + topic_names.agent_node(i) for i in ids)]
-                             + (['/recorder'] if record_path else []))
-    expected_pubs = graph_topics(ids, realtime)
+                             + (['/recorder'] if record_path else []) + (['/viz'] if viz else []))
+    expected_pubs = graph_topics(ids, realtime, viz)
     failed: list[str] = []
     duplicates: dict[str, int] = {}
     state = {'wall_s': 0.0, 'sim_t': None, 'duration': scenario.duration, 'realtime_factor': None}
@@ -491,7 +497,7 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             if record_path is not None:
                 start_recorder(rec_group, str(record_path), common,
                                {'controller': controller, 'realtime': realtime, 'agent_ids': list(ids),
-                                'overrides': overrides, 'ros_domain_id': lease.domain_id})
+                                'overrides': overrides, 'ros_domain_id': lease.domain_id, 'viz': viz}, viz)
             leader_params = {**common, 'summary_out': str(logs / 'leader.json'), 'autostart': False}
             if record_path is not None:                    # the recorder reads every topic too
                 plant_params['extra_readers'] = leader_params['extra_readers'] = 1
@@ -499,6 +505,11 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                 leader_params.update(realtime=True, epoch_from_plant=True, period=float(scenario.dt))
             group.start('leader', node_argv('leader', leader_params))
             start_agents(group, common, controller, realtime, ids, logs, scenario.dt, autostart=False)
+            if viz:                                        # markers for viewers: reads, never waited for
+                viz_params = {**common, 'autostart': False, 'realtime': realtime}
+                if realtime:
+                    viz_params['epoch_from_plant'] = True
+                group.start('viz', node_argv('viz', viz_params))
             group.start('plant', node_argv('plant', plant_params))
             # Every node of the run discovered by name, and none that is not ours, before step 0.
             # A node that is alive and still starting is waited for (bringup.StartupWatch); one
@@ -524,7 +535,7 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             names = [n.lstrip('/') for n in expected_nodes]
             bring_up(watch, names, 'configure', logs, startup)
             if record_path is not None:
-                wait_recorder_matched(watch, (rec_group, group), graph_topics(ids, realtime))
+                wait_recorder_matched(watch, (rec_group, group), graph_topics(ids, realtime, viz))
                 bring_up(watch, ['recorder'], 'activate', logs, startup)
             bring_up(watch, [n for n in names if n not in ('plant', 'recorder')], 'activate', logs, startup)
             watch.follow_sim_time(topic_names.plant_truth(ids[0]))
@@ -658,6 +669,8 @@ def add_arguments(sub):
     p.add_argument('--startup-timeout', type=float, metavar='S', help='fail the run when a starting node makes no '
                    f'progress (no new line in its log) for S wall seconds (default {STALL_S:g})')
     p.add_argument('--quiet', action='store_true', help='no progress on stderr')
+    p.add_argument('--no-viz', action='store_true', help='do not start the viz node (no /viz/markers, no '
+                   '/viz/agent_<i>/errors; the recorder still derives /tf)')
     p.add_argument('--hosts', action='store_true', help='every node on a host of its own: Linux network namespaces '
                    'joined by a bridge, DDS across them (needs root; docs/DESIGN.md section 7.10)')
     p.add_argument('--rt-priority', type=int, default=0, metavar='N',
@@ -751,7 +764,7 @@ def cmd_run(args):
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
                                 args.timeout, overrides, progress, overwrite=args.overwrite,
                                 rt_priority=args.rt_priority, hosts=args.hosts,
-                                startup_timeout=args.startup_timeout)
+                                startup_timeout=args.startup_timeout, viz=not args.no_viz)
         except RunRefused as exc:
             progress.end()
             print(f'geonn-ros run: error: {exc}', file=sys.stderr)

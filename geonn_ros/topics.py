@@ -103,3 +103,39 @@ def layout_width(layout) -> int:
 
 MONITOR = layout_slices(MONITOR_LAYOUT)   # e.g. row[MONITOR['xi_star']]
 TRUTH = layout_slices(TRUTH_LAYOUT)       # e.g. row[TRUTH['disturbance']]
+
+
+# --- visualization (docs/DESIGN.md section 7.11) ---------------------------------------------------
+#: visualization_msgs/MarkerArray, published by the `viz` node at a decimated rate of sim time: every
+#: body, its slot, the leader, trails, the wrench as arrows, labels (all in the `world` frame)
+VIZ_MARKERS = '/viz/markers'
+#: tf2_msgs/TFMessage: written into the recording by the recorder itself, derived from the recorded
+#: poses (no tf2_msgs wheel on PyPI, so nothing publishes it on DDS)
+TF = '/tf'
+TF_TYPE = 'tf2_msgs/msg/TFMessage'
+MARKER_ARRAY_TYPE = 'visualization_msgs/msg/MarkerArray'
+#: the fixed frame (REP-103: x forward, y left, z up; the scenario's gravity points along -z)
+WORLD_FRAME = 'world'
+LEADER_FRAME = 'leader/base_link'
+
+
+def agent_frame(i: int) -> str:
+    """The body frame of agent ``i`` (its pose on /agent_<i>/pose, its twist and wrench)."""
+    return f'agent_{int(i)}/base_link'
+
+
+def slot_frame(i: int) -> str:
+    """Agent ``i``'s desired pose in the formation, a child of :data:`LEADER_FRAME` (the offset)."""
+    return f'agent_{int(i)}/slot'
+
+
+def viz_errors(i: int) -> str:
+    """std_msgs/Float64MultiArray in :data:`VIZ_ERRORS_LAYOUT` (published by the `viz` node)."""
+    return f'/viz/agent_{int(i)}/errors'
+
+
+#: the viz node's per-agent row, on the true state (the plant's truth) at the viz rate:
+#: |p~| [m], rotation angle of R~ [rad], |u|, |force| [N], |torque| [N m], the smallest actuator
+#: efficiency (1: no fault), and 1.0 while a fault is active (an efficiency below 1)
+VIZ_ERRORS_LAYOUT = ('t', 'pos_err', 'rot_err', 'u_norm', 'force_norm', 'torque_norm', 'efficiency_min', 'fault')
+VIZ_ERRORS = layout_slices(VIZ_ERRORS_LAYOUT)

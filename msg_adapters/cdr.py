@@ -85,3 +85,26 @@ def wrench_stamped_cdr(data: bytes) -> tuple[int, np.ndarray]:
 def stamp_cdr(data: bytes) -> int:
     """Stamp [ns] of any serialized message that starts with a std_msgs/Header."""
     return _header(data, 'message')[1]
+
+
+def float64_multiarray_cdr(data: bytes) -> np.ndarray:
+    """Serialized std_msgs/Float64MultiArray -> its ``data`` (n,) float64 (values as they are: the
+    caller checks what it needs to be finite). Layout: ``layout.dim`` (label, size, stride each),
+    ``layout.data_offset``, then ``data``."""
+    what = 'Float64MultiArray'
+    if len(data) < 16 or data[0] != 0 or data[1] not in (0, 1):
+        raise AdapterError(f'{what}: not a CDR-encoded message ({len(data)} bytes)')
+    bo = '<' if data[1] == 1 else '>'
+    try:
+        (n_dim,) = struct.unpack_from(bo + 'I', data, 4)
+        rel = 4
+        for _ in range(n_dim):
+            (n,) = struct.unpack_from(bo + 'I', data, 4 + rel)
+            rel = (rel + 4 + n + 3) & ~3                   # label, then size and stride (uint32)
+            rel += 8
+        rel += 4                                           # data_offset
+        (count,) = struct.unpack_from(bo + 'I', data, 4 + rel)
+        rel = (rel + 4 + 7) & ~7
+        return np.array(struct.unpack_from(f'{bo}{count}d', data, 4 + rel), dtype=np.float64)
+    except struct.error:
+        raise AdapterError(f'{what}: truncated message ({len(data)} bytes)') from None

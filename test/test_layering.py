@@ -22,7 +22,8 @@ LAYERS = (
     ('math', ('geonn_ros.fast', 'geonn_ros.error_functions', 'geonn_ros.model', 'geonn_ros.controller',
               'geonn_ros.robust', 'geonn_ros.adaptive', 'geonn_ros.metrics', 'geonn_ros.realism')),
     ('scenario', ('geonn_ros.scenario', 'geonn_ros.sim')),
-    ('lockstep', ('geonn_ros.lockstep', 'geonn_ros.kernels')),   # what the nodes decide, without ROS; the kernel cache
+    ('lockstep', ('geonn_ros.lockstep', 'geonn_ros.kernels', 'geonn_ros.viz')),   # what the nodes decide, without
+    # ROS; the kernel cache; what the viz node draws and the recorder's /tf holds
     ('io', ('msg_adapters', 'geonn_ros.bag', 'geonn_ros.ros', 'geonn_ros.recording')),
     ('nodes', ('geonn_ros.nodes', 'geonn_ros.ros.graph_watch')),   # graph_watch: run's own node
     ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay')),

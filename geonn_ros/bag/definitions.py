@@ -20,6 +20,9 @@ from typing import Any
 from .common import BagError
 
 _DEFINITION_DELIMITER = '=' * 80 + '\n'
+#: definitions geonn_ros ships for types without a PyPI wheel (tf2_msgs/msg/TFMessage, which the
+#: recorder writes as /tf), searched after every installed prefix
+BUNDLED_PREFIX = Path(__file__).resolve().parents[1] / 'data'
 
 # Field types in .msg text ("foo_msgs/Bar" in "foo_msgs/Bar[] bar"); same regex as rosbag2_cpp.
 _MSG_FIELD_TYPE = re.compile(r'(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+')
@@ -41,10 +44,10 @@ def normalize_type_name(type_name: str) -> str:
 
 
 def _prefixes(extra: Sequence[str | os.PathLike] = ()) -> tuple[Path, ...]:
-    """Install prefixes to search for ``share/<pkg>``: extra, AMENT_PREFIX_PATH, this Python's."""
+    """Install prefixes to search for ``share/<pkg>``: extra, AMENT_PREFIX_PATH, this Python's, ours."""
     out: list[Path] = [Path(p) for p in extra]
     out += [Path(p) for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
-    out += [Path(sys.prefix), Path(sys.base_prefix)]
+    out += [Path(sys.prefix), Path(sys.base_prefix), BUNDLED_PREFIX]
     seen: list[Path] = []
     for p in out:
         if p not in seen:

@@ -128,12 +128,13 @@ class BagWriter:
 
     # -- topics and metadata ----------------------------------------------------------------
 
-    def add_topic(self, name: str, type_name: str, qos: Any = None) -> None:
+    def add_topic(self, name: str, type_name: str, qos: Any = None, metadata: dict[str, str] | None = None) -> None:
         """Register ``name`` with message type ``type_name`` (``pkg/msg/Type`` or ``pkg/Type``).
 
         ``qos`` is a :class:`Qos`, an ``rclpy.qos.QoSProfile`` or a list of them (the offered
-        profiles; default ``[Qos()]``). Registering the same topic and type again is a no-op;
-        another type raises :class:`BagError`.
+        profiles; default ``[Qos()]``). ``metadata``: more channel metadata (str -> str) beside
+        rosbag2's two keys. Registering the same topic and type again is a no-op; another type
+        raises :class:`BagError`.
         """
         self._check_open()
         type_name = normalize_type_name(type_name)
@@ -153,7 +154,7 @@ class BagWriter:
         channel_id = self._writer.register_channel(
             topic=name, message_encoding=MESSAGE_ENCODING, schema_id=self._schemas[type_name],
             metadata={'offered_qos_profiles': serialize_qos_profiles(profiles),
-                      'topic_type_hash': type_hash})
+                      'topic_type_hash': type_hash, **_check_metadata(metadata)})
         self._topics[name] = _Topic(name, type_name, channel_id, profiles, type_hash)
 
     def add_metadata(self, entries: dict[str, str], name: str = METADATA_NAME) -> None:

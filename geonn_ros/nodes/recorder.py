@@ -43,18 +43,22 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 import msg_adapters as ma
+from msg_adapters import cdr
+from msg_adapters.viz import tf_message_cdr
 
 from .. import topics as topic_names
 from ..bag import BagError, BagWriter, Qos, cdr_leading_stamp_ns, message_class, normalize_type_name
 from ..errors import EXIT_FAILURE
 from ..scenario import read_params_file
+from ..viz import VIZ_RATE_HZ, TfDeriver, truth_pose, truth_stamp_ns
 from .common import STATUS_QOS, ManagedNode, NodeConfigError, declare, declare_scenario, default_config_path, run_node
 
 CLOCK_TYPE = topic_names.CLOCK_TYPE
 
 
-def known_topics(agent_ids) -> dict[str, str]:
-    """The graph's topics (docs/DESIGN.md section 7.1) for these agents: ``{topic: pkg/msg/Type}``."""
+def known_topics(agent_ids, viz: bool = True) -> dict[str, str]:
+    """The graph's topics (docs/DESIGN.md section 7.1) for these agents: ``{topic: pkg/msg/Type}``;
+    with ``viz`` the viz node's too (section 7.11)."""
     topics = {topic_names.CLOCK: CLOCK_TYPE, topic_names.LEADER_POSE: 'geometry_msgs/msg/PoseStamped',
               topic_names.LEADER_TWIST: 'geometry_msgs/msg/TwistStamped',
               topic_names.LEADER_ACCEL: 'geometry_msgs/msg/AccelStamped',
@@ -65,6 +69,10 @@ def known_topics(agent_ids) -> dict[str, str]:
                        topic_names.agent_wrench(i): 'geometry_msgs/msg/WrenchStamped',
                        topic_names.agent_monitor(i): 'std_msgs/msg/Float64MultiArray',
                        topic_names.plant_truth(i): 'std_msgs/msg/Float64MultiArray'})
+        if viz:
+            topics[topic_names.viz_errors(i)] = 'std_msgs/msg/Float64MultiArray'
+    if viz:
+        topics[topic_names.VIZ_MARKERS] = topic_names.MARKER_ARRAY_TYPE
     return topics
 
 
@@ -101,6 +109,11 @@ class RecorderNode(ManagedNode):
                                                  'poll the graph for new topics this often [s]', 0.01, 60.0)
         flush_period = declare(self, 'flush_period', 1.0, 'flush the file at least this often [s] (wall)', 0.01, 3600.0)
         compression = declare(self, 'compression', 'none', 'chunk compression: none | lz4 | zstd', read_only=True)
+        self.viz_topics = declare(self, 'viz_topics', True, 'subscribe up front to the viz node\'s topics',
+                                  read_only=True)
+        self.tf_rate = declare(self, 'tf_rate', VIZ_RATE_HZ, 'write /tf (derived from the recorded leader pose '
+                               'and truth rows) at this rate of sim time [Hz]; 0: no /tf', 0.0, 1000.0,
+                               read_only=True)
         if not self.output:
             raise NodeConfigError('recorder: parameter `output` (the MCAP file to write) is required')
         try:
@@ -125,7 +138,7 @@ class RecorderNode(ManagedNode):
             'time_source': 'receive' if realtime else 'sim',
             'recorder_parameters': json.dumps({'output': self.output, 'qos_depth': self.qos_depth,
                                                'discovery_period': period, 'flush_period': flush_period,
-                                               'compression': compression}),
+                                               'compression': compression, 'tf_rate': self.tf_rate}),
             'started_utc': datetime.now(timezone.utc).isoformat(timespec='seconds'),
         }
         try:
@@ -139,9 +152,18 @@ class RecorderNode(ManagedNode):
         self.closed = False
         self.dropped_inactive = 0
         self.matched: dict[str, int] = {}
+        self.tf = TfDeriver(sc.agent_ids, [sc.agent(i).offset for i in sc.agent_ids], self.tf_rate) \
+            if self.tf_rate > 0 else None
+        self.epoch_ns = None if realtime else 0           # real time: truth rows are epoch + t
+        self.tf_dropped = 0
 
     def configure(self):
-        known = known_topics(self.scenario.agent_ids)
+        known = known_topics(self.scenario.agent_ids, self.viz_topics)
+        if self.tf is not None:
+            self.bag.add_topic(topic_names.TF, topic_names.TF_TYPE, Qos(), metadata={
+                'derived_by': 'geonn_ros recorder: written into this file from the recorded /leader/pose and '
+                              '/plant/agent_<i>/truth, not received from DDS (docs/DESIGN.md section 7.11)'})
+            self.counts[topic_names.TF] = 0
         if self.realtime:
             known[topic_names.PLANT_EPOCH] = CLOCK_TYPE      # the run's t = 0, once
         for topic, type_name in known.items():
@@ -199,6 +221,13 @@ class RecorderNode(ManagedNode):
         counts = self.counts
         time_ns = time.time_ns
         inner = self._inner_callback(topic, is_clock, write, counts, time_ns)
+        derive = self._tf_source(topic)
+        if derive is not None:
+            plain = inner
+
+            def inner(data):
+                plain(data)
+                derive(data)
 
         def cb(data):
             if self.active or self.closed:               # closed: taking what was queued at shutdown
@@ -206,6 +235,61 @@ class RecorderNode(ManagedNode):
             else:
                 self.dropped_inactive += 1
         return cb
+
+    # --- /tf, derived from what was recorded (no tf2_msgs wheel: nothing publishes it on DDS) -----
+    def _tf_source(self, topic: str):
+        """The function that derives /tf from a message of ``topic`` (None: the topic gives none)."""
+        if topic == topic_names.PLANT_EPOCH and self.realtime:
+            def epoch(data):
+                self.epoch_ns = cdr_leading_stamp_ns(data)
+            return epoch
+        if self.tf is None:
+            return None
+        if topic == topic_names.LEADER_POSE:
+            return self._tf_leader
+        for i in self.scenario.agent_ids:
+            if topic == topic_names.plant_truth(i):
+                return lambda data, i=i: self._tf_truth(i, data)
+        return None
+
+    def _tf_leader(self, data) -> None:
+        stamp = cdr_leading_stamp_ns(data)
+        if stamp is None or not self.tf.leader_due(stamp):
+            return
+        try:
+            _, g0 = cdr.pose_stamped_cdr(data)
+        except (ma.AdapterError, ValueError):
+            self.tf_dropped += 1                          # a bad pose gives no transform, never a NaN
+            return
+        self._write_tf(self.tf.leader(stamp, g0))
+
+    def _tf_truth(self, i: int, data) -> None:
+        if self.epoch_ns is None:
+            return                                        # real time, before /plant/epoch
+        try:
+            row = cdr.float64_multiarray_cdr(data)
+            if row.size == 0:
+                raise ValueError('empty row')
+            stamp = truth_stamp_ns(row[0], self.epoch_ns)
+            if not self.tf.agent_due(i, stamp):
+                return
+            g, _ = truth_pose(row)
+        except (ma.AdapterError, ValueError, OverflowError):
+            self.tf_dropped += 1
+            return
+        self._write_tf(self.tf.agent(i, stamp, g))
+
+    def _write_tf(self, transforms) -> None:
+        if not transforms:
+            return
+        try:
+            data = tf_message_cdr(transforms)
+        except (ma.AdapterError, ValueError):
+            self.tf_dropped += 1
+            return
+        now = time.time_ns()
+        self.bag.write(topic_names.TF, data, now if self.realtime else self.latest_clock, now)
+        self.counts[topic_names.TF] += 1
 
     def _inner_callback(self, topic, is_clock, write, counts, time_ns):
         if self.realtime:
@@ -256,7 +340,8 @@ class RecorderNode(ManagedNode):
             self.bag.add_metadata({'finished_utc': datetime.now(timezone.utc).isoformat(timespec='seconds'),
                                    'recorder_wall_s': f'{time.time() - self.t_wall0:.3f}',
                                    'message_counts': json.dumps(self.counts),
-                                   'dropped_inactive': str(self.dropped_inactive)})
+                                   'dropped_inactive': str(self.dropped_inactive),
+                                   'tf_dropped': str(self.tf_dropped)})
             self.bag.close()
         except BagError as exc:
             print(f'recorder: error: {exc}', file=sys.stderr)
