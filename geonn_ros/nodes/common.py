@@ -366,6 +366,9 @@ def run_node(node_factory, args=None, prog='node'):
                 and not getattr(node, 'exit_requested', False):
             spin(timeout_sec=0.1)
         code = getattr(node, 'exit_code', EXIT_OK)
+        drain = getattr(node, 'drain_inputs', None)      # e.g. the viz node: answer what is queued, then flush
+        if drain is not None and node.context.ok():
+            drain()
         if node.context.ok() and not flush_publishers(node):
             node.get_logger().warning('exit: a subscriber did not acknowledge every sample '
                                       f'within {FLUSH_TIMEOUT:.0f} s')

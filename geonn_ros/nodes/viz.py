@@ -158,6 +158,24 @@ class VizNode(ManagedNode):
                 self.pub_errors[i].publish(Float64MultiArray(data=row))
             self.published += 1
 
+    def drain_inputs(self) -> int:
+        """At exit (before the publishers are flushed): take what is still queued and answer it, then
+        hand out the frame still pending, so a recording holds the run's last frames."""
+        n = 0
+        for sub in list(self.subscriptions):
+            try:
+                with sub.handle:
+                    while n < 100_000:
+                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                        if taken is None:
+                            break
+                        sub.callback(taken[0])
+                        n += 1
+            except Exception as exc:                      # noqa: BLE001 - exiting anyway: say so, go on
+                self.get_logger().warning(f'could not drain {sub.topic_name}: {exc}')
+        self._publish(self.builder.flush())
+        return n
+
     def finish(self):
         self.get_logger().info(f'published {self.published} frames ({self.dropped} inputs dropped)')
 
