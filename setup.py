@@ -12,7 +12,7 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
-        ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
+        ('share/' + PACKAGE + '/config', glob('config/*.yaml') + ['config/foxglove_layout.json']),
         ('share/' + PACKAGE + '/config/stress', glob('config/stress/*.yaml')),   # `extends: ../paper.yaml`
     ],
     package_data={PACKAGE: ['data/*.yaml', 'data/share/tf2_msgs/msg/*']},   # TFMessage: no tf2_msgs wheel

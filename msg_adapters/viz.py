@@ -150,9 +150,10 @@ def transform_parts(g) -> tuple[np.ndarray, np.ndarray]:
     g = np.asarray(g, dtype=np.float64)
     if g.shape != (4, 4) or not np.isfinite(g).all():
         raise AdapterError('transform: expected a finite (4, 4) pose')
-    q = quat_from_rot(g[:3, :3])
-    if not np.isfinite(q).all() or abs(float(np.dot(q, q)) - 1.0) > 1e-6:
+    R = g[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) <= 0:
         raise AdapterError('transform: the rotation block is not a rotation')
+    q = quat_from_rot(R)
     return g[:3, 3].copy(), q
 
 
