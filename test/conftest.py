@@ -17,7 +17,8 @@ import pytest  # noqa: E402  (after the environment above, which must be set bef
 # Markers (registered in pytest.ini): `make test-unit` runs -m "not graph and not slow".
 #: modules whose tests start node processes, child processes of the launcher, or an rclpy context
 GRAPH_MODULES = frozenset({'test_graph', 'test_graph_faults', 'test_recorder', 'test_replay_verify_report',
-                           'test_colcon', 'test_launcher', 'test_run_reliability', 'test_graph_realism'})
+                           'test_colcon', 'test_launcher', 'test_run_reliability', 'test_graph_realism',
+                           'test_viz_recording'})
 # Every other module is unit: e.g. test_lockstep (the nodes' decisions, no rclpy), test_bag (rclpy
 # serialization only, no context), test_one_source, test_layering.
 #: modules of paper-length closed-loop runs (minutes on 2 cores)
