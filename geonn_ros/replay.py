@@ -151,7 +151,15 @@ def _replay(path, rate, loop, topics, remaps, clock, start_offset, wait_for_subs
             try:
                 classes[t] = message_class(ty)
             except (ImportError, AttributeError, BagError):
-                raise ReplayError(f'{shown(path)}: no message class for {ty} (topic {t})') from None
+                if topics:                                # asked for by name: refused
+                    raise ReplayError(f'{shown(path)}: no message class for {ty} (topic {t})') from None
+                # every topic: one that cannot be published here is left out, saying so (e.g. /tf,
+                # which the recorder derives into the file: no tf2_msgs wheel, docs/DESIGN.md 7.11)
+                log(f'replay: not publishing {t}: no message class for {ty} here')
+                del selected[t]
+                names.pop(t, None)
+        if not selected:
+            raise ReplayError('nothing to replay: no selected topic can be published here')
         starts = [m.log_time_ns for m in _first(reader)]
         t_first = min(starts) if starts else 0
         t_start = t_first + int(round(start_offset * 1e9))

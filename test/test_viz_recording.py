@@ -219,3 +219,13 @@ def test_no_viz_runs_without_the_viz_node(tmp_path):
     assert not any(t.startswith('/viz/') for t in counts), counts
     # truth rows at 0, 40, ... 160 ms; the leader's poses one step further, to 200 ms: one more window
     assert counts[topics.TF] == 5 * len(IDS) + 6
+
+
+def test_replay_of_every_topic_leaves_out_tf_and_says_so(recording):
+    bag, _ = recording
+    r = subprocess.run(CLI + ['replay', str(bag), '--rate', '100'], capture_output=True, text=True, env=ros_env(),
+                       timeout=120)
+    assert r.returncode == 0 and 'not publishing /tf' in r.stderr and 'Traceback' not in r.stderr, r.stderr
+    r = subprocess.run(CLI + ['replay', str(bag), '--topics', '/tf'], capture_output=True, text=True, env=ros_env(),
+                       timeout=120)
+    assert r.returncode == 2 and 'no message class for tf2_msgs/msg/TFMessage' in r.stderr, r.stderr
