@@ -74,6 +74,9 @@ def test_colcon_install_layout(workspace):
     assert load_scenario(prefix / 'share' / 'geonn_ros' / 'config' / 'stress' / 'heavy.yaml').kp > 0  # extends resolves
     site = prefix / 'lib' / PYVER / 'site-packages'
     assert (site / 'geonn_ros' / 'nodes' / 'agent.py').is_file() and (site / 'msg_adapters').is_dir()
+    # /tf's definition (no tf2_msgs wheel: shipped) and the Foxglove layout
+    assert (site / 'geonn_ros' / 'data' / 'share' / 'tf2_msgs' / 'msg' / 'TFMessage.msg').is_file()
+    assert (prefix / 'share' / 'geonn_ros' / 'config' / 'foxglove_layout.json').is_file()
 
 
 def test_ros2_run_agent_takes_its_parameters(workspace, tmp_path):
