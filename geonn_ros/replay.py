@@ -146,7 +146,7 @@ def _replay(path, rate, loop, topics, remaps, clock, start_offset, wait_for_subs
         synth_clock = clock and CLOCK_TOPIC not in selected
         if synth_clock:
             names[CLOCK_TOPIC] = (remaps or {}).get(CLOCK_TOPIC, CLOCK_TOPIC)
-        classes = {}
+        classes, skipped = {}, []
         for t, ty in {**selected, **({CLOCK_TOPIC: CLOCK_TYPE} if synth_clock else {})}.items():
             try:
                 classes[t] = message_class(ty)
@@ -155,7 +155,7 @@ def _replay(path, rate, loop, topics, remaps, clock, start_offset, wait_for_subs
                     raise ReplayError(f'{shown(path)}: no message class for {ty} (topic {t})') from None
                 # every topic: one that cannot be published here is left out, saying so (e.g. /tf,
                 # which the recorder derives into the file: no tf2_msgs wheel, docs/DESIGN.md 7.11)
-                log(f'replay: not publishing {t}: no message class for {ty} here')
+                skipped.append(f'replay: not publishing {t}: no message class for {ty} here')
                 del selected[t]
                 names.pop(t, None)
         if not selected:
@@ -169,6 +169,8 @@ def _replay(path, rate, loop, topics, remaps, clock, start_offset, wait_for_subs
                               f'({(span[1] - t_first) / 1e9:.6g} s after the first)')
         if stop.requested:
             return 0, 0, 0.0
+        for line in skipped:                              # said once the input is known to be good
+            log(line)
         if domain_id is None and not os.environ.get('ROS_DOMAIN_ID', '').strip():
             log(f'replay: ROS_DOMAIN_ID is not set; publishing in domain {ros_env()["ROS_DOMAIN_ID"]}')
         os.environ.update(ros_env(domain_id))            # DDS on this host, before rclpy.init
