@@ -40,8 +40,8 @@ from collections import Counter
 from pathlib import Path
 
 from . import topics as topic_names
-from .bringup import STALL_S, StartupWatch
-from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK
+from .bringup import STALL_S, RunWatch, StartupFailed, StartupWatch
+from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, one_line
 from .realtime import TIMING_NOT_DEGRADATION
 from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_env
 from .summary import METRIC_KEYS
@@ -53,7 +53,7 @@ NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.ag
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
 AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped before giving up
 PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
-CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt'}
+CLI_OPTIONS = {'duration': '--duration', 'seed': '--seed', 'dt': '--dt', 'agents': '--agents'}
 #: not degraded in --realtime: timing, not faults (a wrench overtaken by a newer one, a late control
 #: tick, a half-received state overtaken by a newer one)
 
@@ -172,11 +172,13 @@ class StartupDeadline:
     """The start-up's two limits: no node dies or stalls (:class:`geonn_ros.bringup.StartupWatch`),
     and ``--timeout`` (``deadline``, monotonic) is not passed; :meth:`check` raises RunFailed."""
 
-    def __init__(self, startup: StartupWatch, deadline: float, timeout: float, logs):
+    def __init__(self, startup: StartupWatch, deadline: float, timeout: float, logs, tick=None):
         self.startup, self.deadline, self.timeout, self.logs = startup, deadline, timeout, logs
+        self.tick = tick                                 # called on every check (the run's progress report)
 
     def check(self, waiting, what: str) -> None:
-        from .bringup import StartupFailed
+        if self.tick is not None:
+            self.tick()
         try:
             self.startup.check(waiting, what)
         except StartupFailed as exc:
@@ -200,12 +202,13 @@ def check_timeout(timeout: float | None, duration: float, realtime: bool) -> flo
     return timeout
 
 
-def check_startup_timeout(value: float | None) -> float:
-    """``--startup-timeout`` [s]: how long a starting node may make no progress (default STALL_S)."""
+def check_stall_timeout(value: float | None) -> float:
+    """``--stall-timeout`` [s]: how long a starting node, or the stepping graph, may make no
+    progress (default STALL_S)."""
     if value is None:
         return STALL_S
     if math.isnan(value) or value <= 0:
-        raise RunRefused(f'--startup-timeout must be a positive number of wall seconds, got {value:g}')
+        raise RunRefused(f'--stall-timeout must be a positive number of wall seconds, got {value:g}')
     return float(value)
 
 
@@ -228,6 +231,8 @@ def check_record(record: str, overwrite: bool) -> Path:
     path = Path(record).expanduser().resolve()
     if path.is_dir():
         raise RunRefused(f'--record {record} is a directory; give a file name (FILE.mcap)')
+    if path.exists() and not path.is_file():
+        raise RunRefused(f'--record {record} is not a regular file (a device, a socket, a pipe?); give a file name')
     if path.exists() and not overwrite:
         raise RunRefused(f'--record {record} exists; pass --overwrite to replace it')
     check_writable_dir(path.parent, f'--record {record}')
@@ -380,7 +385,7 @@ def describe_degradation(degraded: dict) -> str:
 def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool = False, record: str | None = None,
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None,
-              rt_priority: int = 0, hosts: bool = False, startup_timeout: float | None = None,
+              rt_priority: int = 0, hosts: bool = False, stall_timeout: float | None = None,
               viz: bool = True) -> dict:
     """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
     (docs/DESIGN.md section 8 + extras). ``hosts``: every node on a host of its own (network
@@ -395,12 +400,12 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     overrides = dict(overrides or {})
     t0 = time.monotonic()
     timeout = check_timeout(timeout, scenario.duration, realtime)
-    stall_s = check_startup_timeout(startup_timeout)
+    stall_s = check_stall_timeout(stall_timeout)
     if log_dir is not None:
         if not str(log_dir).strip():
             raise RunRefused('--log-dir needs a directory name')
         log_dir = Path(log_dir).expanduser().resolve()
-    record_path = check_record(record, overwrite) if record else None
+    record_path = check_record(record, overwrite) if record is not None else None
     if log_dir is not None:
         check_writable_dir(log_dir, f'--log-dir {log_dir}')
     common = {'config': str(Path(config_path).resolve()), **overrides}
@@ -445,7 +450,8 @@ def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir,
     try:
         summary = _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides,
                        progress, lease, watch, t0, hosts, stall_s, viz)
-        keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'])
+        short = summary['steps_planned'] is not None and summary['steps'] != summary['steps_planned']
+        keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'] or short)
         summary['logs'] = str(logs) if keep or log_dir else None
         return summary
     except (RunRefused, RunInterrupted, _LateForeign):
@@ -514,7 +520,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             # Every node of the run discovered by name, and none that is not ours, before step 0.
             # A node that is alive and still starting is waited for (bringup.StartupWatch); one
             # that died or stalled fails the run at once, naming what it was doing.
-            startup = StartupDeadline(StartupWatch((group, rec_group), stall_s), deadline, timeout, logs)
+            startup = StartupDeadline(StartupWatch((group, rec_group), stall_s), deadline, timeout, logs,
+                                      tick=lambda: report(time.monotonic()))
             while True:
                 missing = [n.lstrip('/') for n in watch.missing_nodes(expected_nodes)]
                 if not missing:
@@ -522,18 +529,15 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                 startup.check(missing, 'discovery')
                 watch.spin(0.1)
                 report(time.monotonic())
-            foreign = watch.foreign_nodes(expected_nodes)
-            excess = watch.excess_publishers(expected_pubs)
-            if foreign or excess:
-                what = _names(foreign) if foreign else ', '.join(f'{t} ({n} publishers)' for t, n in excess.items())
-                raise _LateForeign(f'ROS_DOMAIN_ID={lease.domain_id} has nodes or publishers that are not this '
-                                   f'run\'s ({what}); stopped before the first step, refusing to share the domain')
+            _refuse_foreign(watch, expected_nodes, expected_pubs, lease.domain_id)
             # Bring-up over the lifecycle services, in order: every node configured (in the graph,
             # matched, not acting); the recorder active once it has matched every publisher (a
             # volatile subscription misses what comes before); leader and agents active; the
             # plant, which drives the run, last (it still checks its own matches before step 0).
             names = [n.lstrip('/') for n in expected_nodes]
             bring_up(watch, names, 'configure', logs, startup)
+            # configured: the run's own publishers exist now, so one more on a graph topic is not ours
+            _refuse_foreign(watch, expected_nodes, expected_pubs, lease.domain_id)
             if record_path is not None:
                 wait_recorder_matched(watch, (rec_group, group), graph_topics(ids, realtime, viz))
                 bring_up(watch, ['recorder'], 'activate', logs, startup)
@@ -541,8 +545,20 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             watch.follow_sim_time(topic_names.plant_truth(ids[0]))
             bring_up(watch, ['plant'], 'activate', logs, startup)
             next_check = 0.0
+            stepping = RunWatch((group, rec_group), driver='plant')
+            last_step = (time.monotonic(), watch.sim_t)
             while group['plant'].poll() is None:
                 now = time.monotonic()
+                at = f'at sim time {watch.sim_t:.3f} s' if watch.sim_t is not None else 'before the first step'
+                try:
+                    stepping.check(at)
+                except StartupFailed as exc:
+                    raise RunFailed(f'{exc}; nodes stopped, logs in {logs}') from None
+                if watch.sim_t != last_step[1]:
+                    last_step = (now, watch.sim_t)
+                elif now - last_step[0] > stall_s:
+                    raise RunFailed(f'the graph made no step for {now - last_step[0]:.0f} s {at} (--stall-timeout '
+                                    f'{stall_s:g} s; is a node deactivated?); nodes stopped, logs in {logs}')
                 if now > deadline:
                     at = f'sim time {watch.sim_t:.3f} s' if watch.sim_t is not None else 'before the first step'
                     rtf = watch.realtime_factor()
@@ -550,11 +566,6 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                         if rtf else ''
                     raise RunFailed(f'gave up after --timeout {timeout:g} s of wall time at {at} of '
                                     f'{scenario.duration:g} s{need}; nodes stopped, logs in {logs}')
-                dead = [n for g in (group, rec_group) for n, rc in g.poll().items() if rc not in (None, 0)
-                        and n != 'plant']
-                for n in dead:
-                    if n not in failed:
-                        failed.append(n)
                 if now >= next_check:
                     for topic, n in watch.excess_publishers(expected_pubs).items():
                         duplicates[topic] = max(duplicates.get(topic, 0), n)
@@ -571,6 +582,7 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
     for name, rc in codes.items():
         if rc != 0 and name not in failed:
             failed.append(name)
+    from .sim import step_count
     plant = _read_json(logs / 'plant.json')
     agents = []
     truth = {t.get('id'): t for t in plant.get('truth_metrics') or ()}
@@ -603,10 +615,23 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             if plant.get('realtime_factor') else None, 'agents': agents,
             'mode': plant.get('mode', 'realtime' if realtime else 'lockstep'),
             'diverged_agents': plant.get('diverged', []),
-            'steps': plant.get('steps'), 'exit_codes': codes, 'failed': failed,
+            'steps': plant.get('steps'), 'steps_planned': None if realtime else step_count(scenario.duration,
+                                                                                         scenario.dt_ns),
+            'exit_codes': codes, 'failed': failed,
             'degraded': degradation(plant, agents, duplicates, realtime),
             'missed_deadlines': sum(a.get('missed_deadlines') or 0 for a in agents) if realtime else 0,
             'ros_domain_id': lease.domain_id, 'logs': None}
+
+
+def _refuse_foreign(watch, expected_nodes, expected_pubs, domain_id) -> None:
+    """_LateForeign (stop before step 0, try another domain or refuse) on a node that is not the
+    run's or a publisher beyond the run's own on a topic of its graph."""
+    foreign = watch.foreign_nodes(expected_nodes)
+    excess = watch.excess_publishers(expected_pubs)
+    if foreign or excess:
+        what = _names(foreign) if foreign else ', '.join(f'{t} ({n} publishers)' for t, n in excess.items())
+        raise _LateForeign(f'ROS_DOMAIN_ID={domain_id} has nodes or publishers that are not this '
+                           f'run\'s ({what}); stopped before the first step, refusing to share the domain')
 
 
 def _compile_kernels(n_agents: int) -> float | None:
@@ -657,6 +682,8 @@ def add_arguments(sub):
     p.add_argument('--duration', type=float, help='simulated time [s] (default: the config)')
     p.add_argument('--seed', type=int, help='seed (default: the config)')
     p.add_argument('--dt', type=float, help='control period [s] (default: the config)')
+    p.add_argument('--agents', type=int, help='team size: the first N agents of the config, or a generated ring of '
+                   'N if N is larger (as `geonn-ros sim --agents N`)')
     p.add_argument('--record', metavar='FILE.mcap', help='record every topic to this MCAP file (not an existing '
                    'file unless --overwrite)')
     p.add_argument('--overwrite', action='store_true', help='let --record replace an existing file')
@@ -666,8 +693,9 @@ def add_arguments(sub):
     p.add_argument('--timeout', type=float, help='give up after this many wall seconds, start-up included '
                    '(a first run\'s kernel compile is not counted; default: 120 + 10 x duration; 120 + 2 x duration '
                    'with --realtime)')
-    p.add_argument('--startup-timeout', type=float, metavar='S', help='fail the run when a starting node makes no '
-                   f'progress (no new line in its log) for S wall seconds (default {STALL_S:g})')
+    p.add_argument('--stall-timeout', type=float, metavar='S', help='fail the run when a starting node makes no '
+                   'progress (no new line in its log), or the running graph takes no step, for S wall seconds '
+                   f'(default {STALL_S:g})')
     p.add_argument('--quiet', action='store_true', help='no progress on stderr')
     p.add_argument('--no-viz', action='store_true', help='do not start the viz node (no /viz/markers, no '
                    '/viz/agent_<i>/errors; the recorder still derives /tf)')
@@ -692,6 +720,14 @@ class _StopOnSignals:
     def _handler(self, signum, frame):
         if self.received is None:
             self.received = signal.Signals(signum).name
+            raise KeyboardInterrupt
+
+    def recheck(self) -> None:
+        """Called from the run's waiting loops (about ten times a second): a signal already received
+        means its KeyboardInterrupt was swallowed (an asynchronous exception can be, e.g. in
+        ``logging``'s lock release while ``run`` forks a node), so raise it again here, where it
+        cannot be lost."""
+        if self.received is not None:
             raise KeyboardInterrupt
 
     def __enter__(self):
@@ -745,7 +781,6 @@ class _ProgressLine:
 def cmd_run(args):
     from .scenario import scenario_from_args
     from .summary import format_table
-    args.agents = None
     sc = scenario_from_args(args)
     overrides = {}
     if args.duration is not None:
@@ -754,6 +789,8 @@ def cmd_run(args):
         overrides['seed'] = int(sc.seed)
     if args.dt is not None:
         overrides['dt'] = sc.dt
+    if args.agents is not None:
+        overrides['agents'] = len(sc.agent_ids)     # every node builds the same team (Scenario.generated)
     progress = _ProgressLine(enabled=not args.quiet)
     with _StopOnSignals() as signals:
         try:
@@ -761,17 +798,20 @@ def cmd_run(args):
                 raise RunRefused(f'--rt-priority must be in 0..99, got {args.rt_priority}')
             if args.rt_priority and not args.realtime:
                 raise RunRefused('--rt-priority needs --realtime')
+            def progress_and_signals(state):
+                signals.recheck()
+                progress(state)
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
-                                args.timeout, overrides, progress, overwrite=args.overwrite,
+                                args.timeout, overrides, progress_and_signals, overwrite=args.overwrite,
                                 rt_priority=args.rt_priority, hosts=args.hosts,
-                                startup_timeout=args.startup_timeout, viz=not args.no_viz)
+                                stall_timeout=args.stall_timeout, viz=not args.no_viz)
         except RunRefused as exc:
             progress.end()
-            print(f'geonn-ros run: error: {exc}', file=sys.stderr)
+            print(one_line(f'geonn-ros run: error: {exc}'), file=sys.stderr)
             return EXIT_BAD_INPUT
         except RunFailed as exc:
             progress.end()
-            print(f'geonn-ros run: error: {exc}', file=sys.stderr)
+            print(one_line(f'geonn-ros run: error: {exc}'), file=sys.stderr)
             return EXIT_FAILURE
         except (RunInterrupted, RuntimeError) as exc:
             # the signal handler's KeyboardInterrupt, raised while rclpy was inside a C++ call, can
@@ -793,6 +833,10 @@ def cmd_run(args):
     if summary['diverged_agents']:
         print(f"geonn-ros run: the closed loop diverged (agents {summary['diverged_agents']}) after "
               f"{summary['steps']} steps; the plant stopped the run (logs in {summary['logs']})", file=sys.stderr)
+        code = EXIT_FAILURE
+    elif summary['steps_planned'] is not None and summary['steps'] != summary['steps_planned']:
+        print(f"geonn-ros run: error: the plant ended after {summary['steps']} of {summary['steps_planned']} steps "
+              f"(shut down or stopped from outside the run?); logs in {summary['logs']}", file=sys.stderr)
         code = EXIT_FAILURE
     elif summary['failed']:
         print(f"geonn-ros run: nodes failed: {', '.join(summary['failed'])} (exit codes {summary['exit_codes']}; "

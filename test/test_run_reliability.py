@@ -26,7 +26,7 @@ import pytest
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
 from geonn_ros.ros.launcher import LEASE_ENV, DomainLease
-from geonn_ros.run import _ProgressLine, degradation, describe_degradation
+from geonn_ros.run import _ProgressLine, _StopOnSignals, degradation, describe_degradation
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper.yaml'
@@ -267,6 +267,27 @@ def test_a_domain_with_a_foreign_node_is_refused(runs):
         intruder.close()
 
 
+def test_a_node_named_like_a_ros2cli_daemon_that_publishes_is_foreign(runs):
+    """Only a daemon that just listens is passive: the name alone does not let a publisher in."""
+    from geometry_msgs.msg import PoseStamped
+    domain = free_domain()
+    evil = Intruder(domain, name='_ros2cli_daemon_evil')
+    evil.node.create_publisher(PoseStamped, '/leader/pose', 10)
+    try:
+        r = runs(['--duration', 0.2, '--json', '--quiet'], run_env(domain))
+        assert r.wait() == 2, r.stderr()
+        lines = error_lines(r.stderr())
+        assert len(lines) == 1 and '_ros2cli_daemon_evil' in lines[0] and 'refusing to share' in lines[0], lines
+    finally:
+        evil.close()
+    daemon = Intruder(domain, name='_ros2cli_daemon_0_1')   # listens only: not foreign
+    try:
+        r = runs(['--duration', 0.2, '--json', '--quiet'], run_env(domain))
+        assert r.wait() == 0, r.stderr()
+    finally:
+        daemon.close()
+
+
 # ----------------------------------------------------------------------------------------------
 # 9.3: a degraded lockstep run says so, keeps its logs, exits 3
 
@@ -375,7 +396,7 @@ def test_a_node_killed_during_start_up_fails_the_run_at_once_naming_it(runs):
 
 
 def test_a_node_that_hangs_before_configure_fails_the_run_naming_what_it_did(runs):
-    run = runs(['--duration', 5, '--json', '--quiet', '--startup-timeout', 8])
+    run = runs(['--duration', 5, '--json', '--quiet', '--stall-timeout', 8])
     pid = _node_pid(run, 'agent_1')
     os.kill(pid, signal.SIGSTOP)                                # hangs while it starts
     try:
@@ -390,6 +411,59 @@ def test_a_node_that_hangs_before_configure_fails_the_run_naming_what_it_did(run
     while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not [p for p in run.seen if alive(p)]
+
+
+# ----------------------------------------------------------------------------------------------
+# while stepping: a node that dies or stays stopped, a plant shut down from outside: exit 1 at once
+
+def _wait_gone(run):
+    deadline = time.monotonic() + 15.0
+    while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not [p for p in run.seen if alive(p)]
+
+
+def test_an_agent_killed_mid_run_ends_the_run_at_once_naming_it(runs):
+    run = runs(['--duration', 30, '--json', '--quiet'])
+    run.wait_stepping()
+    os.kill(_node_pid(run, 'agent_3'), signal.SIGKILL)
+    t = time.monotonic()
+    assert run.wait(120) == 1, run.stderr()
+    assert time.monotonic() - t < 20.0                          # not the rest of the 30 s run
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: agent_3 was killed by SIGKILL at sim '
+                                                   'time '), lines
+    _wait_gone(run)
+
+
+def test_a_node_stopped_mid_run_ends_the_run_within_seconds(runs):
+    run = runs(['--duration', 30, '--json', '--quiet'])
+    run.wait_stepping()
+    pid = _node_pid(run, 'leader')
+    os.kill(pid, signal.SIGSTOP)
+    t = time.monotonic()
+    try:
+        assert run.wait(120) == 1, run.stderr()
+    finally:
+        if alive(pid):
+            os.kill(pid, signal.SIGKILL)
+    assert time.monotonic() - t < 20.0
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and 'leader has been stopped (SIGSTOP or a debugger) for 5 s' in lines[0], lines
+    _wait_gone(run)
+
+
+def test_a_plant_shut_down_from_outside_is_a_failure_not_a_short_clean_run(runs):
+    from geonn_ros.ros.graph_watch import GraphWatch
+    run = runs(['--duration', 30, '--json', '--quiet'])
+    run.wait_stepping()
+    with GraphWatch(run.domain(), name='_foreign_orchestrator') as foreign:
+        assert foreign.change_state(['plant'], 'shutdown', 30.0) == []
+    assert run.wait(120) == 1, run.stderr()
+    lines = error_lines(run.stderr())
+    assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: the plant ended after '), lines
+    assert ' of 30000 steps' in lines[0], lines
+    _wait_gone(run)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -408,7 +482,9 @@ BAD_INPUT = [  # (id, argv with {tmp} {existing} {file} filled in, what the one 
     ('duration-above-node-range', ['--duration', '1e9'], '--duration'),
     ('duration-below-node-range', ['--duration', '1e-9'], '--duration'),
     ('seed-above-node-range', ['--seed', '2147483648'], '--seed'),
-    ('startup-timeout-zero', ['--startup-timeout', '0'], '--startup-timeout must be a positive number'),
+    ('stall-timeout-zero', ['--stall-timeout', '0'], '--stall-timeout must be a positive number'),
+    ('record-empty-name', ['--record', ''], '--record needs a file name'),
+    ('record-a-device', ['--record', '/dev/full', '--overwrite'], 'is not a regular file'),
 ]
 
 
@@ -517,3 +593,38 @@ def test_a_foreign_node_seen_only_once_the_graph_is_up_moves_an_automatic_run(mo
     assert not summary['failed'] and not summary['degraded'] and summary['logs'] is None
     err = capsys.readouterr().err
     assert f'ROS_DOMAIN_ID={domain} has nodes' in err or f'ROS domains [{domain}]' in err, err
+
+
+def test_a_swallowed_stop_signal_is_raised_again_at_the_next_check():
+    """SIGTERM's KeyboardInterrupt can be lost (e.g. inside logging's lock release while run forks):
+    the run's waiting loops call recheck(), which raises it again; repeats never go unheard."""
+    with _StopOnSignals() as signals:
+        signals.recheck()                                     # nothing received: nothing raised
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.1)
+        except KeyboardInterrupt:
+            pass                                              # swallowed, as a library might
+        assert signals.received == 'SIGTERM'
+        with pytest.raises(KeyboardInterrupt):
+            signals.recheck()
+    assert signal.getsignal(signal.SIGTERM) is not signals._handler   # restored on exit
+
+
+def test_a_full_disk_under_the_recording_ends_the_run_with_one_line(runs, tmp_path):
+    """ENOSPC while recording: the recorder says so in one line and exits 1; run names it at once."""
+    full = tmp_path / 'full'
+    full.mkdir()
+    mounted = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=1m', 'tmpfs', str(full)], capture_output=True)
+    if mounted.returncode != 0:
+        pytest.skip(f'cannot mount a small tmpfs here: {mounted.stderr.decode(errors="replace").strip()}')
+    try:
+        run = runs(['--duration', 30, '--record', full / 'x.mcap', '--json', '--quiet'])
+        assert run.wait(180) == 1, run.stderr()
+        lines = error_lines(run.stderr())
+        assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: recorder exited with status 1 at sim '
+                                                       'time '), lines
+        assert 'No space left on device' in lines[0] and 'Traceback' not in run.stderr(), lines
+        _wait_gone(run)
+    finally:
+        subprocess.run(['umount', '-l', str(full)], capture_output=True)

@@ -130,17 +130,19 @@ class ManagedNode(LifecycleNode):
 
     def __init__(self, name: str, **kwargs):
         super().__init__(name, enable_rosout=False, **kwargs)
-        self.starting('declaring parameters, reading the scenario')
         self.autostart = declare(self, 'autostart', True, 'configure and activate at once (false: wait for an '
                                  'orchestrator on the lifecycle services)', read_only=True)
+        self.starting('declaring parameters, reading the scenario')
         self.active = False
         self.exit_requested = False
 
     def starting(self, what: str) -> None:
-        """Say on stderr what the node does while it starts (``<name>: starting: <what>``): an
-        orchestrator waits for a node that makes progress and names what a stalled one was doing
-        (geonn_ros/bringup.py reads these lines from the node's log)."""
-        print(f'{self.get_name()}{STARTING}{what}', file=sys.stderr, flush=True)
+        """Under an orchestrator (``autostart:=false``), say on stderr what the node does while it
+        starts (``<name>: starting: <what>``): it waits for a node that makes progress and names what
+        a stalled one was doing (geonn_ros/bringup.py reads these lines from the node's log). A node
+        started alone keeps stderr for errors (one line on bad input)."""
+        if not self.autostart:
+            print(f'{self.get_name()}{STARTING}{what}', file=sys.stderr, flush=True)
 
     # --- what a node defines ---------------------------------------------------------------
     def configure(self) -> None:
@@ -187,13 +189,15 @@ class ManagedNode(LifecycleNode):
         if not self.autostart:
             self.starting(f'ready, waiting to be configured on {self.get_fully_qualified_name()}/change_state')
             return True
-        self.starting('ready, configuring and activating itself (autostart)')
         ok = TransitionCallbackReturn.SUCCESS
         return self.trigger_configure() == ok and self.trigger_activate() == ok
 
 
-def declare(node, name, default, description, lo=None, hi=None, read_only=False):
-    """Declare one parameter with a descriptor; a rejected value becomes a one-line NodeConfigError."""
+def declare(node, name, default, description, lo=None, hi=None, read_only=True):
+    """Declare one parameter with a descriptor; a rejected value becomes a one-line NodeConfigError.
+
+    Read-only unless said otherwise: a node reads its parameters once, while it starts, so a
+    later ``ros2 param set`` would be accepted and silently ignored; ROS refuses it instead."""
     integer = isinstance(default, int) and not isinstance(default, bool)
     try:
         return node.declare_parameter(name, default, describe(description, lo, hi, read_only, integer)).value
@@ -216,6 +220,11 @@ def declare_scenario(node, config_path: str):
                 not key.endswith(('_axes', 'agent_ids')):
             default = [float(v) for v in default]            # vectors are doubles even if written 1
         values[key] = declare(node, key, default, f'scenario parameter from {Path(config_path).name}', lo, hi)
+    if 'agents' not in values:                           # `run --agents N`: the same generated team in every node
+        n = declare(node, 'agents', 0, 'team size: 0 = the agents of the config file; N = its first N, or a '
+                    'generated ring of N (as `geonn-ros sim --agents N`)', 0, _INT_RANGES['agents'][1])
+        if n:
+            values['agents'] = n
     for key, v in values.items():
         if isinstance(v, float) and not math.isfinite(v):
             raise NodeConfigError(f'{node.get_name()}: parameter `{key}` must be finite, got {v}')

@@ -11,8 +11,11 @@
   latest ``/clock`` value received (sim time, what rosbag2 records with ``--use-sim-time``; 0
   before the first ``/clock``), with ``realtime:=true`` the wall-clock receive time [ns since the
   epoch]. A header stamp is data: one message stamped far in the future (or in the past, or
-  invalid) is recorded as it came and does not move the file's timeline. ``publish_time`` is the
-  wall-clock receive time [ns since the epoch].
+  invalid) is recorded as it came and does not move the file's timeline. A ``/clock`` value moves
+  the log time only forward and by at most :data:`CLOCK_MAX_JUMP_NS` (the first one is taken as
+  it comes): a rogue ``/clock`` publisher at +1e6 s (or back at 0) is recorded as data, counted
+  (``clock_rejected`` in the closing metadata) and warned about, and the timeline stays the run's.
+  ``publish_time`` is the wall-clock receive time [ns since the epoch].
 - Metadata (``geonn_ros`` record, written when the file opens): the config YAML text, the
   effective scenario parameters (JSON, after ``-p`` overrides), the recorder's parameters,
   ``controller``, ``realtime`` and ``run_info`` (JSON from the orchestrator). A second record at
@@ -48,7 +51,7 @@ from msg_adapters.viz import tf_message_cdr
 
 from .. import topics as topic_names
 from ..bag import BagError, BagWriter, Qos, cdr_leading_stamp_ns, message_class, normalize_type_name
-from ..errors import EXIT_FAILURE
+from ..errors import EXIT_FAILURE, EXIT_OK
 from ..scenario import read_params_file
 from ..viz import VIZ_RATE_HZ, TfDeriver, truth_pose, truth_stamp_ns
 from .common import STATUS_QOS, ManagedNode, NodeConfigError, declare, declare_scenario, default_config_path, run_node
@@ -75,6 +78,10 @@ def known_topics(agent_ids, viz: bool = True) -> dict[str, str]:
         topics[topic_names.VIZ_MARKERS] = topic_names.MARKER_ARRAY_TYPE
     return topics
 
+
+
+#: [ns] the most a /clock value may move the log time forward at once (lockstep steps by dt <= 0.1 s)
+CLOCK_MAX_JUMP_NS = 1_000_000_000
 
 class _StopRequest:
     """What run_node polls as ``done_future``: set by SIGINT/SIGTERM, never raises in a callback."""
@@ -124,6 +131,8 @@ class RecorderNode(ManagedNode):
             raise NodeConfigError(f'recorder: parameter `run_info` must be a JSON object ({exc})') from None
         self.scenario = sc = declare_scenario(self, config)
         flat = {k: self.get_parameter(k).value for k in read_params_file(config)}
+        if 'agents' not in flat and self.get_parameter('agents').value:
+            flat['agents'] = self.get_parameter('agents').value       # a generated team (`run --agents N`)
         params = {k: (list(v) if isinstance(v, (list, tuple)) or type(v).__name__ == 'array' else v)
                   for k, v in flat.items()}
         try:
@@ -146,6 +155,9 @@ class RecorderNode(ManagedNode):
         except BagError as exc:
             raise NodeConfigError(f'recorder: {exc}') from None
         self.latest_clock = 0
+        self.write_error = False
+        self.clock_seen = False
+        self.clock_rejected = 0
         self.counts: dict[str, int] = {}
         self.subs = {}                                    # topic -> (subscription, type name)
         self.skipped: set[str] = {topic_names.RECORDER_STATUS}
@@ -231,7 +243,10 @@ class RecorderNode(ManagedNode):
 
         def cb(data):
             if self.active or self.closed:               # closed: taking what was queued at shutdown
-                inner(data)
+                try:
+                    inner(data)
+                except OSError as exc:                    # e.g. ENOSPC: one line, stop, exit 1 (run names it)
+                    self._write_failed(exc)
             else:
                 self.dropped_inactive += 1
         return cb
@@ -291,6 +306,14 @@ class RecorderNode(ManagedNode):
         self.bag.write(topic_names.TF, data, now if self.realtime else self.latest_clock, now)
         self.counts[topic_names.TF] += 1
 
+    def _write_failed(self, exc: OSError) -> None:
+        if getattr(self, 'exit_code', EXIT_OK) != EXIT_FAILURE:
+            print(f'recorder: error: cannot write {self.output}: {exc.strerror or exc} '
+                  f'({sum(self.counts.values())} messages written); stopping', file=sys.stderr, flush=True)
+        self.exit_code = EXIT_FAILURE
+        self.write_error = True
+        self.done_future.requested = True
+
     def _inner_callback(self, topic, is_clock, write, counts, time_ns):
         if self.realtime:
             def cb(data):
@@ -301,7 +324,15 @@ class RecorderNode(ManagedNode):
             def cb(data):
                 stamp = cdr_leading_stamp_ns(data)
                 if stamp is not None and stamp >= 0:
-                    self.latest_clock = stamp
+                    if not self.clock_seen or self.latest_clock <= stamp <= self.latest_clock + CLOCK_MAX_JUMP_NS:
+                        self.latest_clock, self.clock_seen = stamp, True
+                    else:
+                        self.clock_rejected += 1
+                        if self.clock_rejected == 1 or self.clock_rejected % 1000 == 0:
+                            self.get_logger().warning(
+                                f'/clock {stamp / 1e9:.6f} s is not within [{self.latest_clock / 1e9:.6f}, '
+                                f'+{CLOCK_MAX_JUMP_NS / 1e9:g} s] of the timeline: recorded as data, not taken as '
+                                f'the log time ({self.clock_rejected} so far; a second /clock publisher?)')
                 write(topic, data, self.latest_clock, time_ns())
                 counts[topic] += 1
         else:
@@ -341,12 +372,16 @@ class RecorderNode(ManagedNode):
                                    'recorder_wall_s': f'{time.time() - self.t_wall0:.3f}',
                                    'message_counts': json.dumps(self.counts),
                                    'dropped_inactive': str(self.dropped_inactive),
+                                   'clock_rejected': str(self.clock_rejected),
                                    'tf_dropped': str(self.tf_dropped)})
             self.bag.close()
-        except BagError as exc:
-            print(f'recorder: error: {exc}', file=sys.stderr)
+        except (BagError, OSError) as exc:
+            text = exc if isinstance(exc, BagError) else f'cannot finalize {self.output}: {exc.strerror or exc}'
+            print(f'recorder: error: {text}', file=sys.stderr)
             self.exit_code = EXIT_FAILURE
             return
+        if self.write_error:
+            return                                        # said once, in _write_failed
         total = sum(self.counts.values())
         print(f'recorder: wrote {total} messages on {len(self.counts)} topics to {self.output} '
               f'({drained} taken at shutdown)', file=sys.stderr)
