@@ -5,16 +5,22 @@ of each axis estimated online from the measured response instead of bounded by t
 
     phi = sigma / sqrt(eps + |sigma|^2)                                   # eq. r-phi
     s   = (xi~ - xi*) + lam_h (d^L psi((g*)^-1 g~))^T                    # eq. r2-s
-    z_k = xi_k - 2 xi_{k-1} + xi_{k-2},  du_k = u_{k-1} - u_{k-2}         # eq. r2-z   (u applied, per axis)
-    Z  <- (1 - beta) Z + beta p_k z_k,   U <- (1 - beta) U + beta p_k du_k,   p_k = (-1)^k   # eq. r2-lockin
-    b^ = clip(|Z| / (h |U|), B_LO, B_HI)         when |U| >= dither kappa / (2 b^)          # eq. r2-b
-         and, after 3 tau_b, b^_k >= (1 - h / tau_b) b^_{k-1}  (falls slowly: the safe side is high)
+    z_k = D^3 xi_k,  du_k = D^2 u_{k-1}   (D: backward difference, u as applied, per axis)          # eq. r2-z
+    |z_k| > OUTLIER zbar_k: the sample is skipped;  zbar <- (1-beta) zbar + beta min(|z|, OUTLIER zbar)   # eq. r2-out
+    q_k = (p_k z_k + p_{k-1} z_{k-1}) / 2 (same for du), p_k = (-1)^k: the demodulated pair average
+    Z <- (1 - beta) Z + beta q^z_k,  U <- (1 - beta) U + beta q^u_k,  V <- (1 - beta_v) V + beta_v (q - mean)^2
+                                                                          # eq. r2-lockin
+    significant: Z^2 >= LRV SIGNIF^2 beta/(2-beta) V_Z  and the same for U                          # eq. r2-sig
+    b^ = clip(|Z| / (h |U|), B_LO, B_HI)    when significant and |U| >= dither kappa / (2 b^)        # eq. r2-b
+         (during warm-up, 3 tau_b: a fall of b^ needs only SIGNIF_WARM; after it b^ falls by at most
+         FALL h / tau_b per step: the safe side is high)
     W_{k+1} = (W_k - h k_w,h dz(|s|) [not wound up] s phi^T) / (1 + h nu |s|)              # eq. r2-wk
-    nu_k = W_{k+1} phi - k_d,h s + dither p_k,   u_k = clip(kappa nu_k / b^, +-u_limit)   # eq. r2-u, r2-aw
+    nu_k = W_{k+1} phi - k_d,h s + dither p_k,   u_k = clip(kappa nu_k / b^, +-u_limit_i)  # eq. r2-u, r2-aw
     k_d,h = k_d / (1 + c_d h k_d), lam_h = lam / (1 + c_d h k_d), k_w,h = k_w / (1 + c_w h^2 k_w)   # eq. r2-h
 
 and a guard (eq. r2-g): growing sign flips of s_i at the sampling rate (|s_i,k| > 1.1 |s_i,k-1|,
-opposite signs, guard_n steps in a row) halve kappa_i, freeze learning for tau_b, and count a firing;
+opposite signs, |s_i,k| above FLOOR x its RMS over TAU_V tau_b outside such flips, guard_n steps in a
+row) halve kappa_i, freeze learning for tau_b, and count a firing;
 kappa_i recovers to 1 over 10 tau_b. The gains depend on h only through dimensionless margins, the
 loop gain on the vehicle only through rho = kappa b / b^ (-> 1): the sampled loop is scale-invariant.
 Tangent order [omega; v]; u = [torque; force].
@@ -37,10 +43,18 @@ B_LO, B_HI = 1e-6, 1e6          # projection of the input-gain estimate (no vehi
 GROWTH = 1.1                    # guard: a flip counts when |s_i| grew by this factor over one step
 KAPPA_MIN = 1e-3                # guard: floor of the gain multiplier
 W_NEAR = 0.9                    # guard: ||W_hat|| above this fraction of k_w / nu is reported
+OUTLIER = 4.0                   # estimator: a sample with |z| above this multiple of its running mean is skipped
+SIGNIF = 4.0                    # estimator: b^ moves only when |Z|, |U| exceed this many standard errors
+SIGNIF_WARM = 1.5               # estimator: ... during warm-up (3 tau_b) for a fall of b^
+LRV = 3.7                       # long-run / one-sample variance of white noise through the pair-averaged lock-in
+TAU_V = 3.0                     # the sample variance is averaged over TAU_V tau_b (enough samples for a 5 sigma test)
+FLOOR = 3.0                     # guard: a flip counts only when |s_i| is above FLOOR x its RMS over TAU_V tau_b
+FALL = 5.0                      # estimator: after warm-up b^ falls by at most FALL h / tau_b per step
 
 # rows of the per-axis estimator / guard state E (B, N_EST, 6)
-E_BHAT, E_KAPPA, E_Z, E_U, E_XI1, E_Y1, E_U1, E_U2, E_S1, E_FLIPS, E_SAT = range(11)
-N_EST = 11
+(E_BHAT, E_KAPPA, E_Z, E_U, E_XI1, E_Y1, E_U1, E_U2, E_S1, E_FLIPS, E_SAT, E_ZA, E_VZ, E_VU, E_Z1,
+ E_DU1, E_S2, E_PZ1, E_PU1) = range(19)
+N_EST = 19
 # entries of the per-agent counters C (B, 3)
 C_STEPS, C_FREEZE, C_FIRES = range(3)
 
@@ -94,9 +108,14 @@ class AdaptiveNNController:
     MONITOR_COLUMNS = ('W_norm', 'V_norm', 'psi', 'xi_dev_norm', 's_norm', 'b_hat_min', 'b_hat_max', 'kappa_min',
                        'guard_fires', 'guard_active')
 
-    def __init__(self, group, err_fn, gains: NominalGains, params: AdaptiveParams, dt: float, V0, backend='auto'):
+    def __init__(self, group, err_fn, gains: NominalGains, params: AdaptiveParams, dt: float, V0, backend='auto',
+                 u_limit=None):
         init_nn(self, group, err_fn, gains, params, dt, V0, backend)
         self.k_d_h, self.lam_h, self.k_w_h = discrete_gains(params, dt)
+        # per-axis actuator limits (eq. r2-aw): ``u_limit`` (6 values, 0: none) if given, else nn.adaptive.u_limit
+        lim = np.full(self.n, params.u_limit) if u_limit is None else np.broadcast_to(
+            np.asarray(u_limit, float), (self.n,)).copy()
+        self.u_lim = np.where(lim > 0, lim, 0.0)
         self.reset()
 
     def reset(self):
@@ -119,7 +138,7 @@ class AdaptiveNNController:
             self._law = nominal_law(self.gains, self.err_fn)
             p = self.p
             self._rates = AdaptiveRates(self.k_w_h, self.k_d_h, self.lam_h, p.eps, p.nu, float(self.dt), p.dither,
-                                        p.tau_b, p.u_limit, p.s_dead, p.guard_n, self.r1())
+                                        p.tau_b, self.u_lim, p.s_dead, p.guard_n, self.r1())
 
     def r1(self) -> float:
         return self.p.k_w / self.p.nu
@@ -154,28 +173,52 @@ class AdaptiveNNController:
         W_norm = np.linalg.norm(self.W, axis=(-2, -1))
         steps = C[:, C_STEPS]
         par = np.where(steps % 2 == 0, 1.0, -1.0)                                        # p_k = (-1)^k
-        # input-gain estimator, eqs. r2-z, r2-lockin, r2-b
+        # input-gain estimator, eqs. r2-z, r2-out, r2-lockin, r2-sig, r2-b
         y = xi - E[:, E_XI1]
         has2 = steps >= 2
-        z = y - E[:, E_Y1]
-        du = E[:, E_U1] - E[:, E_U2]
-        beta = np.maximum(h / p.tau_b, 1.0 / np.maximum(steps - 1.0, 1.0))[:, None]
-        Zn = (1 - beta) * E[:, E_Z] + beta * par[:, None] * z
-        Un = (1 - beta) * E[:, E_U] + beta * par[:, None] * du
-        E[:, E_Z] = np.where(has2[:, None], Zn, E[:, E_Z])
-        E[:, E_U] = np.where(has2[:, None], Un, E[:, E_U])
-        absU = np.abs(E[:, E_U])
-        upd = has2[:, None] & (absU > 0) & (np.abs(E[:, E_Z]) > 0) & \
-            (absU >= 0.5 * p.dither * E[:, E_KAPPA] / E[:, E_BHAT])
-        est = np.clip(np.abs(E[:, E_Z]) / (h * np.where(absU > 0, absU, 1.0)), B_LO, B_HI)
+        z2 = y - E[:, E_Y1]
+        du2 = E[:, E_U1] - E[:, E_U2]
+        z = np.where(has2[:, None], z2 - E[:, E_Z1], 0.0)                              # eq. r2-z
+        du = np.where(has2[:, None], du2 - E[:, E_DU1], 0.0)
+        E[:, E_Z1] = np.where(has2[:, None], z2, 0.0)
+        E[:, E_DU1] = np.where(has2[:, None], du2, 0.0)
+        has2 = steps >= 3
+        beta = np.maximum(h / p.tau_b, 1.0 / np.maximum(steps - 2.0, 1.0))[:, None]
+        za = E[:, E_ZA]
+        keep = has2[:, None] & ~((za > 0) & (np.abs(z) > OUTLIER * za))                   # eq. r2-out
+        E[:, E_ZA] = np.where(has2[:, None], (1 - beta) * za + beta * np.where(za > 0, np.minimum(
+            np.abs(z), OUTLIER * za), np.abs(z)), za)
+        pz, pu = par[:, None] * z, par[:, None] * du
+        # pair average of consecutive demodulated samples: keeps the Nyquist component, cancels what the
+        # demodulation turned into an alternation (smooth trends of z and du: the loop's own transients)
+        pz, E[:, E_PZ1] = np.where(keep, 0.5 * (pz + E[:, E_PZ1]), pz), np.where(keep, pz, E[:, E_Z])
+        pu, E[:, E_PU1] = np.where(keep, 0.5 * (pu + E[:, E_PU1]), pu), np.where(keep, pu, E[:, E_U])
+        beta_v = np.maximum(h / (TAU_V * p.tau_b), 1.0 / np.maximum(steps - 2.0, 1.0))[:, None]
+        for row, x, b_ in ((E_VZ, (pz - E[:, E_Z]) ** 2, beta_v), (E_VU, (pu - E[:, E_U]) ** 2, beta_v),
+                           (E_Z, pz, beta), (E_U, pu, beta)):                            # eq. r2-lockin
+            E[:, row] = np.where(keep, (1 - b_) * E[:, row] + b_ * x, E[:, row])
+        absU, absZ = np.abs(E[:, E_U]), np.abs(E[:, E_Z])
+        # squared standard error of a lock-in mean per unit sample variance: 1 / (n - 1) while it is the plain
+        # mean of n samples (beta = 1 / n), beta / (2 - beta) once exponential; no update on a single sample
+        uni = beta > h / p.tau_b
+        se = LRV * SIGNIF ** 2 * np.where(uni, beta / np.maximum(1.0 - beta, 1e-300), beta / (2.0 - beta))  # eq. r2-sig
+        sig = (absZ ** 2 >= se * E[:, E_VZ]) & (absU ** 2 >= se * E[:, E_VU])
+        est = np.clip(absZ / (h * np.where(absU > 0, absU, 1.0)), B_LO, B_HI)
         warm = (steps > 3.0 * p.tau_b / h)[:, None]                                      # then b^ falls slowly
-        est = np.where(warm, np.maximum(est, E[:, E_BHAT] * (1.0 - h / p.tau_b)), est)
+        sig_w = absZ ** 2 * SIGNIF ** 2 >= SIGNIF_WARM ** 2 * se * E[:, E_VZ]
+        sig = sig | (~warm & (est < E[:, E_BHAT]) & sig_w)             # warm-up: falls need SIGNIF_WARM
+        upd = keep & sig & (beta < 1.0) & (absU > 0) & (absZ > 0) & \
+            (absU >= 0.5 * p.dither * E[:, E_KAPPA] / E[:, E_BHAT])
+        est = np.where(warm, np.maximum(est, E[:, E_BHAT] * (1.0 - FALL * h / p.tau_b)), est)
         E[:, E_BHAT] = np.where(upd, est, E[:, E_BHAT])
         E[:, E_Y1] = np.where((steps >= 1)[:, None], y, 0.0)
         E[:, E_XI1] = xi
         # guard, eq. r2-g
         s1 = E[:, E_S1]
-        flip = (steps >= 1)[:, None] & (s * s1 < 0) & (np.abs(s) > GROWTH * np.abs(s1))
+        grow = (steps >= 2)[:, None] & (s * s1 < 0) & (np.abs(s) > GROWTH * np.abs(s1))
+        flip = grow & (s * s > FLOOR * FLOOR * E[:, E_S2])                              # above the noise floor
+        b_s = np.maximum(h / (TAU_V * p.tau_b), 1.0 / (steps + 1.0))[:, None]
+        E[:, E_S2] = np.where(grow, E[:, E_S2], (1 - b_s) * E[:, E_S2] + b_s * s * s)  # floor: without growth
         E[:, E_FLIPS] = np.where(flip, E[:, E_FLIPS] + 1.0, 0.0)
         fire = E[:, E_FLIPS] >= p.guard_n
         kap = np.where(fire, np.maximum(0.5 * E[:, E_KAPPA], KAPPA_MIN),
@@ -195,9 +238,9 @@ class AdaptiveNNController:
         self.W = np.where(learn[:, None, None], Wn, self.W)
         nu_k = np.einsum('bij,bj->bi', self.W, phi) - self.k_d_h * s + p.dither * par[:, None]    # eq. r2-u
         u = E[:, E_KAPPA] * nu_k / E[:, E_BHAT]
-        if p.u_limit > 0:                                                                # eq. r2-aw
-            E[:, E_SAT] = np.where(u > p.u_limit, 1.0, np.where(u < -p.u_limit, -1.0, 0.0))
-            u = np.clip(u, -p.u_limit, p.u_limit)
+        lim = np.where(self.u_lim > 0, self.u_lim, np.inf)                              # eq. r2-aw
+        E[:, E_SAT] = np.where(u > lim, 1.0, np.where(u < -lim, -1.0, 0.0))
+        u = np.clip(u, -lim, lim)
         E[:, E_U2] = E[:, E_U1]
         E[:, E_U1] = u
         mon = self._mon
@@ -242,7 +285,7 @@ class AdaptiveRates(NamedTuple):
     dt: float
     dither: float
     tau_b: float
-    u_limit: float
+    u_limit: np.ndarray           # (6,) per-axis actuator limit, 0: none (eq. r2-aw)
     s_dead: float
     guard_n: float
     r1: float                     # k_w / nu, the bound of ||W_hat|| (eq. r2-wk)
@@ -320,29 +363,66 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
     W_norm = fast._fro(W)
     steps = C[C_STEPS]
     par = 1.0 if steps % 2 == 0 else -1.0                           # p_k = (-1)^k
-    beta = max(h / rates.tau_b, 1.0 / max(steps - 1.0, 1.0))
+    beta = max(h / rates.tau_b, 1.0 / max(steps - 2.0, 1.0))
+    beta_v = max(h / (TAU_V * rates.tau_b), 1.0 / max(steps - 2.0, 1.0))
+    b_s = max(h / (TAU_V * rates.tau_b), 1.0 / (steps + 1.0))
     fires = 0.0
     for i in range(6):
-        y = xi[i] - E[E_XI1, i]                                     # eqs. r2-z, r2-lockin, r2-b
-        if steps >= 2:
-            z = y - E[E_Y1, i]
-            du = E[E_U1, i] - E[E_U2, i]
-            E[E_Z, i] = (1 - beta) * E[E_Z, i] + beta * par * z
-            E[E_U, i] = (1 - beta) * E[E_U, i] + beta * par * du
-            absU = abs(E[E_U, i])
-            absZ = abs(E[E_Z, i])
-            if absU > 0 and absZ > 0 and absU >= 0.5 * rates.dither * E[E_KAPPA, i] / E[E_BHAT, i]:
-                est = min(max(absZ / (h * absU), B_LO), B_HI)
-                if steps > 3.0 * rates.tau_b / h:                  # after warm-up b^ falls slowly
-                    est = max(est, E[E_BHAT, i] * (1.0 - h / rates.tau_b))
-                E[E_BHAT, i] = est
+        y = xi[i] - E[E_XI1, i]                                     # eqs. r2-z, r2-out, r2-lockin, r2-sig, r2-b
+        z = 0.0
+        du = 0.0
+        if steps >= 2:                                              # eq. r2-z
+            z2 = y - E[E_Y1, i]
+            du2 = E[E_U1, i] - E[E_U2, i]
+            z = z2 - E[E_Z1, i]
+            du = du2 - E[E_DU1, i]
+            E[E_Z1, i] = z2
+            E[E_DU1, i] = du2
+        if steps >= 3:
+            za = E[E_ZA, i]
+            keep = not (za > 0 and abs(z) > OUTLIER * za)           # eq. r2-out
+            E[E_ZA, i] = (1 - beta) * za + beta * (min(abs(z), OUTLIER * za) if za > 0 else abs(z))
+            if not keep:
+                E[E_PZ1, i] = E[E_Z, i]
+                E[E_PU1, i] = E[E_U, i]
+            else:
+                pz = par * z
+                pu = par * du
+                pz, E[E_PZ1, i] = 0.5 * (pz + E[E_PZ1, i]), pz      # pair average (see the numpy code)
+                pu, E[E_PU1, i] = 0.5 * (pu + E[E_PU1, i]), pu
+                dz_ = pz - E[E_Z, i]
+                du_ = pu - E[E_U, i]
+                E[E_VZ, i] = (1 - beta_v) * E[E_VZ, i] + beta_v * dz_ * dz_
+                E[E_VU, i] = (1 - beta_v) * E[E_VU, i] + beta_v * du_ * du_
+                E[E_Z, i] = (1 - beta) * E[E_Z, i] + beta * pz     # eq. r2-lockin
+                E[E_U, i] = (1 - beta) * E[E_U, i] + beta * pu
+                absU = abs(E[E_U, i])
+                absZ = abs(E[E_Z, i])
+                if beta > h / rates.tau_b:                          # eq. r2-sig
+                    se = LRV * SIGNIF * SIGNIF * beta / max(1.0 - beta, 1e-300)
+                else:
+                    se = LRV * SIGNIF * SIGNIF * beta / (2.0 - beta)
+                sig = absZ * absZ >= se * E[E_VZ, i] and absU * absU >= se * E[E_VU, i]
+                warm = steps > 3.0 * rates.tau_b / h
+                est = min(max(absZ / (h * absU), B_LO), B_HI) if absU > 0 else B_HI
+                if not warm and est < E[E_BHAT, i] and \
+                        absZ * absZ * SIGNIF * SIGNIF >= SIGNIF_WARM * SIGNIF_WARM * se * E[E_VZ, i]:
+                    sig = True                                      # warm-up: falls need SIGNIF_WARM
+                if sig and beta < 1.0 and absU > 0 and absZ > 0 and \
+                        absU >= 0.5 * rates.dither * E[E_KAPPA, i] / E[E_BHAT, i]:
+                    if warm:                                        # after warm-up b^ falls slowly
+                        est = max(est, E[E_BHAT, i] * (1.0 - FALL * h / rates.tau_b))
+                    E[E_BHAT, i] = est
         E[E_Y1, i] = y if steps >= 1 else 0.0
         E[E_XI1, i] = xi[i]
         s1 = E[E_S1, i]                                             # guard, eq. r2-g
-        if steps >= 1 and s[i] * s1 < 0 and abs(s[i]) > GROWTH * abs(s1):
+        grow = steps >= 2 and s[i] * s1 < 0 and abs(s[i]) > GROWTH * abs(s1)
+        if grow and s[i] * s[i] > FLOOR * FLOOR * E[E_S2, i]:
             E[E_FLIPS, i] += 1.0
         else:
             E[E_FLIPS, i] = 0.0
+        if not grow:                                                # the noise floor, without the growth
+            E[E_S2, i] = (1 - b_s) * E[E_S2, i] + b_s * s[i] * s[i]
         if E[E_FLIPS, i] >= rates.guard_n:
             E[E_KAPPA, i] = max(0.5 * E[E_KAPPA, i], KAPPA_MIN)
             E[E_FLIPS, i] = 0.0
@@ -369,9 +449,10 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
                 W[i, j] = w
             acc += w * phi[j]
         u = E[E_KAPPA, i] * (acc - rates.k_d_h * s[i] + rates.dither * par) / E[E_BHAT, i]
-        if rates.u_limit > 0:
-            E[E_SAT, i] = 1.0 if u > rates.u_limit else (-1.0 if u < -rates.u_limit else 0.0)
-            u = min(max(u, -rates.u_limit), rates.u_limit)
+        lim = rates.u_limit[i]
+        if lim > 0:
+            E[E_SAT, i] = 1.0 if u > lim else (-1.0 if u < -lim else 0.0)
+            u = min(max(u, -lim), lim)
         u_out[i] = u
         E[E_U2, i] = E[E_U1, i]
         E[E_U1, i] = u

@@ -43,8 +43,10 @@ def make_controller(name: str, scenario: Scenario, ids=None, dt=None):
             return RobustNNController(SE3, err_fn, scenario.gains, scenario.nn.robust,
                                       scenario.dt if dt is None else dt, V0)
         if scenario.nn.variant == 'adaptive':
+            # the actuator limits: nn.adaptive.u_limit if set, else the plant's (plant.u_limit, 0: none)
+            lim = scenario.nn.adaptive.u_limit if scenario.nn.adaptive.u_limit > 0 else scenario.realism.u_limit
             return AdaptiveNNController(SE3, err_fn, scenario.gains, scenario.nn.adaptive,
-                                        scenario.dt if dt is None else dt, V0)
+                                        scenario.dt if dt is None else dt, V0, u_limit=lim)
         return NNController(SE3, err_fn, scenario.gains, scenario.nn, scenario.dt if dt is None else dt, V0)
     if name == 'pd':
         return PDController(SE3, err_fn, scenario.gains, len(ids))
@@ -190,6 +192,10 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
     agents = metrics.agents()
     if real:
         with_measured(agents, measured.agents())
+    if isinstance(ctrl, AdaptiveNNController):       # the guard's firings (eq. r2-g), as in the agent's summary
+        fires = (ctrl.monitor() or {}).get('guard_fires')
+        for i, a in enumerate(agents):
+            a['guard_fires'] = None if fires is None else int(fires[i])
     return SimResult(controller, scenario.duration, dt, scenario.seed, wall, k + 1, agents, history)
 
 

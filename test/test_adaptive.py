@@ -224,3 +224,65 @@ def test_adaptive_holds_the_bounds_where_robust_needs_b_max(case, dt):
     agents = simulate(sc, 'nn').agents
     assert all(not a['diverged'] and a['pos_err_max_settled'] <= 0.05 and a['pos_err_rms_settled'] <= 0.01
                for a in agents), agents
+
+
+# --- the estimator under faults and sensor noise (eqs. r2-out, r2-sig), the guard's noise floor -------------
+
+def _axis_plant(c, n, b_of_k, noise=0.0, push=5.0, seed=0):
+    """xi_{k+1} = xi_k + h (b_k u_k - push) per axis (g = g_d = I), measured with white noise of std ``noise``.
+
+    Returns b^ after every step (n, B, 6)."""
+    rng = np.random.default_rng(seed)
+    eye = np.tile(np.eye(4), (c.batch, 1, 1))
+    z = np.zeros((c.batch, 6))
+    xi = np.zeros((c.batch, 6))
+    out = []
+    for k in range(n):
+        u = c.step(0.0, eye, xi + noise * rng.normal(size=xi.shape), eye, z, z)
+        xi = xi + c.dt * (b_of_k(k) * u - push)
+        out.append(c.b_hat)
+    return np.array(out)
+
+
+@pytest.mark.parametrize('backend', ['numpy', pytest.param('numba', marks=pytest.mark.skipif(
+    not HAVE_NUMBA, reason='numba not installed'))])
+def test_estimator_skips_the_outlier_of_a_step_in_the_input_gain(paper, backend):
+    """b halves at k = 200 while u holds a large drift: the step's one-sample spike in z no longer throws b^ up
+    (it went to 30x b at 10 ms). b^ then falls to the new b within 1.2 s: slowly, on the safe side (eq. r2-sig
+    holds it while the loop's own transient is in z)."""
+    c = ctrl(paper, 0.01, backend)
+    bh = _axis_plant(c, 320, lambda k: 2.0 if k < 200 else 1.0, push=20.0)
+    assert np.allclose(bh[199], 2.0, rtol=0.05)
+    assert bh[200:].max() <= 2.0 * 1.05
+    assert np.allclose(bh[-1], 1.0, rtol=0.1), bh[-1]
+
+
+@pytest.mark.parametrize('h', [0.001, 0.01])
+def test_estimator_and_guard_hold_under_sensor_noise(paper, h):
+    """0.02 std of white noise on the measured twist (config/stress/noise.yaml): the estimate cannot be resolved
+    from the dither there, and it must not run away (it reached the 1e6 clip before eq. r2-sig); the guard does
+    not take the noise for a sampling-rate oscillation (its floor)."""
+    c = ctrl(paper, h)
+    bh = _axis_plant(c, int(3.0 / h), lambda k: 2.0, noise=0.02)
+    assert 0.5 <= bh.min() and bh.max() <= 5 * 2.0, (bh.min(), bh.max())      # b = 2, b_init = 1
+    assert np.all(c.monitor()['guard_fires'] == 0)
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason='numba not installed')
+def test_per_axis_limits_from_the_plant_and_both_backends_agree():
+    """nn.adaptive.u_limit 0 takes plant.u_limit per axis (config/stress/sat10.yaml); both backends clip alike."""
+    sc = adaptive(load_scenario('config/stress/sat10.yaml'))
+    c = make_controller('nn', sc)
+    assert np.array_equal(c.u_lim, sc.realism.u_limit)
+    lim = np.array([0.5, 0.0, 2.0, 1.0, 0.0, 3.0])
+    V0 = np.stack([sc.initial_V(i) for i in sc.agent_ids])
+    a, b = (AdaptiveNNController(SE3, sc.error_function(), sc.gains, sc.nn.adaptive, 0.005, V0, backend=be,
+                                 u_limit=lim) for be in ('numpy', 'numba'))
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        g, gd = SE3.exp(rng.normal(scale=0.5, size=(3, 6))), SE3.exp(rng.normal(scale=0.5, size=(3, 6)))
+        args = (g, rng.normal(size=(3, 6)), gd, rng.normal(size=(3, 6)), rng.normal(size=(3, 6)))
+        ua, ub = a.step(0.0, *args), b.step(0.0, *args)
+        assert close(ua, ub, 1e-9)
+        assert np.all(np.abs(ua[:, lim > 0]) <= lim[lim > 0] + 1e-12)
+    assert close(a.E, b.E, 1e-9) and close(a.W, b.W, 1e-9)
