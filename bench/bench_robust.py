@@ -108,6 +108,8 @@ def worst_agent(agents: list) -> dict:
         vals = [a[k] for a in agents]
         out[k] = None if any(v is None for v in vals) else max(vals)
     out['diverged'] = any(a['diverged'] for a in agents)
+    fires = [a.get('guard_fires') for a in agents]
+    out['guard_fires'] = None if any(f is None for f in fires) else sum(fires)   # adaptive only: eq. r2-g
     return out
 
 
@@ -163,6 +165,21 @@ def acceptance(rows, key, oracle):
     return bound_cell(mx), bound_cell(rms), bound_cell(u) if u else 'no oracle'
 
 
+def vs_oracle(runs, oracle):
+    """Worst seed's settled max and RMS over the oracle's on the same case, dt and seed ('—' without oracle)."""
+    out = []
+    for k in ('pos_err_max_settled', 'pos_err_rms_settled'):
+        ratios = []
+        for r in runs:
+            o = oracle.get((r['case'], r['dt'], r['seed']))
+            if o is None or o['worst'][k] is None or not o['worst'][k]:
+                continue
+            w = r['worst']
+            ratios.append(math.inf if w['diverged'] or w[k] is None else w[k] / o['worst'][k])
+        out.append(f'{max(ratios):.2g}x' if ratios else '—')
+    return ', '.join(out)
+
+
 def case_order(case):
     return (case != 'paper', case)
 
@@ -176,19 +193,21 @@ def print_table(runs, controllers, out=None):
     seeds = sorted({r['seed'] for r in runs})
     print(f"seeds {','.join(map(str, seeds))}; duration {runs[0]['duration']:g} s; worst agent, settled window "
           f"(t >= settle_time); ranges are lo–hi over seeds; bounds: worst seed", file=out)
-    print('| case | controller | dt [ms] | max [m] | RMS [m] | rot max [rad] | u_max | diverged '
-          '| max ≤ 0.05 | RMS ≤ 0.01 | u ≤ 3x oracle |', file=out)
-    print('|---|---|---|---|---|---|---|---|---|---|---|', file=out)
+    print('| case | controller | dt [ms] | max [m] | RMS [m] | rot max [rad] | u_max | diverged | guard fires '
+          '| max ≤ 0.05 | RMS ≤ 0.01 | u ≤ 3x oracle | vs oracle (max, RMS) |', file=out)
+    print('|---|---|---|---|---|---|---|---|---|---|---|---|---|', file=out)
     for key in keys:
         case, ctrl, dt = key
         rs = rows[key]
         w = [r['worst'] for r in rs if not r['worst']['diverged']]
         ndiv = sum(r['worst']['diverged'] for r in rs)
         mx, rms, u = acceptance(rows, key, oracle)
+        fires = [r['worst'].get('guard_fires') for r in rs]
+        fires = '—' if any(f is None for f in fires) else fmt_range(fires)
         print(f"| {case} | {ctrl} | {dt * 1e3:g} | {fmt_range([x['pos_err_max_settled'] for x in w])} "
               f"| {fmt_range([x['pos_err_rms_settled'] for x in w], 2)} "
               f"| {fmt_range([x['rot_err_max_settled'] for x in w], 2)} | {fmt_range([x['u_max'] for x in w])} "
-              f"| {ndiv}/{len(rs)} | {mx} | {rms} | {u} |", file=out)
+              f"| {ndiv}/{len(rs)} | {fires} | {mx} | {rms} | {u} | {vs_oracle(rs, oracle)} |", file=out)
     for line in cross_checks(rows):
         print(line, file=out)
 
