@@ -176,7 +176,7 @@ def vs_oracle(runs, oracle):
                 continue
             w = r['worst']
             ratios.append(math.inf if w['diverged'] or w[k] is None else w[k] / o['worst'][k])
-        out.append(f'{max(ratios):.2g}x' if ratios else '—')
+        out.append('—' if not ratios else 'div' if math.isinf(max(ratios)) else f'{max(ratios):.2g}x')
     return ', '.join(out)
 
 

@@ -29,6 +29,10 @@ def _dt(dt):
     return {'dt': dt, 'plant_substeps': math.ceil(round(dt / 0.001, 9))}
 
 
+NOISE = {'plant.noise.position': 0.005, 'plant.noise.attitude': 0.005, 'plant.noise.twist': 0.02}
+SAT15 = {'plant.u_limit': [3.54, 8.46, 7.41, 45.8, 71.6, 105.6]}     # 1.5x the oracle's measured peak (sat10: 1x)
+REALISM_PREFIXES = ('plant.noise.', 'plant.u_limit', 'plant.input_delay_steps', 'plant.output_delay_steps')
+
 # file -> the flat parameters it sets, with their values; every other parameter must equal paper.yaml's
 CLAIMS = {
     'light.yaml': {'plant.inertia_base': [0.12, 0.13, 0.11, 0.14], 'plant.inertia_random': 0.05,
@@ -48,6 +52,14 @@ CLAIMS = {
     'dt_1ms.yaml': _dt(0.001),                                    # = paper.yaml, named for the sweep
     'dt_2ms.yaml': _dt(0.002),
     'dt_5ms.yaml': _dt(0.005),
+    # plant realism (docs/DESIGN.md section 5.8): keys paper.yaml does not set (absent: the ideal plant)
+    'noise.yaml': NOISE,
+    'sat15.yaml': SAT15,
+    'sat10.yaml': {'plant.u_limit': [2.36, 5.64, 4.94, 30.55, 47.74, 70.37]},
+    'delay1.yaml': {'plant.input_delay_steps': 1},
+    'delay2.yaml': {'plant.input_delay_steps': 2},
+    'combo.yaml': {**_per_agent(fault_axes=[0, 2, 3, 4, 5], fault_start=4.0, fault_base=0.5, fault_amp=0.0),
+                   **NOISE, **SAT15, 'plant.input_delay_steps': 1},
 }
 
 
@@ -65,9 +77,11 @@ def test_every_stress_file_is_claimed():
 @pytest.mark.parametrize('name', sorted(CLAIMS))
 def test_stress_file_differs_from_paper_exactly_as_claimed(name):
     paper, flat = read_params_file(PAPER), read_params_file(STRESS / name)
-    assert set(flat) == set(paper), f'{name} adds or drops parameters: {set(flat) ^ set(paper)}'
+    added = set(flat) - set(paper)
+    assert not set(paper) - set(flat) and all(k.startswith(REALISM_PREFIXES) for k in added), \
+        f'{name} adds or drops parameters: {set(flat) ^ set(paper)}'
     claims = CLAIMS[name]
-    changed = sorted(k for k, v in flat.items() if _differs(v, paper[k]))
+    changed = sorted(k for k, v in flat.items() if k in added or _differs(v, paper[k]))
     assert set(changed) <= claims.keys(), f'{name} changes parameters it does not claim: {changed}'
     for k, v in claims.items():
         assert not _differs(flat[k], v), f'{name}: {k} = {flat[k]}, claimed {v}'
