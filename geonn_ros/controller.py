@@ -63,7 +63,7 @@ class AdaptiveParams:
     dither: float = 0.05      # Nyquist-rate probe in acceleration units [m/s^2, rad/s^2] (eq. r2-u)
     tau_b: float = 0.1        # time constant of the input-gain estimator [s] (eq. r2-lockin)
     b_init: float = 1.0       # input gain assumed before the first estimate (3 steps) (eq. r2-b)
-    u_limit: float = 0.0      # per-axis actuator limit |u_i| <= u_limit (0: none); anti-windup (eq. r2-aw)
+    u_limit: float = 0.0      # |u_i| <= u_limit on every axis; 0: plant.u_limit per axis (0: none) (eq. r2-aw)
     s_dead: float = 0.0       # dead zone on |s| for learning (0: none; set it to the noise level) (eq. r2-wk)
     guard_n: float = 3.0      # guard: growing sign flips of s_i in a row that fire it (eq. r2-g)
 

@@ -286,3 +286,27 @@ def test_per_axis_limits_from_the_plant_and_both_backends_agree():
         assert close(ua, ub, 1e-9)
         assert np.all(np.abs(ua[:, lim > 0]) <= lim[lim > 0] + 1e-12)
     assert close(a.E, b.E, 1e-9) and close(a.W, b.W, 1e-9)
+
+
+# --- acceptance, a CI subset of bench/bench_robust.py (a few seconds of sim each) ----------------------------
+
+@pytest.mark.parametrize('case,dt,duration', [('slots_yaw', 0.01, 6.0), ('faults_wide', 0.01, 6.0),
+                                              ('light', 0.01, 6.0), ('delay1', 0.01, 6.0), ('noise', 0.001, 4.0),
+                                              ('sat10', 0.005, 5.0)])
+def test_adaptive_acceptance_subset(case, dt, duration, monkeypatch):
+    """Bounds of issue 18 on the true position error (settled window t >= 3 s); on saturated cases every
+    commanded |u_i| is within plant.u_limit_i and ||W|| within k_w / nu; the guard's count is reported."""
+    import geonn_ros.sim as sim_mod
+    sc = adaptive(load_scenario(f'config/stress/{case}.yaml')).with_overrides(dt=dt, duration=duration)
+    sc = sc.replace(substeps=round(dt / 0.001))
+    made = []
+    orig = sim_mod.make_controller
+    monkeypatch.setattr(sim_mod, 'make_controller', lambda *a, **k: made.append(orig(*a, **k)) or made[-1])
+    res = simulate(sc, 'nn', history_every=1)
+    for a in res.agents:
+        assert not a['diverged'] and a['pos_err_max_settled'] <= 0.05 and a['pos_err_rms_settled'] <= 0.01, a
+        assert isinstance(a['guard_fires'], int), a
+    lim = sc.realism.u_limit
+    if np.any(lim > 0):
+        assert np.all(np.abs(res.history['u']) <= lim + 1e-9)
+    assert np.all(made[0].monitor()['W_norm'] <= made[0].r1())
