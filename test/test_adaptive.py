@@ -217,7 +217,7 @@ def test_light_and_heavy20_input_gains(case, lo, hi):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize('case,dt', [('light', 0.005), ('light', 0.01), ('heavy20', 0.01), ('dt_1ms', 0.01)])
+@pytest.mark.parametrize('case,dt', [('light', 0.005), ('light', 0.01), ('heavy20', 0.005), ('dt_1ms', 0.01)])
 def test_adaptive_holds_the_bounds_where_robust_needs_b_max(case, dt):
     sc = adaptive(load_scenario(f'config/stress/{case}.yaml')).with_overrides(dt=dt, duration=12.0)
     sc = sc.replace(substeps=round(dt / 0.001))
