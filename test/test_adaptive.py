@@ -291,7 +291,7 @@ def test_per_axis_limits_from_the_plant_and_both_backends_agree():
 # --- acceptance, a CI subset of bench/bench_robust.py (a few seconds of sim each) ----------------------------
 
 @pytest.mark.parametrize('case,dt,duration', [('slots_yaw', 0.01, 6.0), ('faults_wide', 0.01, 6.0),
-                                              ('light', 0.01, 6.0), ('delay1', 0.01, 6.0), ('noise', 0.001, 4.0),
+                                              ('light', 0.01, 6.0), ('delay1', 0.01, 6.0), ('noise', 0.001, 8.0),
                                               ('sat10', 0.005, 5.0)])
 def test_adaptive_acceptance_subset(case, dt, duration, monkeypatch):
     """Bounds of issue 18 on the true position error (settled window t >= 3 s); on saturated cases every
