@@ -310,3 +310,10 @@ def test_adaptive_acceptance_subset(case, dt, duration, monkeypatch):
     if np.any(lim > 0):
         assert np.all(np.abs(res.history['u']) <= lim + 1e-9)
     assert np.all(made[0].monitor()['W_norm'] <= made[0].r1())
+
+
+def test_config_adaptive_is_the_paper_scenario_with_the_adaptive_law():
+    sc, paper = load_scenario('config/adaptive.yaml'), load_scenario('config/paper.yaml')
+    assert sc.nn.variant == 'adaptive' and paper.nn.variant == 'paper'
+    assert {k: v for k, v in sc.params.items() if k != 'nn.variant'} == \
+        {k: v for k, v in paper.params.items() if k != 'nn.variant'}
