@@ -249,7 +249,7 @@ def test_run_across_hosts_equals_sim_and_every_topic_crosses_a_link(tmp_path):
     # recorder's host receives every message of every topic. Nothing of that goes over lo.
     h = out['hosts']
     assert set(h) == {'ground', 'recorder', *(f'agent{i}' for i in IDS)}
-    assert h['ground']['nodes'] == ['leader', 'plant'] and h['recorder']['nodes'] == ['recorder']
+    assert h['ground']['nodes'] == ['leader', 'plant', 'viz'] and h['recorder']['nodes'] == ['recorder']
     steps = out['steps']
     for i in IDS:
         link, lo = h[f'agent{i}']['eth0'], h[f'agent{i}']['lo']
