@@ -494,7 +494,7 @@ def test_a_host_publishing_garbage_poses_for_agent_1_is_rejected_and_the_others_
                                                     remap_name=f'agent_{i}'))
             group.start('plant', node_argv('plant', {**common, 'summary_out': str(tmp_path / 'plant.json')}))
             assert group.wait_for('plant', timeout=120.0)['plant'] == 0
-            out, _ = group['rogue'].communicate(timeout=30)
+            out, _ = group['rogue'].communicate(timeout=75)     # its own bound (60 s), then some
             codes = group.stop()
         logs = {n: '\n'.join(p.read_text(errors='replace') for p in (c.stdout_path, c.stderr_path)
                              if p and p.exists()) for n, c in group.children.items()}
