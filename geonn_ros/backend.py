@@ -70,6 +70,16 @@ PARALLEL_MIN_AGENTS = 16 if os.environ.get('GEONN_ROS_PARALLEL', '1') != '0' els
 _announced = False
 
 
+def cached(dispatcher) -> bool:
+    """True when numba's on-disk cache holds machine code for this kernel's current source (numba's
+    own freshness check: the index is keyed on the source file's stamp); True if numba's internals
+    moved (then nothing is announced or compiled ahead)."""
+    try:
+        return bool(dispatcher._cache._cache_file._load_index())
+    except Exception:                  # pragma: no cover - numba internals moved
+        return True
+
+
 def announce_compile(*kernels):
     """Say once on stderr that kernels compile now when numba's on-disk cache holds none of them
     yet (fresh install, or sources changed): that first run spends seconds compiling."""
@@ -77,9 +87,5 @@ def announce_compile(*kernels):
     if _announced or not HAVE_NUMBA:
         return
     _announced = True
-    try:
-        cached = all(k._cache._cache_file._load_index() for k in kernels)   # numba's own freshness check
-    except Exception:                  # pragma: no cover - numba internals moved: say nothing
-        return
-    if not cached:
+    if not all(cached(k) for k in kernels):
         print('geonn-ros: compiling kernels (first run only) ...', file=sys.stderr, flush=True)

@@ -46,21 +46,12 @@ def dispatchers(parallel: bool | None = None) -> dict[str, object]:
     return out
 
 
-def cached(dispatcher) -> bool:
-    """True when numba's cache holds machine code for this kernel's current source (numba's own
-    freshness check: the index is keyed on the source file's stamp)."""
-    try:
-        return bool(dispatcher._cache._cache_file._load_index())
-    except Exception:                  # pragma: no cover - numba internals moved: assume compiled
-        return True
-
-
 def cold(parallel: bool = False) -> list[str]:
     """The kernels a graph needs (the serial ones; ``parallel`` adds the >= 16-agent drivers)
     that numba's cache does not hold: empty means every node only loads. Empty on the numpy backend."""
     if backend.DEFAULT != 'numba':
         return []
-    return [n for n, d in dispatchers(None if parallel else False).items() if not cached(d)]
+    return [n for n, d in dispatchers(None if parallel else False).items() if not backend.cached(d)]
 
 
 def _warm_paths(parallel: bool):
