@@ -19,11 +19,14 @@ the agent's clock minus its stamp.
 
 :class:`TickStats` measures a periodic timer: the lateness of each tick against its ideal grid,
 the ticks later than one period (missed deadlines), the achieved rate. :class:`Samples` keeps
-samples for percentiles (latency, state age).
+samples for percentiles (latency, state age). :class:`CpuWait` measures how long the node's
+process waited for a CPU (the kernel's run-queue wait): starvation by the rest of the machine,
+named as such in the run's verdict.
 """
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -48,6 +51,57 @@ def substeps(elapsed_ns: int, max_substep_ns: int) -> tuple[int, int]:
         return 0, 0
     n = -(-int(elapsed_ns) // int(max_substep_ns))
     return n, int(elapsed_ns) // n
+
+
+class CpuWait:
+    """How long this process was ready to run and got no CPU: the kernel's run-queue wait of its
+    main thread (the executor's), ``/proc/self/schedstat`` field 2 [ns].
+
+    A real-time node calls :meth:`sample` on every tick; the wait between two samples is one stall
+    of the machine (other processes had the cores), not of the node's own work, which is CPU time
+    (field 1) and never counts here. ``cpu_wait_max_ms`` is the longest such stall; a stall longer
+    than a control period starves the loop whatever the law does. Where the file cannot be read
+    (not Linux, no schedstats) the figures are None: unknown, never 0. ``read`` is injectable (tests).
+    """
+
+    PATH = '/proc/self/schedstat'
+
+    def __init__(self, read=None):
+        self._fd = None
+        if read is None:
+            try:
+                self._fd = os.open(self.PATH, os.O_RDONLY)
+            except OSError:
+                self._fd = None
+            read = self._read_proc
+        self._read = read
+        self.first = self.last = None
+        self.max_ns = 0
+        self.samples = 0
+
+    def _read_proc(self) -> int | None:
+        if self._fd is None:
+            return None
+        try:                                         # pread at 0 regenerates the proc file (~3 us)
+            return int(os.pread(self._fd, 128, 0).split()[1])
+        except (OSError, ValueError, IndexError):
+            return None
+
+    def sample(self) -> None:
+        now = self._read()
+        if now is None:
+            return
+        if self.last is not None and now - self.last > self.max_ns:
+            self.max_ns = now - self.last
+        if self.first is None:
+            self.first = now
+        self.last = now
+        self.samples += 1
+
+    def summary(self) -> dict:
+        known = self.samples >= 2
+        return {'cpu_wait_s': _r((self.last - self.first) / NS_PER_S, 6) if known else None,
+                'cpu_wait_max_ms': _r(self.max_ns / 1e6, 3) if known else None}
 
 
 class Samples:
@@ -80,8 +134,9 @@ class TickStats:
     miss plus its skipped periods, not a miss on every later tick.
     """
 
-    def __init__(self, period_ns: int):
+    def __init__(self, period_ns: int, cpu_wait: CpuWait | None = None):
         self.period_ns = int(period_ns)
+        self.cpu_wait = cpu_wait                     # sampled on every tick, if given
         self.start = None
         self.expected = None
         self.ticks = 0
@@ -92,6 +147,8 @@ class TickStats:
 
     def tick(self, now_ns: int) -> int:
         now_ns = int(now_ns)
+        if self.cpu_wait is not None:
+            self.cpu_wait.sample()
         if self.start is None:
             self.start = self.expected = now_ns
         late = now_ns - self.expected
@@ -117,7 +174,8 @@ class TickStats:
         return {f'{prefix}rate_hz': round(rate, 3) if rate else None, f'{prefix}ticks': self.ticks,
                 f'{prefix}missed_deadlines': self.missed, f'{prefix}skipped_periods': self.skipped,
                 f'{prefix}jitter_p50_ms': _r(p50), f'{prefix}jitter_p99_ms': _r(p99),
-                f'{prefix}jitter_max_ms': _r(max(self.lateness_ms.values, default=None))}
+                f'{prefix}jitter_max_ms': _r(max(self.lateness_ms.values, default=None)),
+                **(self.cpu_wait.summary() if self.cpu_wait is not None else {})}
 
 
 def _r(x, nd: int = 4):
@@ -309,8 +367,9 @@ class ControlTiming:
     receipt of the own state acted on to the wrench publish, and the age of that state (the agent's
     clock when it acts minus the state's stamp), both in ms."""
 
-    def __init__(self, period_ns: int, slack_ns: int | None = None):
+    def __init__(self, period_ns: int, slack_ns: int | None = None, cpu_wait: CpuWait | None = None):
         self.ticks = ControlGate(period_ns, slack_ns=slack_ns)
+        self.cpu_wait = cpu_wait                     # the agent samples it on every timer tick
         self.latency_ms = Samples()
         self.state_age_ms = Samples()
         self.acted = 0
@@ -334,7 +393,18 @@ class ControlTiming:
                 'latency_p99_ms': _r(self.latency_ms.percentile(99, last)),
                 'state_age_p50_ms': _r(self.state_age_ms.percentile(50, last)),
                 'state_age_p99_ms': _r(self.state_age_ms.percentile(99, last)),
-                'no_state_ticks': self.no_state, 'stale_state_ticks': self.stale_skipped}
+                'no_state_ticks': self.no_state, 'stale_state_ticks': self.stale_skipped,
+                **(self.cpu_wait.summary() if self.cpu_wait is not None else {})}
+
+
+def starved(timing: dict | None, period_s: float, wall_s: float | None) -> bool:
+    """A node whose measured run-queue wait (:class:`CpuWait`) starved a loop of ``period_s``: one
+    stall longer than a period, or more than 5 % of the run's wall time waiting for a CPU."""
+    if not timing:
+        return False
+    worst, total = timing.get('cpu_wait_max_ms'), timing.get('cpu_wait_s')
+    return bool((worst is not None and worst > period_s * 1e3)
+                or (total is not None and wall_s and total > 0.05 * wall_s))
 
 
 def set_sched_priority(priority: int) -> str | None:
@@ -342,7 +412,6 @@ def set_sched_priority(priority: int) -> str | None:
     (1..99; 0: leave it as it is); the error text
     if the OS refuses (no CAP_SYS_NICE / rtprio limit), else None. The kernel's RT throttling
     (sched_rt_runtime_us, 95 % by default) still leaves the rest of the machine some CPU."""
-    import os
     if priority <= 0:
         return None
     try:                                             # every thread of the process (the DDS ones too)

@@ -49,7 +49,7 @@ from pathlib import Path
 from . import topics as topic_names
 from .bringup import STALL_S, RunWatch, StartupFailed, StartupWatch
 from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, one_line
-from .realtime import TIMING_NOT_DEGRADATION
+from .realtime import TIMING_NOT_DEGRADATION, starved
 from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_env
 from .summary import METRIC_KEYS
 
@@ -377,6 +377,46 @@ def degradation(plant: dict, agents: list[dict], duplicate_publishers: dict, rea
     return out
 
 
+def recording_losses(record_path, published: dict) -> dict:
+    """Topic -> messages its publishers published that the recording does not hold (empty: none
+    lost, or nothing to compare). A recorder that falls more than its queue (QoS depth) behind the
+    graph loses the oldest samples: real time cannot wait for it, so the loss is counted, never silent."""
+    if record_path is None or not published:
+        return {}
+    from .bag import BagError, BagReader
+    try:
+        reader = BagReader(str(record_path))
+        try:
+            held = reader.message_counts()
+        finally:
+            reader.close()
+    except (BagError, OSError, ValueError):
+        return {}                                    # unreadable: the recorder's own failure says why
+    return {t: n - held.get(t, 0) for t, n in published.items() if n > held.get(t, 0)}
+
+
+def starvation(plant: dict, leader: dict | None, agents: list[dict], period_s: float) -> dict:
+    """Real time: the nodes the rest of the machine starved (``realtime.starved``: a run-queue wait
+    longer than a control period at once, or > 5 % of the run) -> their ``cpu_wait_max_ms`` and
+    ``cpu_wait_s``. Measured by each node on its own ticks (``realtime.CpuWait``); empty when
+    nothing starved or the kernel does not say."""
+    wall = plant.get('wall_s')
+    nodes = [('plant', (plant.get('timing') or {})), ('leader', leader or {})]
+    nodes += [(f"agent_{a.get('id')}", a) for a in agents]
+    return {name: {k: t.get(k) for k in ('cpu_wait_max_ms', 'cpu_wait_s')}
+            for name, t in nodes if starved(t, period_s, wall)}
+
+
+def describe_starvation(starving: dict) -> str:
+    worst = max(starving, key=lambda n: starving[n]['cpu_wait_max_ms'] or 0.0)
+    w = starving[worst]
+    others = [n for n in starving if n != worst]
+    return (f"the machine starved the graph of CPU: {worst} waited {w['cpu_wait_max_ms']:.0f} ms at once for a "
+            f"core ({w['cpu_wait_s'] or 0:.2f} s in all)" + (f", {_names(others)} too" if others else '')
+            + '; that is other work on the machine, not the control law: try --rt-priority 10, a longer control '
+              'period (dt) or a quieter machine')
+
+
 def describe_degradation(degraded: dict) -> str:
     parts = []
     for kind, entries in degraded.items():
@@ -415,7 +455,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
         check_writable_dir(log_dir, f'--log-dir {log_dir}')
     common = {'config': str(Path(config_path).resolve()), **overrides}
     if realtime and rt_priority:
-        common['sched_priority'] = int(rt_priority)     # every node declares it (the recorder ignores it)
+        common['sched_priority'] = int(rt_priority)     # every node declares it, the recorder too
     requested = _requested_domain(domain_id)
     tried: list[int] = []
     with _run_hosts(hosts, scenario.agent_ids, record_path is not None) as on_hosts:
@@ -609,10 +649,12 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
     # [s] from `run` starting to the first ground-truth sample (step 0), a first run's compile excluded
     startup_s = round(watch.first_seen[0] - t0 - (compile_s or 0.0), 2) if watch.first_seen else None
     extra = {}
+    published = published_counts(plant, _read_json(logs / 'leader.json'), agents)
+    lost = recording_losses(record_path, published) if 'recorder' not in failed else {}
     if realtime:
-        extra = {'plant': {k: plant.get(k) for k in ('timing', 'wrenches', 'sim_s')},
-                 'leader': _read_json(logs / 'leader.json').get('timing'),
-                 'published': published_counts(plant, _read_json(logs / 'leader.json'), agents)}
+        leader = _read_json(logs / 'leader.json').get('timing')
+        extra = {'plant': {k: plant.get(k) for k in ('timing', 'wrenches', 'sim_s')}, 'leader': leader,
+                 'published': published, 'starvation': starvation(plant, leader, agents, scenario.dt)}
     extra.update(extra_hosts)
     return {**extra, 'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
             'wall_s': round(wall, 4), 'startup_s': startup_s, 'compile_s': round(compile_s, 1) if compile_s else 0.0,
@@ -623,7 +665,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             'steps': plant.get('steps'), 'steps_planned': None if realtime else step_count(scenario.duration,
                                                                                          scenario.dt_ns),
             'exit_codes': codes, 'failed': failed,
-            'degraded': degradation(plant, agents, duplicates, realtime),
+            'degraded': {**degradation(plant, agents, duplicates, realtime),
+                         **({'recording_lost': lost} if lost else {})},
             'missed_deadlines': sum(a.get('missed_deadlines') or 0 for a in agents) if realtime else 0,
             'ros_domain_id': lease.domain_id, 'logs': None}
 
@@ -856,9 +899,11 @@ def cmd_run(args):
     if summary['missed_deadlines']:
         print(f"geonn-ros run: {summary['missed_deadlines']} missed deadlines (agent control ticks later than "
               "one control period; the plant held the last wrench)", file=sys.stderr)
+    if summary.get('starvation') and (code != EXIT_OK or summary['degraded'] or summary['missed_deadlines']):
+        print(f"geonn-ros run: {describe_starvation(summary['starvation'])}", file=sys.stderr)
     out = {k: summary[k] for k in ('controller', 'duration', 'dt', 'seed', 'wall_s', 'startup_s', 'compile_s',
                                    'realtime_factor', 'agents', 'mode', 'steps')}
-    for k in ('plant', 'leader', 'published', 'hosts'):  # --realtime: timing; --hosts: hosts and link counters
+    for k in ('plant', 'leader', 'published', 'starvation', 'hosts'):   # --realtime: timing; --hosts: links
         if k in summary:
             out[k] = summary[k]
     if summary['degraded']:

@@ -436,10 +436,12 @@ def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(t
 
 
 _ROGUE = textwrap.dedent('''
-    # a host of its own in the run's domain: on /clock(t_k), for k in [100, 300) every 10 steps, it
-    # publishes a garbage pose for agent 1 stamped 20 steps ahead (NaN position up to k = 200, then a
-    # quaternion of norm 2), so it arrives before the plant's own pose of that step
-    import sys, time
+    # a host of its own in the run's domain: on /clock(t_k), every 10 steps from k = 100 on (or from
+    # the first /clock it hears after that, if discovery came late), 20 times, it publishes a garbage
+    # pose for agent 1 stamped 20 steps ahead (NaN position for the first 10, then a quaternion of
+    # norm 2), so it arrives before the plant's own pose of that step. It touches argv[2] when its
+    # publisher and subscription exist: the test starts the graph only then.
+    import pathlib, sys, time
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from rosgraph_msgs.msg import Clock
@@ -450,16 +452,17 @@ _ROGUE = textwrap.dedent('''
     sent = []
     def on_clock(msg):
         k = (msg.clock.sec * 10**9 + msg.clock.nanosec) // 10**6
-        if 100 <= k < 300 and k % 10 == 0 and k not in sent:
+        if 100 <= k < 500 and k % 10 == 0 and k not in sent and len(sent) < 20:
             m = PoseStamped()
             m.header.stamp.sec, m.header.stamp.nanosec = divmod((k + 20) * 10**6, 10**9)
-            if k < 200:
+            if len(sent) < 10:
                 m.pose.position.x = float('nan'); m.pose.orientation.w = 1.0
             else:
                 m.pose.orientation.w = 2.0
             pub.publish(m)
             sent.append(k)
     node.create_subscription(Clock, '/clock', on_clock, LOCKSTEP_QOS)
+    pathlib.Path(sys.argv[2]).touch()
     end = time.monotonic() + float(sys.argv[1])
     while rclpy.ok() and time.monotonic() < end and len(sent) < 20:
         rclpy.spin_once(node, timeout_sec=0.1)
@@ -486,7 +489,12 @@ def test_a_host_publishing_garbage_poses_for_agent_1_is_rejected_and_the_others_
         env = dict(os.environ)                                   # the session's leased ROS_DOMAIN_ID
         place = lambda child: 'rogue' if child == 'rogue' else netns.run_host_of(child)    # noqa: E731
         with netns.HostProcessGroup(hosts, place, env=env, log_dir=tmp_path / 'logs') as group:
-            group.start('rogue', [sys.executable, '-c', _ROGUE, '60'], stdout='pipe')
+            ready = tmp_path / 'rogue.ready'
+            group.start('rogue', [sys.executable, '-c', _ROGUE, '60', str(ready)], stdout='pipe')
+            deadline = time.monotonic() + 60
+            while not ready.exists():                                # up before the graph starts
+                assert group['rogue'].poll() is None and time.monotonic() < deadline, 'the rogue host did not start'
+                time.sleep(0.05)
             group.start('leader', node_argv('leader', common))
             for i in IDS:
                 group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i, 'metrics_out':

@@ -192,7 +192,9 @@ def test_recorder_standalone_fields_and_discovery(tmp_path):
     for t, items in sent.items():
         got = [(m.log_time_ns, deserialize_message(m.data, type(items[0][1]))) for m in reader.messages(t)]
         if t == '/agent_1/pose':
-            assert got[-1][1] == rogue and got[-1][0] in clock             # the rogue stamp: data, not time
+            # the rogue stamp: data, not time (logged at the recorder's clock: 0 if its /clock queue
+            # had not been taken yet when the pose's was; the topics' callbacks come in any order)
+            assert got[-1][1] == rogue and (got[-1][0] in clock or got[-1][0] == 0), got[-1][0]
             got = got[:-1]
         if t == '/clock':
             assert got[-1][1] == rogue_clock and got[-1][0] == max(clock)  # the rogue clock: data, not time

@@ -36,7 +36,7 @@ from msg_adapters import cdr
 
 from .. import topics
 from ..lockstep import ERROR, STREAMS, AgentCore, AgentSync
-from ..realtime import ControlTiming
+from ..realtime import ControlTiming, CpuWait
 from ..units import NS_PER_S, NS_PER_S_FLOAT
 from .common import (
     LOCKSTEP_QOS,
@@ -99,7 +99,7 @@ class AgentNode(ManagedNode):
         self.published = dict.fromkeys((topics.agent_wrench(self.id), topics.agent_monitor(self.id),
                                         topics.DIAGNOSTICS), 0)
         if self.realtime:
-            self.timing = ControlTiming(int(round(self.control_period * NS_PER_S)))
+            self.timing = ControlTiming(int(round(self.control_period * NS_PER_S)), cpu_wait=CpuWait())
             self.epoch = None
             self._latest = None                           # (stamp, own, lead, received [steady ns])
             self._rt_timing = {}
@@ -175,6 +175,8 @@ class AgentNode(ManagedNode):
     # --- control -----------------------------------------------------------------------
     def _rt_tick(self):
         """Real time, the fallback timer: act on the latest state if no fresh one released the loop."""
+        if self.timing.ticks.ticks:
+            self.timing.cpu_wait.sample()                 # from the first control step on (CpuWait)
         if self.active and self.timing.ticks.on_timer(time.monotonic_ns()):
             self._rt_act(by_state=False)
 

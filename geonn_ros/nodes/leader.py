@@ -22,7 +22,7 @@ from msg_adapters import cdr
 from .. import topics
 from ..lockstep import LeaderSchedule
 from ..model import step_rkmk4
-from ..realtime import TickStats, substeps
+from ..realtime import CpuWait, TickStats, substeps
 from ..sim import Leader, step_time
 from ..units import NS_PER_S
 from .common import (
@@ -71,7 +71,7 @@ class LeaderNode(ManagedNode):
         if self.realtime:
             self.epoch = None
             self.t_ns = 0
-            self.ticks = TickStats(int(round(self.period * NS_PER_S)))
+            self.ticks = TickStats(int(round(self.period * NS_PER_S)), CpuWait())
 
     def configure(self):
         self.pub_pose = self.create_publisher(PoseStamped, topics.LEADER_POSE, LOCKSTEP_QOS)

@@ -47,7 +47,7 @@ from ..errors import EXIT_FAILURE
 from ..groups.so3 import quat_from_rot
 from ..lockstep import OK, WARN, GroundTruth, WrenchBarrier
 from ..model import step_rkmk4
-from ..realtime import TIMING_NOT_DEGRADATION, PublishGrid, TickStats, WrenchHold, substeps
+from ..realtime import TIMING_NOT_DEGRADATION, CpuWait, PublishGrid, TickStats, WrenchHold, substeps
 from ..sim import Plant, step_count, step_time
 from ..units import NS_PER_S, NS_PER_S_FLOAT
 from .common import (
@@ -105,7 +105,7 @@ class PlantNode(ManagedNode):
         self.k = 0
         if self.realtime:
             self.barrier = WrenchHold(self.ids, int(round(self.wrench_timeout * NS_PER_S)))
-            self.rt_ticks = TickStats(int(round(self.integration_period * NS_PER_S)))
+            self.rt_ticks = TickStats(int(round(self.integration_period * NS_PER_S)), CpuWait())
             self.grid = PublishGrid(int(round(self.publish_period * NS_PER_S)))
             self.max_substep_ns = int(round(self.max_substep * NS_PER_S))
             self.end_ns = int(round(sc.duration * NS_PER_S))

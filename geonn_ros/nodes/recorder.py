@@ -55,7 +55,16 @@ from ..errors import EXIT_FAILURE, EXIT_OK
 from ..scenario import read_params_file
 from ..units import NS_PER_S
 from ..viz import VIZ_RATE_HZ, TfDeriver, truth_pose, truth_stamp_ns
-from .common import STATUS_QOS, ManagedNode, NodeConfigError, declare, declare_scenario, default_config_path, run_node
+from .common import (
+    STATUS_QOS,
+    ManagedNode,
+    NodeConfigError,
+    declare,
+    declare_scenario,
+    declare_sched_priority,
+    default_config_path,
+    run_node,
+)
 
 CLOCK_TYPE = topic_names.CLOCK_TYPE
 
@@ -109,6 +118,9 @@ class RecorderNode(ManagedNode):
                                   read_only=True)
         self.realtime = realtime = declare(self, 'realtime', False,
                                            'the run steps on wall time: log times are receive times', read_only=True)
+        # real time: under --rt-priority the recorder runs under SCHED_FIFO too, or the graph's own
+        # real-time nodes starve it: it falls more than a queue behind and loses samples
+        declare_sched_priority(self, realtime)
         run_info = declare(self, 'run_info', '{}', 'JSON object from the orchestrator, kept in the metadata',
                            read_only=True)
         self.qos_depth = declare(self, 'qos_depth', 1000, 'KEEP_LAST depth of every subscription', 100, 1000000,
