@@ -55,7 +55,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'geonn-ros = geonn_ros.cli:main',
+            'geonn-ros = geonn_ros.entry:main',
             'leader = geonn_ros.nodes.leader:main',
             'agent = geonn_ros.nodes.agent:main',
             'plant = geonn_ros.nodes.plant:main',

@@ -51,6 +51,8 @@ from .bringup import STALL_S, RunWatch, StartupFailed, StartupWatch
 from .errors import EXIT_BAD_INPUT, EXIT_DEGRADED, EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, one_line
 from .realtime import TIMING_NOT_DEGRADATION, starved
 from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_env
+from .signals import STOP_SIGNALS
+from .signals import received as held_signal
 from .summary import METRIC_KEYS
 
 NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.agent',
@@ -761,7 +763,7 @@ class _StopOnSignals:
     """SIGTERM and SIGHUP stop the run as SIGINT does (KeyboardInterrupt, once; repeats are ignored
     while the nodes stop). A signal the caller ignores (nohup, ``trap '' INT``) stays ignored."""
 
-    SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    SIGNALS = STOP_SIGNALS
 
     def __init__(self):
         self.received = None
@@ -786,6 +788,11 @@ class _StopOnSignals:
             if old is not signal.SIG_IGN:
                 self.old[sig] = old
                 signal.signal(sig, self._handler)
+        early = held_signal()                        # one that came during the imports (geonn_ros.signals)
+        if early is not None:
+            self.received = early
+            self.__exit__()
+            raise KeyboardInterrupt
         return self
 
     def __exit__(self, *exc):

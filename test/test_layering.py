@@ -21,7 +21,7 @@ PACKAGES = ('geonn_ros', 'msg_adapters')
 LAYERS = (
     # the bottom: imports nothing of the project but other base modules
     ('base', ('geonn_ros', 'geonn_ros.errors', 'geonn_ros.topics', 'geonn_ros.units', 'geonn_ros.backend',
-              'geonn_ros.progress', 'geonn_ros.summary')),
+              'geonn_ros.progress', 'geonn_ros.summary', 'geonn_ros.signals')),
     ('groups', ('geonn_ros.groups', 'geonn_ros.groups.base', 'geonn_ros.groups.so3', 'geonn_ros.groups.se3')),
     ('math', ('geonn_ros.fast', 'geonn_ros.error_functions', 'geonn_ros.model', 'geonn_ros.controller',
               'geonn_ros.robust', 'geonn_ros.adaptive', 'geonn_ros.metrics', 'geonn_ros.realism')),
@@ -40,7 +40,7 @@ LAYERS = (
                'geonn_ros.nodes.plant', 'geonn_ros.nodes.recorder', 'geonn_ros.nodes.viz',
                'geonn_ros.ros.graph_watch')),
     ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay')),
-    ('cli', ('geonn_ros.cli',)),
+    ('cli', ('geonn_ros.cli', 'geonn_ros.entry')),   # entry: the console command, holds signals first
 )
 #: the layers below this one import no ROS package, not even inside a function (the math core,
 #: the scenario and the nodes' decisions run and are tested without ROS)
@@ -190,7 +190,7 @@ def test_imports_point_down_the_layers():
 
 def test_nothing_imports_the_cli():
     users = [m for m, deps in import_graph().items() if 'geonn_ros.cli' in deps]
-    assert users == []
+    assert users == ['geonn_ros.entry']                 # the console command's thin front
 
 
 def main() -> int:

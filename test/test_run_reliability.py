@@ -615,6 +615,42 @@ def test_a_swallowed_stop_signal_is_raised_again_at_the_next_check():
     assert signal.getsignal(signal.SIGTERM) is not signals._handler   # restored on exit
 
 
+@pytest.mark.parametrize('sig', [signal.SIGHUP, signal.SIGTERM])
+def test_a_stop_signal_during_the_imports_is_one_line_and_exit_130(sig, tmp_path):
+    """The console command holds stop signals before its heavy imports (geonn_ros.signals): SIGHUP or
+    SIGTERM in the first second (numpy, numba, rclpy loading) is exit 130 and one line, never
+    exit 129 / 143 without a word; later, run's own handler takes it the same way."""
+    entry = [sys.executable, '-c', 'import sys; from geonn_ros.entry import main; sys.exit(main())']
+
+    def catches(pid: int) -> bool:                              # the handler is in place (SigCgt)
+        status = Path(f'/proc/{pid}/status').read_text()
+        mask = int(next(ln.split()[1] for ln in status.splitlines() if ln.startswith('SigCgt:')), 16)
+        return bool(mask >> (sig - 1) & 1)
+
+    for delay in (0.0, 0.3, 1.0):
+        err = tmp_path / f'{sig.name}-{delay}.err'
+        with open(err, 'wb') as f:
+            p = subprocess.Popen([*entry, 'run', '--config', str(CONFIG), '--duration', '1', '--quiet'],
+                                 stdout=subprocess.DEVNULL, stderr=f, env=run_env(), cwd=ROOT,
+                                 start_new_session=True)
+        try:
+            deadline = time.monotonic() + 30
+            while not catches(p.pid):                           # the interpreter's own start-up: no code of ours yet
+                assert p.poll() is None and time.monotonic() < deadline, 'the command never installed its handler'
+                time.sleep(0.002)
+            time.sleep(delay)                                   # the signal's moment in the imports (not a sync)
+            p.send_signal(sig)
+            code = p.wait(timeout=120)
+        finally:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        text = err.read_text()
+        assert code == 130, (delay, code, text)
+        lines = error_lines(text)
+        assert len(lines) == 1 and 'interrupted' in lines[0] and 'Traceback' not in text, (delay, text)
+
+
 def test_a_full_disk_under_the_recording_ends_the_run_with_one_line(runs, tmp_path):
     """ENOSPC while recording: the recorder says so in one line and exits 1; run names it at once."""
     full = tmp_path / 'full'
