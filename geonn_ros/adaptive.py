@@ -35,9 +35,19 @@ import numpy as np
 from . import fast
 from .backend import PARALLEL_MIN_AGENTS, njit, njit_parallel, prange
 from .backend import announce_compile as _announce
-from .controller import AdaptiveParams, NominalGains, init_nn, nominal_law, tracking_errors
+from .controller import (
+    AdaptiveParams,
+    NominalGains,
+    hidden,
+    init_nn,
+    nn_input,
+    nominal_law,
+    nominal_step,
+    normalize_features,
+    tracking_errors,
+)
 from .fast import NominalLaw  # by name: a prange body is typed in this module's globals
-from .groups.se3 import exp_se3_elems_into, inv_mul_pose_into, mul_pose_into
+from .groups.se3 import inv_mul_pose_into
 
 B_LO, B_HI = 1e-6, 1e6          # projection of the input-gain estimate (no vehicle knowledge: 12 decades)
 GROWTH = 1.1                    # guard: a flip counts when |s_i| grew by this factor over one step
@@ -164,9 +174,9 @@ class AdaptiveNNController:
         first = self.first
         self.g_star[first], self.xi_star[first] = g_tilde[first], xi_tilde[first]
         self.first[:] = False
-        x = np.concatenate([grp.nn_features(g_tilde), xi_tilde, grp.nn_features(g_d), xi_d, dxi_d], axis=-1)
-        sigma = np.tanh(np.einsum('bij,bj->bi', self.V, x))                             # eq. sigma (tanh form)
-        phi = sigma / np.sqrt(p.eps + np.sum(sigma ** 2, axis=-1))[:, None]              # eq. r-phi
+        x = nn_input(grp, g_tilde, xi_tilde, g_d, xi_d, dxi_d)     # eq. xx
+        sigma = hidden(self.V, x)                                                     # eq. sigma (tanh form)
+        phi = normalize_features(sigma, p.eps)                                        # eq. r-phi
         Xi = xi_tilde - self.xi_star
         s = Xi + self.lam_h * ef.dpsi(grp.inv(self.g_star) @ g_tilde)                    # eq. r2-s
         norm_s = np.linalg.norm(s, axis=-1)
@@ -256,9 +266,7 @@ class AdaptiveNNController:
         mon[:, 9] = ((C[:, C_FREEZE] > 0) | (W_norm > W_NEAR * self.r1())).astype(float)
         C[:, C_FREEZE] = np.maximum(C[:, C_FREEZE] - 1.0, 0.0)
         C[:, C_STEPS] += 1.0
-        dxi_star = -self.xi_star @ self.gains.A.T - self.gains.kp * ef.dpsi(self.g_star)   # eq. ideal-error-dynamicsm2
-        self.g_star = self.g_star @ grp.exp(h * self.xi_star)                            # eq. ideal-error-dynamicsm1
-        self.xi_star = self.xi_star + h * dxi_star
+        self.g_star, self.xi_star = nominal_step(grp, ef, self.gains, self.g_star, self.xi_star, h)
         self.k += 1
         self._last = None
         return u
@@ -313,43 +321,16 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
     M = V.shape[1]
     g_tilde = np.empty((3, 4))
     bg = np.empty((3, 4))
-    ex = np.empty((3, 4))
-    gnew = np.empty((3, 4))
     xi_tilde = np.empty(6)
     x = np.empty(M)
     e_g = np.empty(6)
-    d_s = np.empty(6)
-    H = np.empty((6, 6))
     phi = np.empty(m)
     s = np.empty(6)
-    fast._tracking_error(g[:3, :], xi, g_d[:3, :], xi_d, g_tilde, xi_tilde)
-    if S.first[b]:
-        g_star[:3, :] = g_tilde
-        xi_star[:] = xi_tilde
-        S.first[b] = False
-    k = 0                                                           # NN input, eq. xx
-    for j in range(4):
-        for i in range(3):
-            x[k] = g_tilde[i, j]
-            x[18 + k] = g_d[i, j]
-            k += 1
-    for i in range(6):
-        x[12 + i] = xi_tilde[i]
-        x[30 + i] = xi_d[i]
-        x[36 + i] = dxi_d[i]
-    nV2 = 0.0
-    sig2 = 0.0
-    for j in range(m):
-        acc = 0.0
-        for kk in range(M):
-            v = V[j, kk]
-            acc += v * x[kk]
-            nV2 += v * v
-        phi[j] = math.tanh(acc)
-        sig2 += phi[j] * phi[j]
-    scale = 1.0 / math.sqrt(rates.eps + sig2)
-    for j in range(m):                                              # eq. r-phi
-        phi[j] *= scale
+    fast._tracking_error(g[:3, :], xi, g_d[:3, :], xi_d, g_tilde, xi_tilde)   # eqs. conferr, velerr
+    fast._nominal_start(S.first, b, g_star, xi_star, g_tilde, xi_tilde)
+    fast._nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x)         # eq. xx
+    nV2 = fast._hidden(V, x, phi)                                   # sigma = tanh(V x), and ||V||^2
+    fast._normalize_features(phi, rates.eps)                        # eq. r-phi
     inv_mul_pose_into(g_star[:3, :], g_tilde, bg)
     fast._dpsi(bg, chi, K, e_g)
     Xi2 = 0.0
@@ -465,7 +446,7 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
         kmin = min(kmin, E[E_KAPPA, i])
     mon_out[0] = W_norm
     mon_out[1] = math.sqrt(nV2)
-    mon_out[2] = fast._hess(g_tilde, chi, K, H)
+    mon_out[2] = fast._psi(g_tilde, chi, K)
     mon_out[3] = math.sqrt(Xi2)
     mon_out[4] = norm_s
     mon_out[5] = bmin
@@ -475,19 +456,7 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
     mon_out[9] = 1.0 if (C[C_FREEZE] > 0 or W_norm > W_NEAR * rates.r1) else 0.0
     C[C_FREEZE] = max(C[C_FREEZE] - 1.0, 0.0)
     C[C_STEPS] = steps + 1.0
-    fast._dpsi(g_star[:3, :], chi, K, d_s)
-    dxi_star = np.empty(6)
-    for i in range(6):                                              # eq. ideal-error-dynamicsm2
-        acc = 0.0
-        for q in range(6):
-            acc += A[i, q] * xi_star[q]
-        dxi_star[i] = -acc - kp * d_s[i]
-    exp_se3_elems_into(h * xi_star[0], h * xi_star[1], h * xi_star[2], h * xi_star[3], h * xi_star[4],
-                       h * xi_star[5], ex)
-    mul_pose_into(g_star[:3, :], ex, gnew)                          # eq. ideal-error-dynamicsm1
-    g_star[:3, :] = gnew
-    for i in range(6):
-        xi_star[i] = xi_star[i] + h * dxi_star[i]
+    fast._nominal_step(g_star, xi_star, A, kp, chi, K, h)           # eqs. ideal-error-dynamicsm1/m2
 
 
 @njit

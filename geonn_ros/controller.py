@@ -146,6 +146,30 @@ def tracking_errors(group, g, xi, g_d, xi_d):
     return g_tilde, xi_tilde
 
 
+def nn_input(group, g_tilde, xi_tilde, g_d, xi_d, dxi_d):
+    """NN input x = [breve(g~), xi~, breve(g_d), xi_d, dxi_d] (eq. xx), (B, M); every NN law's
+    (the numba kernels: fast._nn_input, the same blocks at the offsets fast._X_*)."""
+    return np.concatenate([group.nn_features(g_tilde), xi_tilde, group.nn_features(g_d), xi_d, dxi_d], axis=-1)
+
+
+def hidden(V, x):
+    """sigma = tanh(V x) (eq. sigma, tanh form), (B, m); numba: fast._hidden."""
+    return np.tanh(np.einsum('bij,bj->bi', V, x))
+
+
+def normalize_features(sigma, eps: float):
+    """phi = sigma / sqrt(eps + |sigma|^2) (eq. r-phi, robust and adaptive laws); numba: fast._normalize_features."""
+    return sigma / np.sqrt(eps + np.sum(sigma ** 2, axis=-1))[:, None]
+
+
+def nominal_step(group, err_fn, gains: NominalGains, g_star, xi_star, h: float):
+    """(g*, xi*) after one step h of the nominal error dynamics: xi*' = -A xi* - kp d^L psi(g*)
+    (eq. ideal-error-dynamicsm2, explicit Euler), g* <- g* exp(h xi*) (eq. ideal-error-dynamicsm1).
+    Every NN law's (numba: fast._nominal_step)."""
+    dxi_star = -xi_star @ gains.A.T - gains.kp * err_fn.dpsi(g_star)
+    return g_star @ group.exp(h * xi_star), xi_star + h * dxi_star
+
+
 def error_feedforward(group, g_tilde, xi_tilde, xi_d, dxi_d):
     """The kinematic part of tau: ad_{xi~} Ad_{g~^-1} xi_d - Ad_{g~^-1} dxi_d."""
     Ad_inv = group.Ad(group.inv(g_tilde))
@@ -294,11 +318,6 @@ class NNController:
             self._mon = np.zeros((B, 4))
             self._u = np.zeros((B, n))
 
-    def features(self, g_tilde, xi_tilde, g_d, xi_d, dxi_d):
-        """NN input x = [breve(g~), xi~, breve(g_d), xi_d, dxi_d] (eq. xx), (B, M)."""
-        grp = self.group
-        return np.concatenate([grp.nn_features(g_tilde), xi_tilde, grp.nn_features(g_d), xi_d, dxi_d], axis=-1)
-
     def step(self, t, g, xi, g_d, xi_d, dxi_d):
         if self.backend == 'numba':
             return self._step_numba(g, xi, g_d, xi_d, dxi_d)
@@ -307,8 +326,8 @@ class NNController:
         g_tilde, xi_tilde = tracking_errors(grp, g, xi, g_d, xi_d)
         if self.g_star is None:                        # nominal error starts at the actual error
             self.g_star, self.xi_star = g_tilde.copy(), xi_tilde.copy()
-        x = self.features(g_tilde, xi_tilde, g_d, xi_d, dxi_d)
-        sigma = np.tanh(np.einsum('bij,bj->bi', self.V, x))        # eq. sigma (tanh form)
+        x = nn_input(grp, g_tilde, xi_tilde, g_d, xi_d, dxi_d)     # eq. xx
+        sigma = hidden(self.V, x)                                    # eq. sigma (tanh form)
         u = np.einsum('bij,bj->bi', self.W, sigma)                   # eq. opt-con2
 
         Xi = xi_tilde - self.xi_star                                 # Xi = xi~ - xi*
@@ -334,7 +353,6 @@ class NNController:
               - p.gamma2 * np.linalg.norm(xi_tilde, axis=-1)[:, None, None] * self.V)
         forcing = np.einsum('bj,rc->brjc', sigma / p.varsigma, self.A_inv).reshape(G.shape)
         dG = -grp.ad(xi_tilde) @ G - self.A_inv @ (kp * HG) + forcing                 # eq. gradwg1
-        dxi_star = -self.xi_star @ self.gains.A.T - kp * ef.dpsi(self.g_star)         # eq. ideal-error-dynamicsm2
 
         self._last = {
             'W_norm': np.linalg.norm(self.W, axis=(-2, -1)),
@@ -348,8 +366,7 @@ class NNController:
             u = np.einsum('bij,bj->bi', self.W, sigma)
         self.V = self.V + dt * dV
         self.grad_W_g = G + dt * dG
-        self.g_star = self.g_star @ grp.exp(dt * self.xi_star)                      # eq. ideal-error-dynamicsm1
-        self.xi_star = self.xi_star + dt * dxi_star
+        self.g_star, self.xi_star = nominal_step(grp, ef, self.gains, self.g_star, self.xi_star, dt)
         self.k += 1
         return u
 

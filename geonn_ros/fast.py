@@ -132,7 +132,21 @@ def _hess(g, chi, K, H):
     H[3, 0], H[3, 1], H[3, 2] = 0.0, -q[2], q[1]
     H[4, 0], H[4, 1], H[4, 2] = q[2], 0.0, -q[0]
     H[5, 0], H[5, 1], H[5, 2] = -q[1], q[0], 0.0
+    return _psi_of(chi, tr, p, Kp)
+
+
+@njit
+def _psi_of(chi, tr, p, Kp):
+    """psi = 1/2 tr(chi - chi R) + 1/2 p^T K p (eq. phi_mlt) from tr(chi R), p and K p."""
     return 0.5 * ((chi[0, 0] + chi[1, 1] + chi[2, 2]) - tr) + 0.5 * (p[0] * Kp[0] + p[1] * Kp[1] + p[2] * Kp[2])
+
+
+@njit
+def _psi(g, chi, K):
+    """psi(g) (eq. phi_mlt) alone, for the laws that need no Hessian (the same arithmetic as _hess's)."""
+    chiR = chi @ g[:, :3]
+    p = g[:, 3]
+    return _psi_of(chi, chiR[0, 0] + chiR[1, 1] + chiR[2, 2], p, K @ p)
 
 
 # --- small helpers ----------------------------------------------------------------------------
@@ -164,6 +178,80 @@ def _tracking_error(g, xi, g_d, xi_d, g_tilde, xi_tilde):
         xi_tilde[i] = xi[i] - xi_tilde[i]
 
 
+# --- building blocks of every NN law (paper, robust, adaptive): one copy each ------------------
+
+@njit
+def _nominal_start(first, b, g_star, xi_star, g_tilde, xi_tilde):
+    """The nominal error starts at the actual error: g*(0) = g~(0), xi*(0) = xi~(0), at agent b's first step."""
+    if first[b]:
+        g_star[:3, :] = g_tilde
+        xi_star[:] = xi_tilde
+        first[b] = False
+
+
+@njit
+def _nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x):
+    """x = [breve(g~), xi~, breve(g_d), xi_d, dxi_d] (eq. xx), blocks at the offsets _X_*."""
+    k = 0
+    for j in range(4):
+        for i in range(3):
+            x[k] = g_tilde[i, j]
+            x[_X_GD + k] = g_d[i, j]
+            k += 1
+    for i in range(6):
+        x[_X_XT + i] = xi_tilde[i]
+        x[_X_XID + i] = xi_d[i]
+        x[_X_DXID + i] = dxi_d[i]
+
+
+@njit
+def _hidden(V, x, sigma):
+    """sigma = tanh(V x) (eq. sigma, tanh form) into sigma; returns ||V||^2."""
+    m, M = V.shape
+    nV2 = 0.0
+    for j in range(m):
+        acc = 0.0
+        for kk in range(M):
+            v = V[j, kk]
+            acc += v * x[kk]
+            nV2 += v * v
+        sigma[j] = math.tanh(acc)
+    return nV2
+
+
+@njit
+def _normalize_features(phi, eps):
+    """phi <- sigma / sqrt(eps + |sigma|^2) in place (eq. r-phi of the robust and adaptive laws)."""
+    sig2 = 0.0
+    for j in range(phi.shape[0]):
+        sig2 += phi[j] * phi[j]
+    scale = 1.0 / math.sqrt(eps + sig2)
+    for j in range(phi.shape[0]):
+        phi[j] *= scale
+
+
+@njit
+def _nominal_step(g_star, xi_star, A, kp, chi, K, h):
+    """One step h of the nominal error dynamics, in place: xi*' = -A xi* - kp d^L psi(g*)
+    (eq. ideal-error-dynamicsm2, explicit Euler) and g* <- g* exp(h xi*) (eq. ideal-error-dynamicsm1)."""
+    d_s = np.empty(6)
+    dxi_star = np.empty(6)
+    ex = np.empty((3, 4))
+    gnew = np.empty((3, 4))
+    _dpsi(g_star[:3, :], chi, K, d_s)
+    for i in range(6):
+        acc = 0.0
+        for q in range(6):
+            acc += A[i, q] * xi_star[q]
+        dxi_star[i] = -acc - kp * d_s[i]
+    exp_se3_elems_into(h * xi_star[0], h * xi_star[1], h * xi_star[2], h * xi_star[3], h * xi_star[4],
+                       h * xi_star[5], ex)
+    mul_pose_into(g_star[:3, :], ex, gnew)
+    g_star[:3, :] = gnew
+    for i in range(6):
+        xi_star[i] = xi_star[i] + h * dxi_star[i]
+
+
 # --- the NN controller (controller.NNController.step) --------------------------------------------
 
 @njit
@@ -181,12 +269,9 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
     M = V.shape[1]
     g_tilde = np.empty((3, 4))
     bg = np.empty((3, 4))
-    ex = np.empty((3, 4))
-    gnew = np.empty((3, 4))
     xi_tilde = np.empty(6)
     x = np.empty(M)
     d_bg = np.empty(6)
-    d_s = np.empty(6)
     H = np.empty((6, 6))
     L = np.empty((6, 6))
     ad_xt = np.empty((6, 6))
@@ -198,28 +283,9 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
     c2 = kp * rho1 * rates.alpha1
     c3 = rho1 * rates.alpha2
     _tracking_error(g[:3, :], xi, g_d[:3, :], xi_d, g_tilde, xi_tilde)   # eqs. conferr, velerr
-    if S.first[b]:                                                  # nominal error starts at the actual error
-        g_star[:3, :] = g_tilde
-        xi_star[:] = xi_tilde
-        S.first[b] = False
-    k = 0                                                           # NN input, eq. xx
-    for j in range(4):
-        for i in range(3):
-            x[k] = g_tilde[i, j]
-            x[_X_GD + k] = g_d[i, j]
-            k += 1
-    for i in range(6):
-        x[_X_XT + i] = xi_tilde[i]
-        x[_X_XID + i] = xi_d[i]
-        x[_X_DXID + i] = dxi_d[i]
-    nV2 = 0.0
-    for j in range(m):                                              # eq. sigma (tanh form), and ||V||
-        acc = 0.0
-        for kk in range(M):
-            v = V[j, kk]
-            acc += v * x[kk]
-            nV2 += v * v
-        sigma[j] = math.tanh(acc)
+    _nominal_start(S.first, b, g_star, xi_star, g_tilde, xi_tilde)
+    _nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x)              # eq. xx
+    nV2 = _hidden(V, x, sigma)                                      # eq. sigma (tanh form), and ||V||^2
     u = np.zeros(6)
     nW2 = 0.0
     for i in range(6):                                              # eq. opt-con2
@@ -297,14 +363,7 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
                 col[r] = acc + s * A_inv[r, c]
             for r in range(6):
                 grad_W_g[r, cc] = grad_W_g[r, cc] + dt * col[r]
-    _dpsi(g_star[:3, :], chi, K, d_s)
-    dxi_star = -(A @ xi_star) - kp * d_s                            # eq. ideal-error-dynamicsm2
-    exp_se3_elems_into(dt * xi_star[0], dt * xi_star[1], dt * xi_star[2], dt * xi_star[3], dt * xi_star[4],
-                       dt * xi_star[5], ex)
-    mul_pose_into(g_star[:3, :], ex, gnew)                          # eq. ideal-error-dynamicsm1
-    g_star[:3, :] = gnew
-    for i in range(6):
-        xi_star[i] = xi_star[i] + dt * dxi_star[i]
+    _nominal_step(g_star, xi_star, A, kp, chi, K, dt)               # eqs. ideal-error-dynamicsm1/m2
 
 
 @njit

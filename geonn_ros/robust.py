@@ -24,9 +24,20 @@ import numpy as np
 from . import fast
 from .backend import PARALLEL_MIN_AGENTS, njit, njit_parallel, prange
 from .backend import announce_compile as _announce
-from .controller import NominalGains, RobustParams, init_nn, nn_monitor, nominal_law, tracking_errors
+from .controller import (
+    NominalGains,
+    RobustParams,
+    hidden,
+    init_nn,
+    nn_input,
+    nn_monitor,
+    nominal_law,
+    nominal_step,
+    normalize_features,
+    tracking_errors,
+)
 from .fast import NominalLaw  # by name: a prange body is typed in this module's globals
-from .groups.se3 import exp_se3_elems_into, inv_mul_pose_into, mul_pose_into
+from .groups.se3 import inv_mul_pose_into
 
 
 def discrete_gains(p: RobustParams, h: float):
@@ -73,11 +84,6 @@ class RobustNNController:
             self._mon = np.zeros((B, 5))
             self._u = np.zeros((B, n))
 
-    def features(self, g_tilde, xi_tilde, g_d, xi_d, dxi_d):
-        """NN input x = [breve(g~), xi~, breve(g_d), xi_d, dxi_d] (eq. xx), (B, M)."""
-        grp = self.group
-        return np.concatenate([grp.nn_features(g_tilde), xi_tilde, grp.nn_features(g_d), xi_d, dxi_d], axis=-1)
-
     def r1(self) -> float:
         return self.p.k_w / self.p.nu
 
@@ -88,9 +94,9 @@ class RobustNNController:
         g_tilde, xi_tilde = tracking_errors(grp, g, xi, g_d, xi_d)
         if self.g_star is None:                        # nominal error starts at the actual error
             self.g_star, self.xi_star = g_tilde.copy(), xi_tilde.copy()
-        x = self.features(g_tilde, xi_tilde, g_d, xi_d, dxi_d)
-        sigma = np.tanh(np.einsum('bij,bj->bi', self.V, x))                        # eq. sigma (tanh form)
-        phi = sigma / np.sqrt(p.eps + np.sum(sigma ** 2, axis=-1))[:, None]         # eq. r-phi
+        x = nn_input(grp, g_tilde, xi_tilde, g_d, xi_d, dxi_d)     # eq. xx
+        sigma = hidden(self.V, x)                                                     # eq. sigma (tanh form)
+        phi = normalize_features(sigma, p.eps)                                        # eq. r-phi
         Xi = xi_tilde - self.xi_star                                                 # Xi = xi~ - xi*
         e_g = ef.dpsi(grp.inv(self.g_star) @ g_tilde)                                # d^L psi at (g*)^-1 g~
         s = Xi + self.lam_h * e_g                                                    # eq. r-s
@@ -106,9 +112,7 @@ class RobustNNController:
         self.W = ((self.W - h * self.k_w_h * s[:, :, None] * phi[:, None, :])          # eq. r-wk
                   / (1.0 + h * p.nu * norm_s)[:, None, None])
         u = np.einsum('bij,bj->bi', self.W, phi) - self.k_d_h * s                     # eq. r-u, u_k = W_{k+1} phi_k
-        dxi_star = -self.xi_star @ self.gains.A.T - self.gains.kp * ef.dpsi(self.g_star)   # eq. ideal-error-dynamicsm2
-        self.g_star = self.g_star @ grp.exp(h * self.xi_star)                        # eq. ideal-error-dynamicsm1
-        self.xi_star = self.xi_star + h * dxi_star
+        self.g_star, self.xi_star = nominal_step(grp, ef, self.gains, self.g_star, self.xi_star, h)
         self.k += 1
         return u
 
@@ -165,43 +169,16 @@ def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
     M = V.shape[1]
     g_tilde = np.empty((3, 4))
     bg = np.empty((3, 4))
-    ex = np.empty((3, 4))
-    gnew = np.empty((3, 4))
     xi_tilde = np.empty(6)
     x = np.empty(M)
     e_g = np.empty(6)
-    d_s = np.empty(6)
-    H = np.empty((6, 6))
     phi = np.empty(m)
     s = np.empty(6)
     fast._tracking_error(g[:3, :], xi, g_d[:3, :], xi_d, g_tilde, xi_tilde)   # eqs. conferr, velerr
-    if S.first[b]:                                                  # nominal error starts at the actual error
-        g_star[:3, :] = g_tilde
-        xi_star[:] = xi_tilde
-        S.first[b] = False
-    k = 0                                                           # NN input, eq. xx
-    for j in range(4):
-        for i in range(3):
-            x[k] = g_tilde[i, j]
-            x[18 + k] = g_d[i, j]
-            k += 1
-    for i in range(6):
-        x[12 + i] = xi_tilde[i]
-        x[30 + i] = xi_d[i]
-        x[36 + i] = dxi_d[i]
-    nV2 = 0.0
-    sig2 = 0.0
-    for j in range(m):                                              # sigma = tanh(V x), and ||V||
-        acc = 0.0
-        for kk in range(M):
-            v = V[j, kk]
-            acc += v * x[kk]
-            nV2 += v * v
-        phi[j] = math.tanh(acc)
-        sig2 += phi[j] * phi[j]
-    scale = 1.0 / math.sqrt(eps + sig2)
-    for j in range(m):                                              # eq. r-phi
-        phi[j] *= scale
+    fast._nominal_start(S.first, b, g_star, xi_star, g_tilde, xi_tilde)
+    fast._nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x)         # eq. xx
+    nV2 = fast._hidden(V, x, phi)                                   # sigma = tanh(V x), and ||V||^2
+    fast._normalize_features(phi, eps)                              # eq. r-phi
     inv_mul_pose_into(g_star[:3, :], g_tilde, bg)
     fast._dpsi(bg, chi, K, e_g)                                     # d^L psi at (g*)^-1 g~
     Xi2 = 0.0
@@ -214,7 +191,7 @@ def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
     norm_s = math.sqrt(s2)
     mon_out[0] = fast._fro(W)
     mon_out[1] = math.sqrt(nV2)
-    mon_out[2] = fast._hess(g_tilde, chi, K, H)                     # psi(g~) (the Hessian is not used)
+    mon_out[2] = fast._psi(g_tilde, chi, K)                         # psi(g~)
     mon_out[3] = math.sqrt(Xi2)
     mon_out[4] = norm_s
     den = 1.0 + dt * nu * norm_s
@@ -225,19 +202,7 @@ def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
             W[i, j] = w
             acc += w * phi[j]
         u_out[i] = acc - k_d_h * s[i]
-    fast._dpsi(g_star[:3, :], chi, K, d_s)
-    dxi_star = np.empty(6)
-    for i in range(6):                                              # eq. ideal-error-dynamicsm2
-        acc = 0.0
-        for q in range(6):
-            acc += A[i, q] * xi_star[q]
-        dxi_star[i] = -acc - kp * d_s[i]
-    exp_se3_elems_into(dt * xi_star[0], dt * xi_star[1], dt * xi_star[2], dt * xi_star[3], dt * xi_star[4],
-                       dt * xi_star[5], ex)
-    mul_pose_into(g_star[:3, :], ex, gnew)                          # eq. ideal-error-dynamicsm1
-    g_star[:3, :] = gnew
-    for i in range(6):
-        xi_star[i] = xi_star[i] + dt * dxi_star[i]
+    fast._nominal_step(g_star, xi_star, A, kp, chi, K, dt)          # eqs. ideal-error-dynamicsm1/m2
 
 
 @njit
