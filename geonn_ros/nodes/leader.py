@@ -53,8 +53,11 @@ class LeaderNode(ManagedNode):
         self.leader = Leader(self.scenario)
         self.starting('loading kernels')
         warm = Leader(self.scenario)                      # load the compiled kernels now, not in step 0
-        warm.control(0.0)
+        dxi0 = warm.control(0.0)
         warm.advance(0.0, self.scenario.dt)
+        cdr.pose_stamped_to_cdr(warm.g[0], 0)             # the messages of a step (quaternion kernel)
+        cdr.twist_stamped_to_cdr(warm.xi[0], 0)
+        cdr.accel_stamped_to_cdr(dxi0[0], 0)
         self.dt_ns = self.scenario.dt_ns
         self.schedule = LeaderSchedule(self.dt_ns, self.lead_steps, max_jump=LOCKSTEP_QOS.depth)
         self._throttle = Throttle()

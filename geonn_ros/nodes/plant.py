@@ -99,7 +99,7 @@ class PlantNode(ManagedNode):
         self.plant = Plant(sc, self.ids)
         self.truth = GroundTruth(sc, self.ids) if self.plant.realism.active else None   # else: the agents' metrics
         self.starting('loading kernels')
-        step_rkmk4(self.plant.model, 0.0, 1e-3, self.plant.g, self.plant.xi, np.zeros((len(self.ids), 6)), 1)  # warm-up
+        self._warm_up(sc)
         self.dt_ns = sc.dt_ns
         self.n_steps = step_count(sc.duration, sc.dt_ns)
         self.k = 0
@@ -125,6 +125,30 @@ class PlantNode(ManagedNode):
         self._wrench_topics = [topics.agent_wrench(i) for i in self.ids]
         self._ready_since = None
         self._wait_timer = self._timeout_timer = self._rt_timer = None
+
+    def _warm_up(self, sc):
+        """First calls of the compiled kernels load them (~0.1 s each): call every one a step or a
+        real-time tick calls (integration, realism, ground truth, the state and truth messages) now,
+        on throwaway copies, so the first ticks after t = 0 cost what the others do."""
+        p = Plant(sc, self.ids)
+        u = np.zeros((len(self.ids), 6))
+        step_rkmk4(p.model, 0.0, 1e-3, p.g, p.xi, u, 1)
+        if self.realtime:
+            p.realism.apply_at(0, u, 0)
+        else:
+            p.realism.apply(u)
+        g, xi = p.measure(0)
+        cdr.pose_stamped_to_cdr(g[0], 0)
+        cdr.twist_stamped_to_cdr(xi[0], 0, 'warm_up')
+        cdr.wrench_stamped_cdr(cdr.wrench_stamped_to_cdr(u[0], 0))
+        truth_rows(p, 0.0)
+        np.isfinite(p.g).all(axis=(1, 2)) & np.isfinite(p.xi).all(axis=1)
+        if self.truth is not None:
+            t = GroundTruth(sc, self.ids)
+            if self.realtime:
+                t.sample(1_000_000, p.g, p.xi, u)
+            else:
+                t.step(0, p.g, p.xi, u)
 
     def configure(self):
         # real time: the nodes run on the system clock (stamps epoch + t); nothing needs /clock
@@ -223,12 +247,8 @@ class PlantNode(ManagedNode):
 
     def _publish_truth(self, t):
         """topics.TRUTH_LAYOUT: t, d, E, inertia, and the true pose (position, quaternion x y z w) and twist."""
-        m, p = self.plant.model, self.plant
-        d, E, inertia = m.disturbance(t), m.efficiency(t), m.inertia(t)
-        for idx in range(len(self.ids)):
-            g = p.g[idx]
-            self.pub_truth[idx].publish(Float64MultiArray(data=[t, *d[idx], *E[idx], *inertia[idx], *g[:3, 3],
-                                                                *quat_from_rot(g[:3, :3]), *p.xi[idx]]))
+        for idx, row in enumerate(truth_rows(self.plant, t)):
+            self.pub_truth[idx].publish(Float64MultiArray(data=row))
 
     def _wrench_cb(self, idx):
         barrier = self.barrier
@@ -419,6 +439,18 @@ class PlantNode(ManagedNode):
         s = self.summary()
         self.get_logger().info(f'{s["steps"]} steps, {s["wall_s"]:.2f} s wall '
                                f'({s["realtime_factor"] or 0:.3f}x real time), missed {s["missed_steps"]}')
+
+
+def truth_rows(plant: Plant, t: float) -> list:
+    """Each body's ground-truth row at time ``t`` (topics.TRUTH_LAYOUT): t, d, E, inertia, and the
+    true pose (position, quaternion x y z w) and twist."""
+    m = plant.model
+    d, E, inertia = m.disturbance(t), m.efficiency(t), m.inertia(t)
+    rows = []
+    for idx in range(len(plant.ids)):
+        g = plant.g[idx]
+        rows.append([t, *d[idx], *E[idx], *inertia[idx], *g[:3, 3], *quat_from_rot(g[:3, :3]), *plant.xi[idx]])
+    return rows
 
 
 def main(args=None):

@@ -21,8 +21,10 @@ from __future__ import annotations
 import math
 import sys
 
+import numpy as np
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import MarkerArray
 
@@ -73,6 +75,27 @@ class VizNode(ManagedNode):
         self._throttle = Throttle(5.0)
         self.published = 0
         self.dropped = 0
+        self.starting('loading kernels')
+        self._warm_up(sc)
+
+    def _warm_up(self, sc) -> None:
+        """First calls of the compiled kernels load them (~0.1 s each): take one frame through every
+        step the callbacks take (decode, build, markers, error rows) now, on a throwaway builder."""
+        builder = FrameBuilder(self.ids, [sc.agent(i).offset for i in self.ids], self.rate, exact=False)
+        _, g0 = cdr.pose_stamped_cdr(cdr.pose_stamped_to_cdr(np.eye(4), 0))
+        builder.leader(0, g0)
+        row = np.zeros(topics.layout_width(topics.TRUTH_LAYOUT))
+        row[topics.TRUTH['efficiency']] = 1.0
+        row[topics.TRUTH['quaternion']] = (0.0, 0.0, 0.0, 1.0)
+        frames = []
+        for i in self.ids:
+            builder.wrench(i, 0, cdr.wrench_stamped_cdr(cdr.wrench_stamped_to_cdr(np.zeros(6), 0))[1])
+            g, e = truth_pose(cdr.float64_multiarray_cdr(serialize_message(Float64MultiArray(data=row.tolist()))))
+            frames += builder.truth(i, 0, g, e)
+        for frame in frames + builder.flush():
+            frame_to_marker_array(frame, self.force_scale, self.torque_scale)
+            for i in frame.bodies:
+                frame.row(i)
 
     def configure(self):
         self.pub_markers = self.create_publisher(MarkerArray, topics.VIZ_MARKERS, VIZ_QOS)
