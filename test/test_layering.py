@@ -28,7 +28,8 @@ LAYERS = (
     ('scenario', ('geonn_ros.scenario', 'geonn_ros.sim')),
     # what the nodes and run decide, without ROS: lockstep, real time, bring-up; the kernel cache
     ('decisions', ('geonn_ros.lockstep', 'geonn_ros.realtime', 'geonn_ros.bringup', 'geonn_ros.kernels',
-                   'geonn_ros.viz')),   # viz: what the viz node draws and the recorder's /tf holds
+                   'geonn_ros.viz',     # viz: what the viz node draws and the recorder's /tf holds
+                   'geonn_ros.budget')),   # budget: can this machine hold a real-time run's rates
     # messages, recordings and rclpy's argv: the lowest layer that may import ROS (ROS_FREE_BELOW)
     ('io', ('msg_adapters', 'msg_adapters.cdr', 'geonn_ros.bag', 'geonn_ros.bag.common', 'geonn_ros.bag.definitions',
             'geonn_ros.bag.qos', 'geonn_ros.bag.reader', 'geonn_ros.bag.writer', 'geonn_ros.recording',
@@ -38,7 +39,7 @@ LAYERS = (
     ('process', ('geonn_ros.ros', 'geonn_ros.ros.launcher', 'geonn_ros.ros.netns')),
     ('nodes', ('geonn_ros.nodes', 'geonn_ros.nodes.common', 'geonn_ros.nodes.leader', 'geonn_ros.nodes.agent',
                'geonn_ros.nodes.plant', 'geonn_ros.nodes.recorder', 'geonn_ros.nodes.viz',
-               'geonn_ros.ros.graph_watch')),
+               'geonn_ros.ros.graph_watch', 'geonn_ros.ros.delivery')),
     ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay')),
     ('cli', ('geonn_ros.cli',)),
 )
