@@ -13,6 +13,8 @@ the `geonn-ros sim` schema, computed by the same code inside each agent. In orde
    another run holds it). Either way the domain must have no node that is not this run's: checked
    before the first node starts and again, by name, once the graph is up and before the plant takes
    step 0 (a domain with foreign nodes is refused; an automatic one is skipped for the next).
+   With ``--realtime``, the budget (unless ``--no-budget``): measured in this process whether the machine
+   can hold the run's rates now (:mod:`geonn_ros.budget`); refused (exit 2) if it cannot, a warning if tight.
 3. Bring up. Every node is a managed (lifecycle) node started with ``autostart:=false``; once all
    are discovered, the run's own node (``ros.graph_watch``) drives them over their
    ``/<node>/change_state`` services: configure all; with ``--record``, activate the recorder once
@@ -391,7 +393,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None,
               rt_priority: int = 0, hosts: bool = False, stall_timeout: float | None = None,
-              viz: bool = True) -> dict:
+              viz: bool = True, budget: bool = True) -> dict:
     """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
     (docs/DESIGN.md section 8 + extras). ``hosts``: every node on a host of its own (network
     namespaces, docs/DESIGN.md section 7.10; RunRefused where they cannot be made).
@@ -401,6 +403,9 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     ``{'wall_s', 'sim_t' (None before the first step), 'duration', 'realtime_factor'}``.
     ``domain_id`` (default: the caller's ROS_DOMAIN_ID, else a free one). ``viz``: start the viz node
     (markers and error rows for viewers, docs/DESIGN.md section 7.11; read-only for the run).
+    ``budget`` (``--realtime`` only; ``--no-budget`` clears it): measure before any node starts whether
+    this machine can hold the run's rates (:mod:`geonn_ros.budget`); RunRefused if it cannot, a
+    warning if it is tight.
     """
     overrides = dict(overrides or {})
     t0 = time.monotonic()
@@ -423,7 +428,8 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
             lease, watch = open_domain(requested, common, overrides, tried, on_hosts)
             try:
                 return _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout,
-                                      overrides, progress, keep_logs, lease, watch, t0, on_hosts, stall_s, viz)
+                                      overrides, progress, keep_logs, lease, watch, t0, on_hosts, stall_s, viz,
+                                      budget)
             except _LateForeign as exc:
                 if requested is not None or len(tried) + 1 >= AUTO_DOMAIN_TRIES:
                     raise RunRefused(str(exc)) from None
@@ -448,13 +454,14 @@ class _LateForeign(Exception):
 
 
 def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout, overrides, progress,
-                   keep_logs, lease, watch, t0, hosts=None, stall_s: float = STALL_S, viz: bool = True) -> dict:
+                   keep_logs, lease, watch, t0, hosts=None, stall_s: float = STALL_S, viz: bool = True,
+                   budget: bool = True) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix='geonn_run_'))
     logs = log_dir or tmp / 'logs'
     keep = bool(keep_logs)
     try:
         summary = _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides,
-                       progress, lease, watch, t0, hosts, stall_s, viz)
+                       progress, lease, watch, t0, hosts, stall_s, viz, budget)
         short = summary['steps_planned'] is not None and summary['steps'] != summary['steps_planned']
         keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'] or short)
         summary['logs'] = str(logs) if keep or log_dir else None
@@ -474,7 +481,7 @@ def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir,
 
 
 def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides, progress, lease, watch,
-         t0, hosts=None, stall_s: float = STALL_S, viz: bool = True) -> dict:
+         t0, hosts=None, stall_s: float = STALL_S, viz: bool = True, budget: bool = True) -> dict:
     ids = scenario.agent_ids
     logs.mkdir(parents=True, exist_ok=True)
     for stale in [logs / 'plant.json', logs / 'leader.json', *(logs / f'agent_{i}.json' for i in ids)]:
@@ -495,6 +502,7 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
     def new_group():
         return ProcessGroup(env=env, log_dir=logs) if hosts is None else hosts.process_group(env=env, log_dir=logs)
     compile_s = _compile_kernels(len(ids))               # before any node: nodes only load them
+    rt_budget = check_budget(scenario, controller, record_path is not None, viz) if realtime and budget else None
     deadline = t0 + timeout + (compile_s or 0.0)
     rec_group = new_group()                              # stopped after the rest: it drains last
     links_before = hosts.counters() if hosts is not None else None
@@ -614,6 +622,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                  'leader': _read_json(logs / 'leader.json').get('timing'),
                  'published': published_counts(plant, _read_json(logs / 'leader.json'), agents)}
     extra.update(extra_hosts)
+    if rt_budget is not None:
+        extra['budget'] = rt_budget.as_dict()
     return {**extra, 'controller': controller, 'duration': scenario.duration, 'dt': scenario.dt, 'seed': scenario.seed,
             'wall_s': round(wall, 4), 'startup_s': startup_s, 'compile_s': round(compile_s, 1) if compile_s else 0.0,
             'realtime_factor': round(plant['realtime_factor'], 3)
@@ -626,6 +636,22 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             'degraded': degradation(plant, agents, duplicates, realtime),
             'missed_deadlines': sum(a.get('missed_deadlines') or 0 for a in agents) if realtime else 0,
             'ros_domain_id': lease.domain_id, 'logs': None}
+
+
+def check_budget(scenario, controller: str, record: bool, viz: bool):
+    """Real time: can this machine, now, hold the graph's rates? Measured in this process before any
+    node starts (:func:`geonn_ros.budget.measure`, about a second); RunRefused if it cannot, one
+    warning line if it is tight. The :class:`~geonn_ros.budget.Budget` (its figures go in ``--json``)."""
+    from . import budget
+    from .ros import delivery
+    ids = list(scenario.agent_ids)
+    graph = budget.Graph(ids, scenario.dt, record, viz, graph_topics(ids, True, viz))
+    result = budget.measure(scenario, controller, graph, lambda: delivery.measure(len(ids), viz))
+    if result.verdict == budget.CANNOT:
+        raise RunRefused(result.line())
+    if result.verdict == budget.TIGHT:
+        print(f'geonn-ros run: {result.line()}', file=sys.stderr)
+    return result
 
 
 def _refuse_foreign(watch, expected_nodes, expected_pubs, domain_id) -> None:
@@ -711,6 +737,9 @@ def add_arguments(sub):
     p.add_argument('--rt-priority', type=int, default=0, metavar='N',
                    help='with --realtime: run plant, leader and agents under SCHED_FIFO priority N (1..99; needs '
                    'CAP_SYS_NICE or an rtprio limit; default 0: the normal scheduler)')
+    p.add_argument('--no-budget', action='store_true', help='with --realtime: skip the check, before any node '
+                   'starts, that this machine can hold the run\'s rates (it refuses a run that cannot, exit 2, and '
+                   'warns when it is tight; docs/REALTIME.md)')
     p.set_defaults(func=cmd_run)
 
 
@@ -811,7 +840,7 @@ def cmd_run(args):
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
                                 args.timeout, overrides, progress_and_signals, overwrite=args.overwrite,
                                 rt_priority=args.rt_priority, hosts=args.hosts,
-                                stall_timeout=args.stall_timeout, viz=not args.no_viz)
+                                stall_timeout=args.stall_timeout, viz=not args.no_viz, budget=not args.no_budget)
         except RunRefused as exc:
             progress.end()
             print(one_line(f'geonn-ros run: error: {exc}'), file=sys.stderr)
@@ -858,7 +887,7 @@ def cmd_run(args):
               "one control period; the plant held the last wrench)", file=sys.stderr)
     out = {k: summary[k] for k in ('controller', 'duration', 'dt', 'seed', 'wall_s', 'startup_s', 'compile_s',
                                    'realtime_factor', 'agents', 'mode', 'steps')}
-    for k in ('plant', 'leader', 'published', 'hosts'):  # --realtime: timing; --hosts: hosts and link counters
+    for k in ('plant', 'leader', 'published', 'hosts', 'budget'):  # --realtime: timing, budget; --hosts: hosts
         if k in summary:
             out[k] = summary[k]
     if summary['degraded']:

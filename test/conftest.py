@@ -23,6 +23,7 @@ GRAPH_MODULES = frozenset({'test_graph', 'test_graph_faults', 'test_recorder', '
                            'test_hosts', 'test_realtime', 'test_viz_recording'})
 GRAPH_TESTS = frozenset({'test_cli::test_node_subcommands_reject_bad_parameters',
                          'test_budget::test_measurement_on_this_machine_is_quick_finite_and_positive',
+                         'test_budget::test_run_refuses_a_realtime_graph_this_machine_cannot_hold',
                          'test_budget::test_every_realtime_node_is_warm_before_t0',
                          'test_recording_checks::test_replay_interrupted_exits_130_with_one_line',
                          'test_stress_configs::test_stress_file_is_a_ros_params_file'})

@@ -156,6 +156,28 @@ def test_measurement_on_this_machine_is_quick_finite_and_positive():
     assert b.need > 0 and math.isfinite(b.rho) and b.verdict in (budget.OK, budget.TIGHT, budget.CANNOT)
 
 
+def test_run_refuses_a_realtime_graph_this_machine_cannot_hold(tmp_path):
+    """40 agents at 1 kHz: one line, exit 2, within seconds, and no node was started."""
+    from geonn_ros.ros.launcher import DomainLease
+    cfg = tmp_path / 'big.yaml'
+    cfg.write_text(f'/**:\n  ros__parameters:\n    extends: {ROOT / "config" / "realtime.yaml"}\n'
+                   '    dt: 0.001\n    plant_substeps: 1\n    agents: 40\n')
+    logs = tmp_path / 'logs'
+    with DomainLease() as lease:
+        t0 = time.monotonic()
+        r = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'run', '--config', str(cfg), '--realtime',
+                            '--duration', '2', '--log-dir', str(logs), '--json'], capture_output=True, text=True,
+                           cwd=ROOT, env=own_domain_env(lease.domain_id), timeout=180)
+        wall = time.monotonic() - t0
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, r.stderr
+    assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: this machine cannot hold real time at '
+                                                   '1000 Hz with 40 agents: the graph needs ~'), r.stderr
+    assert '--no-budget runs anyway' in lines[0] and r.stdout == ''
+    assert not list(logs.iterdir()), 'a node was started'                # nodes log here: none started
+    assert wall < 60.0, wall
+
+
 def test_every_realtime_node_is_warm_before_t0():
     """Plant, leader, agent and viz call every kernel their real-time callbacks use while they start
     (test/warm_check.py: each node in a fresh interpreter, its callbacks called after its warm-up)."""
