@@ -37,6 +37,9 @@ write, the write counted as one more take.
 with C usable cores, B cores busy with other work and P the graph's processes: what is idle, or,
 when the others keep the cores busy, the fair share the kernel's scheduler gives P processes
 against B busy ones (one scheduling group per process: every node runs in a session of its own).
+With ``--rt-priority`` (SCHED_FIFO) the nodes run before any normal work, so available = C x the
+kernel's real-time share (``sched_rt_runtime_us / sched_rt_period_us``, 95 % by default), whatever
+the others use; only a longer period or fewer agents help beyond that.
 Thresholds (utilisation rho = need / available; the worst node's load w, in cores):
 
 - ``cannot hold`` (refused, exit 2): rho > 0.9 or w > 0.7. A single server's queueing delay grows
@@ -116,6 +119,7 @@ class Machine:
     cores: float
     others_busy: float
     loadavg: float | None = None
+    rt_share: float = 0.95               # of each core, what SCHED_FIFO may use (sched_rt_runtime_us)
 
 
 @dataclass
@@ -138,6 +142,7 @@ class Budget:
     wall_s: float | None = None          # the measurement's own wall time
     phases_s: dict = field(default_factory=dict)   # its parts: kernels, messages, the /proc/stat window
     reasons: list = field(default_factory=list)
+    rt_priority: bool = False            # judged for SCHED_FIFO nodes (--rt-priority)
 
     def as_dict(self) -> dict:
         out = {k: _round(v) for k, v in asdict(self).items() if k not in ('costs', 'machine')}
@@ -150,12 +155,14 @@ class Budget:
     def line(self) -> str:
         """The one line of a refusal or a warning (without the ``geonn-ros run:`` prefix)."""
         c, m = self.costs, self.machine
+        share = ('SCHED_FIFO may use' if self.rt_priority else 'its fair share')
         figures = (f'the graph needs ~{self.need:.2g} CPU-s per s, {self.free:.2g} of {m.cores:g} cores are free'
-                   + (f' (its fair share {self.available:.2g})' if self.available > self.free + 0.05 else '')
+                   + (f' ({share} {self.available:.2g})' if abs(self.available - self.free) > 0.05 else '')
                    + f'; busiest node {self.worst_node} ~{self.worst_load:.0%} of a core'
                    + f' (NN step {c.agent_step_ms:.2g} ms, delivery {c.delivery_ms:.2g} ms)')
         what = f'real time at {self.rate_hz:g} Hz with {self.n_agents} agent{"s" if self.n_agents != 1 else ""}'
-        advice = 'try --rt-priority 10, a longer control period (dt) or fewer agents'
+        advice = ('try a longer control period (dt) or fewer agents' if self.rt_priority else
+                  'try --rt-priority 10, a longer control period (dt) or fewer agents')
         if self.verdict == CANNOT:
             return f'this machine cannot hold {what}: {figures}; {advice}; --no-budget runs anyway'
         return f'warning: {what} is tight on this machine: {figures}; if it misses deadlines, {advice}'
@@ -267,11 +274,12 @@ def processes(g: Graph) -> int:
     return 2 + len(g.ids) + int(g.viz) + int(g.record)
 
 
-def judge(need: float, per_node: dict, machine: Machine, n_processes: int) -> tuple[str, float, float, float, list]:
+def judge(need: float, per_node: dict, machine: Machine, n_processes: int, rt_priority: bool = False) \
+        -> tuple[str, float, float, float, list]:
     """(verdict, available [cores], idle [cores], rho, reasons): eq. B2 with its thresholds."""
     C, B = float(machine.cores), max(0.0, min(float(machine.others_busy), float(machine.cores)))
     free = max(0.0, C - B)
-    available = max(free, C * n_processes / (n_processes + B))
+    available = C * machine.rt_share if rt_priority else max(free, C * n_processes / (n_processes + B))
     rho = need / available if available > 0 else math.inf
     worst_kind = max((k for k in per_node if k != 'run'), key=lambda k: per_node[k])
     w = per_node[worst_kind]
@@ -289,14 +297,15 @@ def judge(need: float, per_node: dict, machine: Machine, n_processes: int) -> tu
     return (TIGHT if reasons else OK), available, free, rho, reasons
 
 
-def evaluate(g: Graph, costs: Costs, machine: Machine, wall_s: float | None = None, phases_s: dict | None = None) \
-        -> Budget:
-    """The budget from given figures (measured by :func:`measure`, or injected by a test)."""
+def evaluate(g: Graph, costs: Costs, machine: Machine, wall_s: float | None = None, phases_s: dict | None = None,
+             rt_priority: bool = False) -> Budget:
+    """The budget from given figures (measured by :func:`measure`, or injected by a test);
+    ``rt_priority``: the nodes run under SCHED_FIFO (``--rt-priority``)."""
     per_node, need, per_s = graph_load(g, costs)
-    verdict, available, free, rho, reasons = judge(need, per_node, machine, processes(g))
+    verdict, available, free, rho, reasons = judge(need, per_node, machine, processes(g), rt_priority)
     worst = max((k for k in per_node if k != 'run'), key=lambda k: per_node[k])
     return Budget(verdict, 1.0 / g.dt, len(g.ids), need, available, free, rho, worst, per_node[worst], per_node,
-                  per_s, costs, machine, wall_s, dict(phases_s or {}), reasons)
+                  per_s, costs, machine, wall_s, dict(phases_s or {}), reasons, bool(rt_priority))
 
 
 # ---------------------------------------------------------------------------------- measuring
@@ -314,6 +323,16 @@ def usable_cores() -> float:
     except (OSError, ValueError):
         pass
     return cores
+
+
+def rt_share() -> float:
+    """The share of each core SCHED_FIFO threads may use (the kernel's RT throttling; 1 when off)."""
+    try:
+        runtime = int(open('/proc/sys/kernel/sched_rt_runtime_us').read())
+        period = int(open('/proc/sys/kernel/sched_rt_period_us').read())
+    except (OSError, ValueError):
+        return 0.95
+    return 1.0 if runtime < 0 else min(1.0, max(0.0, runtime / period))
 
 
 def cpu_jiffies() -> tuple[int, int] | None:
@@ -357,7 +376,7 @@ class MachineSampler:
             load = os.getloadavg()[0]
         except OSError:
             load = None
-        return Machine(cores, others, load)
+        return Machine(cores, others, load, rt_share())
 
 
 def _timed(fn, n: int, cap_s: float) -> np.ndarray:
@@ -440,9 +459,10 @@ def measure_kernels(scenario, controller: str, dt: float, steps: int = STEPS) ->
             'plant_tick_ms': float(np.mean(plant_ms))}
 
 
-def measure(scenario, controller: str, graph: Graph, delivery) -> Budget:
+def measure(scenario, controller: str, graph: Graph, delivery, rt_priority: bool = False) -> Budget:
     """Measure on this machine, now, and judge: ``delivery()`` returns the message figures
-    (``publish_ms``, ``take_ms``, ``timer_ms``, ``viz_frame_ms``; :func:`geonn_ros.ros.delivery.measure`)."""
+    (``publish_ms``, ``take_ms``, ``timer_ms``, ``viz_frame_ms``; :func:`geonn_ros.ros.delivery.measure`);
+    ``rt_priority``: the nodes will run under SCHED_FIFO."""
     t0 = time.monotonic()
     sampler = MachineSampler()
     kernels = measure_kernels(scenario, controller, graph.dt)
@@ -453,4 +473,4 @@ def measure(scenario, controller: str, graph: Graph, delivery) -> Budget:
     t3 = time.monotonic()
     costs = Costs(**kernels, **messages)
     return evaluate(graph, costs, machine, wall_s=t3 - t0,
-                    phases_s={'kernels': t1 - t0, 'messages': t2 - t1, 'stat_wait': t3 - t2})
+                    phases_s={'kernels': t1 - t0, 'messages': t2 - t1, 'stat_wait': t3 - t2}, rt_priority=rt_priority)

@@ -502,7 +502,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
     def new_group():
         return ProcessGroup(env=env, log_dir=logs) if hosts is None else hosts.process_group(env=env, log_dir=logs)
     compile_s = _compile_kernels(len(ids))               # before any node: nodes only load them
-    rt_budget = check_budget(scenario, controller, record_path is not None, viz) if realtime and budget else None
+    rt_budget = check_budget(scenario, controller, record_path is not None, viz, bool(common.get('sched_priority'))) \
+        if realtime and budget else None
     deadline = t0 + timeout + (compile_s or 0.0)
     rec_group = new_group()                              # stopped after the rest: it drains last
     links_before = hosts.counters() if hosts is not None else None
@@ -638,15 +639,16 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             'ros_domain_id': lease.domain_id, 'logs': None}
 
 
-def check_budget(scenario, controller: str, record: bool, viz: bool):
+def check_budget(scenario, controller: str, record: bool, viz: bool, rt_priority: bool = False):
     """Real time: can this machine, now, hold the graph's rates? Measured in this process before any
-    node starts (:func:`geonn_ros.budget.measure`, about a second); RunRefused if it cannot, one
-    warning line if it is tight. The :class:`~geonn_ros.budget.Budget` (its figures go in ``--json``)."""
+    node starts (:func:`geonn_ros.budget.measure`, about a second; ``rt_priority``: the nodes will run
+    under SCHED_FIFO); RunRefused if it cannot, one warning line if it is tight. The
+    :class:`~geonn_ros.budget.Budget` (its figures go in ``--json``)."""
     from . import budget
     from .ros import delivery
     ids = list(scenario.agent_ids)
     graph = budget.Graph(ids, scenario.dt, record, viz, graph_topics(ids, True, viz))
-    result = budget.measure(scenario, controller, graph, lambda: delivery.measure(len(ids), viz))
+    result = budget.measure(scenario, controller, graph, lambda: delivery.measure(len(ids), viz), rt_priority)
     if result.verdict == budget.CANNOT:
         raise RunRefused(result.line())
     if result.verdict == budget.TIGHT:

@@ -115,6 +115,17 @@ def test_the_fair_share_of_a_busy_machine():
     assert budget.judge(1.0, {'plant': 0.3}, budget.Machine(2.0, 0.0), 6)[1] == pytest.approx(2.0)
 
 
+def test_under_rt_priority_the_others_load_does_not_count():
+    """SCHED_FIFO nodes run before any normal work: C x the kernel's RT share, whatever B is; a
+    refusal then suggests no --rt-priority."""
+    busy = budget.Machine(2.0, 2.0, rt_share=0.95)
+    b = budget.evaluate(graph(record=True), IDLE, busy, rt_priority=True)
+    assert b.available == pytest.approx(1.9) and b.verdict in (budget.OK, budget.TIGHT), b.as_dict()
+    big = budget.evaluate(graph(40, 0.001), IDLE, busy, rt_priority=True)
+    assert big.verdict == budget.CANNOT and '--rt-priority' not in big.line()
+    assert 'SCHED_FIFO may use 1.9' in big.line()
+
+
 def test_the_model_counts_the_nodes_defaults():
     """MONITOR_EVERY, TRUTH_EVERY, PLANT_TICK_S and the fallback timer are the nodes' own defaults."""
     agent = (ROOT / 'geonn_ros' / 'nodes' / 'agent.py').read_text()
