@@ -42,15 +42,16 @@ kernel's real-time share (``sched_rt_runtime_us / sched_rt_period_us``, 95 % by 
 the others use; only a longer period or fewer agents help beyond that.
 Thresholds (utilisation rho = need / available; the worst node's load w, in cores):
 
-- ``cannot hold`` (refused, exit 2): rho > 0.9 or w > 0.7. A single server's queueing delay grows
-  as rho / (1 - rho) service times (1 at rho = 0.5, 2.3 at 0.7, 9 at 0.9, without bound at 1), and
-  a node that needs more than 70 % of one core runs its callbacks back to back on every burst (a
-  plant tick, a state arriving and the fallback timer at once) and cannot keep a 1 ms or 5 ms grid.
-  Measured here (docs/REALTIME.md, the budget's figures): the default graph failed at rho 0.96 and
-  0.97 of its fair share (a diverged agent; 25 m settled error), with other graphs on the machine;
-- ``tight`` (one warning, runs): rho > 0.7 or w > 0.5: the default graph at 1.4 of 2 cores
-  (rho = 0.7) held with < 0.5 % missed deadlines, and with one or two CPU hogs beside it (rho 0.8,
-  0.9 of its fair share) it held, the second time degraded (docs/REALTIME.md, Figures);
+- ``cannot hold`` (refused, exit 2): rho > 1, the graph needs more CPU than it can get, so its
+  backlog grows without bound whatever the priorities; or w > 0.7, a node that needs more than
+  70 % of one core runs its callbacks back to back on every burst (a plant tick, a state arriving
+  and the fallback timer at once) and cannot keep a 1 ms or 5 ms grid;
+- ``tight`` (one warning that suggests ``--rt-priority``, then runs): rho > 0.7 or w > 0.5. A
+  single server's queueing delay grows as rho / (1 - rho) service times (1 at rho = 0.5, 2.3 at
+  0.7, 9 at 0.9), so past 0.7 the tail of the state -> wrench latency reaches the control period.
+  docs/REALTIME.md ("The budget before t = 0") has the runs behind these numbers: at rho 0.54-0.56
+  the default graph held; of seven runs at rho 0.75-0.97 under the default scheduler none ended
+  clean (degraded or diverged), and one at rho 0.87 under ``--rt-priority 10`` held;
 - ``ok`` otherwise.
 
 Pure: no ROS import. Lockstep runs never call it.
@@ -70,7 +71,7 @@ from .viz import VIZ_RATE_HZ
 OK, TIGHT, CANNOT = 'ok', 'tight', 'cannot hold'
 
 #: eq. B2's thresholds (module docstring): utilisation of the graph's share, and one node's load [cores]
-RHO_TIGHT, RHO_REFUSE = 0.7, 0.9
+RHO_TIGHT, RHO_REFUSE = 0.7, 1.0
 NODE_TIGHT, NODE_REFUSE = 0.5, 0.7
 
 #: the nodes' defaults the model counts (geonn_ros/nodes/*.py; test_budget checks they agree)
