@@ -20,15 +20,17 @@ process, before any node starts (about a second of wall time):
 :func:`graph_load` turns them into CPU-seconds per wall second per node (eq. B1):
 
     load(node) = sum over its periodic work  rate x cost
-               + sum over the messages it publishes  rate x max(readers, 1) x c_pub
+               + sum over the messages it publishes  rate x (1 + 0.5 (readers - 1)) x c_pub
                + sum over the messages it takes  rate x c_take
                + timer callbacks per second x c_timer
 
 with the rates of the graph ``run`` starts (agents and leader at 1/dt, the plant's 1 kHz
 integration and its publishes at 1/dt, the agents' fallback timer at 4/dt, the viz node at
 ``VIZ_RATE_HZ``, the recorder if recording) and, per topic of :func:`geonn_ros.run.graph_topics`,
-its rate and readers (:func:`deliveries`). A recorded message costs the recorder one take and one
-write, the write counted as one more take.
+its rate and readers (:func:`deliveries`). A writer pays a publish for its first reader and half
+of one for each further reader (``EXTRA_READER``, fitted on the leader's measured CPU); a recorded
+message costs the recorder one take (its write is of the order of the take: docs/REALTIME.md, the
+recorder at 16 % of a core for ~2,700 messages per second).
 
 :func:`judge` decides (eq. B2). The graph's share of the machine is
 
@@ -80,6 +82,9 @@ MONITOR_EVERY = 10            # an agent's monitor and /diagnostics every n cont
 TRUTH_EVERY = 10              # the plant's ground truth every n published samples
 FALLBACK_PER_PERIOD = 4       # the agent's fallback timer runs at control_period / 4
 WATCHDOG_HZ = 2.0             # the agent's and the plant's 0.5 s steady timers
+#: what one more reader of a message costs its writer, in publishes (eq. B1's fan-out): fitted on the
+#: leader's measured CPU (3 topics, 4-5 readers each: 0.20-0.21 CPU-s per s, docs/REALTIME.md)
+EXTRA_READER = 0.5
 #: [s] at least this long for /proc/stat, so its 10 ms ticks resolve the others' CPU
 MIN_STAT_WINDOW_S = 0.3
 #: steps measured per path, and the wall time they may take at most
@@ -253,10 +258,10 @@ def graph_load(g: Graph, c: Costs) -> tuple[dict, float, float]:
         if rate <= 0:
             continue
         n_readers = sum(readers.values())                  # a writer sends to each matched reader
-        total_by_kind[pub] += rate * max(n_readers, 1) * c.publish_ms * ms   # (/diagnostics: all agents' rate)
+        fan_out = 1.0 + EXTRA_READER * max(n_readers - 1, 0)
+        total_by_kind[pub] += rate * fan_out * c.publish_ms * ms    # (/diagnostics: all agents' rate)
         for kind, k in readers.items():
-            per_message = c.take_ms * (2.0 if kind == 'recorder' else 1.0)   # the recorder also writes it
-            total_by_kind[kind] = total_by_kind.get(kind, 0.0) + rate * k * per_message * ms
+            total_by_kind[kind] = total_by_kind.get(kind, 0.0) + rate * k * c.take_ms * ms
             per_s += rate * k
     # periodic work and timers
     total_by_kind['agent'] += n * (f * c.agent_mean_ms * ms + (FALLBACK_PER_PERIOD * f + WATCHDOG_HZ) * c.timer_ms * ms)

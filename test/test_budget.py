@@ -65,6 +65,11 @@ def test_every_graph_topic_has_a_rate_and_readers():
     assert (pub, rate, readers) == ('leader', 200.0, {'agent': 3, 'viz': 1, 'recorder': 1})
     assert table[topics.agent_wrench(2)] == ('agent', 200.0, {'plant': 1, 'viz': 1, 'recorder': 1})
     assert table[topics.DIAGNOSTICS][1] == pytest.approx(3 * 200 / budget.MONITOR_EVERY)
+    # the leader's writers: /leader/pose to 5 readers, twist and accel to 4 each (eq. B1's fan-out)
+    c = budget.Costs(agent_step_ms=0, agent_step_p90_ms=0, agent_mean_ms=0, leader_tick_ms=0, plant_tick_ms=0,
+                     publish_ms=1.0, take_ms=0, timer_ms=0)
+    fan = [1 + budget.EXTRA_READER * (k - 1) for k in (5, 4, 4)]
+    assert budget.graph_load(g, c)[0]['leader'] == pytest.approx(200 * sum(fan) * 1e-3)
 
 
 def test_default_realtime_graph_is_ok_on_an_idle_machine_and_tight_on_a_busy_one():
@@ -73,11 +78,11 @@ def test_default_realtime_graph_is_ok_on_an_idle_machine_and_tight_on_a_busy_one
     assert 0.5 < idle.need < 1.4 and idle.worst_node == 'plant'
     recorded = budget.evaluate(graph(record=True), IDLE, budget.Machine(2.0, 0.05))
     assert recorded.verdict in (budget.OK, budget.TIGHT) and recorded.need > idle.need
-    busy = budget.evaluate(graph(record=True), IDLE, budget.Machine(2.0, 1.0))
+    busy = budget.evaluate(graph(record=True), IDLE, budget.Machine(2.0, 1.5))
     assert busy.verdict == budget.TIGHT, busy.as_dict()
     line = busy.line()
     assert line.startswith('warning: real time at 200 Hz with 3 agents is tight on this machine: ')
-    assert '1 of 2 cores are free' in line and '--rt-priority' in line and '\n' not in line
+    assert '0.5 of 2 cores are free' in line and '--rt-priority' in line and '\n' not in line
 
 
 def test_a_machine_five_times_slower_cannot_hold_the_default_graph():
