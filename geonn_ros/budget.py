@@ -70,7 +70,7 @@ import numpy as np
 from . import topics
 from .viz import VIZ_RATE_HZ
 
-OK, TIGHT, CANNOT = 'ok', 'tight', 'cannot hold'
+FITS, TIGHT, CANNOT = 'ok', 'tight', 'cannot hold'
 
 #: eq. B2's thresholds (module docstring): utilisation of the graph's share, and one node's load [cores]
 RHO_TIGHT, RHO_REFUSE = 0.7, 1.0
@@ -300,7 +300,7 @@ def judge(need: float, per_node: dict, machine: Machine, n_processes: int, rt_pr
         reasons.append(f'needs {need:.2f} of {available:.2f} cores (> {RHO_TIGHT:.0%})')
     if w > NODE_TIGHT:
         reasons.append(f'{worst_kind} needs {w:.0%} of a core (> {NODE_TIGHT:.0%})')
-    return (TIGHT if reasons else OK), available, free, rho, reasons
+    return (TIGHT if reasons else FITS), available, free, rho, reasons
 
 
 def evaluate(g: Graph, costs: Costs, machine: Machine, wall_s: float | None = None, phases_s: dict | None = None,

@@ -74,10 +74,10 @@ def test_every_graph_topic_has_a_rate_and_readers():
 
 def test_default_realtime_graph_is_ok_on_an_idle_machine_and_tight_on_a_busy_one():
     idle = budget.evaluate(graph(), IDLE, budget.Machine(2.0, 0.05))
-    assert idle.verdict == budget.OK, idle.as_dict()
+    assert idle.verdict == budget.FITS, idle.as_dict()
     assert 0.5 < idle.need < 1.4 and idle.worst_node == 'plant'
     recorded = budget.evaluate(graph(record=True), IDLE, budget.Machine(2.0, 0.05))
-    assert recorded.verdict in (budget.OK, budget.TIGHT) and recorded.need > idle.need
+    assert recorded.verdict in (budget.FITS, budget.TIGHT) and recorded.need > idle.need
     busy = budget.evaluate(graph(record=True), IDLE, budget.Machine(2.0, 1.5))
     assert busy.verdict == budget.TIGHT, busy.as_dict()
     line = busy.line()
@@ -116,7 +116,7 @@ def test_the_fair_share_of_a_busy_machine():
     """eq. B2: with both cores busy, 6 node processes against 2 busy ones get 6 / 8 of the machine."""
     verdict, available, free, rho, _ = budget.judge(1.0, {'plant': 0.3, 'agent': 0.2}, budget.Machine(2.0, 2.0), 6)
     assert free == 0.0 and available == pytest.approx(1.5) and rho == pytest.approx(1 / 1.5)
-    assert verdict == budget.OK
+    assert verdict == budget.FITS
     assert budget.judge(1.0, {'plant': 0.3}, budget.Machine(2.0, 0.0), 6)[1] == pytest.approx(2.0)
 
 
@@ -125,7 +125,7 @@ def test_under_rt_priority_the_others_load_does_not_count():
     refusal then suggests no --rt-priority."""
     busy = budget.Machine(2.0, 2.0, rt_share=0.95)
     b = budget.evaluate(graph(record=True), IDLE, busy, rt_priority=True)
-    assert b.available == pytest.approx(1.9) and b.verdict in (budget.OK, budget.TIGHT), b.as_dict()
+    assert b.available == pytest.approx(1.9) and b.verdict in (budget.FITS, budget.TIGHT), b.as_dict()
     big = budget.evaluate(graph(40, 0.001), IDLE, busy, rt_priority=True)
     assert big.verdict == budget.CANNOT and '--rt-priority' not in big.line()
     assert 'SCHED_FIFO may use 1.9' in big.line()
@@ -169,7 +169,7 @@ def test_measurement_on_this_machine_is_quick_finite_and_positive():
     costs = vars(b.costs)
     assert all(math.isfinite(v) and v > 0 for v in costs.values()), costs
     assert b.machine.cores >= 1 and 0 <= b.machine.others_busy <= b.machine.cores
-    assert b.need > 0 and math.isfinite(b.rho) and b.verdict in (budget.OK, budget.TIGHT, budget.CANNOT)
+    assert b.need > 0 and math.isfinite(b.rho) and b.verdict in (budget.FITS, budget.TIGHT, budget.CANNOT)
 
 
 def test_run_refuses_a_realtime_graph_this_machine_cannot_hold(tmp_path):
