@@ -51,9 +51,10 @@ Thresholds (utilisation rho = need / available; the worst node's load w, in core
 - ``tight`` (one warning that suggests ``--rt-priority``, then runs): rho > 0.7 or w > 0.5. A
   single server's queueing delay grows as rho / (1 - rho) service times (1 at rho = 0.5, 2.3 at
   0.7, 9 at 0.9), so past 0.7 the tail of the state -> wrench latency reaches the control period.
-  docs/REALTIME.md ("The budget before t = 0") has the runs behind these numbers: at rho 0.54-0.56
-  the default graph held; of seven runs at rho 0.75-0.97 under the default scheduler none ended
-  clean (degraded or diverged), and one at rho 0.87 under ``--rt-priority 10`` held;
+  docs/REALTIME.md ("The budget before t = 0") has the runs behind these numbers: with the default
+  scheduler one of ten runs of the default graph ended clean (rho 0.54), the others, at rho
+  0.56-0.97, degraded or diverged; one under ``--rt-priority 10`` held at rho 0.79. A refusal from
+  0.9 would turn the default graph away on measurement noise alone on an idle machine;
 - ``ok`` otherwise.
 
 Pure: no ROS import. Lockstep runs never call it.
