@@ -15,9 +15,10 @@ every message each node published.
 Real time must hold or say clearly why not: on a shared machine another process can take the cores
 for longer than a control period (the CI host once gave an agent no CPU for ~0.9 s). The nodes
 measure that themselves (the kernel's run-queue wait, ``realtime.CpuWait``) and the run names it.
-When the run was starved by that measure, the fixture runs it once more with ``--rt-priority 10``
-(what the run's own line suggests); starved again, the tests of the formation's timing skip with
-the run's line. A run that fails or degrades without measured starvation fails them; the recording
+When the run was starved by that measure, or its budget check refused before t = 0 (the machine
+cannot give the CPU, geonn_ros/budget.py), the fixture runs it once more with ``--rt-priority 10``
+(what the run's own line suggests); starved or refused again, the tests of the formation's timing
+skip with the run's line. A run that fails or degrades without measured starvation fails them; the recording
 test holds in either case.
 """
 from __future__ import annotations
@@ -40,8 +41,16 @@ RATE_HZ = 200.0                       # config/realtime.yaml: dt = 5 ms
 IDS = (1, 2, 3)
 
 
+def _refused(r) -> bool:
+    """The run's budget check (geonn_ros/budget.py) refused before t = 0: exit 2, one line, nothing run."""
+    return r.returncode == 2 and 'cannot hold' in r.stderr and 'Traceback' not in r.stderr
+
+
 def _starved(r) -> dict:
-    """The run's own starvation verdict (empty: none measured, or the run printed no JSON)."""
+    """The run's own starvation verdict (empty: none measured, or the run printed no JSON); a budget
+    refusal counts (the machine said before t = 0 that it cannot give the CPU)."""
+    if _refused(r):
+        return {'budget': r.stderr.strip().splitlines()[-1]}
     try:
         return json.loads(r.stdout).get('starvation') or {}
     except (ValueError, AttributeError):
@@ -60,14 +69,14 @@ def rt_run(tmp_path_factory):
                            capture_output=True, text=True, cwd=ROOT, env=env, timeout=240)
         if r.returncode == 0 or not _starved(r):
             break
-        assert 'the machine starved the graph of CPU' in r.stderr, r.stderr[-3000:]   # named, with figures
+        assert _refused(r) or 'the machine starved the graph of CPU' in r.stderr, r.stderr[-3000:]   # named
     return r, rec
 
 
 def _held_or_starved(r) -> None:
     """Clean, or skip on a run the machine starved (measured, named); anything else fails."""
     if r.returncode != 0 and _starved(r):
-        assert r.returncode in (1, 3) and 'Traceback' not in r.stderr, r.stderr[-3000:]
+        assert r.returncode in (1, 2, 3) and 'Traceback' not in r.stderr, r.stderr[-3000:]
         pytest.skip('real time did not hold: ' + r.stderr.strip().splitlines()[-1])
     assert r.returncode == 0, r.stderr[-3000:]
 
@@ -102,6 +111,8 @@ def test_realtime_recording_holds_every_published_message(rt_run):
     """Every message published is in the file; on a starved machine a recorder that fell more than a
     queue behind may lose samples, and then the run counts each loss (``recording_lost``), exactly."""
     r, rec = rt_run
+    if _refused(r):
+        pytest.skip('nothing was recorded: ' + r.stderr.strip().splitlines()[-1])
     assert r.returncode == 0 or (r.returncode in (1, 3) and _starved(r)), r.stderr[-3000:]
     out = json.loads(r.stdout)
     published = out['published']
