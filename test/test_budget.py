@@ -185,13 +185,16 @@ def test_run_refuses_a_realtime_graph_this_machine_cannot_hold(tmp_path):
                             '--duration', '2', '--log-dir', str(logs), '--json'], capture_output=True, text=True,
                            cwd=ROOT, env=own_domain_env(lease.domain_id), timeout=180)
         wall = time.monotonic() - t0
-    lines = r.stderr.strip().splitlines()
+    # a cold kernel cache (sources changed since `geonn-ros compile`) adds the two compile lines first
+    lines = [ln for ln in r.stderr.strip().splitlines()
+             if not re.match(r"geonn-ros run: (compiling \d+ kernels into numba's cache|kernels compiled in )", ln)]
     assert r.returncode == 2, r.stderr
     assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: this machine cannot hold real time at '
                                                    '1000 Hz with 40 agents: the graph needs ~'), r.stderr
     assert '--no-budget runs anyway' in lines[0] and r.stdout == ''
     assert not list(logs.iterdir()), 'a node was started'                # nodes log here: none started
-    assert wall < 60.0, wall
+    compiled = re.search(r'kernels compiled in (\d+) s', r.stderr)   # a cold cache's one-off, not the check's
+    assert wall - (float(compiled.group(1)) + 1.0 if compiled else 0.0) < 60.0, wall
 
 
 def test_every_realtime_node_is_warm_before_t0():
