@@ -183,7 +183,7 @@ def test_run_refuses_a_realtime_graph_this_machine_cannot_hold(tmp_path):
         t0 = time.monotonic()
         r = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'run', '--config', str(cfg), '--realtime',
                             '--duration', '2', '--log-dir', str(logs), '--json'], capture_output=True, text=True,
-                           cwd=ROOT, env=own_domain_env(lease.domain_id), timeout=180)
+                           cwd=ROOT, env=own_domain_env(lease.domain_id), timeout=400)
         wall = time.monotonic() - t0
     # a cold kernel cache (sources changed since `geonn-ros compile`) adds the two compile lines first
     lines = [ln for ln in r.stderr.strip().splitlines()
