@@ -10,6 +10,8 @@
   what rmw_fastrtps writes) without the tf2_msgs package, which has no PyPI wheel; the recorder
   writes it into the MCAP with the schema text of ``geonn_ros/data/share/tf2_msgs/msg/TFMessage.msg``
   (tf2_msgs' own, with its dependencies from the installed geometry_msgs, std_msgs, builtin_interfaces).
+- :class:`TfStream`: /tf from the graph's own messages (the leader's pose, the truth rows), as the
+  recorder writes it into the MCAP and the live node serves it (one copy of the derivation).
 
 Outgoing values are checked: a non-finite pose, point or scale raises :class:`AdapterError`,
 so no NaN reaches a topic or a recording.
@@ -25,9 +27,12 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
 from geonn_ros import topics
+from geonn_ros.bag.common import cdr_leading_stamp_ns
 from geonn_ros.groups.so3 import quat_from_rot
+from geonn_ros.viz import TfDeriver, truth_pose, truth_stamp_ns
 
 from . import AdapterError, _checked_vector, matrix_to_pose, ns_to_stamp
+from . import cdr as _cdr
 
 #: RGBA per agent (cycled), the leader's, a faulted body's, the torque arrow's
 PALETTE = ((0.12, 0.47, 0.71), (1.0, 0.50, 0.05), (0.17, 0.63, 0.17), (0.58, 0.40, 0.74), (0.55, 0.34, 0.29),
@@ -171,3 +176,70 @@ def tf_message_cdr(transforms) -> bytes:
         w.string(child)                                # child_frame_id
         w.f64([*p, *q])                                # transform: translation, rotation (x y z w)
     return bytes(w.buf)
+
+
+class TfStream:
+    """``/tf`` (serialized TFMessages) derived from the graph's raw CDR messages, decimated by stamp
+    (:class:`geonn_ros.viz.TfDeriver`): from ``/leader/pose`` and ``/plant/agent_<i>/truth``.
+
+    ``handler(topic)`` is the function that takes one message of ``topic`` (bytes) and returns the
+    TFMessage to write, or None (not due, or a bad message: counted in ``dropped``, never a NaN);
+    None for a topic that gives no transform. In real time truth rows are stamped epoch + t: the
+    ``/plant/epoch`` handler takes the epoch, and truth rows before it give nothing."""
+
+    def __init__(self, ids, offsets, rate_hz: float, realtime: bool = False):
+        self.ids = [int(i) for i in ids]
+        self.deriver = TfDeriver(self.ids, offsets, rate_hz)
+        self.realtime = bool(realtime)
+        self.epoch_ns: int | None = None if realtime else 0
+        self.dropped = 0
+        self._truth = {topics.plant_truth(i): i for i in self.ids}
+
+    def handler(self, topic: str):
+        if topic == topics.PLANT_EPOCH and self.realtime:
+            return self._epoch
+        if topic == topics.LEADER_POSE:
+            return self._leader
+        if topic in self._truth:
+            i = self._truth[topic]
+            return lambda data: self._agent(i, data)
+        return None
+
+    def _epoch(self, data) -> None:
+        self.epoch_ns = cdr_leading_stamp_ns(data)
+
+    def _leader(self, data) -> bytes | None:
+        stamp = cdr_leading_stamp_ns(data)
+        if stamp is None or not self.deriver.leader_due(stamp):
+            return None
+        try:
+            _, g0 = _cdr.pose_stamped_cdr(data)
+        except (AdapterError, ValueError):
+            self.dropped += 1                             # a bad pose gives no transform, never a NaN
+            return None
+        return self._encode(self.deriver.leader(stamp, g0))
+
+    def _agent(self, i: int, data) -> bytes | None:
+        if self.epoch_ns is None:
+            return None                                   # real time, before /plant/epoch
+        try:
+            row = _cdr.float64_multiarray_cdr(data)
+            if row.size == 0:
+                raise ValueError('empty row')
+            stamp = truth_stamp_ns(row[0], self.epoch_ns)
+            if not self.deriver.agent_due(i, stamp):
+                return None
+            g, _ = truth_pose(row)
+        except (AdapterError, ValueError, OverflowError):
+            self.dropped += 1
+            return None
+        return self._encode(self.deriver.agent(i, stamp, g))
+
+    def _encode(self, transforms) -> bytes | None:
+        if not transforms:
+            return None
+        try:
+            return tf_message_cdr(transforms)
+        except (AdapterError, ValueError):
+            self.dropped += 1
+            return None

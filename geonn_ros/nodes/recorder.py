@@ -46,15 +46,14 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 import msg_adapters as ma
-from msg_adapters import cdr
-from msg_adapters.viz import tf_message_cdr
+from msg_adapters.viz import TfStream
 
 from .. import topics as topic_names
 from ..bag import BagError, BagWriter, Qos, cdr_leading_stamp_ns, message_class, normalize_type_name
 from ..errors import EXIT_FAILURE, EXIT_OK
 from ..scenario import read_params_file
 from ..units import NS_PER_S
-from ..viz import VIZ_RATE_HZ, TfDeriver, truth_pose, truth_stamp_ns
+from ..viz import VIZ_RATE_HZ
 from .common import STATUS_QOS, ManagedNode, NodeConfigError, declare, declare_scenario, default_config_path, run_node
 
 CLOCK_TYPE = topic_names.CLOCK_TYPE
@@ -165,10 +164,8 @@ class RecorderNode(ManagedNode):
         self.closed = False
         self.dropped_inactive = 0
         self.matched: dict[str, int] = {}
-        self.tf = TfDeriver(sc.agent_ids, [sc.agent(i).offset for i in sc.agent_ids], self.tf_rate) \
+        self.tf = TfStream(sc.agent_ids, [sc.agent(i).offset for i in sc.agent_ids], self.tf_rate, realtime) \
             if self.tf_rate > 0 else None
-        self.epoch_ns = None if realtime else 0           # real time: truth rows are epoch + t
-        self.tf_dropped = 0
 
     def configure(self):
         known = known_topics(self.scenario.agent_ids, self.viz_topics)
@@ -254,55 +251,19 @@ class RecorderNode(ManagedNode):
 
     # --- /tf, derived from what was recorded (no tf2_msgs wheel: nothing publishes it on DDS) -----
     def _tf_source(self, topic: str):
-        """The function that derives /tf from a message of ``topic`` (None: the topic gives none)."""
-        if topic == topic_names.PLANT_EPOCH and self.realtime:
-            def epoch(data):
-                self.epoch_ns = cdr_leading_stamp_ns(data)
-            return epoch
-        if self.tf is None:
+        """The function that writes /tf derived from a message of ``topic`` (None: the topic gives
+        none; msg_adapters.viz.TfStream derives it, the live node's too)."""
+        derive = self.tf.handler(topic) if self.tf is not None else None
+        if derive is None:
             return None
-        if topic == topic_names.LEADER_POSE:
-            return self._tf_leader
-        for i in self.scenario.agent_ids:
-            if topic == topic_names.plant_truth(i):
-                return lambda data, i=i: self._tf_truth(i, data)
-        return None
 
-    def _tf_leader(self, data) -> None:
-        stamp = cdr_leading_stamp_ns(data)
-        if stamp is None or not self.tf.leader_due(stamp):
-            return
-        try:
-            _, g0 = cdr.pose_stamped_cdr(data)
-        except (ma.AdapterError, ValueError):
-            self.tf_dropped += 1                          # a bad pose gives no transform, never a NaN
-            return
-        self._write_tf(self.tf.leader(stamp, g0))
+        def write(data):
+            out = derive(data)
+            if out is not None:
+                self._write_tf(out)
+        return write
 
-    def _tf_truth(self, i: int, data) -> None:
-        if self.epoch_ns is None:
-            return                                        # real time, before /plant/epoch
-        try:
-            row = cdr.float64_multiarray_cdr(data)
-            if row.size == 0:
-                raise ValueError('empty row')
-            stamp = truth_stamp_ns(row[0], self.epoch_ns)
-            if not self.tf.agent_due(i, stamp):
-                return
-            g, _ = truth_pose(row)
-        except (ma.AdapterError, ValueError, OverflowError):
-            self.tf_dropped += 1
-            return
-        self._write_tf(self.tf.agent(i, stamp, g))
-
-    def _write_tf(self, transforms) -> None:
-        if not transforms:
-            return
-        try:
-            data = tf_message_cdr(transforms)
-        except (ma.AdapterError, ValueError):
-            self.tf_dropped += 1
-            return
+    def _write_tf(self, data: bytes) -> None:
         now = time.time_ns()
         self.bag.write(topic_names.TF, data, now if self.realtime else self.latest_clock, now)
         self.counts[topic_names.TF] += 1
@@ -374,7 +335,7 @@ class RecorderNode(ManagedNode):
                                    'message_counts': json.dumps(self.counts),
                                    'dropped_inactive': str(self.dropped_inactive),
                                    'clock_rejected': str(self.clock_rejected),
-                                   'tf_dropped': str(self.tf_dropped)})
+                                   'tf_dropped': str(self.tf.dropped if self.tf is not None else 0)})
             self.bag.close()
         except (BagError, OSError) as exc:
             text = exc if isinstance(exc, BagError) else f'cannot finalize {self.output}: {exc.strerror or exc}'
