@@ -15,7 +15,7 @@ setup: $(STAMP)
 $(STAMP): setup.py setup.cfg package.xml
 	$(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q -U pip
-	$(VPY) -m pip install -q -e '.[ros,test,fast]'
+	$(VPY) -m pip install -q -e '.[ros,test,fast,live]'
 	$(VENV)/bin/geonn-ros compile     # every kernel into numba's cache, once: node processes only load them
 	touch $(STAMP)
 

@@ -37,6 +37,8 @@ setup(
             'ros-jazzy-domain-coordinator',   # free ROS_DOMAIN_IDs, as the ROS 2 test tools take them
         ],
         'plot': ['matplotlib>=3.7'],
+        # `geonn-ros run --live`: the graph on a Foxglove WebSocket server (ws://localhost:8765)
+        'live': ['foxglove-sdk>=0.30,<0.31'],
         # numba is a regular dependency now; the extra stays as an empty alias for old install lines
         'fast': [],
         'test': [
@@ -46,6 +48,7 @@ setup(
             'rosbags>=0.10',
             'colcon-common-extensions',
             'matplotlib>=3.7',
+            'websocket-client>=1.6',          # test_live: a Foxglove WebSocket client
         ],
     },
     zip_safe=True,
@@ -61,6 +64,7 @@ setup(
             'plant = geonn_ros.nodes.plant:main',
             'recorder = geonn_ros.nodes.recorder:main',
             'viz = geonn_ros.nodes.viz:main',
+            'live = geonn_ros.nodes.live:main',
         ],
     },
 )

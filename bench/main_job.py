@@ -175,7 +175,7 @@ def fresh_clone(duration: float, runs: int, hog: bool) -> int:
         py = sys.executable
         t_all = time.monotonic()
         timed('venv install', ['sh', '-c', f'({py} -m venv .venv && .venv/bin/python -m pip install -q -U pip && '
-                               ".venv/bin/python -m pip install -q -e '.[ros,test,fast]') > pip.log 2>&1"],
+                               ".venv/bin/python -m pip install -q -e '.[ros,test,fast,live]') > pip.log 2>&1"],
               rows, cwd=clone)
         timed('kernel compile (cold)', ['.venv/bin/geonn-ros', 'compile', '--quiet'], rows, cwd=clone)
         subprocess.check_call(['touch', os.path.join(clone, '.venv', '.installed')])   # what make setup ends with

@@ -54,7 +54,8 @@ from .ros.launcher import LEASE_ENV, DomainBusy, DomainLease, ProcessGroup, ros_
 from .summary import METRIC_KEYS
 
 NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.agent',
-                'plant': 'geonn_ros.nodes.plant', 'recorder': 'geonn_ros.nodes.recorder', 'viz': 'geonn_ros.nodes.viz'}
+                'plant': 'geonn_ros.nodes.plant', 'recorder': 'geonn_ros.nodes.recorder', 'viz': 'geonn_ros.nodes.viz',
+                'live': 'geonn_ros.nodes.live'}
 
 
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
@@ -391,7 +392,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None,
               rt_priority: int = 0, hosts: bool = False, stall_timeout: float | None = None,
-              viz: bool = True) -> dict:
+              viz: bool = True, live: int | None = None) -> dict:
     """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
     (docs/DESIGN.md section 8 + extras). ``hosts``: every node on a host of its own (network
     namespaces, docs/DESIGN.md section 7.10; RunRefused where they cannot be made).
@@ -401,6 +402,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     ``{'wall_s', 'sim_t' (None before the first step), 'duration', 'realtime_factor'}``.
     ``domain_id`` (default: the caller's ROS_DOMAIN_ID, else a free one). ``viz``: start the viz node
     (markers and error rows for viewers, docs/DESIGN.md section 7.11; read-only for the run).
+    ``live``: a port; start the live node, the graph on ws://127.0.0.1:PORT (section 7.12).
     """
     overrides = dict(overrides or {})
     t0 = time.monotonic()
@@ -413,6 +415,8 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     record_path = check_record(record, overwrite) if record is not None else None
     if log_dir is not None:
         check_writable_dir(log_dir, f'--log-dir {log_dir}')
+    if live is not None:
+        check_live(live, hosts)
     common = {'config': str(Path(config_path).resolve()), **overrides}
     if realtime and rt_priority:
         common['sched_priority'] = int(rt_priority)     # every node declares it (the recorder ignores it)
@@ -423,12 +427,21 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
             lease, watch = open_domain(requested, common, overrides, tried, on_hosts)
             try:
                 return _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout,
-                                      overrides, progress, keep_logs, lease, watch, t0, on_hosts, stall_s, viz)
+                                      overrides, progress, keep_logs, lease, watch, t0, on_hosts, stall_s, viz, live)
             except _LateForeign as exc:
                 if requested is not None or len(tried) + 1 >= AUTO_DOMAIN_TRIES:
                     raise RunRefused(str(exc)) from None
                 tried.append(lease.domain_id)              # an automatic domain: start again in another
                 print(f'geonn-ros run: note: {exc}; starting again in another domain', file=sys.stderr)
+
+
+def check_live(port: int, hosts: bool) -> None:
+    """``--live PORT``: RunRefused (nothing started) without foxglove-sdk, with --hosts, or on a port in use."""
+    from .live import port_problem, sdk_missing
+    problem = ('the live node serves on 127.0.0.1 of its own host, which this machine cannot reach'
+               if hosts else sdk_missing() or port_problem(port))
+    if problem:
+        raise RunRefused(f'--live {port}: {problem}')
 
 
 def _run_hosts(hosts: bool, ids, record: bool):
@@ -448,13 +461,14 @@ class _LateForeign(Exception):
 
 
 def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout, overrides, progress,
-                   keep_logs, lease, watch, t0, hosts=None, stall_s: float = STALL_S, viz: bool = True) -> dict:
+                   keep_logs, lease, watch, t0, hosts=None, stall_s: float = STALL_S, viz: bool = True,
+                   live: int | None = None) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix='geonn_run_'))
     logs = log_dir or tmp / 'logs'
     keep = bool(keep_logs)
     try:
         summary = _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides,
-                       progress, lease, watch, t0, hosts, stall_s, viz)
+                       progress, lease, watch, t0, hosts, stall_s, viz, live)
         short = summary['steps_planned'] is not None and summary['steps'] != summary['steps_planned']
         keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'] or short)
         summary['logs'] = str(logs) if keep or log_dir else None
@@ -474,7 +488,7 @@ def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir,
 
 
 def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides, progress, lease, watch,
-         t0, hosts=None, stall_s: float = STALL_S, viz: bool = True) -> dict:
+         t0, hosts=None, stall_s: float = STALL_S, viz: bool = True, live: int | None = None) -> dict:
     ids = scenario.agent_ids
     logs.mkdir(parents=True, exist_ok=True)
     for stale in [logs / 'plant.json', logs / 'leader.json', *(logs / f'agent_{i}.json' for i in ids)]:
@@ -482,7 +496,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
     env = {**ros_env(lease.domain_id), LEASE_ENV: str(lease.domain_id)}
     env.setdefault('PYTHONUNBUFFERED', '1')
     expected_nodes = Counter(['/leader', '/plant', *('/' + topic_names.agent_node(i) for i in ids)]
-                             + (['/recorder'] if record_path else []) + (['/viz'] if viz else []))
+                             + (['/recorder'] if record_path else []) + (['/viz'] if viz else [])
+                             + (['/live'] if live is not None else []))
     expected_pubs = graph_topics(ids, realtime, viz)
     failed: list[str] = []
     duplicates: dict[str, int] = {}
@@ -521,6 +536,9 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                 if realtime:
                     viz_params['epoch_from_plant'] = True
                 group.start('viz', node_argv('viz', viz_params))
+            if live is not None:                           # the graph on ws://127.0.0.1:PORT: reads, never waited for
+                group.start('live', node_argv('live', {**common, 'autostart': False, 'realtime': realtime,
+                                                       'port': int(live), 'viz_topics': bool(viz)}))
             group.start('plant', node_argv('plant', plant_params))
             # Every node of the run discovered by name, and none that is not ours, before step 0.
             # A node that is alive and still starting is waited for (bringup.StartupWatch); one
@@ -681,6 +699,7 @@ other run holds it. Either way a domain with nodes that are not this run's is re
 def add_arguments(sub):
     import argparse
 
+    from .live import DEFAULT_PORT
     from .scenario import OPTION_NAMES
     p = sub.add_parser('run', help='the node suite, every node its own process (lockstep on /clock)',
                        epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -706,6 +725,9 @@ def add_arguments(sub):
     p.add_argument('--quiet', action='store_true', help='no progress on stderr')
     p.add_argument('--no-viz', action='store_true', help='do not start the viz node (no /viz/markers, no '
                    '/viz/agent_<i>/errors; the recorder still derives /tf)')
+    p.add_argument('--live', nargs='?', type=int, const=DEFAULT_PORT, metavar='PORT', help='serve the running '
+                   f'graph to Foxglove on ws://localhost:PORT (default {DEFAULT_PORT}; 127.0.0.1 only; the layout '
+                   'config/foxglove_layout.json; needs the extra [live], foxglove-sdk)')
     p.add_argument('--hosts', action='store_true', help='every node on a host of its own: Linux network namespaces '
                    'joined by a bridge, DDS across them (needs root; docs/DESIGN.md section 7.10)')
     p.add_argument('--rt-priority', type=int, default=0, metavar='N',
@@ -811,7 +833,7 @@ def cmd_run(args):
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
                                 args.timeout, overrides, progress_and_signals, overwrite=args.overwrite,
                                 rt_priority=args.rt_priority, hosts=args.hosts,
-                                stall_timeout=args.stall_timeout, viz=not args.no_viz)
+                                stall_timeout=args.stall_timeout, viz=not args.no_viz, live=args.live)
         except RunRefused as exc:
             progress.end()
             print(one_line(f'geonn-ros run: error: {exc}'), file=sys.stderr)

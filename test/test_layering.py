@@ -32,12 +32,13 @@ LAYERS = (
     # messages, recordings and rclpy's argv: the lowest layer that may import ROS (ROS_FREE_BELOW)
     ('io', ('msg_adapters', 'msg_adapters.cdr', 'geonn_ros.bag', 'geonn_ros.bag.common', 'geonn_ros.bag.definitions',
             'geonn_ros.bag.qos', 'geonn_ros.bag.reader', 'geonn_ros.bag.writer', 'geonn_ros.recording',
-            'geonn_ros.dds', 'msg_adapters.viz')),
+            'geonn_ros.dds', 'msg_adapters.viz', 'geonn_ros.live')),   # live: the Foxglove server, no ROS
     # processes and hosts (no ROS import: they set the ROS environment of their children). The `ros`
     # package spans two layers: its graph_watch is run's own rclpy node, built on nodes.common.
     ('process', ('geonn_ros.ros', 'geonn_ros.ros.launcher', 'geonn_ros.ros.netns')),
     ('nodes', ('geonn_ros.nodes', 'geonn_ros.nodes.common', 'geonn_ros.nodes.leader', 'geonn_ros.nodes.agent',
                'geonn_ros.nodes.plant', 'geonn_ros.nodes.recorder', 'geonn_ros.nodes.viz',
+               'geonn_ros.nodes.live',
                'geonn_ros.ros.graph_watch')),
     ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay')),
     ('cli', ('geonn_ros.cli',)),
