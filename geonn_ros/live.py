@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import errno
 import socket
+from collections import deque
 
 from .bag.common import MESSAGE_ENCODING, SCHEMA_ENCODING
 from .bag.definitions import message_definition, normalize_type_name
@@ -82,10 +83,11 @@ class LiveServer:
         self.context = foxglove.Context()
         self.server_time = bool(server_time)
         self.subscribed: dict[str, int] = {}            # topic -> clients subscribed now
+        self.requests: deque[str] = deque()             # topics a client subscribed to, in order (the SDK's thread)
         try:
             self.server = foxglove.start_server(name=name, host=HOST, port=int(port), context=self.context,
                                                 capabilities=[Capability.Time] if server_time else [],
-                                                server_listener=_Listener(self.subscribed),
+                                                server_listener=_Listener(self.subscribed, self.requests),
                                                 supported_encodings=[MESSAGE_ENCODING])
         except RuntimeError as exc:                     # FoxgloveError: Failed to bind port: ...
             text = str(exc).split(': ', 1)[-1] if 'FoxgloveError' in str(exc) else str(exc)
@@ -121,13 +123,15 @@ class LiveServer:
 
 
 class _Listener:
-    """Counts the clients subscribed to each topic (the SDK calls it from its own thread)."""
+    """Counts the clients subscribed to each topic and queues the topics asked for (the SDK calls it
+    from its own thread; a deque's append is atomic)."""
 
-    def __init__(self, subscribed: dict):
-        self.subscribed = subscribed
+    def __init__(self, subscribed: dict, requests: deque):
+        self.subscribed, self.requests = subscribed, requests
 
     def on_subscribe(self, client, channel) -> None:
         self.subscribed[channel.topic] = self.subscribed.get(channel.topic, 0) + 1
+        self.requests.append(channel.topic)
 
     def on_unsubscribe(self, client, channel) -> None:
         self.subscribed[channel.topic] = max(0, self.subscribed.get(channel.topic, 0) - 1)

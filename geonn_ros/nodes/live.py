@@ -5,7 +5,9 @@
 
 - Topics: the recorder's list (:func:`geonn_ros.nodes.recorder.known_topics`: ``/clock``, the
   leader's, each agent's pose, twist, wrench and monitor, the truth rows, ``/diagnostics``, the viz
-  node's markers and error rows), subscribed raw: each message goes to the server as the CDR bytes
+  node's markers and error rows), each advertised at once and subscribed raw on DDS when a client
+  first subscribes to it (``on_demand``, as foxglove_bridge does: a viewer costs the graph only the
+  topics its panels show; ``/clock`` always, for the log time): each message goes to the server as the CDR bytes
   it came in, on a channel of message encoding ``cdr`` and schema encoding ``ros2msg`` with the
   schema text the recorder writes (:class:`geonn_ros.live.LiveServer`). ``/tf`` is derived from the
   leader's pose and the truth rows exactly as the recorder derives it (:class:`msg_adapters.viz.TfStream`;
@@ -18,8 +20,8 @@
   window per topic; 0: every one); the viz topics, ``/tf`` and ``/diagnostics`` are
   never thinned beyond what the viz node and the recorder already do.
 - Managed node like the others (docs/DESIGN.md section 7.12): the server listens from the start
-  (a port in use fails the node at once: one line, exit 2); *configure* advertises the channels
-  and subscribes; *active* forwards.
+  (a port in use fails the node at once: one line, exit 2); *configure* advertises the channels;
+  *active* forwards.
 """
 from __future__ import annotations
 
@@ -58,6 +60,9 @@ class LiveNode(ManagedNode):
         tf_rate = declare(self, 'tf_rate', VIZ_RATE_HZ, 'serve /tf (derived from the leader pose and truth rows, as '
                           'the recorder writes it) at this rate of sim time [Hz]; 0: no /tf', 0.0, 1000.0,
                           read_only=True)
+        self.on_demand = declare(self, 'on_demand', True, 'subscribe to a topic on DDS once a client subscribes to '
+                                 'its channel (as foxglove_bridge does; /clock always); false: every topic from the '
+                                 'start', read_only=True)
         stream_rate = declare(self, 'stream_rate', 0.0, 'at most this many messages per second of the run\'s time '
                               'on each per-step topic (0: every message)', 0.0, 100000.0, read_only=True)
         sc = declare_scenario(self, config)
@@ -79,16 +84,40 @@ class LiveNode(ManagedNode):
         known = known_topics(self.ids, self.viz_topics)
         if self.realtime:
             known[topics.PLANT_EPOCH] = CLOCK_TYPE              # the run's t = 0: truth rows are epoch + t
+        self.types = known
+        self.subscribed: set[str] = set()
         if self.tf is not None:
             self.server.add_channel(topics.TF, topics.TF_TYPE)
         for topic, type_name in known.items():
             self.server.add_channel(topic, type_name)
-            # the recorder's QoS (reliable, KEEP_LAST 1000): the live view loses what the recording does not
-            # (best effort lost a third of the per-step streams on 2 loaded cores); /plant/epoch: latched
-            qos = STATUS_QOS if topic == topics.PLANT_EPOCH else LOCKSTEP_QOS
-            self.create_subscription(message_class(type_name), topic, self._callback(topic), qos, raw=True)
-        self.create_timer(0.05, self._broadcast_time)
+        for topic in (known if not self.on_demand else [topics.CLOCK, topics.PLANT_EPOCH]):
+            self._subscribe(topic)                             # the log time (lockstep), t = 0 (real time)
+        self.create_timer(0.05, self._tick)
         self.get_logger().info(f'serving {len(self.server.channels)} topics on ws://{HOST}:{self.server.port}')
+
+    def _subscribe(self, topic: str) -> None:
+        """Subscribe (raw) to one of the graph's topics, once: the recorder's QoS (reliable, KEEP_LAST
+        1000), so the live view loses what the recording does not (best effort lost a third of the
+        per-step streams on 2 loaded cores); /plant/epoch latched, as it is published."""
+        if topic in self.subscribed or topic not in self.types:
+            return
+        qos = STATUS_QOS if topic == topics.PLANT_EPOCH else LOCKSTEP_QOS
+        self.create_subscription(message_class(self.types[topic]), topic, self._callback(topic), qos, raw=True)
+        self.subscribed.add(topic)
+
+    def _tick(self) -> None:
+        """Every 50 ms, in the executor's thread: subscribe to what clients asked for (``/tf``: its
+        sources, the leader's pose and the truth rows); tell the clients the sim time."""
+        while self.server.requests:
+            topic = self.server.requests.popleft()
+            sources = [topics.LEADER_POSE, *(topics.plant_truth(i) for i in self.ids)] if topic == topics.TF \
+                else [topic]
+            new = [source for source in sources if source not in self.subscribed]
+            for source in new:
+                self._subscribe(source)
+            if new:
+                self.get_logger().info(f'a client subscribed to {topic}: reading {", ".join(new)}')
+        self._broadcast_time()
 
     def _callback(self, topic: str):
         log, due = self.server.log, self.throttle.due
