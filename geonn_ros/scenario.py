@@ -40,6 +40,8 @@ from .backend import compiled
 from .controller import UPDATE_ORDERS, VARIANTS, AdaptiveParams, NNParams, NominalGains, RobustParams, nn_input_size
 from .error_functions import SE3ErrorFunction
 from .errors import plain, shown
+from .faults import FIELDS as FAULT_FIELDS
+from .faults import FaultError, check_event
 from .groups import SE3
 from .groups.se3 import exp_se3, exp_se3_into, inv_se3, make_pose
 from .model import RigidBodyModel
@@ -204,6 +206,7 @@ class Scenario:
     dist_period: float
     agents: tuple
     realism: RealismSpec = field(default_factory=RealismSpec)   # ideal plant unless plant.noise.* etc. are set
+    faults: tuple = ()             # scheduled FaultEvents (``faults.<name>.*``, geonn_ros/faults.py), by t
     params: dict = field(default_factory=dict, compare=False)   # the flat parameters it came from
     source: str = '<memory>'
 
@@ -662,6 +665,32 @@ def _agent_key(key: str):
     return None
 
 
+def _fault_key(key: str):
+    """``faults.f1.efficiency`` -> ('f1', 'efficiency'); None for any other key."""
+    parts = key.split('.')
+    if len(parts) == 3 and parts[0] == 'faults' and parts[1]:
+        return parts[1], parts[2]
+    return None
+
+
+def _faults(P: dict, ids, src: str) -> tuple:
+    """The scheduled fault events, ``faults.<name>.<field>`` (a ROS params file holds no list of
+    mappings: each event is a named mapping), validated against the team ``ids``; sorted by t."""
+    by_name: dict = {}
+    for key, v in P.items():
+        fk = _fault_key(key)
+        if fk is not None:
+            by_name.setdefault(fk[0], {})[fk[1]] = v
+    events = []
+    for name, raw in sorted(by_name.items()):
+        try:
+            events.append(check_event(raw, ids))
+        except FaultError as exc:
+            where = f'faults.{name}.{exc.field}' if exc.field else f'faults.{name}'
+            raise ConfigError(f'{shown(src)}: parameter `{shown(where)}` {exc.reason}') from None
+    return tuple(sorted(events, key=lambda e: e.t))
+
+
 def check_known_keys(params: dict, src: str) -> None:
     """Refuse a key no part of the scenario reads, naming the closest known one (a typo such as
     ``nn.rho_1`` would otherwise run with the default)."""
@@ -671,6 +700,18 @@ def check_known_keys(params: dict, src: str) -> None:
         ak = _agent_key(key)
         if ak is not None and ak[1] in AGENT_KEYS:
             continue
+        fk = _fault_key(key)
+        if fk is not None and fk[1] in FAULT_FIELDS:
+            continue
+        if fk is None and (key == 'faults' or key.startswith('faults.')):
+            raise ConfigError(f'{shown(src)}: parameter `{shown(key)}`: write each fault as a named mapping, '
+                              'faults: {f1: {t: 5.0, agent: 2, axes: [0, 4], efficiency: 0.2}} (a ROS params '
+                              'file holds no list of mappings; docs/DESIGN.md section 5.9)')
+        if fk is not None:
+            close = difflib.get_close_matches(fk[1], FAULT_FIELDS, n=1, cutoff=0.5)
+            hint = f' (did you mean `faults.{fk[0]}.{close[0]}`?)' if close else ''
+            raise ConfigError(f'{shown(src)}: unknown parameter `{shown(key)}`{hint} (a fault event has '
+                              f'{", ".join(FAULT_FIELDS)}: docs/DESIGN.md section 5.9)')
         if ak is not None:
             pool = [f'agent_{ak[0]}.{k}' for k in sorted(AGENT_KEYS)]
         else:
@@ -765,4 +806,6 @@ def scenario_from_params(params: dict, source: str = '<memory>') -> Scenario:
         dist_period=f('plant.disturbance_period'),
         agents=tuple(agents), realism=_realism(P, s), params=dict(P), source=s)
     # `agents: N` (`run --agents N` passes it to every node): the team of Scenario.generated
-    return sc.generated(P['agents'], s) if P.get('agents') else sc
+    sc = sc.generated(P['agents'], s) if P.get('agents') else sc
+    faults = _faults(P, sc.agent_ids, s)
+    return replace(sc, faults=faults) if faults else sc

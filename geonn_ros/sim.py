@@ -21,6 +21,7 @@ import numpy as np
 
 from .adaptive import AdaptiveNNController
 from .controller import NNController, OracleController, PDController, model_based_control, tracking_errors
+from .faults import FaultSchedule
 from .groups import SE3
 from .groups.so3 import wire_roundtrip_pose
 from .metrics import Formation, MetricsAccumulator
@@ -85,7 +86,7 @@ class Plant:
     realism: :meth:`measure` is what the sensors give, :meth:`advance` applies the commanded wrench
     as the actuators do (delay, saturation; the fault efficiency is in the dynamics)."""
 
-    def __init__(self, scenario: Scenario, ids=None):
+    def __init__(self, scenario: Scenario, ids=None, faults=None):
         self.ids = scenario.agent_ids if ids is None else list(ids)
         self.model = scenario.agent_model(self.ids)
         self.substeps = scenario.substeps
@@ -93,15 +94,30 @@ class Plant:
         self.xi = np.stack([scenario.agent(i).xi0 for i in self.ids])
         self.realism = PlantRealism(scenario.realism, scenario.seed, self.ids)
         self.u_applied = None                       # the wrenches of the last advance
+        # fault events (docs/DESIGN.md section 5.9): the scenario's `faults:`, or ``faults`` (a replay)
+        self.faults = FaultSchedule(scenario.faults if faults is None else faults, self.ids)
+
+    def efficiency(self, t):
+        """diag E(t) M(t), (B, 6): the model's efficiency times the fault events' multiplier (eq. fault-mult)."""
+        E = self.model.efficiency(t)
+        m = self.faults.multiplier(t)
+        return E if m is None else E * m
 
     def measure(self, k: int):
         """(g, xi) as measured at step k (the true state itself on the ideal plant); once per step, in order."""
         return self.realism.measure(k, self.g, self.xi)
 
     def advance(self, t, dt, u):
-        """Integrate over [t, t + dt] with the wrenches the actuators apply for commanded ``u``."""
+        """Integrate over [t, t + dt] with the wrenches the actuators apply for commanded ``u``; the
+        fault events' multiplier M(t) is taken at t and held over the step (eq. fault-mult)."""
         self.u_applied = u = self.realism.apply(u)
-        self.g, self.xi = step_rkmk4(self.model, t, dt, self.g, self.xi, u, self.substeps)
+        self.g, self.xi = step_rkmk4(self.model, t, dt, self.g, self.xi, self.delivered(t, u), self.substeps)
+
+    def delivered(self, t, u):
+        """m(t) * u: what the faulted actuators deliver of the applied wrench ``u`` (``u`` itself when no
+        fault event is in its window: nothing is multiplied)."""
+        m = self.faults.multiplier(t) if self.faults else None
+        return u if m is None else u * m
 
 
 @dataclass
@@ -114,13 +130,17 @@ class SimResult:
     steps: int
     agents: list
     history: dict = field(default_factory=dict)
+    events: list = field(default_factory=list)      # fault events that took effect (FaultEvent.to_dict)
 
     def summary(self) -> dict:
-        """The `--json` object (docs/DESIGN.md section 8)."""
-        return {'controller': self.controller, 'duration': self.duration, 'dt': self.dt, 'seed': self.seed,
-                'wall_s': round(self.wall_s, 4),
-                'realtime_factor': round(self.duration / self.wall_s, 3) if self.wall_s > 0 else None,
-                'agents': self.agents}
+        """The `--json` object (docs/DESIGN.md section 8); ``events`` only when a fault event took effect."""
+        out = {'controller': self.controller, 'duration': self.duration, 'dt': self.dt, 'seed': self.seed,
+               'wall_s': round(self.wall_s, 4),
+               'realtime_factor': round(self.duration / self.wall_s, 3) if self.wall_s > 0 else None,
+               'agents': self.agents}
+        if self.events:
+            out['events'] = self.events
+        return out
 
 
 def step_count(duration: float, dt_ns: int) -> int:
@@ -132,15 +152,18 @@ def step_time(k: int, dt_ns: int) -> float:
     return (k * dt_ns) / NS_PER_S
 
 
-def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_every: int = 0) -> SimResult:
+def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_every: int = 0,
+             faults=None) -> SimResult:
     """Run the closed loop for scenario.duration; ``progress(fraction)`` is called now and then.
 
     ``history_every`` > 0 keeps every n-th sample of errors, inputs and the nominal error (with
     realism on, ``g`` and ``xi_tilde`` are the true state's; ``g_meas``, ``xi_meas``: what the
-    controllers saw; ``u``: commanded, ``u_applied``: integrated).
+    controllers saw; ``u``: commanded, ``u_applied``: applied by the actuators, before the fault
+    events' multiplier). ``faults``: fault events to apply instead of the scenario's ``faults:`` (a
+    recording's, ``sim --events-from``); the summary lists those that took effect (``events``).
     """
     ids = scenario.agent_ids
-    leader, plant = Leader(scenario), Plant(scenario, ids)
+    leader, plant = Leader(scenario), Plant(scenario, ids, faults)
     ctrl = make_controller(controller, scenario, ids)
     formation = Formation(np.stack([scenario.agent(i).offset for i in ids]))
     metrics = MetricsAccumulator(ids, scenario.settle_time, scenario.diverge_pos_err)
@@ -180,6 +203,8 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
                 hist['xi_meas'].append(np.array(xi_meas))
         if not ok:
             break
+        if plant.faults:
+            plant.faults.due(t)                     # the events that take effect at this step (as the plant node)
         leader.advance(t, dt)
         plant.advance(t, dt, u)
         if history_every and real and k % history_every == 0:
@@ -197,7 +222,8 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
         fires = (ctrl.monitor() or {}).get('guard_fires')
         for i, a in enumerate(agents):
             a['guard_fires'] = None if fires is None else int(fires[i])
-    return SimResult(controller, scenario.duration, dt, scenario.seed, wall, k + 1, agents, history)
+    events = [e.to_dict() for e in plant.faults.applied()]
+    return SimResult(controller, scenario.duration, dt, scenario.seed, wall, k + 1, agents, history, events)
 
 
 def with_measured(agents: list, measured: list) -> list:

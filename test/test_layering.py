@@ -24,7 +24,8 @@ LAYERS = (
               'geonn_ros.progress', 'geonn_ros.summary', 'geonn_ros.signals')),
     ('groups', ('geonn_ros.groups', 'geonn_ros.groups.base', 'geonn_ros.groups.so3', 'geonn_ros.groups.se3')),
     ('math', ('geonn_ros.fast', 'geonn_ros.error_functions', 'geonn_ros.model', 'geonn_ros.controller',
-              'geonn_ros.robust', 'geonn_ros.adaptive', 'geonn_ros.metrics', 'geonn_ros.realism')),
+              'geonn_ros.robust', 'geonn_ros.adaptive', 'geonn_ros.metrics', 'geonn_ros.realism',
+              'geonn_ros.faults')),
     ('scenario', ('geonn_ros.scenario', 'geonn_ros.sim')),
     # what the nodes and run decide, without ROS: lockstep, real time, bring-up; the kernel cache
     ('decisions', ('geonn_ros.lockstep', 'geonn_ros.realtime', 'geonn_ros.bringup', 'geonn_ros.kernels',
@@ -39,7 +40,7 @@ LAYERS = (
     ('nodes', ('geonn_ros.nodes', 'geonn_ros.nodes.common', 'geonn_ros.nodes.leader', 'geonn_ros.nodes.agent',
                'geonn_ros.nodes.plant', 'geonn_ros.nodes.recorder', 'geonn_ros.nodes.viz',
                'geonn_ros.ros.graph_watch')),
-    ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay')),
+    ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay', 'geonn_ros.inject')),
     ('cli', ('geonn_ros.cli', 'geonn_ros.entry')),   # entry: the console command, holds signals first
 )
 #: the layers below this one import no ROS package, not even inside a function (the math core,

@@ -218,7 +218,7 @@ def declare_scenario(node, config_path: str):
         lo_hi = _FLOAT_RANGES.get(key) if isinstance(default, float) else _INT_RANGES.get(key)
         lo, hi = lo_hi if lo_hi else (None, None)
         if isinstance(default, list) and default and all(isinstance(v, int) for v in default) and \
-                not key.endswith(('_axes', 'agent_ids')):
+                not key.endswith(('_axes', '.axes', 'agent_ids')):
             default = [float(v) for v in default]            # vectors are doubles even if written 1
         values[key] = declare(node, key, default, f'scenario parameter from {Path(config_path).name}', lo, hi)
     if 'agents' not in values:                           # `run --agents N`: the same generated team in every node
