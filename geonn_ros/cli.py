@@ -36,6 +36,9 @@ def _add_sim(sub):
                         f'(at most {MAX_AGENTS})')
     p.add_argument('--json', action='store_true', help='print the metrics JSON object on stdout')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
+    p.add_argument('--events-from', metavar='REC.mcap', help='apply the fault events of this recording '
+                   '(/plant/events: scheduled and injected live) instead of the config\'s `faults:`, so a run '
+                   'poked while it went on is reproduced in-process (docs/DESIGN.md section 5.9)')
     p.set_defaults(func=cmd_sim)
 
 
@@ -43,8 +46,9 @@ def build_parser():
     parser = _Parser(prog='geonn-ros', description='Geometric fault-tolerant NN formation control on SE(3).')
     sub = parser.add_subparsers(dest='command', required=True, parser_class=_Parser)
     _add_sim(sub)
-    from . import kernels, replay, report, run, verify
+    from . import inject, kernels, replay, report, run, verify
     run.add_arguments(sub)
+    inject.add_arguments(sub)
     kernels.add_arguments(sub)
     report.add_arguments(sub)
     replay.add_arguments(sub)
@@ -78,7 +82,9 @@ def cmd_sim(args):
     from .progress import Progress
     from .sim import simulate
     sc = scenario_from_args(args)
-    res = simulate(sc, args.controller, progress=Progress(f'sim {args.controller}', enabled=not args.quiet))
+    faults = _events_from(args.events_from, sc) if getattr(args, 'events_from', None) else None
+    res = simulate(sc, args.controller, progress=Progress(f'sim {args.controller}', enabled=not args.quiet),
+                   faults=faults)
     summary = res.summary()
     if args.json:
         print(json.dumps(summary))
@@ -90,6 +96,25 @@ def cmd_sim(args):
               f'({res.steps * sc.dt:g} s of {sc.duration:g} s)', file=sys.stderr)
         return EXIT_FAILURE
     return EXIT_OK
+
+
+def _events_from(path: str, sc) -> list:
+    """The fault events recorded in ``path`` (``sim --events-from``); UsageError (exit 2) if the file is
+    unusable or names an agent the scenario does not have."""
+    from .faults import FaultError, check_event
+    from .recording import RecordingError, open_recording, recorded_events
+    try:
+        rec = open_recording(path)
+        try:
+            events = recorded_events(rec)
+        finally:
+            rec.close()
+        return [check_event(e, sc.agent_ids, source=e.source) for e in events]
+    except RecordingError as exc:
+        raise UsageError(f'geonn-ros sim: error: --events-from: {exc}') from None
+    except FaultError as exc:
+        raise UsageError(f'geonn-ros sim: error: --events-from {path}: a recorded event does not fit the scenario: '
+                         f'{exc}') from None
 
 
 def _print_error(exc) -> None:

@@ -46,6 +46,7 @@ from .recording import (
     complete_inputs,
     iter_steps,
     open_recording,
+    recorded_events,
 )
 from .units import NS_PER_S_FLOAT
 
@@ -84,6 +85,7 @@ class RunData:
     leader_t: list
     leader_theta: list
     offsets: dict                                  # id -> offset position (3,)
+    events: list = field(default_factory=list)     # fault events that took effect (/plant/events, section 5.9)
 
 
 def _rotation_angle(R) -> float:
@@ -177,8 +179,11 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
         sim_s, wall_s = wall
         summary['wall_s'] = round(wall_s, 4)
         summary['realtime_factor'] = round(sim_s / wall_s, 3) if wall_s > 0 else None
+    events = recorded_events(rec)
+    if events:
+        summary['events'] = [e.to_dict() for e in events]
     return RunData(rec.path, rec.controller, summary, series, leader_t, leader_theta,
-                   {i: sc.agent(i).offset[:3, 3].copy() for i in ids})
+                   {i: sc.agent(i).offset[:3, 3].copy() for i in ids}, events)
 
 
 # --------------------------------------------------------------------------------------------
@@ -196,6 +201,20 @@ def _save(fig, out: Path, name: str, written: list) -> None:
     path = out / name
     fig.savefig(path, dpi=110, bbox_inches='tight')
     written.append(str(path))
+
+
+def mark_events(ax, events, labels: bool = True) -> None:
+    """The fault events on a time plot: a vertical line at each start (the agent's colour, labelled
+    with agent, axes and efficiency), a dotted one where an event with a duration ends."""
+    for e in events:
+        ax.axvline(e.t, color=color(e.agent), ls='-.', lw=1.0, alpha=0.8)
+        if e.duration is not None:
+            ax.axvline(e.t + e.duration, color=color(e.agent), ls=':', lw=1.0, alpha=0.8)
+        if labels:
+            live = ' (live)' if e.source == 'live' else ''
+            ax.annotate(f'a{e.agent} x{e.efficiency:g} {list(e.axes)}{live}', xy=(e.t, 1.0),
+                        xycoords=('data', 'axes fraction'), xytext=(2, -2), textcoords='offset points',
+                        fontsize=6, color=color(e.agent), va='top', rotation=90)
 
 
 def figures(run: RunData, out: Path, other: RunData | None = None, focus: int | None = None) -> list[str]:
@@ -230,6 +249,8 @@ def figures(run: RunData, out: Path, other: RunData | None = None, focus: int | 
     if ax2.get_legend_handles_labels()[0]:
         ax2.legend(fontsize=7, ncol=3)
     ax2.grid(alpha=0.3)
+    mark_events(ax1, run.events, labels=False)
+    mark_events(ax2, run.events)
     _save(fig, out, 'disturbances.png', written)
     plt.close(fig)
 
@@ -243,6 +264,7 @@ def figures(run: RunData, out: Path, other: RunData | None = None, focus: int | 
     ax.set_title(f'Rotation angles{tag}')
     ax.legend()
     ax.grid(alpha=0.3)
+    mark_events(ax, run.events)
     _save(fig, out, 'rotation_angles.png', written)
     plt.close(fig)
 
@@ -278,6 +300,7 @@ def figures(run: RunData, out: Path, other: RunData | None = None, focus: int | 
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3, which='both')
         ax.legend(fontsize=8)
+        mark_events(ax, run.events, labels=ax is ax1)
     _save(fig, out, 'tracking_errors.png', written)
     plt.close(fig)
 
@@ -291,6 +314,7 @@ def figures(run: RunData, out: Path, other: RunData | None = None, focus: int | 
             ax.plot(s.mon_t, Xs[:, j], color='black', ls='--', lw=1, label=r'$\tilde\xi^*$ (nominal)')
             ax.set_ylabel(AXES6[j])
             ax.grid(alpha=0.3)
+            mark_events(ax, [e for e in run.events if e.agent == focus], labels=False)
         axes[0, 0].legend(fontsize=8)
     for ax in axes[-1]:
         ax.set_xlabel('t [s]')
@@ -306,6 +330,7 @@ def figures(run: RunData, out: Path, other: RunData | None = None, focus: int | 
             ax.plot(s.t, U[:, j], color=color(focus), lw=0.8)
             ax.set_ylabel(WRENCH6[j] + (' [N m]' if j < 3 else ' [N]'))
             ax.grid(alpha=0.3)
+            mark_events(ax, [e for e in run.events if e.agent == focus and j in e.axes], labels=False)
     for ax in axes[-1]:
         ax.set_xlabel('t [s]')
     fig.suptitle(f'Agent {focus}: control input u = [torque; force]{tag}')

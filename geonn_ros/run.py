@@ -130,7 +130,8 @@ def start_agents(group, common, controller, realtime, ids, tmp: Path, control_pe
 def graph_topics(ids, realtime: bool = False, viz: bool = False) -> dict[str, int]:
     """Topic -> publishers the recorder must have matched before the plant takes step 0 (no /clock in
     real time; /plant/epoch instead; with ``viz`` the viz node's markers and error rows)."""
-    topics = {topic_names.DIAGNOSTICS: len(ids), **{t: 1 for t in topic_names.LEADER_TOPICS}}
+    topics = {topic_names.DIAGNOSTICS: len(ids), topic_names.PLANT_EVENTS: 1,
+              **{t: 1 for t in topic_names.LEADER_TOPICS}}
     if viz:
         topics[topic_names.VIZ_MARKERS] = 1
         topics.update({topic_names.viz_errors(i): 1 for i in ids})
@@ -670,7 +671,18 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             'degraded': {**degradation(plant, agents, duplicates, realtime),
                          **({'recording_lost': lost} if lost else {})},
             'missed_deadlines': sum(a.get('missed_deadlines') or 0 for a in agents) if realtime else 0,
-            'ros_domain_id': lease.domain_id, 'logs': None}
+            'ros_domain_id': lease.domain_id, 'logs': None, **fault_events(plant)}
+
+
+def fault_events(plant: dict) -> dict:
+    """The fault events that took effect (docs/DESIGN.md section 5.9), from the plant's summary:
+    ``events`` (each with its source, step and time) and ``poked``, the number injected while the run
+    went on (``ros2 param set /plant fault``, ``geonn-ros fault``). A poked run is not degraded: its
+    metrics are those of ``geonn-ros sim --events-from`` its recording, not of its scenario alone."""
+    events = plant.get('events') or []
+    if not events:
+        return {}
+    return {'events': events, **({'poked': int(plant.get('live_events') or 0)} if plant.get('live_events') else {})}
 
 
 def _refuse_foreign(watch, expected_nodes, expected_pubs, domain_id) -> None:
@@ -915,6 +927,10 @@ def cmd_run(args):
             out[k] = summary[k]
     if summary['degraded']:
         out['degraded'] = summary['degraded']
+    out.update({k: summary[k] for k in ('events', 'poked') if k in summary})     # fault events (section 5.9)
+    if summary.get('poked'):
+        print(f"geonn-ros run: note: {summary['poked']} fault event(s) injected while the run went on, not in the "
+              "scenario: its metrics are those of `geonn-ros sim --events-from` the recording", file=sys.stderr)
     if args.json:
         print(json.dumps(out))
     else:

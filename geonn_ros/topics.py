@@ -23,6 +23,12 @@ RECORDER_STATUS_NAME = 'geonn_ros/recorder/matched_publishers'   # the Diagnosti
 #: rosgraph_msgs/Clock, transient local, depth 1: real time only, the scenario's t = 0 [system
 #: clock], published once by the plant when the run starts; leader and agents follow it
 PLANT_EPOCH = '/plant/epoch'
+#: std_msgs/String, reliable, transient local: one JSON object per fault event as it takes effect at a
+#: step boundary (geonn_ros/faults.py: the event's fields, its ``source`` and the ``step``/``applied_t``)
+PLANT_EVENTS = '/plant/events'
+PLANT_EVENTS_TYPE = 'std_msgs/msg/String'
+#: the plant's one writable parameter (rcl_interfaces SetParameters, ``ros2 param set /plant fault ...``)
+PLANT_FAULT_PARAM = 'fault'
 #: lifecycle_msgs/TransitionEvent: every managed node publishes ``/<node>/transition_event``
 TRANSITION_EVENT_SUFFIX = '/transition_event'
 

@@ -20,7 +20,7 @@ import pytest  # noqa: E402  (after the environment above, which must be set bef
 #: tests that start node processes, child processes of the launcher, or an rclpy context (a DDS participant)
 GRAPH_MODULES = frozenset({'test_graph', 'test_graph_faults', 'test_recorder', 'test_replay_verify_report',
                            'test_colcon', 'test_launcher', 'test_run_reliability', 'test_graph_realism',
-                           'test_hosts', 'test_realtime', 'test_viz_recording'})
+                           'test_hosts', 'test_realtime', 'test_viz_recording', 'test_graph_fault_events'})
 GRAPH_TESTS = frozenset({'test_cli::test_node_subcommands_reject_bad_parameters',
                          'test_recording_checks::test_replay_interrupted_exits_130_with_one_line',
                          'test_stress_configs::test_stress_file_is_a_ros_params_file'})

@@ -30,20 +30,23 @@ from __future__ import annotations
 import json
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped, TwistStamped, WrenchStamped
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock as RclClock
 from rclpy.clock import ClockType
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 
 import msg_adapters as ma
 from msg_adapters import cdr
 
 from .. import topics
-from ..errors import EXIT_FAILURE
+from ..errors import EXIT_FAILURE, one_line
+from ..faults import FaultError, check_event, event_json, parse_request
 from ..groups.so3 import quat_from_rot
 from ..lockstep import OK, WARN, GroundTruth, WrenchBarrier
 from ..model import step_rkmk4
@@ -51,9 +54,11 @@ from ..realtime import TIMING_NOT_DEGRADATION, CpuWait, PublishGrid, TickStats, 
 from ..sim import Plant, step_count, step_time
 from ..units import NS_PER_S, NS_PER_S_FLOAT
 from .common import (
+    EVENTS_QOS,
     LOCKSTEP_QOS,
     STATUS_QOS,
     ManagedNode,
+    NodeConfigError,
     Throttle,
     declare,
     declare_scenario,
@@ -93,6 +98,11 @@ class PlantNode(ManagedNode):
         self.extra_readers = declare(self, 'extra_readers', 0, 'readers beyond the agents (a recorder) that must '
                                      'have matched each state and /clock writer before step 0', 0, 100)
         self.truth_every = declare(self, 'truth_every', 10, 'publish ground truth every n steps', 1, 100000)
+        # the one writable parameter (docs/DESIGN.md section 5.9): each value set is a fault event
+        fault = declare(self, topics.PLANT_FAULT_PARAM, '', 'inject an actuator fault while the run goes on: a '
+                        'YAML/JSON mapping {agent: 2, axes: [0, 4], efficiency: 0.2, at: T, ramp: R, duration: D} '
+                        '(at: default the next step boundary); applied at a step boundary, published on '
+                        f'{topics.PLANT_EVENTS}; a bad value is refused with the reason', read_only=False)
         self.sched_priority = declare_sched_priority(self, self.realtime)
         self.scenario = sc = declare_scenario(self, config)
         self.ids = sc.agent_ids
@@ -125,6 +135,13 @@ class PlantNode(ManagedNode):
         self._wrench_topics = [topics.agent_wrench(i) for i in self.ids]
         self._ready_since = None
         self._wait_timer = self._timeout_timer = self._rt_timer = None
+        self.pub_events = None
+        self._announced = []                              # (event, step, t) as published on /plant/events
+        if fault:                                         # `-p fault:=...` at start: a request before step 0
+            answer = self._request_fault(fault)
+            if not answer.successful:
+                raise NodeConfigError(f'plant: parameter `{topics.PLANT_FAULT_PARAM}` rejected: {answer.reason}')
+        self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def configure(self):
         # real time: the nodes run on the system clock (stamps epoch + t); nothing needs /clock
@@ -138,6 +155,7 @@ class PlantNode(ManagedNode):
             self.sub_wrench.append(self.create_subscription(WrenchStamped, topics.agent_wrench(i),
                                                             self._wrench_cb(len(self.pub_pose) - 1), LOCKSTEP_QOS,
                                                             raw=True))   # decoded by msg_adapters.cdr
+        self.pub_events = self.create_publisher(String, topics.PLANT_EVENTS, EVENTS_QOS)
         self.create_timer(0.5, self._check_publishers, clock=RclClock(clock_type=ClockType.STEADY_TIME))
 
     def activate(self):
@@ -206,8 +224,64 @@ class PlantNode(ManagedNode):
                 self._finish_run()
 
     # --- stepping -----------------------------------------------------------------------
+    # --- fault events (docs/DESIGN.md section 5.9) --------------------------------------
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """``ros2 param set /plant fault '{agent: 2, axes: [0, 4], efficiency: 0.2}'``: a fault event,
+        accepted (applied at a step boundary) or refused with the reason. Every other parameter is
+        read-only (ROS refuses it before this callback)."""
+        for p in params:
+            if p.name == topics.PLANT_FAULT_PARAM:
+                return self._request_fault(p.value)
+        return SetParametersResult(successful=True)
+
+    def _next_boundary(self) -> float:
+        """[s] the first step boundary whose state is not published yet (real time: the next tick's start)."""
+        if self.realtime:
+            return self.t_ns / NS_PER_S
+        return step_time(self.k + 1, self.dt_ns) if self.started is not None else 0.0
+
+    def _request_fault(self, text) -> SetParametersResult:
+        try:
+            raw = parse_request(text)
+            ev = check_event(raw, self.ids, source='live', need_t=False)
+        except FaultError as exc:
+            return SetParametersResult(successful=False, reason=one_line(f'refused: {exc}'))
+        if self.done_future.done():
+            return SetParametersResult(successful=False, reason='refused: the run has ended')
+        now = self._next_boundary()
+        if raw.get('t') is None:
+            ev = replace(ev, t=now)
+        elif ev.t < now:
+            return SetParametersResult(successful=False, reason=f'refused: t = {ev.t:g} s is past: the next step '
+                                       f'boundary is t = {now:g} s')
+        if ev.t > self.scenario.duration:
+            return SetParametersResult(successful=False, reason=f'refused: t = {ev.t:g} s is after the end of the '
+                                       f'run ({self.scenario.duration:g} s)')
+        self.plant.faults.add(ev)
+        self.get_logger().info(f'fault event accepted: {ev.describe()}')
+        return SetParametersResult(successful=True, reason=f'accepted: {ev.describe()}; applied at the first step '
+                                   f'boundary at or after it, published on {topics.PLANT_EVENTS}')
+
+    def _announce_faults(self, t: float, step) -> None:
+        """Publish the events that take effect at this step boundary (t [s]; step: lockstep k, else None)."""
+        for ev in self.plant.faults.due(t):
+            self._announced.append((ev, step, t))
+            self.get_logger().info(f't={t:.6f} s: fault event applied: {ev.describe()}')
+            if self.pub_events is not None:
+                self.pub_events.publish(String(data=event_json(ev, step=step, applied_t=t)))
+
+    def _events_summary(self) -> dict:
+        """``events``: every fault event that took effect (with its step); ``live_events``: how many were
+        injected while the run went on (not in the scenario's ``faults:``)."""
+        if not self._announced:
+            return {}
+        return {'events': [{**ev.to_dict(), 'step': k, 'applied_t': t} for ev, k, t in self._announced],
+                'live_events': sum(1 for ev, _, _ in self._announced if ev.source == 'live')}
+
     def _publish_step(self):
         k, stamp = self.k, self.k * self.dt_ns
+        if self.plant.faults:
+            self._announce_faults(step_time(k, self.dt_ns), k)
         self.pub_clock.publish(cdr.clock_to_cdr(stamp))          # serialized here: no message object per step
         self._publish_states(k, stamp)
         if k % self.truth_every == 0:
@@ -224,7 +298,7 @@ class PlantNode(ManagedNode):
     def _publish_truth(self, t):
         """topics.TRUTH_LAYOUT: t, d, E, inertia, and the true pose (position, quaternion x y z w) and twist."""
         m, p = self.plant.model, self.plant
-        d, E, inertia = m.disturbance(t), m.efficiency(t), m.inertia(t)
+        d, E, inertia = m.disturbance(t), p.efficiency(t), m.inertia(t)     # E: with the fault events' multiplier
         for idx in range(len(self.ids)):
             g = p.g[idx]
             self.pub_truth[idx].publish(Float64MultiArray(data=[t, *d[idx], *E[idx], *inertia[idx], *g[:3, 3],
@@ -323,7 +397,11 @@ class PlantNode(ManagedNode):
             p = self.plant
             self._u_held = u.copy() if self.truth is not None else u
             u = p.realism.apply_at(target, u, self._input_delay_ns)   # delayed, saturated (realism)
-            p.g, p.xi = step_rkmk4(p.model, self.t_ns / NS_PER_S, elapsed / NS_PER_S, p.g, p.xi, u, n)
+            t = self.t_ns / NS_PER_S
+            if p.faults:                                  # fault events: M(t) held over the tick (section 5.9)
+                self._announce_faults(t, None)
+                u = p.delivered(t, u)
+            p.g, p.xi = step_rkmk4(p.model, t, elapsed / NS_PER_S, p.g, p.xi, u, n)
             self.integrated_substeps += n
             self.t_ns = target
             if self._diverged():
@@ -377,7 +455,7 @@ class PlantNode(ManagedNode):
                 'achieved_rate_hz': steps / wall if wall > 0 else None,
                 'missed_steps': {str(i): int(n) for i, n in zip(self.ids, missed)},
                 'diverged': [int(i) for i in getattr(self, 'diverged', [])],
-                'rejected_wrenches': counts['rejected_wrenches'], **self._truth_summary(),
+                'rejected_wrenches': counts['rejected_wrenches'], **self._truth_summary(), **self._events_summary(),
                 'degraded': {**counts, 'duplicate_publishers': list(self.duplicate_publishers)}}
 
     def _truth_summary(self) -> dict:
@@ -408,7 +486,7 @@ class PlantNode(ManagedNode):
                 'realtime_factor': sim_s / wall if wall > 0 else None, 'achieved_rate_hz': timing['publish_rate_hz'],
                 'missed_steps': c['zero_wrench_ticks'], 'timing': timing, 'published': published,
                 'wrenches': c, 'diverged': [int(i) for i in getattr(self, 'diverged', [])],
-                'rejected_wrenches': c['rejected_wrenches'], **self._truth_summary(),
+                'rejected_wrenches': c['rejected_wrenches'], **self._truth_summary(), **self._events_summary(),
                 'degraded': {**{k: v for k, v in c.items() if k not in not_faults},
                              'duplicate_publishers': list(self.duplicate_publishers)}}
 

@@ -75,7 +75,8 @@ def known_topics(agent_ids, viz: bool = True) -> dict[str, str]:
     topics = {topic_names.CLOCK: CLOCK_TYPE, topic_names.LEADER_POSE: 'geometry_msgs/msg/PoseStamped',
               topic_names.LEADER_TWIST: 'geometry_msgs/msg/TwistStamped',
               topic_names.LEADER_ACCEL: 'geometry_msgs/msg/AccelStamped',
-              topic_names.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray'}
+              topic_names.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
+              topic_names.PLANT_EVENTS: topic_names.PLANT_EVENTS_TYPE}      # fault events (section 5.9)
     for i in agent_ids:
         topics.update({topic_names.agent_pose(i): 'geometry_msgs/msg/PoseStamped',
                        topic_names.agent_twist(i): 'geometry_msgs/msg/TwistStamped',

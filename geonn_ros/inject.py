@@ -1,0 +1,164 @@
+"""`geonn-ros fault`: inject an actuator fault into a running graph (docs/DESIGN.md section 5.9).
+
+It sets the plant's one writable parameter, ``fault``, over the standard parameter service
+(``/plant/set_parameters``, rcl_interfaces/SetParameters), as ``ros2 param set /plant fault
+'{agent: 2, axes: [0, 4], efficiency: 0.2}'`` does on a system-ROS machine, and prints the plant's
+answer in one line. The domain: ``--domain``, else ROS_DOMAIN_ID, else the one domain on this host
+that a ``geonn-ros run`` holds (domain_coordinator's lease) with a plant in it. Exit status: 0
+accepted, 2 a bad request (refused here or by the plant, one line), 1 no plant answered.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, one_line
+from .faults import FaultError, check_event
+from .topics import PLANT_EVENTS, PLANT_FAULT_PARAM
+
+PROG = 'geonn-ros fault'
+#: [s] listen this long in a held domain for its plant (discovery on one host)
+SCAN_S = 1.5
+
+
+def add_arguments(sub):
+    p = sub.add_parser('fault', help='inject an actuator fault into a running graph (the plant\'s `fault` parameter)',
+                       description='Multiply agent AGENT\'s actuator efficiency on AXES by EFFICIENCY from the next '
+                       'step boundary (or --at T), reached over --ramp R s, for --duration D s; the plant publishes '
+                       'the event on /plant/events when it takes effect. Same as `ros2 param set /plant fault '
+                       '"{agent: 2, axes: [0, 4], efficiency: 0.2}"`.')
+    p.add_argument('--agent', type=int, required=True, help='agent id')
+    p.add_argument('--axes', type=int, nargs='+', required=True, help='axes 0..5 (0-2 torque x y z, 3-5 force x y z)')
+    p.add_argument('--efficiency', type=float, required=True, help='multiplier of the efficiency, in [0, 1]')
+    p.add_argument('--at', type=float, help='sim time [s] to apply it (default: the next step boundary)')
+    p.add_argument('--ramp', type=float, default=0.0, help='reach the efficiency linearly over this long [s]')
+    p.add_argument('--duration', type=float, help='back to 1 after this long [s] (default: for the rest of the run)')
+    p.add_argument('--domain', type=int, help='ROS_DOMAIN_ID of the running graph (default: ROS_DOMAIN_ID, else '
+                   'the one held by a `geonn-ros run` on this host)')
+    p.add_argument('--node', default='plant', help='the plant node\'s name (default: plant)')
+    p.add_argument('--timeout', type=float, default=30.0, help='wait this long for the plant [s]')
+    p.set_defaults(func=cmd_fault)
+
+
+def request_of(args) -> dict:
+    """The request the plant gets (its JSON text is the parameter's value); FaultError if it is bad."""
+    raw = {'agent': args.agent, 'axes': list(args.axes), 'efficiency': args.efficiency, 'ramp': args.ramp}
+    if args.at is not None:
+        raw['t'] = args.at
+    if args.duration is not None:
+        raw['duration'] = args.duration
+    check_event(raw, None, source='live', need_t=False)          # everything but the agent's existence
+    return raw
+
+
+def held_domains() -> list[int]:
+    """Domains 1..100 whose domain_coordinator lease is held on this host (as `geonn-ros run` holds its own)."""
+    import socket
+
+    from domain_coordinator import impl
+    out = []
+    for d in range(1, 101):
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            s.bind(('127.0.0.1', impl.PORT_BASE + d))
+        except OSError:
+            out.append(d)
+        finally:
+            s.close()
+    return out
+
+
+def _has_node(node, name: str) -> bool:
+    return any(n == name for n, _ns in node.get_node_names_and_namespaces())
+
+
+def find_domain(node_name: str) -> int:
+    """The one held domain with ``node_name`` in it; FaultError if none or several."""
+    from .ros.graph_watch import private_node
+    found = []
+    for d in held_domains():
+        context, node, executor = private_node('_geonn_fault_scan', domain_id=d)
+        try:
+            end = time.monotonic() + SCAN_S
+            while time.monotonic() < end and not _has_node(node, node_name):
+                executor.spin_once(timeout_sec=0.05)
+            if _has_node(node, node_name):
+                found.append(d)
+        finally:
+            executor.shutdown(timeout_sec=1.0)
+            node.destroy_node()
+            import rclpy
+            rclpy.try_shutdown(context=context)
+    if len(found) != 1:
+        what = 'no running graph' if not found else f'graphs in domains {found}'
+        raise FaultError('domain', f'{what} with a /{node_name} on this host: give --domain N (or ROS_DOMAIN_ID; '
+                                   '`geonn-ros run --json` prints ros_domain_id)')
+    return found[0]
+
+
+def set_fault(domain: int, node_name: str, text: str, timeout: float):
+    """(successful, reason) from the plant's parameter service; None if no plant answered in time."""
+    import rclpy
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    from .ros.graph_watch import private_node
+    context, node, executor = private_node('_geonn_fault', domain_id=domain)
+    try:
+        client = node.create_client(SetParameters, f'/{node_name}/set_parameters')
+        end = time.monotonic() + timeout
+        while not client.service_is_ready():
+            if time.monotonic() > end:
+                return None
+            executor.spin_once(timeout_sec=0.05)
+        future = client.call_async(SetParameters.Request(
+            parameters=[Parameter(PLANT_FAULT_PARAM, value=text).to_parameter_msg()]))
+        while not future.done():
+            if time.monotonic() > end:
+                return None
+            executor.spin_once(timeout_sec=0.05)
+        r = future.result().results[0]
+        return r.successful, r.reason
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def cmd_fault(args) -> int:
+    from .dds import node_environment
+    node_environment()                                    # DDS on this host unless the user chose otherwise
+    try:
+        raw = request_of(args)
+        if args.timeout is None or not args.timeout > 0:
+            raise FaultError('timeout', 'must be a positive number of seconds')
+        domain = args.domain
+        if domain is None and os.environ.get('ROS_DOMAIN_ID', '').strip():
+            text = os.environ['ROS_DOMAIN_ID'].strip()
+            if not text.isdigit():
+                raise FaultError('ROS_DOMAIN_ID', f'must be an integer in 0..232, got {text!r}')
+            domain = int(text)
+        if domain is not None and not 0 <= domain <= 232:
+            raise FaultError('domain', f'must be in 0..232, got {domain}')
+        if domain is None:
+            domain = find_domain(args.node)
+    except FaultError as exc:
+        print(one_line(f'{PROG}: error: {exc}'), file=sys.stderr)
+        return EXIT_BAD_INPUT
+    answer = set_fault(domain, args.node, json.dumps(raw), args.timeout)
+    if answer is None:
+        print(one_line(f'{PROG}: error: no /{args.node} answered on its parameter service in ROS_DOMAIN_ID={domain} '
+                       f'within {args.timeout:g} s (is a run going on?)'), file=sys.stderr)
+        return EXIT_FAILURE
+    ok, reason = answer
+    if ok:                                                # rclpy keeps no reason on success: say what was asked
+        ev = check_event(raw, None, source='live', need_t=False)
+        when = f'from t = {ev.t:g} s' if args.at is not None else 'from the next step boundary'
+        what = ev.describe().split(' from t = ')[0]
+        print(one_line(f'{args.node} (ROS_DOMAIN_ID={domain}): accepted: {what} {when}; published on '
+                       f'{PLANT_EVENTS} when applied'))
+        return EXIT_OK
+    print(one_line(f'{PROG}: error: {args.node} (ROS_DOMAIN_ID={domain}) {reason or "refused"}'), file=sys.stderr)
+    return EXIT_BAD_INPUT
