@@ -26,7 +26,7 @@ SCAN_S = 1.5
 def add_arguments(sub):
     p = sub.add_parser('fault', help='inject an actuator fault into a running graph (the plant\'s `fault` parameter)',
                        description='Multiply agent AGENT\'s actuator efficiency on AXES by EFFICIENCY from the next '
-                       'step boundary (or --at T), reached over --ramp R s, for --duration D s; the plant publishes '
+                       'step boundary (or --at T), reached over --ramp R s, for --lasting D s; the plant publishes '
                        'the event on /plant/events when it takes effect. Same as `ros2 param set /plant fault '
                        '"{agent: 2, axes: [0, 4], efficiency: 0.2}"`.')
     p.add_argument('--agent', type=int, required=True, help='agent id')
@@ -34,7 +34,9 @@ def add_arguments(sub):
     p.add_argument('--efficiency', type=float, required=True, help='multiplier of the efficiency, in [0, 1]')
     p.add_argument('--at', type=float, help='sim time [s] to apply it (default: the next step boundary)')
     p.add_argument('--ramp', type=float, default=0.0, help='reach the efficiency linearly over this long [s]')
-    p.add_argument('--duration', type=float, help='back to 1 after this long [s] (default: for the rest of the run)')
+    # not --duration: that option name is the scenario's sim duration (scenario.OPTION_NAMES)
+    p.add_argument('--lasting', dest='duration', type=float, metavar='D',
+                   help='back to 1 after D seconds (default: for the rest of the run)')
     p.add_argument('--domain', type=int, help='ROS_DOMAIN_ID of the running graph (default: ROS_DOMAIN_ID, else '
                    'the one held by a `geonn-ros run` on this host)')
     p.add_argument('--node', default='plant', help='the plant node\'s name (default: plant)')

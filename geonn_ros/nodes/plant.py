@@ -21,6 +21,10 @@ docs/DESIGN.md section 5.8): /agent_<id>/pose|twist carry the *measured* state
 headline metrics, :class:`geonn_ros.lockstep.GroundTruth`, in the summary's ``truth_metrics``).
 Real time: delays count publish periods (output: published samples; input: ``d * publish_period``
 of wall time).
+Fault events (docs/DESIGN.md section 5.9): the scenario's ``faults:`` and the ones set live through
+the one writable parameter ``fault`` (``ros2 param set /plant fault '{agent: 2, axes: [0, 4],
+efficiency: 0.2}'``; a bad value is refused with the reason) take effect at a step boundary
+(:meth:`geonn_ros.sim.Plant.delivered`) and are published then on /plant/events.
 The barrier, the timeouts and the lost-agent logic are :class:`geonn_ros.lockstep.WrenchBarrier`
 (real time: :class:`~geonn_ros.realtime.WrenchHold`); this node wires topics and timers to them.
 The summary's ``degraded`` section counts what makes a run not a clean lockstep run.
