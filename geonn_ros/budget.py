@@ -210,7 +210,7 @@ def _topic_rate_and_readers(topic: str, g: Graph) -> tuple[float, dict]:
         return n * f / MONITOR_EVERY, rec
     if topic == topics.VIZ_MARKERS:
         return VIZ_RATE_HZ, rec
-    if topic in (topics.CLOCK, topics.PLANT_EPOCH):
+    if topic in (topics.CLOCK, topics.PLANT_EPOCH, topics.PLANT_EVENTS):    # none in real time; once; per fault
         return 0.0, {}
     for i in g.ids:
         if topic in (topics.agent_pose(i), topics.agent_twist(i)):

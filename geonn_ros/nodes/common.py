@@ -46,6 +46,10 @@ LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliabili
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
+#: the plant's fault events (/plant/events): reliable, latched, every event kept for a late subscriber
+EVENTS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
 
 def default_config_path() -> str:
     """config/paper.yaml from the installed share directory (colcon / pip), else the source tree."""
@@ -218,7 +222,7 @@ def declare_scenario(node, config_path: str):
         lo_hi = _FLOAT_RANGES.get(key) if isinstance(default, float) else _INT_RANGES.get(key)
         lo, hi = lo_hi if lo_hi else (None, None)
         if isinstance(default, list) and default and all(isinstance(v, int) for v in default) and \
-                not key.endswith(('_axes', 'agent_ids')):
+                not key.endswith(('_axes', '.axes', 'agent_ids')):
             default = [float(v) for v in default]            # vectors are doubles even if written 1
         values[key] = declare(node, key, default, f'scenario parameter from {Path(config_path).name}', lo, hi)
     if 'agents' not in values:                           # `run --agents N`: the same generated team in every node
