@@ -10,7 +10,8 @@ green, red):
 - ``tracking_errors.png``: |p~| and the rotation angle of g~ per agent (log scale);
 - ``velocity_error_agent<id>.png``: xi~ against the nominal xi* from ``/agent_<id>/monitor``;
 - ``control_input_agent<id>.png``: the recorded wrench u = [torque; force];
-- ``compare.png`` (with ``--compare``): |p~| and u of both runs (e.g. nn against pd).
+- ``compare.png`` (with ``--compare``): |p~| and u of both runs (e.g. nn against pd);
+- ``formation.gif`` (with ``--animation``): the formation flying (:mod:`geonn_ros.animation`).
 
 ``metrics.json`` (the `--json` schema, docs/DESIGN.md section 8) is computed from the recorded topics with
 :class:`geonn_ros.metrics.MetricsAccumulator` on exactly the numbers the agents used, so it equals
@@ -65,6 +66,8 @@ class AgentSeries:
     p: list = field(default_factory=list)          # position (3,) world [m]
     theta: list = field(default_factory=list)      # rotation angle of R [rad]
     p_lead: list = field(default_factory=list)     # R0^T (p - p0) [m]
+    p_d: list = field(default_factory=list)        # desired position (3,), the slot, world [m]
+    x_axis: list = field(default_factory=list)     # body x axis R e_1 (3,), world
     pos_err: list = field(default_factory=list)    # |p~| [m]
     rot_err: list = field(default_factory=list)    # angle of R~ [rad]
     u: list = field(default_factory=list)          # recorded wrench (6,)
@@ -86,6 +89,7 @@ class RunData:
     leader_theta: list
     offsets: dict                                  # id -> offset position (3,)
     events: list = field(default_factory=list)     # fault events that took effect (/plant/events, section 5.9)
+    leader_p: list = field(default_factory=list)   # leader position (3,) world [m], at leader_t
 
 
 def _rotation_angle(R) -> float:
@@ -105,7 +109,7 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     core = {i: AgentCore(sc, None, i, check_finite=False) for i in ids}   # values decoded by msg_adapters
     series = {i: AgentSeries() for i in ids}
     MON, TRUTH = topic_names.MONITOR, topic_names.TRUTH   # row layouts
-    leader_t, leader_theta = [], []
+    leader_t, leader_theta, leader_p = [], [], []
     k = 0
     missing: dict[int, int] = {}                    # agent id -> steps with inputs but no recorded wrench
     bad: dict[int, list] = {}                       # agent id -> [(stamp, problem)]: bad input, no metrics
@@ -119,6 +123,7 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
         if plot and isinstance(lead.get('pose'), np.ndarray):
             leader_t.append(t)
             leader_theta.append(_rotation_angle(lead['pose'][:3, :3]))
+            leader_p.append(lead['pose'][:3, 3].copy())
         for i in ids:
             s = series[i]
             mon = step.extra.get(topic_names.agent_monitor(i))
@@ -152,6 +157,8 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
                 s.p.append(g[0, :3, 3].copy())
                 s.theta.append(_rotation_angle(g[0, :3, :3]))
                 s.p_lead.append(g0[:3, :3].T @ (g[0, :3, 3] - g0[:3, 3]))
+                s.p_d.append(g_d[0, :3, 3].copy())
+                s.x_axis.append(g[0, :3, 0].copy())
                 s.pos_err.append(float(pos[0]))
                 s.rot_err.append(float(rot[0]))
                 s.u.append(np.array(u))
@@ -183,7 +190,7 @@ def collect(rec, plot_every: int = 10, warn=None) -> RunData:
     if events:
         summary['events'] = [e.to_dict() for e in events]
     return RunData(rec.path, rec.controller, summary, series, leader_t, leader_theta,
-                   {i: sc.agent(i).offset[:3, 3].copy() for i in ids}, events)
+                   {i: sc.agent(i).offset[:3, 3].copy() for i in ids}, events, leader_p)
 
 
 # --------------------------------------------------------------------------------------------
@@ -373,6 +380,8 @@ def add_arguments(sub):
     p.add_argument('--compare', metavar='OTHER.mcap', help='a second run (e.g. pd) for the comparison figure')
     p.add_argument('--agent', type=int, help='agent for the velocity-error and input figures (default: the first)')
     p.add_argument('--plot-every', type=int, default=10, help='plot every n-th step (metrics use all steps)')
+    p.add_argument('--animation', action='store_true',
+                   help='also write formation.gif: the formation flying, 10 frames per s of sim time')
     p.set_defaults(func=cmd_report)
 
 
@@ -401,7 +410,8 @@ def _check_out(text: str) -> Path:
     return out
 
 
-def _write_report(out: Path, run: RunData, other: RunData | None, focus: int | None, doc: dict) -> list[str]:
+def _write_report(out: Path, run: RunData, other: RunData | None, focus: int | None, doc: dict,
+                  animation: bool = False) -> list[str]:
     """Write the figures and metrics.json into a temporary directory beside ``out``, then move
     them into place; on any OSError nothing is left behind (RecordingError, one line)."""
     parent = out.parent if str(out.parent) else Path('.')
@@ -412,6 +422,10 @@ def _write_report(out: Path, run: RunData, other: RunData | None, focus: int | N
         raise RecordingError(f'cannot write --out {out}: {exc.strerror or exc}') from None
     try:
         written = figures(run, tmp, other, focus)
+        if animation:
+            from .animation import write_gif
+            if write_gif(run, tmp / 'formation.gif', color):
+                written.append(str(tmp / 'formation.gif'))
         (tmp / 'metrics.json').write_text(json.dumps(doc, indent=2) + '\n')
         names = [Path(w).name for w in written] + ['metrics.json']
         if not out.exists():
@@ -441,7 +455,7 @@ def cmd_report(args):
         doc = dict(run.summary)
         if other is not None:
             doc['compare'] = other.summary
-        written = _write_report(out, run, other, args.agent, doc)
+        written = _write_report(out, run, other, args.agent, doc, args.animation)
     except RecordingError as exc:
         print(f'geonn-ros report: error: {one_line(exc)}', file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -109,10 +109,12 @@ def test_a_fault_injected_live_is_applied_recorded_and_replayed_by_sim(tmp_path)
     assert _metrics(json.loads(plain.stdout))[2] != _metrics(got)[2]   # and it is not the scenario's run
     ver = _cli('verify', bag, timeout=120)
     assert ver.returncode == 0, ver.stdout + ver.stderr
-    rep = _cli('report', bag, '--out', tmp_path / 'report', '--json', timeout=180)
+    rep = _cli('report', bag, '--out', tmp_path / 'report', '--json', '--animation', timeout=240)
     assert rep.returncode == 0, rep.stderr
     assert json.loads(rep.stdout)['events'][0]['t'] == live['t']
     assert (tmp_path / 'report' / 'tracking_errors.png').is_file()
+    from PIL import Image  # the formation flying, 10 frames per s
+    assert Image.open(tmp_path / 'report' / 'formation.gif').n_frames >= 25
 
 
 def test_the_plant_refuses_bad_requests_with_the_reason(tmp_path):

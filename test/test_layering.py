@@ -42,7 +42,8 @@ LAYERS = (
                'geonn_ros.nodes.plant', 'geonn_ros.nodes.recorder', 'geonn_ros.nodes.viz',
                'geonn_ros.nodes.live',
                'geonn_ros.ros.graph_watch', 'geonn_ros.ros.delivery')),
-    ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay', 'geonn_ros.inject')),
+    ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay', 'geonn_ros.inject',
+               'geonn_ros.animation')),
     ('cli', ('geonn_ros.cli', 'geonn_ros.entry')),   # entry: the console command, holds signals first
 )
 #: the layers below this one import no ROS package, not even inside a function (the math core,
