@@ -40,6 +40,11 @@ TIMING_NOT_DEGRADATION = ('late_wrenches', 'missed_deadlines', 'dropped_steps', 
                           'plant_stalls')
 
 
+#: [s] the longest RKMK4 substep of real-time integration, the plant's (its ``max_substep`` default
+#: and bound) and the leader's: the lockstep twin integrates at 1 ms too
+MAX_SUBSTEP_S = 0.001
+
+
 def substeps(elapsed_ns: int, max_substep_ns: int) -> tuple[int, int]:
     """(n, h_ns): integrate ``elapsed_ns`` exactly in n equal substeps of at most ``max_substep_ns``.
 

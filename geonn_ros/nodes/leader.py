@@ -22,7 +22,7 @@ from msg_adapters import cdr
 from .. import topics
 from ..lockstep import LeaderSchedule
 from ..model import step_rkmk4
-from ..realtime import CpuWait, TickStats, substeps
+from ..realtime import MAX_SUBSTEP_S, CpuWait, TickStats, substeps
 from ..sim import Leader, step_time
 from ..units import NS_PER_S
 from .common import (
@@ -108,7 +108,7 @@ class LeaderNode(ManagedNode):
         if target < 0:
             return
         self.ticks.tick(time.monotonic_ns())
-        n, _ = substeps(target - self.t_ns, 1_000_000)
+        n, _ = substeps(target - self.t_ns, int(MAX_SUBSTEP_S * NS_PER_S))   # as the plant's default
         if n:
             lead = self.leader
             lead.g, lead.xi = step_rkmk4(lead.model, self.t_ns / NS_PER_S, (target - self.t_ns) / NS_PER_S,

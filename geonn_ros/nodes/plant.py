@@ -54,7 +54,15 @@ from ..faults import FaultError, check_event, event_json, parse_request
 from ..groups.so3 import quat_from_rot
 from ..lockstep import OK, WARN, GroundTruth, WrenchBarrier
 from ..model import step_rkmk4
-from ..realtime import TIMING_NOT_DEGRADATION, CpuWait, PublishGrid, TickStats, WrenchHold, substeps
+from ..realtime import (
+    MAX_SUBSTEP_S,
+    TIMING_NOT_DEGRADATION,
+    CpuWait,
+    PublishGrid,
+    TickStats,
+    WrenchHold,
+    substeps,
+)
 from ..sim import Plant, step_count, step_time
 from ..units import NS_PER_S, NS_PER_S_FLOAT
 from .common import (
@@ -88,8 +96,8 @@ class PlantNode(ManagedNode):
                                       'apply zero after this long without a new wrench [s]', 0.001, 3600.0)
         self.integration_period = declare(self, 'integration_period', 0.001, 'real time: integration timer '
                                           'period [s] (<= 1 ms)', 1e-5, 0.001, read_only=True)
-        self.max_substep = declare(self, 'max_substep', 0.001, 'real time: longest RKMK4 substep [s]',
-                                   1e-6, 0.001, read_only=True)
+        self.max_substep = declare(self, 'max_substep', MAX_SUBSTEP_S, 'real time: longest RKMK4 substep [s]',
+                                   1e-6, MAX_SUBSTEP_S, read_only=True)
         self.publish_period = declare(self, 'publish_period', 0.005, 'real time: publish the states every '
                                       'this long [s] (default: the agents\' 200 Hz)', 1e-4, 10.0, read_only=True)
         self.lost_after = declare(self, 'lost_after', 3, 'lockstep: stop waiting for an agent after this many '
@@ -126,7 +134,6 @@ class PlantNode(ManagedNode):
             self.t_ns = 0                                 # scenario time of the state [ns]
             self.epoch = None                             # scenario time origin [ns, system clock]
             self.integrated_substeps = 0
-            self.published = {}
             self._u_held = np.zeros((len(self.ids), 6))   # the commanded wrenches held at the last tick
             self._input_delay_ns = sc.realism.input_delay_steps * self.grid.period_ns
         else:
@@ -515,10 +522,10 @@ class PlantNode(ManagedNode):
                              'duplicate_publishers': list(self.duplicate_publishers)}}
 
     def finish(self):
+        s = self.summary()
         if self.summary_out:
             with open(self.summary_out, 'w') as f:
-                json.dump(self.summary(), f)
-        s = self.summary()
+                json.dump(s, f)
         self.get_logger().info(f'{s["steps"]} steps, {s["wall_s"]:.2f} s wall '
                                f'({s["realtime_factor"] or 0:.3f}x real time), missed {s["missed_steps"]}')
 
