@@ -65,6 +65,7 @@ setup(
             'recorder = geonn_ros.nodes.recorder:main',
             'viz = geonn_ros.nodes.viz:main',
             'live = geonn_ros.nodes.live:main',
+            'agents = geonn_ros.nodes.container:main',   # several agents in one process (run --hosting container)
         ],
     },
 )

@@ -24,7 +24,7 @@ from geonn_ros.scenario import load_scenario
 ROOT = Path(__file__).resolve().parents[1]
 COLCON = Path(sys.executable).parent / 'colcon'
 SOURCES = ('geonn_ros', 'msg_adapters', 'resource', 'config', 'setup.py', 'setup.cfg', 'package.xml')
-EXECUTABLES = ('agent', 'leader', 'plant', 'recorder', 'viz', 'live')
+EXECUTABLES = ('agent', 'leader', 'plant', 'recorder', 'viz', 'live', 'agents')
 PYVER = f'python{sys.version_info.major}.{sys.version_info.minor}'
 
 pytestmark = pytest.mark.skipif(not COLCON.exists(), reason='colcon is not installed in this environment')

@@ -39,7 +39,7 @@ LAYERS = (
     ('process', ('geonn_ros.ros', 'geonn_ros.ros.launcher', 'geonn_ros.ros.netns')),
     ('nodes', ('geonn_ros.nodes', 'geonn_ros.nodes.common', 'geonn_ros.nodes.leader', 'geonn_ros.nodes.agent',
                'geonn_ros.nodes.plant', 'geonn_ros.nodes.recorder', 'geonn_ros.nodes.viz',
-               'geonn_ros.nodes.live',
+               'geonn_ros.nodes.live', 'geonn_ros.nodes.container',
                'geonn_ros.ros.graph_watch', 'geonn_ros.ros.delivery')),
     ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay')),
     ('cli', ('geonn_ros.cli', 'geonn_ros.entry')),   # entry: the console command, holds signals first

@@ -54,8 +54,12 @@ from .common import (
 
 
 class AgentNode(ManagedNode):
-    def __init__(self):
-        super().__init__('agent')
+    """``name``, ``kwargs``: rclpy's (a container, nodes/container.py, names each agent and gives
+    it its ``id`` and ``metrics_out`` as ``parameter_overrides``; alone it is ``agent``, renamed by
+    ``-r __node:=agent_<i>``)."""
+
+    def __init__(self, name: str = 'agent', **kwargs):
+        super().__init__(name, **kwargs)
         self.id = declare(self, 'id', 0, 'agent id (must be in the config agent_ids)', 0, 100000, read_only=True)
         self.controller_name = declare(self, 'controller', 'nn', 'nn | pd', read_only=True)
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)

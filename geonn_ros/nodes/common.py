@@ -345,6 +345,14 @@ def run_node(node_factory, args=None, prog='node'):
     ``node_factory(executor) -> node``; the node may expose ``done_future`` (spin stops when it
     completes) and ``finish()`` (called on every exit path). Bad parameters: one line, exit 2.
     """
+    return run_nodes([node_factory], args, prog)
+
+
+def run_nodes(node_factories, args=None, prog='node'):
+    """:func:`run_node` for several nodes in one process (ROS 2 composition: one rclpy context,
+    one executor; ``nodes/container.py``): each factory builds one node, in order; spin until every
+    node is done (its ``done_future``, or a shutdown transition) or a signal; then each node drains,
+    flushes, finishes and is destroyed. The exit status is the worst of the nodes'."""
     try:
         with _stderr_held(drop_on=(UnknownROSArgsError, RCLError, RCLInvalidROSArgsError)):
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -355,33 +363,41 @@ def run_node(node_factory, args=None, prog='node'):
         msg = str(exc).split(', at /')[0].splitlines()[0] if str(exc) else type(exc).__name__
         print(f'{prog}: error: {msg}', file=sys.stderr)
         return EXIT_BAD_INPUT
-    node = None
+    nodes = []
     code = EXIT_OK
     stop = _StopFlag()                                    # a node may install its own handlers after this
     try:
         executor = make_executor()
-        node = node_factory(executor)
-        executor.add_node(node)
-        if isinstance(node, ManagedNode) and not node.start():
-            raise ConfigError('autostart: configure or activate failed (see the log line above)')
-        done = getattr(node, 'done_future', None)
+        for factory in node_factories:
+            node = factory(executor)
+            nodes.append(node)
+            executor.add_node(node)
+        for node in nodes:
+            if isinstance(node, ManagedNode) and not node.start():
+                raise ConfigError('autostart: configure or activate failed (see the log line above)')
+        dones = [getattr(node, 'done_future', None) for node in nodes]
         # EventsExecutor.spin() in these wheels never returns to Python, so it would ignore
         # SIGINT/SIGTERM: spin in slices of 0.1 s instead. spin_until_future_complete stays in C++
         # for a whole slice (one call per 0.1 s, not one per event as spin_once); the signal
         # flag is set by Python handlers, which run in the next callback or at the slice's end.
-        until = done if isinstance(done, Future) else Future()
+        until = dones[0] if len(nodes) == 1 and isinstance(dones[0], Future) else Future()
         spin = (executor.spin_once if isinstance(executor, SingleThreadedExecutor)
                 else lambda timeout_sec: executor.spin_until_future_complete(until, timeout_sec=timeout_sec))
-        while node.context.ok() and not stop.requested and not (done is not None and done.done()) \
-                and not getattr(node, 'exit_requested', False):
+
+        def finished(node, done) -> bool:
+            return (done is not None and done.done()) or getattr(node, 'exit_requested', False)
+        context = nodes[0].context
+        while context.ok() and not stop.requested and not all(finished(n, d) for n, d in zip(nodes, dones)):
             spin(timeout_sec=0.1)
-        code = getattr(node, 'exit_code', EXIT_OK)
-        drain = getattr(node, 'drain_inputs', None)      # e.g. the viz node: answer what is queued, then flush
-        if drain is not None and node.context.ok():
-            drain()
-        if node.context.ok() and not flush_publishers(node):
-            node.get_logger().warning('exit: a subscriber did not acknowledge every sample '
-                                      f'within {FLUSH_TIMEOUT:.0f} s')
+        code = max((getattr(node, 'exit_code', EXIT_OK) for node in nodes), default=EXIT_OK)
+        for node in nodes:
+            drain = getattr(node, 'drain_inputs', None)  # e.g. the viz node: answer what is queued, then flush
+            if drain is not None and node.context.ok():
+                drain()
+        for node in nodes:
+            if node.context.ok() and not flush_publishers(node):
+                node.get_logger().warning('exit: a subscriber did not acknowledge every sample '
+                                          f'within {FLUSH_TIMEOUT:.0f} s')
     except (ConfigError, ValueError) as exc:                # BackendError is a ValueError: bad GEONN_ROS_BACKEND
         if not isinstance(exc, (ConfigError, BackendError)) and 'parameter' not in str(exc):
             raise
@@ -390,11 +406,11 @@ def run_node(node_factory, args=None, prog='node'):
     except (KeyboardInterrupt, ExternalShutdownException):
         code = EXIT_OK
     except RCLError:
-        if node is not None and node.context.ok():
+        if nodes and nodes[0].context.ok():
             raise
         code = EXIT_OK                                    # shut down between ok() and the next rcl call
     finally:
-        if node is not None:
+        for node in nodes:
             finish = getattr(node, 'finish', None)
             if finish is not None:
                 finish()
