@@ -110,18 +110,22 @@ class RunWatch:
 
 class StartupWatch:
     """Follows the start-up of the nodes of ``groups`` (ProcessGroup-like: ``poll()`` -> name ->
-    return code or None, ``log_dir``). Call :meth:`check` while waiting; it raises StartupFailed."""
+    return code or None, ``log_dir``). Call :meth:`check` while waiting; it raises StartupFailed.
+    ``hosted_by``: node name -> the process that hosts it, where that is not the node's own name
+    (several agents in one container process: their progress is that process's log)."""
 
-    def __init__(self, groups, stall_s: float = STALL_S, clock=time.monotonic):
+    def __init__(self, groups, stall_s: float = STALL_S, clock=time.monotonic, hosted_by: dict | None = None):
         self.groups = list(groups)
         self.stall_s = float(stall_s)
         self.clock = clock
+        self.hosted_by = dict(hosted_by or {})               # node name -> its process's name (a container)
         self._seen: dict[str, tuple[int, float, str]] = {}   # name -> (log size, unchanged since, waited for)
 
     def _log(self, name: str) -> Path | None:
+        process = self.hosted_by.get(name, name)          # a node in a container logs in the container's log
         for g in self.groups:
-            if name in g.poll() and g.log_dir is not None:
-                return Path(g.log_dir) / f'{name}.err'
+            if process in g.poll() and g.log_dir is not None:
+                return Path(g.log_dir) / f'{process}.err'
         return None
 
     def _size(self, name: str) -> int:

@@ -59,7 +59,7 @@ from .summary import METRIC_KEYS
 
 NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.agent',
                 'plant': 'geonn_ros.nodes.plant', 'recorder': 'geonn_ros.nodes.recorder', 'viz': 'geonn_ros.nodes.viz',
-                'live': 'geonn_ros.nodes.live'}
+                'live': 'geonn_ros.nodes.live', 'agents': 'geonn_ros.nodes.container'}
 
 
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
@@ -119,15 +119,59 @@ def start_recorder(group, record: str, common: dict, run_info: dict, viz: bool =
 
 
 def start_agents(group, common, controller, realtime, ids, tmp: Path, control_period: float | None = None,
-                 autostart: bool = True) -> None:
-    for i in ids:
-        extra = {}
-        if realtime:                                       # the scenario's dt is the real-time control period
-            extra = {'control_period': float(control_period), 'epoch_from_plant': True}
-        group.start(topic_names.agent_node(i), node_argv('agent', {**common, 'id': i, 'controller': controller,
-                                                      'realtime': realtime, 'autostart': autostart, **extra,
-                                                      'metrics_out': str(tmp / f'agent_{i}.json')},
-                                            remap_name=topic_names.agent_node(i)))
+                 autostart: bool = True, per_process: int = 1) -> dict[str, str]:
+    """Start the agents: ``per_process`` 1, each its own process (``agent``); K > 1, K agents per
+    process (``agents``, nodes/container.py: one context, one executor, each agent a node of its
+    own). Node name -> the name of the process that hosts it (StartupWatch's log for it)."""
+    hosted = {}
+    extra = {}
+    if realtime:                                           # the scenario's dt is the real-time control period
+        extra = {'control_period': float(control_period), 'epoch_from_plant': True}
+    for chunk in agent_processes(ids, per_process):
+        params = {**common, 'controller': controller, 'realtime': realtime, 'autostart': autostart, **extra}
+        if per_process <= 1:
+            i = chunk[0]
+            name = topic_names.agent_node(i)
+            group.start(name, node_argv('agent', {**params, 'id': i, 'metrics_out': str(tmp / f'agent_{i}.json')},
+                                        remap_name=name))
+        else:
+            name = container_name(chunk)
+            group.start(name, container_argv(chunk, tmp, params))
+        hosted.update({topic_names.agent_node(i): name for i in chunk})
+    return hosted
+
+
+#: ``--hosting``: one process per agent (``node``) or K agents per process (``container``)
+HOSTINGS = ('node', 'container')
+
+
+def agent_processes(ids, per_process: int) -> list[list[int]]:
+    """The agent ids of each agent process, in order: ``per_process`` consecutive ids each."""
+    k = max(1, int(per_process))
+    ids = list(ids)
+    return [ids[j:j + k] for j in range(0, len(ids), k)]
+
+
+def agents_per_process(hosting: str, n_agents: int, per_process: int | None = None, cores: int | None = None) -> int:
+    """K for ``--hosting`` (``node``: 1). ``container``: ``--agents-per-process`` if given, else the
+    team split evenly over this machine's cores (one container per core: ceil(N / cores))."""
+    if hosting == 'node':
+        return 1
+    if per_process:
+        return max(1, int(per_process))
+    if not cores:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else (os.cpu_count() or 1)
+    return max(1, -(-int(n_agents) // max(1, int(cores))))
+
+
+def container_name(ids) -> str:
+    """The process name (and log file stem) of a container hosting ``ids``: ``agents_<first>-<last>``."""
+    return f'agents_{ids[0]}-{ids[-1]}' if len(ids) > 1 else f'agents_{ids[0]}'
+
+
+def container_argv(ids, metrics_dir: Path, params: dict) -> list[str]:
+    return [sys.executable, '-m', NODE_MODULES['agents'], '--ids', ','.join(str(i) for i in ids),
+            '--metrics-dir', str(metrics_dir), '--ros-args', *param_args(params)]
 
 
 def graph_topics(ids, realtime: bool = False, viz: bool = False) -> dict[str, int]:
@@ -436,7 +480,8 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
               log_dir: str | None = None, timeout: float | None = None, overrides: dict | None = None,
               progress=None, keep_logs: bool = False, overwrite: bool = False, domain_id: int | None = None,
               rt_priority: int = 0, hosts: bool = False, stall_timeout: float | None = None,
-              viz: bool = True, budget: bool = True, live: int | None = None) -> dict:
+              viz: bool = True, budget: bool = True, live: int | None = None,
+              agents_per_process: int = 1) -> dict:
     """Validate, take a domain, start the graph, run it to the end, stop it; the summary dict
     (docs/DESIGN.md section 8 + extras). ``hosts``: every node on a host of its own (network
     namespaces, docs/DESIGN.md section 7.10; RunRefused where they cannot be made).
@@ -450,6 +495,8 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
     this machine can hold the run's rates (:mod:`geonn_ros.budget`); RunRefused if it cannot, a
     warning if it is tight.
     ``live``: a port; start the live node, the graph on ws://127.0.0.1:PORT (section 7.12).
+    ``agents_per_process``: 1, every agent its own process; K > 1, K agents per process
+    (``--hosting container``, nodes/container.py; not with ``hosts``).
     """
     overrides = dict(overrides or {})
     t0 = time.monotonic()
@@ -464,6 +511,10 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
         check_writable_dir(log_dir, f'--log-dir {log_dir}')
     if live is not None:
         check_live(live, hosts)
+    if agents_per_process < 1:
+        raise RunRefused(f'--agents-per-process must be >= 1, got {agents_per_process}')
+    if hosts and agents_per_process > 1:
+        raise RunRefused('--hosts puts every node on a host of its own: use it with --hosting node')
     common = {'config': str(Path(config_path).resolve()), **overrides}
     if realtime and rt_priority:
         common['sched_priority'] = int(rt_priority)     # every node declares it, the recorder too
@@ -475,7 +526,7 @@ def run_graph(scenario, config_path: str, controller: str = 'nn', realtime: bool
             try:
                 return _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout,
                                       overrides, progress, keep_logs, lease, watch, t0, on_hosts, stall_s, viz,
-                                      budget, live)
+                                      budget, live, agents_per_process)
             except _LateForeign as exc:
                 if requested is not None or len(tried) + 1 >= AUTO_DOMAIN_TRIES:
                     raise RunRefused(str(exc)) from None
@@ -510,13 +561,13 @@ class _LateForeign(Exception):
 
 def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir, timeout, overrides, progress,
                    keep_logs, lease, watch, t0, hosts=None, stall_s: float = STALL_S, viz: bool = True,
-                   budget: bool = True, live: int | None = None) -> dict:
+                   budget: bool = True, live: int | None = None, agents_per_process: int = 1) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix='geonn_run_'))
     logs = log_dir or tmp / 'logs'
     keep = bool(keep_logs)
     try:
         summary = _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides,
-                       progress, lease, watch, t0, hosts, stall_s, viz, budget, live)
+                       progress, lease, watch, t0, hosts, stall_s, viz, budget, live, agents_per_process)
         short = summary['steps_planned'] is not None and summary['steps'] != summary['steps_planned']
         keep = keep or bool(summary['failed'] or summary['degraded'] or summary['diverged_agents'] or short)
         summary['logs'] = str(logs) if keep or log_dir else None
@@ -537,7 +588,7 @@ def _run_in_domain(scenario, common, controller, realtime, record_path, log_dir,
 
 def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout, overrides, progress, lease, watch,
          t0, hosts=None, stall_s: float = STALL_S, viz: bool = True, budget: bool = True,
-         live: int | None = None) -> dict:
+         live: int | None = None, agents_per_process: int = 1) -> dict:
     ids = scenario.agent_ids
     logs.mkdir(parents=True, exist_ok=True)
     for stale in [logs / 'plant.json', logs / 'leader.json', *(logs / f'agent_{i}.json' for i in ids)]:
@@ -581,7 +632,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             if realtime:
                 leader_params.update(realtime=True, epoch_from_plant=True, period=float(scenario.dt))
             group.start('leader', node_argv('leader', leader_params))
-            start_agents(group, common, controller, realtime, ids, logs, scenario.dt, autostart=False)
+            hosted = start_agents(group, common, controller, realtime, ids, logs, scenario.dt, autostart=False,
+                                  per_process=agents_per_process)
             if viz:                                        # markers for viewers: reads, never waited for
                 viz_params = {**common, 'autostart': False, 'realtime': realtime}
                 if realtime:
@@ -594,8 +646,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             # Every node of the run discovered by name, and none that is not ours, before step 0.
             # A node that is alive and still starting is waited for (bringup.StartupWatch); one
             # that died or stalled fails the run at once, naming what it was doing.
-            startup = StartupDeadline(StartupWatch((group, rec_group), stall_s), deadline, timeout, logs,
-                                      tick=lambda: report(time.monotonic()))
+            startup = StartupDeadline(StartupWatch((group, rec_group), stall_s, hosted_by=hosted), deadline, timeout,
+                                      logs, tick=lambda: report(time.monotonic()))
             while True:
                 missing = [n.lstrip('/') for n in watch.missing_nodes(expected_nodes)]
                 if not missing:
@@ -801,6 +853,11 @@ def add_arguments(sub):
     p.add_argument('--live', nargs='?', type=int, const=DEFAULT_PORT, metavar='PORT', help='serve the running '
                    f'graph to Foxglove on ws://localhost:PORT (default {DEFAULT_PORT}; 127.0.0.1 only; the layout '
                    'config/foxglove_layout.json; needs the extra [live], foxglove-sdk)')
+    p.add_argument('--hosting', choices=HOSTINGS, default='node', help='how the agents are hosted: node, '
+                   'each agent its own process (the default); container, several agent nodes per process, one '
+                   'context and one executor each (nodes/container.py; by default one container per core)')
+    p.add_argument('--agents-per-process', type=int, metavar='K', help='with --hosting container: K agents in '
+                   'each process (default: the team split evenly over the cores)')
     p.add_argument('--hosts', action='store_true', help='every node on a host of its own: Linux network namespaces '
                    'joined by a bridge, DDS across them (needs root; docs/DESIGN.md section 7.10)')
     p.add_argument('--rt-priority', type=int, default=0, metavar='N',
@@ -908,12 +965,16 @@ def cmd_run(args):
                 raise RunRefused(f'--rt-priority must be in 0..99, got {args.rt_priority}')
             if args.rt_priority and not args.realtime:
                 raise RunRefused('--rt-priority needs --realtime')
+            if args.agents_per_process is not None and args.hosting != 'container':
+                raise RunRefused('--agents-per-process needs --hosting container')
             def progress_and_signals(state):
                 signals.recheck()
                 progress(state)
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
                                 args.timeout, overrides, progress_and_signals, overwrite=args.overwrite,
                                 rt_priority=args.rt_priority, hosts=args.hosts,
+                                agents_per_process=agents_per_process(args.hosting, len(sc.agent_ids),
+                                                                      args.agents_per_process),
                                 stall_timeout=args.stall_timeout, viz=not args.no_viz, budget=not args.no_budget,
                                 live=args.live)
         except RunRefused as exc:
