@@ -121,6 +121,8 @@ class PlantNode(ManagedNode):
         self._throttle = Throttle()
         self.done_future = Future()
         self.started = None
+        self.ended = None                                 # perf_counter at the run's last step
+        self.window = [None, None]                        # [s] CLOCK_MONOTONIC at the first and the last step
         self._paused = False
         self._wrench_topics = [topics.agent_wrench(i) for i in self.ids]
         self._ready_since = None
@@ -210,6 +212,7 @@ class PlantNode(ManagedNode):
                 self.get_logger().info(f'graph up: leader and agents {self.ids}; {self.n_steps} steps of '
                                        f'{self.dt_ns / 1e6:g} ms{" in real time" if self.realtime else " in lockstep"}')
                 self.started = time.perf_counter()
+                self.window[0] = time.monotonic()
                 self._check_publishers()
                 if self.realtime:
                     # t = 0 a little from now, for the leader and the agents (latched: late joiners get it)
@@ -376,6 +379,9 @@ class PlantNode(ManagedNode):
         return True
 
     def _finish_run(self):
+        if self.started is not None and self.ended is None:
+            self.ended = time.perf_counter()              # the exit's flush (up to seconds of acks) is not stepping
+            self.window[1] = time.monotonic()
         for timer in (self._rt_timer, self._timeout_timer, self._wait_timer):
             if timer is not None:
                 timer.cancel()
@@ -384,7 +390,7 @@ class PlantNode(ManagedNode):
 
     def summary(self) -> dict:
         """Run figures; ``degraded`` holds the counts that make a run not a clean lockstep run."""
-        wall = time.perf_counter() - self.started if self.started is not None else 0.0
+        wall = ((self.ended or time.perf_counter()) - self.started) if self.started is not None else 0.0
         if self.realtime:
             return self._rt_summary(wall)
         steps = self.k
@@ -394,6 +400,7 @@ class PlantNode(ManagedNode):
         missed = b.zero_wrench_steps
         return {'mode': 'lockstep', 'steps': steps, 'steps_planned': self.n_steps,
                 'sim_s': sim_s, 'wall_s': wall, 'realtime_factor': sim_s / wall if wall > 0 else None,
+                'stepping_monotonic_s': list(self.window),   # system-wide clock: other processes' CPU over it
                 'achieved_rate_hz': steps / wall if wall > 0 else None,
                 'missed_steps': {str(i): int(n) for i, n in zip(self.ids, missed)},
                 'diverged': [int(i) for i in getattr(self, 'diverged', [])],
