@@ -281,7 +281,7 @@ def _stop(p: subprocess.Popen) -> None:
 def ceiling(n: int, steps: int = 400) -> dict:
     """Exchanges per second of the same graph's messaging with no math (bench_rclpy_delivery.py graph,
     events_spin, lean nodes, leader one step ahead), in a domain leased for it alone."""
-    with DomainLease() as lease, tempfile.TemporaryDirectory() as d:
+    with DomainLease(skip=set(range(10)) | {100}) as lease, tempfile.TemporaryDirectory() as d:   # its 10..99
         out = Path(d) / 'graph.json'
         env = {**_env(), 'ROS_DOMAIN_ID': str(lease.domain_id)}
         argv = [sys.executable, str(ROOT / 'bench' / 'bench_rclpy_delivery.py'), '--parts', 'graph',
@@ -294,10 +294,11 @@ def ceiling(n: int, steps: int = 400) -> dict:
         except BaseException:
             _stop(p)
             raise
-        rows = (_read(out).get('graph') or [])
+        err = p.stderr.read() if p.stderr else ""
+        rows = (_read(out).get("graph") or [])
         ok = [r for r in rows if r.get('steps_per_s')]
         if not ok:
-            return {'agents': n, 'error': (rows[0].get('error') if rows else 'no result')}
+            return {'agents': n, 'error': (rows[0].get('error') if rows else f'no result: {err.strip()[-300:]}')}
         r = ok[0]
         return {'agents': n, 'steps_per_s': round(r['steps_per_s'], 1), 'deliveries_per_step': r['deliveries_per_step'],
                 'cpu_us_per_step': round(r.get('plant_cpu_us_per_step', 0) + r.get('others_cpu_us_per_step', 0))}
