@@ -967,6 +967,8 @@ def cmd_run(args):
                 raise RunRefused('--rt-priority needs --realtime')
             if args.agents_per_process is not None and args.hosting != 'container':
                 raise RunRefused('--agents-per-process needs --hosting container')
+            if args.hosts and args.hosting != 'node':
+                raise RunRefused('--hosts puts every node on a host of its own: use it with --hosting node')
             def progress_and_signals(state):
                 signals.recheck()
                 progress(state)

@@ -20,8 +20,12 @@ import pytest  # noqa: E402  (after the environment above, which must be set bef
 #: tests that start node processes, child processes of the launcher, or an rclpy context (a DDS participant)
 GRAPH_MODULES = frozenset({'test_graph', 'test_graph_faults', 'test_recorder', 'test_replay_verify_report',
                            'test_colcon', 'test_launcher', 'test_run_reliability', 'test_graph_realism',
-                           'test_hosts', 'test_realtime', 'test_viz_recording', 'test_live'})
+                           'test_hosts', 'test_realtime', 'test_viz_recording', 'test_live',
+                           'test_bench_scale'})
 GRAPH_TESTS = frozenset({'test_cli::test_node_subcommands_reject_bad_parameters',
+                         'test_container::test_container_refuses_bad_ids_and_a_node_name_remap',
+                         'test_container::test_agents_in_a_container_are_nodes_of_their_own_with_only_their_own_topics',
+                         'test_container::test_container_hosting_lockstep_run_equals_sim_bit_for_bit',
                          'test_budget::test_measurement_on_this_machine_is_quick_finite_and_positive',
                          'test_budget::test_run_refuses_a_realtime_graph_this_machine_cannot_hold',
                          'test_budget::test_every_realtime_node_is_warm_before_t0',

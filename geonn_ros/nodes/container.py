@@ -19,6 +19,7 @@ context), one executor thread. ``geonn-ros run --hosting container`` starts the 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from rclpy.parameter import Parameter
@@ -48,7 +49,8 @@ def agent_factory(i: int, metrics_dir: str | None):
     """A factory of ``agent_<i>`` for :func:`~geonn_ros.nodes.common.run_nodes`."""
     overrides = [Parameter('id', Parameter.Type.INTEGER, int(i))]
     if metrics_dir:
-        overrides.append(Parameter('metrics_out', Parameter.Type.STRING, f'{metrics_dir.rstrip("/")}/agent_{i}.json'))
+        path = os.path.join(metrics_dir, f'{topics.agent_node(i)}.json')   # as run names them: agent_<i>.json
+        overrides.append(Parameter('metrics_out', Parameter.Type.STRING, path))
     return lambda executor: AgentNode(name=topics.agent_node(i), parameter_overrides=overrides)
 
 
