@@ -141,8 +141,13 @@ def start_agents(group, common, controller, realtime, ids, tmp: Path, control_pe
     return hosted
 
 
-#: ``--hosting``: one process per agent (``node``) or K agents per process (``container``)
-HOSTINGS = ('node', 'container')
+#: ``--hosting``: one process per agent (``node``), K agents per process (``container``), or by team
+#: size (``auto``, the default: ``node`` up to AUTO_NODE_MAX agents, ``container`` above)
+HOSTINGS = ('auto', 'node', 'container')
+#: measured (bench/bench_scale.py, docs/DESIGN.md 7.13): one process per agent is as fast or faster at
+#: 3 and 10 agents; at 30 it did not complete here (33 processes: configure stalled, or the nodes
+#: outlived run's stop deadline), where two containers ran every cell
+AUTO_NODE_MAX = 10
 
 
 def agent_processes(ids, per_process: int) -> list[list[int]]:
@@ -153,9 +158,10 @@ def agent_processes(ids, per_process: int) -> list[list[int]]:
 
 
 def agents_per_process(hosting: str, n_agents: int, per_process: int | None = None, cores: int | None = None) -> int:
-    """K for ``--hosting`` (``node``: 1). ``container``: ``--agents-per-process`` if given, else the
-    team split evenly over this machine's cores (one container per core: ceil(N / cores))."""
-    if hosting == 'node':
+    """K for ``--hosting`` (``node``, and ``auto`` up to AUTO_NODE_MAX agents: 1). ``container``
+    (and ``auto`` above): ``--agents-per-process`` if given, else the team split evenly over this
+    machine's cores (one container per core: ceil(N / cores))."""
+    if hosting == 'node' or (hosting == 'auto' and n_agents <= AUTO_NODE_MAX):
         return 1
     if per_process:
         return max(1, int(per_process))
@@ -853,9 +859,10 @@ def add_arguments(sub):
     p.add_argument('--live', nargs='?', type=int, const=DEFAULT_PORT, metavar='PORT', help='serve the running '
                    f'graph to Foxglove on ws://localhost:PORT (default {DEFAULT_PORT}; 127.0.0.1 only; the layout '
                    'config/foxglove_layout.json; needs the extra [live], foxglove-sdk)')
-    p.add_argument('--hosting', choices=HOSTINGS, default='node', help='how the agents are hosted: node, '
-                   'each agent its own process (the default); container, several agent nodes per process, one '
-                   'context and one executor each (nodes/container.py; by default one container per core)')
+    p.add_argument('--hosting', choices=HOSTINGS, default='auto', help='how the agents are hosted: node, '
+                   'each agent its own process; container, several agent nodes per process, one context and one '
+                   'executor each (nodes/container.py; by default one container per core); auto (the default): '
+                   f'node up to {AUTO_NODE_MAX} agents, container above (measured: docs/DESIGN.md 7.13)')
     p.add_argument('--agents-per-process', type=int, metavar='K', help='with --hosting container: K agents in '
                    'each process (default: the team split evenly over the cores)')
     p.add_argument('--hosts', action='store_true', help='every node on a host of its own: Linux network namespaces '
@@ -967,15 +974,16 @@ def cmd_run(args):
                 raise RunRefused('--rt-priority needs --realtime')
             if args.agents_per_process is not None and args.hosting != 'container':
                 raise RunRefused('--agents-per-process needs --hosting container')
-            if args.hosts and args.hosting != 'node':
+            if args.hosts and args.hosting == 'container':
                 raise RunRefused('--hosts puts every node on a host of its own: use it with --hosting node')
+            hosting = 'node' if args.hosts else args.hosting           # --hosts: every agent on its own host
             def progress_and_signals(state):
                 signals.recheck()
                 progress(state)
             summary = run_graph(sc, args.config, args.controller, args.realtime, args.record, args.log_dir,
                                 args.timeout, overrides, progress_and_signals, overwrite=args.overwrite,
                                 rt_priority=args.rt_priority, hosts=args.hosts,
-                                agents_per_process=agents_per_process(args.hosting, len(sc.agent_ids),
+                                agents_per_process=agents_per_process(hosting, len(sc.agent_ids),
                                                                       args.agents_per_process),
                                 stall_timeout=args.stall_timeout, viz=not args.no_viz, budget=not args.no_budget,
                                 live=args.live)
