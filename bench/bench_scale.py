@@ -205,8 +205,7 @@ def run_cell(n: int, period_ms: int, hosting: str, recorded: bool, sim_s: float,
     logs = work / f'n{n}_p{period_ms}_{hosting}_{"rec" if recorded else "norec"}'
     argv = [sys.executable, '-m', 'geonn_ros.cli', 'run', '--config', str(CONFIGS[period_ms]), '--agents', str(n),
             '--duration', str(sim_s), '--json', '--quiet', '--log-dir', str(logs)]
-    if hosting != 'node':
-        argv += ['--hosting', 'container']
+    argv += ['--hosting', hosting]                      # explicit: run's default (auto) follows N
     if recorded:
         argv += ['--record', str(logs / 'run.mcap'), '--overwrite']
     t0 = time.monotonic()
@@ -224,10 +223,13 @@ def run_cell(n: int, period_ms: int, hosting: str, recorded: bool, sim_s: float,
         _stop(p)
         raise
     wall = time.monotonic() - t0
-    if p.returncode != 0:
-        return {**tag, 'error': f'exit {p.returncode}: {err.strip().splitlines()[-1] if err.strip() else ""}',
-                'wall_total_s': round(wall, 1)}
-    summary = json.loads(out)
+    last = err.strip().splitlines()[-1] if err.strip() else ''
+    try:
+        summary = json.loads(out)                     # run prints its JSON whatever its exit status
+    except ValueError:
+        summary = None
+    if summary is None or not summary.get('steps'):
+        return {**tag, 'error': f'exit {p.returncode}: {last[:300]}', 'wall_total_s': round(wall, 1)}
     plant = _read(logs / 'plant.json')
     t_start, t_end = plant.get('stepping_monotonic_s') or (None, None)
     if t_start is None or t_end is None:
@@ -252,7 +254,11 @@ def run_cell(n: int, period_ms: int, hosting: str, recorded: bool, sim_s: float,
            'rss_mb': {k: round(v) for k, v in sorted(rss.items())},
            'rss_mb_all': round(sum(sampler.hwm.values())), 'pss_mb_all': round(sampler.pss_peak),
            'deliveries_per_sim_s': round(deliveries(logs, ids, steps, sim_done, recorded) / sim_done),
-           'diverged': summary.get('diverged_agents') or [], 'loadavg': os.getloadavg()[0]}
+           'diverged': [a['id'] for a in summary['agents'] if a.get('diverged')],
+           'degraded': summary.get('degraded') or {},   # zero (timed-out) wrenches, lost agents...
+           'loadavg': os.getloadavg()[0], 'exit': p.returncode}
+    if p.returncode != 0:                              # e.g. nodes slower to exit than run's stop deadline
+        row['exit_error'] = last[:300]
     if recorded:
         ver = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'verify', str(logs / 'run.mcap')], cwd=ROOT,
                              capture_output=True, text=True, timeout=600)
@@ -335,7 +341,8 @@ def table(rows) -> str:
             _fmt(c.get('leader'), 0), f"{_fmt(c.get('agent'), 0)} ({_fmt(r['cpu_per_agent_ms_per_sim_s'], 0)})",
             _fmt(c.get('viz'), 0), _fmt(c.get('recorder'), 0), str(r['deliveries_per_sim_s']),
             str(r['rss_mb_all']), str(r['pss_mb_all']), str(r['rss_mb'].get('agent', '–')),
-            _fmt(r.get('verify')) if r['recorded'] else '–']) + ' |')
+            (_fmt(r.get('verify')) if r['recorded'] else '–') + (f" (exit {r['exit']})" if r.get('exit') else '')])
+            + ' |')
     return '\n'.join(out)
 
 
@@ -373,6 +380,38 @@ def machine() -> dict:
             'cpus': os.cpu_count(), 'loadavg_before': [round(x, 2) for x in os.getloadavg()]}
 
 
+def write(rows, info: dict, ceilings: dict, out: Path) -> str:
+    """The JSON, the markdown table (returned) and the plot in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    order = {'node': 0, 'container': 1}
+    rows = sorted(rows, key=lambda r: (r['period_ms'], r['recorded'], r['agents'], order.get(r['hosting'], 9)))
+    runs = info.get('runs') or [info]
+    head = '; '.join(f"bench_scale {m['date']}, commit {m['commit']}, {m['cpus']} CPUs, load average "
+                     f"{m['loadavg_before'][0]:.1f} before / {m.get('loadavg_after', [float('nan')])[0]:.1f} after"
+                     for m in runs)
+    md = head + '\n\n' + table(rows) + '\n'
+    (out / 'bench_scale.json').write_text(json.dumps({'machine': info, 'ceilings': ceilings, 'rows': rows}, indent=1))
+    (out / 'bench_scale.md').write_text(md)
+    if any('rtf' in r for r in rows):
+        plot(rows, out / 'bench_scale_rtf.png')
+    return md
+
+
+def merge(files, out: Path) -> int:
+    cells, runs, ceilings = {}, [], {}
+    for f in files:
+        data = json.loads(f.read_text())
+        m = data['machine']
+        runs += m.get('runs') or [m]
+        ceilings.update(data.get('ceilings') or {})
+        for r in data['rows']:
+            if r['hosting'] == 'node' and r.get('agent_processes') not in (None, r['agents']):
+                continue                               # not hosted as labelled (run's default changed under it)
+            cells[(r['agents'], r['period_ms'], r['hosting'], r['recorded'])] = r
+    print(write(list(cells.values()), {'runs': runs}, ceilings, out))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--agents', type=int, nargs='+', default=[3, 10, 30])
@@ -383,7 +422,11 @@ def main(argv=None) -> int:
     ap.add_argument('--quick', action='store_true', help='one cell: N = 3 at 5 ms, not recorded, 0.3 s, no ceiling')
     ap.add_argument('--no-ceiling', action='store_true', help='skip the messaging-only ceiling runs')
     ap.add_argument('--out', default=str(ROOT / 'out' / 'bench_scale'), help='directory of the JSON, table, PNG')
+    ap.add_argument('--merge', nargs='+', metavar='JSON', help='run nothing: merge the rows of these bench_scale.json '
+                    'files (a later file\'s cell replaces an earlier one\'s) into one table and plot in --out')
     args = ap.parse_args(argv)
+    if args.merge:
+        return merge([Path(f) for f in args.merge], Path(args.out))
     if args.quick:
         args.agents, args.periods, args.recorded, args.no_ceiling = [3], [5], ['no'], True
     out = Path(args.out)
@@ -413,16 +456,8 @@ def main(argv=None) -> int:
                             row['of_ceiling'] = round(row['rtf'] / row['ceiling_rtf'], 3)
                         rows.append(row)
                         print(json.dumps(row), file=sys.stderr, flush=True)
-    order = {h: k for k, h in enumerate(args.hosting)}
-    rows.sort(key=lambda r: (r['period_ms'], r['recorded'], r['agents'], order.get(r['hosting'], 9)))
     info['loadavg_after'] = [round(x, 2) for x in os.getloadavg()]
-    md = (f"bench_scale {info['date']}, commit {info['commit']}, {info['cpus']} CPUs, load average "
-          f"{info['loadavg_before'][0]:.1f} before / {info['loadavg_after'][0]:.1f} after\n\n" + table(rows) + '\n')
-    (out / 'bench_scale.json').write_text(json.dumps({'machine': info, 'ceilings': ceilings, 'rows': rows}, indent=1))
-    (out / 'bench_scale.md').write_text(md)
-    if any('rtf' in r for r in rows):
-        plot(rows, out / 'bench_scale_rtf.png')
-    print(md)
+    print(write(rows, info, ceilings, out))
     failed = [r for r in rows if 'error' in r or r.get('verify') is False]
     return 1 if failed else 0
 
