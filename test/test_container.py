@@ -31,7 +31,7 @@ from rosgraph_msgs.msg import Clock
 from geonn_ros.bringup import StartupWatch
 from geonn_ros.nodes.container import parse_ids
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
-from geonn_ros.run import agent_processes, agents_per_process, container_argv, container_name, node_argv
+from geonn_ros.run import AUTO_NODE_MAX, agent_processes, agents_per_process, container_argv, container_name, node_argv
 
 
 def test_the_team_is_split_into_consecutive_ids_per_process():
@@ -42,6 +42,8 @@ def test_the_team_is_split_into_consecutive_ids_per_process():
     assert agents_per_process('container', 30, cores=2) == 15
     assert agents_per_process('container', 3, cores=2) == 2
     assert agents_per_process('container', 30, per_process=4, cores=2) == 4
+    assert agents_per_process('auto', AUTO_NODE_MAX, cores=2) == 1            # the default: node up to 10 agents,
+    assert agents_per_process('auto', AUTO_NODE_MAX + 1, cores=2) == 6        # containers above (one per core)
     assert container_name([1, 2, 3]) == 'agents_1-3' and container_name([7]) == 'agents_7'
 
 
