@@ -65,6 +65,10 @@ NODE_MODULES = {'leader': 'geonn_ros.nodes.leader', 'agent': 'geonn_ros.nodes.ag
 DISCOVERY_WINDOW_S = 1.0          # [s] listen this long for other nodes before the first node starts
 AUTO_DOMAIN_TRIES = 5             # automatic domains with foreign nodes skipped before giving up
 PUBLISHER_CHECK_S = 1.0           # [s] period of the duplicate-publisher check while stepping
+#: [s] after the last step, how long each node has from SIGINT to its exit before SIGTERM: its flush
+#: (up to nodes.common.FLUSH_TIMEOUT, 5 s), summary and DDS teardown. At 30 agents and load 20-44 the
+#: nodes needed more than 5 s (they had written their summaries, then were killed: exit -15)
+END_STOP_GRACE_S = 20.0
 
 
 class RunRefused(Exception):
@@ -705,8 +709,8 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
                 watch.spin(0.1)
                 report(time.monotonic())
             report(time.monotonic())
-            codes = group.stop()
-            codes.update(rec_group.stop())
+            codes = group.stop(sigint_timeout=END_STOP_GRACE_S)
+            codes.update(rec_group.stop(sigint_timeout=END_STOP_GRACE_S))
             if hosts is not None:
                 extra_hosts = {'hosts': hosts.summary(links_before, {**group.host_of, **rec_group.host_of})}
     except KeyboardInterrupt:
