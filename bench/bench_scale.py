@@ -33,6 +33,7 @@ import argparse
 import datetime
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -329,8 +330,10 @@ def table(rows) -> str:
     out = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
     for r in rows:
         if 'error' in r:
+            error = re.sub(r'[;(]? ?(nodes stopped, )?logs in \S+\)?', '', r['error'])   # no temporary paths
+            error = re.sub(r' \(exit codes \{.*\}\)', '', error)[:160]
             out.append(f"| {r['agents']} | {r['period_ms']} ms | {r['hosting']} | {'yes' if r['recorded'] else 'no'} | "
-                       f"{r['error']} |" + ' |' * (len(head) - 5))
+                       f"{error} |" + ' |' * (len(head) - 5))
             continue
         c = r['cpu_ms_per_sim_s']
         out.append('| ' + ' | '.join([
@@ -365,6 +368,9 @@ def plot(rows, path: Path) -> None:
     ax.axhline(0.5, color='k', lw=0.6)
     ax.set_xscale('log')
     ax.set_yscale('log')
+    ns = sorted({r['agents'] for r in rows})
+    ax.set_xticks(ns, [str(n) for n in ns])
+    ax.minorticks_off()
     ax.set_xlabel('agents N')
     ax.set_ylabel('real-time factor (sim s / wall s)')
     ax.set_title('geonn-ros run, lockstep, robust law')
