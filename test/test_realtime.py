@@ -16,9 +16,9 @@ Real time must hold or say clearly why not: on a shared machine another process 
 for longer than a control period (the CI host once gave an agent no CPU for ~0.9 s). The nodes
 measure that themselves (the kernel's run-queue wait, ``realtime.CpuWait``) and the run names it.
 When the run was starved by that measure, or its budget check refused before t = 0 (the machine
-cannot give the CPU, geonn_ros/budget.py), the fixture runs it once more with ``--rt-priority 10``
-(what the run's own line suggests); starved or refused again, the tests of the formation's timing
-skip with the run's line. A run that fails or degrades without measured starvation fails them; the recording
+cannot give the CPU, geonn_ros/budget.py), the fixture runs it once more with ``--rt-priority 10
+--no-budget`` (the graph given the CPU, the budget's answer already had); starved again, the tests of
+the formation's timing skip with the run's line. A run that fails or degrades without measured starvation fails them; the recording
 test holds in either case.
 """
 from __future__ import annotations
@@ -61,7 +61,9 @@ def _starved(r) -> dict:
 def rt_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp('rt')
     env = {**os.environ, 'PYTHONPATH': str(ROOT)}
-    for attempt, extra in enumerate(([], ['--rt-priority', '10'])):
+    # the retry skips the budget check (its own tests are test_budget.py): a refusal before t = 0 was the
+    # first run's clear answer; the retry asks whether the graph holds when it is given the CPU
+    for attempt, extra in enumerate(([], ['--rt-priority', '10', '--no-budget'])):
         rec = tmp / f'rt{attempt}.mcap'
         r = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'run', '--config', str(CONFIG), '--realtime',
                             '--duration', str(DURATION), '--record', str(rec), '--json', '--quiet',

@@ -352,7 +352,7 @@ def test_report_full_disk_leaves_nothing(recorded, tmp_path, monkeypatch, capsys
         real_save(fig, out, name, written)
     monkeypatch.setattr(report, '_save', save)
     args = types.SimpleNamespace(bag=str(bag), out=str(tmp_path / 'rep'), json=False, compare=None, agent=None,
-                                 plot_every=10)
+                                 plot_every=10, animation=False)
     assert report.cmd_report(args) == 2
     err = capsys.readouterr().err
     assert err.count('\n') == 1 and 'the disk is full' in err, err
