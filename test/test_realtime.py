@@ -18,8 +18,8 @@ measure that themselves (the kernel's run-queue wait, ``realtime.CpuWait``) and 
 When the run was starved by that measure, or its budget check refused before t = 0 (the machine
 cannot give the CPU, geonn_ros/budget.py), the fixture runs it once more with ``--rt-priority 10
 --no-budget`` (the graph given the CPU, the budget's answer already had); starved again, the tests of
-the formation's timing skip with the run's line. A run that fails or degrades without measured starvation fails them; the recording
-test holds in either case.
+the formation's timing skip with the run's line. A run that fails or degrades without measured
+starvation fails them; the recording test holds in either case.
 """
 from __future__ import annotations
 
