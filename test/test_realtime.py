@@ -69,17 +69,21 @@ def rt_run(tmp_path_factory):
                             '--duration', str(DURATION), '--record', str(rec), '--json', '--quiet',
                             '--log-dir', str(tmp / f'logs{attempt}'), *extra],
                            capture_output=True, text=True, cwd=ROOT, env=env, timeout=240)
-        if r.returncode == 0 or not _starved(r):
+        if not _starved(r):
             break
         assert _refused(r) or 'the machine starved the graph of CPU' in r.stderr, r.stderr[-3000:]   # named
     return r, rec
 
 
 def _held_or_starved(r) -> None:
-    """Clean, or skip on a run the machine starved (measured, named); anything else fails."""
-    if r.returncode != 0 and _starved(r):
-        assert r.returncode in (1, 2, 3) and 'Traceback' not in r.stderr, r.stderr[-3000:]
-        pytest.skip('real time did not hold: ' + r.stderr.strip().splitlines()[-1])
+    """Clean, or skip on a run the machine starved (measured by the nodes, named by the run: even an
+    exit-0 run whose agents waited longer than a control period for a core acted on stale states, and
+    its formation error is the machine's, not the law's); anything else fails."""
+    starved = _starved(r)
+    if starved:
+        assert r.returncode in (0, 1, 2, 3) and 'Traceback' not in r.stderr, r.stderr[-3000:]
+        line = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f'starved: {starved}'
+        pytest.skip('real time did not hold: ' + line)
     assert r.returncode == 0, r.stderr[-3000:]
 
 

@@ -258,7 +258,13 @@ def test_verify_fails_when_an_agent_stops_answering(recorded, tmp_path):
 def test_report_duration_is_what_the_data_covers(recorded, tmp_path):
     """A recording whose data ends at 0.2 s of a 0.3 s run: report says 0.2 s (and warns); verify
     fails (the run planned 300 steps) unless --partial."""
-    short = drop(recorded, tmp_path, 'short.mcap', lambda m: m.log_time_ns < 200_000_000)
+    from geonn_ros.bag.common import cdr_leading_stamp_ns
+
+    def before(m) -> bool:                   # by the header stamp: a log time is the recorder's latest /clock,
+        stamped = not m.topic.endswith(('/monitor', '/truth', '/errors', '/events', '/markers', '/tf'))
+        stamp = cdr_leading_stamp_ns(m.data) if stamped else None     # which lags under load
+        return (stamp if stamp is not None else m.log_time_ns) < 200_000_000
+    short = drop(recorded, tmp_path, 'short.mcap', before)
     r = cli('report', short, '--out', tmp_path / 'rep', '--json')
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)['duration'] == pytest.approx(0.2, abs=2e-3)
