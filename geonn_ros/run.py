@@ -473,8 +473,8 @@ def describe_starvation(starving: dict) -> str:
     others = [n for n in starving if n != worst]
     return (f"the machine starved the graph of CPU: {worst} waited {w['cpu_wait_max_ms']:.0f} ms at once for a "
             f"core ({w['cpu_wait_s'] or 0:.2f} s in all)" + (f", {_names(others)} too" if others else '')
-            + '; that is other work on the machine, not the control law: try --rt-priority 10, a longer control '
-              'period (dt) or a quieter machine')
+            + "; that is CPU contention (the machine's other work, or the graph's own nodes on too few cores), "
+              'not the control law: try --rt-priority 10, a longer control period (dt) or a quieter machine')
 
 
 def describe_degradation(degraded: dict) -> str:

@@ -69,27 +69,15 @@ def rt_run(tmp_path_factory):
                             '--duration', str(DURATION), '--record', str(rec), '--json', '--quiet',
                             '--log-dir', str(tmp / f'logs{attempt}'), *extra],
                            capture_output=True, text=True, cwd=ROOT, env=env, timeout=240)
-        if not _starved(r):
+        if _holds(r) or not _starved(r):
             break
         assert _refused(r) or 'the machine starved the graph of CPU' in r.stderr, r.stderr[-3000:]   # named
     return r, rec
 
 
-def _held_or_starved(r) -> None:
-    """Clean, or skip on a run the machine starved (measured by the nodes, named by the run: even an
-    exit-0 run whose agents waited longer than a control period for a core acted on stale states, and
-    its formation error is the machine's, not the law's); anything else fails."""
-    starved = _starved(r)
-    if starved:
-        assert r.returncode in (0, 1, 2, 3) and 'Traceback' not in r.stderr, r.stderr[-3000:]
-        line = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f'starved: {starved}'
-        pytest.skip('real time did not hold: ' + line)
+def _check_holds(r) -> None:
+    """The run is clean and holds the formation and its rates (AssertionError naming what does not)."""
     assert r.returncode == 0, r.stderr[-3000:]
-
-
-def test_realtime_run_is_clean_and_holds_the_formation(rt_run):
-    r, _ = rt_run
-    _held_or_starved(r)
     out = json.loads(r.stdout)
     assert out['mode'] == 'realtime' and 'Traceback' not in r.stderr
     for a in out['agents']:
@@ -111,6 +99,25 @@ def test_realtime_run_is_clean_and_holds_the_formation(rt_run):
     w = out['plant']['wrenches']
     assert all(w['wrench_timeouts'][str(i)] == 0 and w['wrenches_received'][str(i)] >= 0.8 * RATE_HZ * DURATION
                for i in IDS), w
+
+
+def _holds(r) -> bool:
+    try:
+        _check_holds(r)
+    except (AssertionError, ValueError, KeyError, TypeError):
+        return False
+    return True
+
+
+def test_realtime_run_is_clean_and_holds_the_formation(rt_run):
+    """Holds; or, where it does not, the run measured starvation (the nodes' run-queue waits) or its
+    budget refused: skip with the run's line. A run that does not hold without either fails."""
+    r, _ = rt_run
+    if not _holds(r) and _starved(r):
+        assert r.returncode in (0, 1, 2, 3) and 'Traceback' not in r.stderr, r.stderr[-3000:]
+        line = r.stderr.strip().splitlines()[-1] if r.stderr.strip() else f'starved: {_starved(r)}'
+        pytest.skip('real time did not hold: ' + line)
+    _check_holds(r)
 
 
 def test_realtime_recording_holds_every_published_message(rt_run):
