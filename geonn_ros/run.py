@@ -741,10 +741,11 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
     # [s] from `run` starting to the first ground-truth sample (step 0), a first run's compile excluded
     startup_s = round(watch.first_seen[0] - t0 - (compile_s or 0.0), 2) if watch.first_seen else None
     extra = {}
-    published = published_counts(plant, _read_json(logs / 'leader.json'), agents)
+    leader_summary = _read_json(logs / 'leader.json')
+    published = published_counts(plant, leader_summary, agents)
     lost = recording_losses(record_path, published) if 'recorder' not in failed else {}
     if realtime:
-        leader = _read_json(logs / 'leader.json').get('timing')
+        leader = leader_summary.get('timing')
         extra = {'plant': {k: plant.get(k) for k in ('timing', 'wrenches', 'sim_s')}, 'leader': leader,
                  'published': published, 'starvation': starvation(plant, leader, agents, scenario.dt)}
     extra.update(extra_hosts)
