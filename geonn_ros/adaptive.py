@@ -6,22 +6,27 @@ of each axis estimated online from the measured response instead of bounded by t
     phi = sigma / sqrt(eps + |sigma|^2)                                   # eq. r-phi
     s   = (xi~ - xi*) + lam_h (d^L psi((g*)^-1 g~))^T                    # eq. r2-s
     z_k = D^3 xi_k,  du_k = D^2 u_{k-1}   (D: backward difference, u as applied, per axis)          # eq. r2-z
-    |z_k| > OUTLIER zbar_k: the sample is skipped;  zbar <- (1-beta) zbar + beta min(|z|, OUTLIER zbar)   # eq. r2-out
+    |z_k| > OUTLIER zbar_k or |du_k| > OUTLIER dubar_k: that sample and the next D_MAX are skipped;
+        zbar <- (1-beta) zbar + beta min(|z|, OUTLIER zbar)  (the same for dubar)                  # eq. r2-out
     q_k = (p_k z_k + p_{k-1} z_{k-1}) / 2 (same for du), p_k = (-1)^k: the demodulated pair average
     Z <- (1 - beta) Z + beta q^z_k,  U <- (1 - beta) U + beta q^u_k,  V <- (1 - beta_v) V + beta_v (q - mean)^2
                                                                           # eq. r2-lockin
     significant: Z^2 >= LRV SIGNIF^2 beta/(2-beta) V_Z  and the same for U                          # eq. r2-sig
     b^ = clip(|Z| / (h |U|), B_LO, B_HI)    when significant and |U| >= dither kappa / (2 b^)        # eq. r2-b
-         (during warm-up, 3 tau_b: a fall of b^ needs only SIGNIF_WARM; after it b^ falls by at most
-         FALL h / tau_b per step: the safe side is high)
+         (during warm-up, max(3 tau_b, WARM_STEPS) from the end of the cautious start: a fall of b^ needs only
+         SIGNIF_WARM; b^ falls by at most min(FALL h / tau_b, FALL_STEP) per step: the safe side is high)  # eq. r2-fall
     W_{k+1} = (W_k - h k_w,h dz(|s|) [not wound up] s phi^T) / (1 + h nu |s|)              # eq. r2-wk
     nu_k = W_{k+1} phi - k_d,h s + dither p_k,   u_k = clip(kappa nu_k / b^, +-u_limit_i)  # eq. r2-u, r2-aw
     k_d,h = k_d / (1 + c_d h k_d), lam_h = lam / (1 + c_d h k_d), k_w,h = k_w / (1 + c_w h^2 k_w)   # eq. r2-h
 
-and a guard (eq. r2-g): growing sign flips of s_i at the sampling rate (|s_i,k| > 1.1 |s_i,k-1|,
-opposite signs, |s_i,k| above FLOOR x its RMS over TAU_V tau_b outside such flips, guard_n steps in a
-row) halve kappa_i, freeze learning for tau_b, and count a firing;
-kappa_i recovers to 1 over 10 tau_b. The gains depend on h only through dimensionless margins, the
+and a guard (eqs. r2-g, r2-gw, r2-g0): growing sign flips of s_i at the sampling rate (|s_i,k| = r |s_i,k-1|,
+r > 1.1, opposite signs, |s_i,k| above FLOOR x its RMS over TAU_V tau_b outside such flips, guard_n steps in
+a row) divide kappa_i by 1 + r (the loop gain such a flip shows); an oscillation of any period up to GW steps
+(a delay's), seen in windows of GW steps as RMS(D s_i) that is oscillatory (> OSC RMS(s_i - mean)), above
+FLOOR x the quietest window's and growing by GROW_W for GUARD_WIN windows or staying above for GUARD_SUST,
+halves it; a firing freezes learning for tau_b and is counted. kappa_i starts at KAPPA_START and rises by
+KAPPA_RISE per step until the guard first fires or it reaches 1 (the cautious start: nothing is learnt of b
+meanwhile); after that it recovers to 1 over 10 tau_b. The gains depend on h only through dimensionless margins, the
 loop gain on the vehicle only through rho = kappa b / b^ (-> 1): the sampled loop is scale-invariant.
 Tangent order [omega; v]; u = [torque; force].
 """
@@ -51,8 +56,11 @@ from .groups.se3 import inv_mul_pose_into
 
 B_LO, B_HI = 1e-6, 1e6          # projection of the input-gain estimate (no vehicle knowledge: 12 decades)
 GROWTH = 1.1                    # guard: a flip counts when |s_i| grew by this factor over one step
+KAPPA_START = 0.02              # guard: the gain multiplier at start (a vehicle 50x lighter than b_init holds) ...
+KAPPA_RISE = 0.3                # ... rising by this fraction per step until the guard first fires or it reaches 1
 KAPPA_MIN = 1e-3                # guard: floor of the gain multiplier
 W_NEAR = 0.9                    # guard: ||W_hat|| above this fraction of k_w / nu is reported
+D_MAX = 2                       # estimator: after an outlier the next D_MAX samples are skipped too (delay)
 OUTLIER = 4.0                   # estimator: a sample with |z| above this multiple of its running mean is skipped
 SIGNIF = 4.0                    # estimator: b^ moves only when |Z|, |U| exceed this many standard errors
 SIGNIF_WARM = 1.5               # estimator: ... during warm-up (3 tau_b) for a fall of b^
@@ -60,11 +68,19 @@ LRV = 3.7                       # long-run / one-sample variance of white noise 
 TAU_V = 3.0                     # the sample variance is averaged over TAU_V tau_b (enough samples for a 5 sigma test)
 FLOOR = 3.0                     # guard: a flip counts only when |s_i| is above FLOOR x its RMS over TAU_V tau_b
 FALL = 5.0                      # estimator: after warm-up b^ falls by at most FALL h / tau_b per step
+FALL_STEP = 0.05                # estimator: b^ falls by at most this fraction per step, warm-up too (eq. r2-fall)
+WARM_STEPS = 90                 # estimator: the warm-up lasts 3 tau_b, and at least the steps of a 100x fall
+GW = 16                         # guard, eq. r2-gw: window [steps] of the mean square of D s (periods of 2..16 steps)
+GROW_W = 1.2                    # guard, eq. r2-gw: a window counts when its RMS of D s grew by this factor
+GUARD_WIN = 3                   # guard, eq. r2-gw: growing windows above the floor in a row that fire it
+GUARD_SUST = 6                  # guard, eq. r2-gw: windows above the floor in a row that fire it (a limit cycle)
+OSC = 0.45                      # guard, eq. r2-gw: a window counts only when RMS(D s) > OSC RMS(s - its mean)
+TAU_FLOOR = 10.0                # guard, eq. r2-gw: the floor (the quietest window) rises by e per TAU_FLOOR tau_b
 
 # rows of the per-axis estimator / guard state E (B, N_EST, 6)
 (E_BHAT, E_KAPPA, E_Z, E_U, E_XI1, E_Y1, E_U1, E_U2, E_S1, E_FLIPS, E_SAT, E_ZA, E_VZ, E_VU, E_Z1,
- E_DU1, E_S2, E_PZ1, E_PU1) = range(19)
-N_EST = 19
+ E_DU1, E_S2, E_PZ1, E_PU1, E_UA, E_GSUM, E_GPREV, E_GBASE, E_GN, E_GS, E_GM1, E_GM2, E_HOLD, E_RISE, E_WARM) = range(30)
+N_EST = 30
 # entries of the per-agent counters C (B, 3)
 C_STEPS, C_FREEZE, C_FIRES = range(3)
 
@@ -134,7 +150,8 @@ class AdaptiveNNController:
         self.V = self.V0.copy()
         self.E = np.zeros((B, N_EST, n))
         self.E[:, E_BHAT] = self.p.b_init
-        self.E[:, E_KAPPA] = 1.0
+        self.E[:, E_KAPPA] = KAPPA_START
+        self.E[:, E_RISE] = 1.0
         self.C = np.zeros((B, 3))
         self.g_star = np.tile(np.eye(4), (B, 1, 1))
         self.xi_star = np.zeros((B, n))
@@ -194,10 +211,16 @@ class AdaptiveNNController:
         E[:, E_DU1] = np.where(has2[:, None], du2, 0.0)
         has2 = steps >= 3
         beta = np.maximum(h / p.tau_b, 1.0 / np.maximum(steps - 2.0, 1.0))[:, None]
-        za = E[:, E_ZA]
-        keep = has2[:, None] & ~((za > 0) & (np.abs(z) > OUTLIER * za))                   # eq. r2-out
+        za, ua = E[:, E_ZA], E[:, E_UA]
+        out = ((za > 0) & (np.abs(z) > OUTLIER * za)) | ((ua > 0) & (np.abs(du) > OUTLIER * ua))   # eq. r2-out
+        # a delayed response to an outlier is skipped too; nothing is learnt of b during the cautious start
+        keep = has2[:, None] & ~out & (E[:, E_HOLD] <= 0) & (E[:, E_RISE] <= 0)
+        E[:, E_HOLD] = np.where(has2[:, None], np.where(out, float(D_MAX), np.maximum(E[:, E_HOLD] - 1.0, 0.0)),
+                                E[:, E_HOLD])
         E[:, E_ZA] = np.where(has2[:, None], (1 - beta) * za + beta * np.where(za > 0, np.minimum(
             np.abs(z), OUTLIER * za), np.abs(z)), za)
+        E[:, E_UA] = np.where(has2[:, None], (1 - beta) * ua + beta * np.where(ua > 0, np.minimum(
+            np.abs(du), OUTLIER * ua), np.abs(du)), ua)
         pz, pu = par[:, None] * z, par[:, None] * du
         # pair average of consecutive demodulated samples: keeps the Nyquist component, cancels what the
         # demodulation turned into an alternation (smooth trends of z and du: the loop's own transients)
@@ -214,12 +237,13 @@ class AdaptiveNNController:
         se = LRV * SIGNIF ** 2 * np.where(uni, beta / np.maximum(1.0 - beta, 1e-300), beta / (2.0 - beta))  # eq. r2-sig
         sig = (absZ ** 2 >= se * E[:, E_VZ]) & (absU ** 2 >= se * E[:, E_VU])
         est = np.clip(absZ / (h * np.where(absU > 0, absU, 1.0)), B_LO, B_HI)
-        warm = (steps > 3.0 * p.tau_b / h)[:, None]                                      # then b^ falls slowly
+        warm = E[:, E_WARM] > max(3.0 * p.tau_b / h, WARM_STEPS)      # warm-up: counted from the end of the start                                      # then b^ falls slowly
         sig_w = absZ ** 2 * SIGNIF ** 2 >= SIGNIF_WARM ** 2 * se * E[:, E_VZ]
         sig = sig | (~warm & (est < E[:, E_BHAT]) & sig_w)             # warm-up: falls need SIGNIF_WARM
         upd = keep & sig & (beta < 1.0) & (absU > 0) & (absZ > 0) & \
             (absU >= 0.5 * p.dither * E[:, E_KAPPA] / E[:, E_BHAT])
-        est = np.where(warm, np.maximum(est, E[:, E_BHAT] * (1.0 - FALL * h / p.tau_b)), est)
+        fall = np.where(warm, min(FALL * h / p.tau_b, FALL_STEP), FALL_STEP)            # eq. r2-fall
+        est = np.maximum(est, E[:, E_BHAT] * (1.0 - fall))
         E[:, E_BHAT] = np.where(upd, est, E[:, E_BHAT])
         E[:, E_Y1] = np.where((steps >= 1)[:, None], y, 0.0)
         E[:, E_XI1] = xi
@@ -230,9 +254,37 @@ class AdaptiveNNController:
         b_s = np.maximum(h / (TAU_V * p.tau_b), 1.0 / (steps + 1.0))[:, None]
         E[:, E_S2] = np.where(grow, E[:, E_S2], (1 - b_s) * E[:, E_S2] + b_s * s * s)  # floor: without growth
         E[:, E_FLIPS] = np.where(flip, E[:, E_FLIPS] + 1.0, 0.0)
-        fire = E[:, E_FLIPS] >= p.guard_n
-        kap = np.where(fire, np.maximum(0.5 * E[:, E_KAPPA], KAPPA_MIN),
-                       np.minimum(1.0, E[:, E_KAPPA] * (1.0 + h / (10.0 * p.tau_b))))
+        # eq. r2-gw: a growing oscillation of any period up to GW steps (delay), window by window
+        E[:, E_GSUM] += np.where((steps >= 1)[:, None], (s - s1) ** 2, 0.0)
+        E[:, E_GM1] += s
+        E[:, E_GM2] += s * s
+        close = (steps % GW == GW - 1)[:, None]
+        ms, prev = E[:, E_GSUM] / GW, E[:, E_GPREV]
+        mean = E[:, E_GM1] / GW
+        osc = ms > OSC * OSC * np.maximum(E[:, E_GM2] / GW - mean * mean, 0.0)   # an oscillation, not a trend
+        E[:, E_GM1] = np.where(close, 0.0, E[:, E_GM1])
+        E[:, E_GM2] = np.where(close, 0.0, E[:, E_GM2])
+        base = E[:, E_GBASE]
+        growing = (prev > 0) & (ms > GROW_W * GROW_W * prev)
+        above = osc & (base > 0) & (ms > FLOOR * FLOOR * base)
+        E[:, E_GN] = np.where(close, np.where(growing & above, E[:, E_GN] + 1.0, 0.0), E[:, E_GN])
+        E[:, E_GS] = np.where(close, np.where(above, E[:, E_GS] + 1.0, 0.0), E[:, E_GS])
+        # the floor: the quietest window so far, rising by e per TAU_FLOOR tau_b
+        E[:, E_GBASE] = np.where(close, np.where((base <= 0) | (ms < base), ms,
+                                                 base * (1.0 + GW * h / (TAU_FLOOR * p.tau_b))), base)
+        E[:, E_GPREV] = np.where(close, ms, prev)
+        E[:, E_GSUM] = np.where(close, 0.0, E[:, E_GSUM])
+        win = close & ((E[:, E_GN] >= GUARD_WIN) | (E[:, E_GS] >= GUARD_SUST))
+        E[:, E_GN] = np.where(win, 0.0, E[:, E_GN])
+        E[:, E_GS] = np.where(win, 0.0, E[:, E_GS])
+        flips = E[:, E_FLIPS] >= p.guard_n
+        fire = flips | win
+        # a sampling-rate flip s_k = -r s_{k-1} is a loop gain 1 + r: divide it by that (eq. r2-g); else halve
+        cut = np.where(flips, 1.0 + np.abs(s) / np.maximum(np.abs(s1), 1e-300), 2.0)
+        rise = np.where(E[:, E_RISE] > 0, KAPPA_RISE, h / (10.0 * p.tau_b))        # a cautious start (eq. r2-g0)
+        kap = np.where(fire, np.maximum(E[:, E_KAPPA] / cut, KAPPA_MIN), np.minimum(1.0, E[:, E_KAPPA] * (1.0 + rise)))
+        E[:, E_RISE] = np.where(fire | (kap >= 1.0), 0.0, E[:, E_RISE])
+        E[:, E_WARM] += np.where(E[:, E_RISE] <= 0, 1.0, 0.0)
         E[:, E_KAPPA] = kap
         E[:, E_FLIPS] = np.where(fire, 0.0, E[:, E_FLIPS])
         fired = fire.any(axis=-1)
@@ -361,8 +413,13 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
             E[E_DU1, i] = du2
         if steps >= 3:
             za = E[E_ZA, i]
-            keep = not (za > 0 and abs(z) > OUTLIER * za)           # eq. r2-out
+            ua = E[E_UA, i]
+            out = (za > 0 and abs(z) > OUTLIER * za) or (ua > 0 and abs(du) > OUTLIER * ua)   # eq. r2-out
+            # a delayed response to an outlier is skipped too; nothing is learnt of b during the cautious start
+            keep = not out and E[E_HOLD, i] <= 0 and E[E_RISE, i] <= 0
+            E[E_HOLD, i] = D_MAX if out else max(E[E_HOLD, i] - 1.0, 0.0)
             E[E_ZA, i] = (1 - beta) * za + beta * (min(abs(z), OUTLIER * za) if za > 0 else abs(z))
+            E[E_UA, i] = (1 - beta) * ua + beta * (min(abs(du), OUTLIER * ua) if ua > 0 else abs(du))
             if not keep:
                 E[E_PZ1, i] = E[E_Z, i]
                 E[E_PU1, i] = E[E_U, i]
@@ -384,15 +441,15 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
                 else:
                     se = LRV * SIGNIF * SIGNIF * beta / (2.0 - beta)
                 sig = absZ * absZ >= se * E[E_VZ, i] and absU * absU >= se * E[E_VU, i]
-                warm = steps > 3.0 * rates.tau_b / h
+                warm = E[E_WARM, i] > max(3.0 * rates.tau_b / h, WARM_STEPS)   # counted from the end of the start
                 est = min(max(absZ / (h * absU), B_LO), B_HI) if absU > 0 else B_HI
                 if not warm and est < E[E_BHAT, i] and \
                         absZ * absZ * SIGNIF * SIGNIF >= SIGNIF_WARM * SIGNIF_WARM * se * E[E_VZ, i]:
                     sig = True                                      # warm-up: falls need SIGNIF_WARM
                 if sig and beta < 1.0 and absU > 0 and absZ > 0 and \
                         absU >= 0.5 * rates.dither * E[E_KAPPA, i] / E[E_BHAT, i]:
-                    if warm:                                        # after warm-up b^ falls slowly
-                        est = max(est, E[E_BHAT, i] * (1.0 - FALL * h / rates.tau_b))
+                    fall = min(FALL * h / rates.tau_b, FALL_STEP) if warm else FALL_STEP   # eq. r2-fall
+                    est = max(est, E[E_BHAT, i] * (1.0 - fall))
                     E[E_BHAT, i] = est
         E[E_Y1, i] = y if steps >= 1 else 0.0
         E[E_XI1, i] = xi[i]
@@ -404,12 +461,48 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
             E[E_FLIPS, i] = 0.0
         if not grow:                                                # the noise floor, without the growth
             E[E_S2, i] = (1 - b_s) * E[E_S2, i] + b_s * s[i] * s[i]
-        if E[E_FLIPS, i] >= rates.guard_n:
-            E[E_KAPPA, i] = max(0.5 * E[E_KAPPA, i], KAPPA_MIN)
+        # eq. r2-gw: a growing oscillation of any period up to GW steps (delay), window by window
+        if steps >= 1:
+            ds = s[i] - s1
+            E[E_GSUM, i] += ds * ds
+        E[E_GM1, i] += s[i]
+        E[E_GM2, i] += s[i] * s[i]
+        win = False
+        if steps % GW == GW - 1:
+            ms = E[E_GSUM, i] / GW
+            mean = E[E_GM1, i] / GW
+            osc = ms > OSC * OSC * max(E[E_GM2, i] / GW - mean * mean, 0.0)   # an oscillation, not a trend
+            E[E_GM1, i] = 0.0
+            E[E_GM2, i] = 0.0
+            prev = E[E_GPREV, i]
+            base = E[E_GBASE, i]
+            growing = prev > 0 and ms > GROW_W * GROW_W * prev
+            above = osc and base > 0 and ms > FLOOR * FLOOR * base
+            E[E_GN, i] = E[E_GN, i] + 1.0 if growing and above else 0.0
+            E[E_GS, i] = E[E_GS, i] + 1.0 if above else 0.0
+            # the floor: the quietest window so far, rising by e per TAU_FLOOR tau_b
+            E[E_GBASE, i] = ms if (base <= 0 or ms < base) else base * (1.0 + GW * h / (TAU_FLOOR * rates.tau_b))
+            E[E_GPREV, i] = ms
+            E[E_GSUM, i] = 0.0
+            if E[E_GN, i] >= GUARD_WIN or E[E_GS, i] >= GUARD_SUST:
+                win = True
+                E[E_GN, i] = 0.0
+                E[E_GS, i] = 0.0
+        flips = E[E_FLIPS, i] >= rates.guard_n
+        if flips or win:
+            # a sampling-rate flip s_k = -r s_{k-1} is a loop gain 1 + r: divide it by that (eq. r2-g); else halve
+            cut = 1.0 + abs(s[i]) / max(abs(s1), 1e-300) if flips else 2.0
+            E[E_KAPPA, i] = max(E[E_KAPPA, i] / cut, KAPPA_MIN)
+            E[E_RISE, i] = 0.0
             E[E_FLIPS, i] = 0.0
             fires += 1.0
         else:
-            E[E_KAPPA, i] = min(1.0, E[E_KAPPA, i] * (1.0 + h / (10.0 * rates.tau_b)))
+            rise = KAPPA_RISE if E[E_RISE, i] > 0 else h / (10.0 * rates.tau_b)   # a cautious start (eq. r2-g0)
+            E[E_KAPPA, i] = min(1.0, E[E_KAPPA, i] * (1.0 + rise))
+            if E[E_KAPPA, i] >= 1.0:
+                E[E_RISE, i] = 0.0
+        if E[E_RISE, i] <= 0:
+            E[E_WARM, i] += 1.0
         E[E_S1, i] = s[i]
     C[C_FIRES] += fires
     if fires > 0:
