@@ -28,6 +28,9 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+# The compiled kernels' threaded drivers (16+ agents, a batch of runs is that) spin on a shared 2-core host:
+# a batch of 75 runs took 16.5 s on them against 5.4 s on one thread (measured here, load average 4-5).
+os.environ.setdefault('GEONN_ROS_PARALLEL', '0')
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STRESS = os.path.join(ROOT, 'config', 'stress')
 CONTROLLERS = ('paper', 'robust', 'adaptive', 'pd', 'oracle')
@@ -81,24 +84,50 @@ def base_scenario(path: str, controller: str):
     return None, why
 
 
-def run_one(job: dict) -> dict:
-    """One `geonn-ros sim --json` run; the docs/DESIGN.md section 8 object plus what the bench needs."""
-    from geonn_ros.progress import Progress
-    from geonn_ros.sim import simulate
+def job_scenario(job: dict):
+    """The scenario of one run: the case's for its controller, with the run's seed, duration and control period."""
     sc, why = base_scenario(job['path'], job['controller'])
     if sc is None:
         raise RuntimeError(why)
-    sc = sc.with_overrides(seed=job['seed'], dt=job['dt'], duration=job['duration'])
-    if job['dt'] is not None:
-        sc = sc.replace(substeps=max(1, math.ceil(round(job['dt'] / PLANT_STEP, 9))))
-    name = 'nn' if job['controller'] in NN_VARIANTS else job['controller']
+    sc = sc.with_overrides(seed=job['seed'], duration=job['duration'])
+    return sc if job['dt'] is None else job_scenario_of(sc, job['dt'])
+
+
+def sim_name(controller: str) -> str:
+    return 'nn' if controller in NN_VARIANTS else controller
+
+
+def run_out(job: dict, sc, res) -> dict:
+    """The docs/DESIGN.md section 8 object of one run plus what the bench needs."""
+    out = res.summary()
+    lim = sc.realism.u_limit
+    out.update(case=job['case'], file=os.path.relpath(job['path'], ROOT), bench_controller=job['controller'],
+               substeps=sc.substeps, steps=res.steps, worst=worst_agent(out['agents']),
+               u_limit=[float(x) for x in lim] if sc.realism.saturated else None)
+    return out
+
+
+def run_one(job: dict) -> dict:
+    """One `geonn-ros sim --json` run (geonn_ros.sim.simulate)."""
+    from geonn_ros.progress import Progress
+    from geonn_ros.sim import simulate
+    sc = job_scenario(job)
     prog = Progress(f"  {job['case']} {job['controller']} dt {sc.dt * 1e3:g} ms seed {job['seed']}",
                     enabled=job.get('progress', False), delay_s=10.0)
-    res = simulate(sc, name, progress=prog)
-    out = res.summary()
-    out.update(case=job['case'], file=os.path.relpath(job['path'], ROOT), bench_controller=job['controller'],
-               substeps=sc.substeps, steps=res.steps, worst=worst_agent(out['agents']))
-    return out
+    return run_out(job, sc, simulate(sc, sim_name(job['controller']), progress=prog))
+
+
+def run_batch(jobs: list) -> list:
+    """The runs of one controller (any cases, seeds, periods) by geonn_ros.batch.simulate_batch: the runs that
+    share a control period, plant step and law advance together, one compiled call per step (same figures)."""
+    from geonn_ros.batch import simulate_batch
+    from geonn_ros.progress import Progress
+    scs = [job_scenario(j) for j in jobs]
+    c = jobs[0]['controller']
+    prog = Progress(f'  {c}: {len(jobs)} runs batched', enabled=jobs[0].get('progress', False), delay_s=10.0)
+    res = simulate_batch(scs, sim_name(c), progress=prog,
+                         log=lambda line: print(f'bench_robust: {line}', file=sys.stderr, flush=True))
+    return [run_out(j, sc, r) for j, sc, r in zip(jobs, scs, res)]
 
 
 def worst_agent(agents: list) -> dict:
@@ -306,7 +335,10 @@ def parse_args(argv=None):
     ap.add_argument('--controllers', nargs='+', default=list(CONTROLLERS), choices=CONTROLLERS)
     ap.add_argument('--dt', type=float, nargs='+', help='control periods [s] to run every case at (default: '
                                                         "each file's own)")
-    ap.add_argument('--jobs', type=int, default=1, help='runs in parallel (default 1)')
+    ap.add_argument('--jobs', type=int, default=1, help='processes in parallel (default 1): runs, or batches of '
+                                                        'one controller and period')
+    ap.add_argument('--no-batch', action='store_true', help='one simulate() per run (the old way, for comparison): '
+                                                            'the same figures, slower')
     ap.add_argument('--json', help='write every run (docs/DESIGN.md section 8 object + case) to this file')
     ap.add_argument('--plot', help='write error vs control period (paper, robust) to this PNG')
     ap.add_argument('--load', nargs='+', metavar='JSON', help='no runs: print the table (and --plot) from the '
@@ -339,6 +371,59 @@ def load_runs(files):
     return list(runs.values())
 
 
+def load_average() -> str:
+    try:
+        return ' '.join(f'{x:.2f}' for x in os.getloadavg())
+    except OSError:                                       # pragma: no cover - no /proc/loadavg
+        return 'unknown'
+
+
+def unique_cases(paths, dts):
+    """``paths`` without the files that give the same runs as an earlier one: the dt_* files are one scenario
+    at several control periods, the same scenario once --dt sets the period (one line on stderr each)."""
+    from geonn_ros.batch import freeze
+    from geonn_ros.scenario import ConfigError, load_scenario
+    if not dts:
+        return paths
+    seen, out = {}, []
+    for path in paths:
+        try:
+            sc = load_scenario(path)
+        except ConfigError as exc:
+            die(str(exc))
+        sig = (case_label(path),) + tuple(
+            freeze({f: getattr(s, f) for f in s.__dataclass_fields__ if f not in ('params', 'source')})
+            for s in (job_scenario_of(sc, dt) for dt in dts))
+        if sig in seen:
+            print(f'bench_robust: {os.path.basename(path)}: the same runs as {os.path.basename(seen[sig])} at '
+                  f'--dt {" ".join(f"{d:g}" for d in dts)}: run once', file=sys.stderr)
+            continue
+        seen[sig] = path
+        out.append(path)
+    return out
+
+
+def job_scenario_of(sc, dt):
+    """sc at control period dt with the plant kept at <= PLANT_STEP (as job_scenario)."""
+    return sc.with_overrides(dt=dt).replace(substeps=max(1, math.ceil(round(dt / PLANT_STEP, 9))))
+
+
+def run_one_unit(jobs: list) -> list:
+    return [run_one(j) for j in jobs]
+
+
+def batch_units(jobs: list) -> list:
+    """The runs of one controller and control period (a simulate_batch call each), costliest first."""
+    units = {}
+    for j in jobs:
+        units.setdefault((j['controller'], j['dt'] or j['own_dt']), []).append(j)
+
+    def cost(unit):                                       # plant substeps + control steps, roughly
+        dt = unit[0]['dt'] or unit[0]['own_dt']
+        return len(unit) * unit[0]['duration'] * (1.0 / min(dt, PLANT_STEP) + 2.0 / dt)
+    return sorted(units.values(), key=cost, reverse=True)
+
+
 def main(argv=None):
     args = parse_args(argv)
     if args.load:
@@ -365,6 +450,7 @@ def main(argv=None):
     controllers = [c for c in controllers if c not in skipped]
     if not controllers:
         die('no controller left to run')
+    paths = unique_cases(paths, args.dt)
     jobs = []
     for path in paths:
         try:
@@ -378,39 +464,51 @@ def main(argv=None):
                                      duration=args.duration, progress=args.jobs == 1, own_dt=own_dt))
     # oracle first: its u_max is the reference of the u bound
     jobs.sort(key=lambda j: (j['controller'] != 'oracle', j['dt'] or j['own_dt'], j['path']))
+    mode = 'one simulate() per run' if args.no_batch else 'batched (geonn_ros.batch)'
     print(f'bench_robust: {len(jobs)} runs ({len(paths)} cases x {len(controllers)} controllers x '
-          f'{len(args.dt or [None])} dt x {len(args.seeds)} seeds, {args.duration:g} s each), jobs {args.jobs}',
-          file=sys.stderr)
-    t0 = time.perf_counter()
+          f'{len(args.dt or [None])} dt x {len(args.seeds)} seeds, {args.duration:g} s each), {mode}, '
+          f'jobs {args.jobs}; load average {load_average()}', file=sys.stderr)
+    t0, c0 = time.perf_counter(), time.process_time()
     runs = []
 
-    def done(j, r, i):
+    def done(r):
         w = r['worst']
         f = (lambda x: 'null' if x is None else f'{x:.4g}')
-        print(f"[{i}/{len(jobs)}] {r['case']} {r['bench_controller']} dt {r['dt'] * 1e3:g} ms seed {r['seed']}: "
+        runs.append(r)
+        print(f"[{len(runs)}/{len(jobs)}] {r['case']} {r['bench_controller']} dt {r['dt'] * 1e3:g} ms seed {r['seed']}: "
               f"max {f(w['pos_err_max_settled'])} RMS {f(w['pos_err_rms_settled'])} u_max {f(w['u_max'])}"
               f"{' DIVERGED' if w['diverged'] else ''} ({r['wall_s']:.1f} s wall)", file=sys.stderr, flush=True)
-        runs.append(r)
+    if args.no_batch:
+        units, work = [[j] for j in jobs], run_one_unit
+    else:
+        units, work = batch_units(jobs), run_batch
     if args.jobs == 1:
-        for i, j in enumerate(jobs, 1):
-            done(j, run_one(j), i)
+        for unit in units:
+            for r in work(unit):
+                done(r)
     else:
         import multiprocessing as mp
+        from concurrent.futures import as_completed
         with ProcessPoolExecutor(args.jobs, mp_context=mp.get_context('fork')) as pool:
-            for i, (j, r) in enumerate(zip(jobs, pool.map(run_one, jobs)), 1):
-                done(j, r, i)
-    wall = time.perf_counter() - t0
+            futures = [pool.submit(work, unit) for unit in units]
+            for fut in as_completed(futures):
+                for r in fut.result():
+                    done(r)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    if args.jobs > 1:
+        cpu = None                                       # the workers' time is not this process's
     by_dt = {}
     for r in runs:
         by_dt.setdefault(r['dt'], []).append(r['wall_s'])
     cost = ', '.join(f'{dt * 1e3:g} ms: {sum(v) / len(v):.1f} s' for dt, v in sorted(by_dt.items()))
-    print(f'bench_robust: {len(runs)} runs in {wall:.0f} s wall; mean wall per {args.duration:g} s run by dt: {cost}',
-          file=sys.stderr)
+    print(f'bench_robust: {len(runs)} runs in {wall:.0f} s wall{"" if cpu is None else f" ({cpu:.0f} s CPU)"}, '
+          f'load average {load_average()}; mean wall per {args.duration:g} s run by dt: {cost}', file=sys.stderr)
     print_table(runs, controllers)
     if args.json:
         with open(args.json, 'w') as fh:
             json.dump({'seeds': args.seeds, 'duration': args.duration, 'controllers': controllers,
-                       'skipped': sorted(skipped), 'wall_s': round(wall, 1), 'runs': runs}, fh, indent=1)
+                       'skipped': sorted(skipped), 'wall_s': round(wall, 1), 'batched': not args.no_batch,
+                       'runs': runs}, fh, indent=1)
         print(f'bench_robust: runs written to {args.json}', file=sys.stderr)
     if args.plot:
         plot(runs, args.plot)

@@ -135,11 +135,14 @@ class PlantRealism:
     returns the wrenches to integrate with. Inactive: both return their inputs themselves.
     """
 
-    def __init__(self, spec: RealismSpec, seed: int, ids):
+    def __init__(self, spec: RealismSpec, seed: int, ids, seeds=None):
         self.spec = spec
         self.ids = list(ids)
         self.active = spec.active
-        self.streams = [NoiseStream(noise_key(seed, i)) for i in self.ids] if spec.noisy else None
+        # agent ids[j]'s noise is stream (seeds[j], ids[j]); ``seeds`` (one per agent, default all ``seed``):
+        # the agents of several runs of one spec in one object (geonn_ros.batch)
+        seeds = [seed] * len(self.ids) if seeds is None else list(seeds)
+        self.streams = [NoiseStream(noise_key(s, i)) for s, i in zip(seeds, self.ids)] if spec.noisy else None
         self.limit = np.where(spec.u_limit > 0, spec.u_limit, np.inf)
         self.saturated = spec.saturated                                  # the spec's flags, once
         self.attitude = bool(np.any(spec.noise_attitude > 0))

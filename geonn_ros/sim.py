@@ -35,12 +35,15 @@ from .units import NS_PER_S
 CONTROLLERS = ('nn', 'pd', 'oracle')
 
 
-def make_controller(name: str, scenario: Scenario, ids=None, dt=None):
-    """One controller object for the given agents (batched in the order of ``ids``)."""
+def make_controller(name: str, scenario: Scenario, ids=None, dt=None, V0=None, model=None):
+    """One controller object for the given agents (batched in the order of ``ids``).
+
+    ``V0`` (nn: V_hat(0), one (m, M) block per agent) and ``model`` (oracle: the true dynamics) replace
+    what the scenario draws for ``ids``: geonn_ros.batch stacks the agents of several scenarios."""
     ids = scenario.agent_ids if ids is None else list(ids)
     err_fn = scenario.error_function()
     if name == 'nn':
-        V0 = np.stack([scenario.initial_V(i) for i in ids])
+        V0 = np.stack([scenario.initial_V(i) for i in ids]) if V0 is None else V0
         if scenario.nn.variant == 'robust':
             return RobustNNController(SE3, err_fn, scenario.gains, scenario.nn.robust,
                                       scenario.dt if dt is None else dt, V0)
@@ -53,7 +56,7 @@ def make_controller(name: str, scenario: Scenario, ids=None, dt=None):
     if name == 'pd':
         return PDController(SE3, err_fn, scenario.gains, len(ids))
     if name == 'oracle':
-        return OracleController(SE3, err_fn, scenario.gains, scenario.agent_model(ids))
+        return OracleController(SE3, err_fn, scenario.gains, scenario.agent_model(ids) if model is None else model)
     raise ValueError(f'unknown controller {name!r} (choose from {", ".join(CONTROLLERS)})')
 
 
