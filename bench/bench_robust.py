@@ -1,7 +1,7 @@
 """Robustness bench (issue 12): the stress suite config/stress/ x controller x control period.
 
     .venv/bin/python bench/bench_robust.py [--seeds 0 1 2 3 4] [--duration 30] [--cases heavy dt_5ms ...]
-        [--controllers paper robust pd oracle] [--dt 0.001 0.002 ...] [--jobs 1] [--json out.json]
+        [--controllers paper robust pd oracle] [--dt 0.001 0.002 ...] [--jobs 1] [--no-batch] [--json out.json]
         [--plot out.png]
 
 Each run is `geonn-ros sim --config config/stress/<case>.yaml --controller C --seed S --json`, in
@@ -15,8 +15,17 @@ Prints ONE markdown table: per case, controller and control period, the worst ag
 over the seeds (a range lo-hi when several seeds): settled max / RMS position error [m], settled
 max rotation error [rad], max |u|, diverged seeds; then the acceptance bounds of issue 12, worst
 seed: max <= 0.05 m, RMS <= 0.01 m, u_max <= 3x the oracle's u_max on the same case, dt and seed
-("ok", or the factor by which the bound is missed). Below the table: RMS at 0.25 ms / RMS at 1 ms
-(bound 2) and robust vs paper on the paper scenario at 1 ms. Progress goes to stderr.
+("ok", or the factor by which the bound is missed); the worst seed over the oracle's; issue 18's acceptance
+(`issue 18`: no seed diverges, max <= 0.05 m and RMS <= 0.01 m or within 2x of the oracle's where the oracle
+itself is worse, u_max within the largest per-axis limit on a saturated case). Below the table: RMS at
+0.25 ms / RMS at 1 ms (bound 2) and robust vs paper on the paper scenario at 1 ms. Progress goes to stderr.
+
+The runs are batched (geonn_ros.batch.simulate_batch: the runs of one controller and control period
+advance as one team, one compiled call per step; the same figures as one simulate() each, test_batch);
+``--no-batch`` runs one simulate() per run, the old way. With ``--dt`` the dt_* files are one scenario:
+it runs once (a line on stderr). The full table, every case x controller x 1, 5, 10 ms x seeds 0-4:
+
+    .venv/bin/python bench/bench_robust.py --dt 0.001 0.005 0.01 --json out/bench_robust.json
 """
 from __future__ import annotations
 
@@ -194,6 +203,33 @@ def acceptance(rows, key, oracle):
     return bound_cell(mx), bound_cell(rms), bound_cell(u) if u else 'no oracle'
 
 
+def issue18_cell(runs, oracle):
+    """Issue 18's acceptance on one row, worst seed: no seed diverges; settled max <= 0.05 m and RMS <= 0.01 m,
+    or within 2x of the oracle's (same case, dt and seed) where the oracle itself is worse than that; on a
+    saturated case the command's u_max within the largest per-axis limit (the JSON keeps max |u| over the axes:
+    a necessary condition; test_adaptive checks every axis). 'ok', or what is missed and by which factor."""
+    if any(r['worst']['diverged'] for r in runs):
+        return 'miss (div)'
+    misses = []
+    for k, bound, label in (('pos_err_max_settled', BOUND_MAX, 'max'), ('pos_err_rms_settled', BOUND_RMS, 'RMS')):
+        ratios = []
+        for r in runs:
+            v = r['worst'][k]
+            if v is None:
+                return 'n/a'                              # no settled window
+            o = oracle.get((r['case'], r['dt'], r['seed']))
+            ov = None if o is None or o['worst']['diverged'] else o['worst'][k]
+            ratios.append(v / (2.0 * ov if ov is not None and ov > bound else bound))
+        if max(ratios) > 1.0:
+            misses.append(f'{label} {max(ratios):.3g}x')
+    sat = [r for r in runs if r.get('u_limit')]
+    if sat:
+        u = max(math.inf if r['worst']['u_max'] is None else r['worst']['u_max'] / max(r['u_limit']) for r in sat)
+        if u > 1.0:
+            misses.append(f'u {u:.3g}x limit')
+    return ', '.join(misses) if misses else 'ok'
+
+
 def vs_oracle(runs, oracle):
     """Worst seed's settled max and RMS over the oracle's on the same case, dt and seed ('—' without oracle)."""
     out = []
@@ -223,8 +259,8 @@ def print_table(runs, controllers, out=None):
     print(f"seeds {','.join(map(str, seeds))}; duration {runs[0]['duration']:g} s; worst agent, settled window "
           f"(t >= settle_time); ranges are lo–hi over seeds; bounds: worst seed", file=out)
     print('| case | controller | dt [ms] | max [m] | RMS [m] | rot max [rad] | u_max | diverged | guard fires '
-          '| max ≤ 0.05 | RMS ≤ 0.01 | u ≤ 3x oracle | vs oracle (max, RMS) |', file=out)
-    print('|---|---|---|---|---|---|---|---|---|---|---|---|---|', file=out)
+          '| max ≤ 0.05 | RMS ≤ 0.01 | u ≤ 3x oracle | vs oracle (max, RMS) | issue 18 |', file=out)
+    print('|---|---|---|---|---|---|---|---|---|---|---|---|---|---|', file=out)
     for key in keys:
         case, ctrl, dt = key
         rs = rows[key]
@@ -236,7 +272,8 @@ def print_table(runs, controllers, out=None):
         print(f"| {case} | {ctrl} | {dt * 1e3:g} | {fmt_range([x['pos_err_max_settled'] for x in w])} "
               f"| {fmt_range([x['pos_err_rms_settled'] for x in w], 2)} "
               f"| {fmt_range([x['rot_err_max_settled'] for x in w], 2)} | {fmt_range([x['u_max'] for x in w])} "
-              f"| {ndiv}/{len(rs)} | {fires} | {mx} | {rms} | {u} | {vs_oracle(rs, oracle)} |", file=out)
+              f"| {ndiv}/{len(rs)} | {fires} | {mx} | {rms} | {u} | {vs_oracle(rs, oracle)} "
+              f"| {issue18_cell(rs, oracle)} |", file=out)
     for line in cross_checks(rows):
         print(line, file=out)
 
@@ -371,6 +408,13 @@ def load_runs(files):
     return list(runs.values())
 
 
+def cpu_time() -> float:
+    """CPU seconds of this process and of its finished children (the --jobs workers, once the pool is shut)."""
+    import resource
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + ch.ru_utime + ch.ru_stime
+
+
 def load_average() -> str:
     try:
         return ' '.join(f'{x:.2f}' for x in os.getloadavg())
@@ -468,14 +512,15 @@ def main(argv=None):
     print(f'bench_robust: {len(jobs)} runs ({len(paths)} cases x {len(controllers)} controllers x '
           f'{len(args.dt or [None])} dt x {len(args.seeds)} seeds, {args.duration:g} s each), {mode}, '
           f'jobs {args.jobs}; load average {load_average()}', file=sys.stderr)
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0 = time.perf_counter(), cpu_time()
     runs = []
 
     def done(r):
         w = r['worst']
         f = (lambda x: 'null' if x is None else f'{x:.4g}')
         runs.append(r)
-        print(f"[{len(runs)}/{len(jobs)}] {r['case']} {r['bench_controller']} dt {r['dt'] * 1e3:g} ms seed {r['seed']}: "
+        print(f"[{len(runs)}/{len(jobs)}] {r['case']} {r['bench_controller']} dt {r['dt'] * 1e3:g} ms "
+              f"seed {r['seed']}: "
               f"max {f(w['pos_err_max_settled'])} RMS {f(w['pos_err_rms_settled'])} u_max {f(w['u_max'])}"
               f"{' DIVERGED' if w['diverged'] else ''} ({r['wall_s']:.1f} s wall)", file=sys.stderr, flush=True)
     if args.no_batch:
@@ -494,20 +539,19 @@ def main(argv=None):
             for fut in as_completed(futures):
                 for r in fut.result():
                     done(r)
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    if args.jobs > 1:
-        cpu = None                                       # the workers' time is not this process's
+    wall, cpu = time.perf_counter() - t0, cpu_time() - c0
     by_dt = {}
     for r in runs:
         by_dt.setdefault(r['dt'], []).append(r['wall_s'])
     cost = ', '.join(f'{dt * 1e3:g} ms: {sum(v) / len(v):.1f} s' for dt, v in sorted(by_dt.items()))
-    print(f'bench_robust: {len(runs)} runs in {wall:.0f} s wall{"" if cpu is None else f" ({cpu:.0f} s CPU)"}, '
+    print(f'bench_robust: {len(runs)} runs in {wall:.0f} s wall ({cpu:.0f} s CPU), '
           f'load average {load_average()}; mean wall per {args.duration:g} s run by dt: {cost}', file=sys.stderr)
     print_table(runs, controllers)
     if args.json:
         with open(args.json, 'w') as fh:
             json.dump({'seeds': args.seeds, 'duration': args.duration, 'controllers': controllers,
-                       'skipped': sorted(skipped), 'wall_s': round(wall, 1), 'batched': not args.no_batch,
+                       'skipped': sorted(skipped), 'wall_s': round(wall, 1), 'cpu_s': round(cpu, 1),
+                       'batched': not args.no_batch,
                        'runs': runs}, fh, indent=1)
         print(f'bench_robust: runs written to {args.json}', file=sys.stderr)
     if args.plot:

@@ -7,8 +7,9 @@ round trip, the formation references, the controller, the metrics and the plant 
 the whole batch instead of one per run (at 3 agents a run the per-step Python overhead of
 :func:`geonn_ros.sim.simulate` is most of its time). Each agent keeps its own parameters (inertia, com,
 drag, disturbance, faults, V_hat(0), seed) and its own noise streams; the runs of one realism spec (noise,
-delays, limits) share one :class:`geonn_ros.realism.PlantRealism` over their rows (streams per agent and seed). The laws are the ones ``simulate`` runs:
-this module builds the controller with :func:`geonn_ros.sim.make_controller` and calls its ``step``.
+delays, limits) share one :class:`geonn_ros.realism.PlantRealism` over their rows (streams per agent and
+seed). The laws are the ones ``simulate`` runs: this module builds the controller with
+:func:`geonn_ros.sim.make_controller` and calls its ``step``.
 
 What a compiled call takes as one value for all its agents must be the same in every run of a batch:
 control period, plant substeps, duration, nominal gains and error function, the NN parameters and the

@@ -38,23 +38,36 @@ def test_bounds_say_ok_or_by_how_much_on_the_worst_seed():
     runs += [_run('heavy', 'paper', 0.001, 0, 0.04, 0.005, 250.0),      # all bounds hold
              _run('heavy', 'paper', 0.001, 1, 0.10, 0.03, 450.0)]       # max 2x, RMS 3x, u 1.5x over
     row = _row(_table(runs), 'heavy', 'paper', '1')
-    assert row[3:] == ['0.04–0.1', '0.005–0.03', '0.01', '250–450', '0/2', '—', '2x', '3x', '1.5x', '5x, 15x']
+    assert row[3:] == ['0.04–0.1', '0.005–0.03', '0.01', '250–450', '0/2', '—', '2x', '3x', '1.5x', '5x, 15x',
+                       'max 2x, RMS 3x']
     ok = _row(_table(runs[:3]), 'heavy', 'paper', '1')
-    assert ok[-4:-1] == ['ok', 'ok', 'ok'] and ok[-1] == '2x, 2.5x'      # worst seed over the oracle's
+    assert ok[-5:-2] == ['ok', 'ok', 'ok'] and ok[-2] == '2x, 2.5x' and ok[-1] == 'ok'   # worst seed over the oracle's
 
 
 def test_u_bound_uses_the_oracle_of_the_same_case_dt_and_seed():
     runs = [_run('heavy', 'oracle', 0.001, 0, 0.02, 0.002, 100.0), _run('paper', 'oracle', 0.001, 0, 0.02, 0.002, 10.0),
             _run('heavy', 'oracle', 0.002, 0, 0.02, 0.002, 10.0), _run('heavy', 'paper', 0.001, 0, 0.02, 0.002, 299.0)]
-    assert _row(_table(runs), 'heavy', 'paper', '1')[-2] == 'ok'
-    assert _row(_table(runs[1:]), 'heavy', 'paper', '1')[-2:] == ['no oracle', '—, —']
+    assert _row(_table(runs), 'heavy', 'paper', '1')[-3] == 'ok'
+    assert _row(_table(runs[1:]), 'heavy', 'paper', '1')[-3:-1] == ['no oracle', '—, —']
 
 
 def test_a_diverged_seed_misses_every_bound():
     runs = [_run('paper', 'oracle', 0.005, 0, 0.02, 0.002, 100.0),
             _run('paper', 'paper', 0.005, 0, None, None, 1e6, diverged=True)]
     row = _row(_table(runs), 'paper', 'paper', '5')
-    assert row[3] == '—' and row[7] == '1/1' and row[-4:-1] == ['miss (div)'] * 3 and row[-1] == 'div, div'
+    assert row[3] == '—' and row[7] == '1/1' and row[-5:-2] == ['miss (div)'] * 3 and row[-2] == 'div, div'
+    assert row[-1] == 'miss (div)'
+
+
+def test_issue18_cell_takes_2x_the_oracle_where_the_oracle_misses_and_checks_the_limit():
+    runs = [_run('heavy20', 'oracle', 0.01, 0, 0.08, 0.004, 100.0),
+            _run('heavy20', 'robust', 0.01, 0, 0.15, 0.009, 60.0)]
+    assert _row(_table(runs, ('robust', 'oracle')), 'heavy20', 'robust', '10')[-1] == 'ok'     # 0.15 <= 2 x 0.08
+    runs[1]['worst']['pos_err_max_settled'] = 0.2
+    assert _row(_table(runs, ('robust', 'oracle')), 'heavy20', 'robust', '10')[-1] == 'max 1.25x'
+    runs[1]['worst']['pos_err_max_settled'] = 0.04
+    runs[1]['u_limit'] = [10.0, 10, 10, 30, 50, 50]                    # saturated: u_max 60 over the largest, 50
+    assert _row(_table(runs, ('robust', 'oracle')), 'heavy20', 'robust', '10')[-1] == 'u 1.2x limit'
 
 
 def test_cross_checks_rms_ratio_and_robust_vs_paper():
@@ -78,7 +91,8 @@ def test_tiny_real_run_end_to_end(tmp_path, capsys):
     assert [(r['bench_controller'], r['dt'], r['substeps'], r['steps']) for r in doc['runs']] == \
         [('oracle', 0.002, 2, 25), ('pd', 0.002, 2, 25)]
     table = capsys.readouterr().out
-    assert _row(table, 'paper', 'pd', '2')[7:] == ['0/1', '—', 'n/a', 'n/a', 'ok', '—, —']   # 0.05 s: no settled window
+    # 0.05 s: no settled window
+    assert _row(table, 'paper', 'pd', '2')[7:] == ['0/1', '—', 'n/a', 'n/a', 'ok', '—, —', 'n/a']
     # --dt sweeps the control period and keeps the plant at <= 1 ms
     code = bench.main(['--seeds', '0', '--duration', '0.05', '--cases', 'heavy', '--controllers', 'pd',
                        '--dt', '0.005', '--json', str(out)])
