@@ -219,6 +219,8 @@ def _topic_rate_and_readers(topic: str, g: Graph) -> tuple[float, dict]:
             return f, {'plant': 1, **viz, **rec}
         if topic == topics.agent_monitor(i):
             return f / MONITOR_EVERY, rec
+        if topic == topics.agent_events(i):                       # per gains event
+            return 0.0, {}
         if topic == topics.plant_truth(i):
             watch = {'run': 1} if i == g.ids[0] else {}           # run's progress line follows agent 1's
             return f / TRUTH_EVERY, {**viz, **rec, **watch}
@@ -232,8 +234,8 @@ def _publisher(topic: str, g: Graph) -> str:
         return 'leader'
     if topic == topics.VIZ_MARKERS or any(topic == topics.viz_errors(i) for i in g.ids):
         return 'viz'
-    if topic == topics.DIAGNOSTICS or any(topic in (topics.agent_wrench(i), topics.agent_monitor(i))
-                                          for i in g.ids):
+    if topic == topics.DIAGNOSTICS or any(topic in (topics.agent_wrench(i), topics.agent_monitor(i),
+                                                    topics.agent_events(i)) for i in g.ids):
         return 'agent'
     return 'plant'
 

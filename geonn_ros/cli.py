@@ -36,9 +36,10 @@ def _add_sim(sub):
                         f'(at most {MAX_AGENTS})')
     p.add_argument('--json', action='store_true', help='print the metrics JSON object on stdout')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
-    p.add_argument('--events-from', metavar='REC.mcap', help='apply the fault events of this recording '
-                   '(/plant/events: scheduled and injected live) instead of the config\'s `faults:`, so a run '
-                   'poked while it went on is reproduced in-process (docs/DESIGN.md section 5.9)')
+    p.add_argument('--events-from', metavar='REC.mcap', help='apply the events of this recording (faults and '
+                   'disturbances on /plant/events, gains on /agent_<id>/events: scheduled and set live) instead of '
+                   'the config\'s `faults:`, so a run poked while it went on is reproduced in-process '
+                   '(docs/DESIGN.md section 5.9)')
     p.set_defaults(func=cmd_sim)
 
 
@@ -82,9 +83,15 @@ def cmd_sim(args):
     from .progress import Progress
     from .sim import simulate
     sc = scenario_from_args(args)
+    from .faults import FaultError
     faults = _events_from(args.events_from, sc) if getattr(args, 'events_from', None) else None
-    res = simulate(sc, args.controller, progress=Progress(f'sim {args.controller}', enabled=not args.quiet),
-                   faults=faults)
+    try:
+        res = simulate(sc, args.controller, progress=Progress(f'sim {args.controller}', enabled=not args.quiet),
+                       faults=faults)
+    except FaultError as exc:                             # a gains event naming a gain this controller lacks
+        where = f'--events-from {args.events_from}' if faults is not None else sc.source
+        raise UsageError(f'geonn-ros sim: error: {where}: a gains event does not fit the {args.controller} '
+                         f'controller: {exc}') from None
     summary = res.summary()
     if args.json:
         print(json.dumps(summary))
@@ -99,7 +106,7 @@ def cmd_sim(args):
 
 
 def _events_from(path: str, sc) -> list:
-    """The fault events recorded in ``path`` (``sim --events-from``); UsageError (exit 2) if the file is
+    """The events recorded in ``path`` (``sim --events-from``); UsageError (exit 2) if the file is
     unusable or names an agent the scenario does not have."""
     from .faults import FaultError, check_event
     from .recording import RecordingError, open_recording, recorded_events

@@ -34,6 +34,7 @@ from .groups import SE3
 from .groups.so3 import wire_roundtrip_pose
 from .metrics import Formation, MetricsAccumulator
 from .model import step_rkmk4
+from .retune import GainSchedule
 from .sim import Leader, make_controller, step_time
 from .topics import ERROR, OK, WARN  # noqa: F401 - ERROR re-exported for the agent node (levels: topics only)
 from .units import NS_PER_S, NS_PER_S_FLOAT
@@ -81,7 +82,7 @@ class AgentCore:
     """
 
     def __init__(self, scenario, controller: str, agent_id: int, metrics: bool = True, check_finite: bool = True,
-                 dt: float | None = None):
+                 dt: float | None = None, events=None):
         self.id = int(agent_id)
         self.check_finite = check_finite     # False: the caller's decoders checked every value already
         # dt: the controller's step (default the scenario's dt; real time: the agent's control period)
@@ -91,6 +92,20 @@ class AgentCore:
             if metrics else None
         self.steps = 0
         self.bad_input_steps = 0
+        self.last_stamp = None                # [ns] of the last step taken
+        # gains events (docs/DESIGN.md section 5.9): the scenario's `faults:` or ``events`` (a recording's),
+        # the ones of this agent; live ones come through :meth:`add_gains`; ``due``: those the last step applied
+        self.retune = GainSchedule(scenario.faults if events is None else events, [self.id])
+        if self.ctrl is not None:
+            self.retune.check([self.ctrl])
+        self.due = []
+
+    def add_gains(self, ev) -> None:
+        """A live gains event (FaultError if this controller does not take those gains; the caller
+        checked its t is not before the next step)."""
+        from .retune import check_gains
+        check_gains(self.ctrl, ev.gains)
+        self.retune.schedule.add(ev)
 
     @classmethod
     def warm_up(cls, scenario, controller: str, agent_id: int) -> None:
@@ -105,7 +120,10 @@ class AgentCore:
     def step(self, stamp: int, own: dict, lead: dict) -> AgentStep:
         """Act on one stamp's inputs (``own``: pose, twist; ``lead``: pose, twist, accel)."""
         self.steps += 1
+        self.last_stamp = stamp
         t = stamp / NS_PER_S_FLOAT
+        # from the first step with t_k >= t_e on (eq. gains-event), whatever its inputs
+        self.due = self.retune.at(t, [self.ctrl]) if self.retune and self.ctrl is not None else []
         bad = input_problem(own, lead, self.check_finite)
         if bad is None:
             g, xi = own['pose'][None], own['twist'][None]

@@ -307,18 +307,23 @@ def clock_span(rec: Recording):
     return (last[0] - first[0]) / NS_PER_S_FLOAT, (last[1] - first[1]) / NS_PER_S_FLOAT
 
 
+def event_topics(rec: Recording) -> list:
+    """The event topics the recording holds messages of: /plant/events, /agent_<id>/events."""
+    names = [topic_names.PLANT_EVENTS, *(topic_names.agent_events(i) for i in rec.agent_ids)]
+    return [t for t in names if rec.counts.get(t)]
+
+
 def recorded_events(rec: Recording) -> list:
-    """The fault events that took effect in the recorded run (/plant/events, docs/DESIGN.md section
-    5.9), as :class:`geonn_ros.faults.FaultEvent` in the order they applied; empty when there were
-    none. RecordingError names a payload that is not an event."""
+    """The events that took effect in the recorded run (/plant/events: faults and disturbances;
+    /agent_<id>/events: gains; docs/DESIGN.md section 5.9), as :class:`geonn_ros.faults.Event` in the
+    order they applied; empty when there were none. RecordingError names a payload that is not an event."""
     from .faults import FaultError, event_from_json
-    if not rec.counts.get(topic_names.PLANT_EVENTS):
-        return []
     out = []
-    for k, (_m, msg) in enumerate(decode_messages(rec, [topic_names.PLANT_EVENTS])):
-        try:
-            out.append(event_from_json(msg.data))
-        except FaultError as exc:
-            raise RecordingError(f'{rec.path}: {topic_names.PLANT_EVENTS} message #{k} is not a fault event: '
-                                 f'{one_line(str(exc))}') from None
+    for topic in event_topics(rec):
+        for k, (_m, msg) in enumerate(decode_messages(rec, [topic])):
+            try:
+                out.append(event_from_json(msg.data))
+            except FaultError as exc:
+                raise RecordingError(f'{rec.path}: {topic} message #{k} is not an event: '
+                                     f'{one_line(str(exc))}') from None
     return sorted(out, key=lambda e: e.t)

@@ -210,16 +210,21 @@ def _save(fig, out: Path, name: str, written: list) -> None:
     written.append(str(path))
 
 
+#: the line style of each kind of event (geonn_ros/faults.py)
+EVENT_LINES = {'fault': '-.', 'disturbance': '--', 'gains': '-'}
+
+
 def mark_events(ax, events, labels: bool = True) -> None:
-    """The fault events on a time plot: a vertical line at each start (the agent's colour, labelled
-    with agent, axes and efficiency), a dotted one where an event with a duration ends."""
+    """The events on a time plot: a vertical line at each start (the agent's colour; a fault dash-dot,
+    a disturbance change dashed, a gains change solid; labelled with agent and what changed, e.g.
+    ``a2 x0.2 [0, 4]``, ``a2 d x3 [0..5]``, ``a2 kp=2``), a dotted one where an event with a duration ends."""
     for e in events:
-        ax.axvline(e.t, color=color(e.agent), ls='-.', lw=1.0, alpha=0.8)
+        ax.axvline(e.t, color=color(e.agent), ls=EVENT_LINES.get(e.kind, '-.'), lw=1.0, alpha=0.8)
         if e.duration is not None:
             ax.axvline(e.t + e.duration, color=color(e.agent), ls=':', lw=1.0, alpha=0.8)
         if labels:
             live = ' (live)' if e.source == 'live' else ''
-            ax.annotate(f'a{e.agent} x{e.efficiency:g} {list(e.axes)}{live}', xy=(e.t, 1.0),
+            ax.annotate(f'{e.label()}{live}', xy=(e.t, 1.0),
                         xycoords=('data', 'axes fraction'), xytext=(2, -2), textcoords='offset points',
                         fontsize=6, color=color(e.agent), va='top', rotation=90)
 
@@ -337,7 +342,8 @@ def figures(run: RunData, out: Path, other: RunData | None = None, focus: int | 
             ax.plot(s.t, U[:, j], color=color(focus), lw=0.8)
             ax.set_ylabel(WRENCH6[j] + (' [N m]' if j < 3 else ' [N]'))
             ax.grid(alpha=0.3)
-            mark_events(ax, [e for e in run.events if e.agent == focus and j in e.axes], labels=False)
+            mark_events(ax, [e for e in run.events if e.agent == focus and (j in e.axes or e.kind == 'gains')],
+                        labels=False)
     for ax in axes[-1]:
         ax.set_xlabel('t [s]')
     fig.suptitle(f'Agent {focus}: control input u = [torque; force]{tag}')

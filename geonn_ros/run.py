@@ -763,18 +763,24 @@ def _run(scenario, common, controller, realtime, record_path, tmp, logs, timeout
             'degraded': {**degradation(plant, agents, duplicates, realtime),
                          **({'recording_lost': lost} if lost else {})},
             'missed_deadlines': sum(a.get('missed_deadlines') or 0 for a in agents) if realtime else 0,
-            'ros_domain_id': lease.domain_id, 'logs': None, **fault_events(plant)}
+            'ros_domain_id': lease.domain_id, 'logs': None, **fault_events(plant, agents)}
 
 
-def fault_events(plant: dict) -> dict:
-    """The fault events that took effect (docs/DESIGN.md section 5.9), from the plant's summary:
-    ``events`` (each with its source, step and time) and ``poked``, the number injected while the run
-    went on (``ros2 param set /plant fault``, ``geonn-ros fault``). A poked run is not degraded: its
+def fault_events(plant: dict, agents=()) -> dict:
+    """The events that took effect (docs/DESIGN.md section 5.9), from the plant's summary (faults,
+    disturbances) and the agents' (gains; taken out of their entries): ``events`` (each with its kind,
+    source, step and time, by time) and ``poked``, the number set while the run went on (``ros2 param
+    set /plant fault``, ``geonn-ros fault``, an agent's ``gains``). A poked run is not degraded: its
     metrics are those of ``geonn-ros sim --events-from`` its recording, not of its scenario alone."""
-    events = plant.get('events') or []
+    events = list(plant.get('events') or [])
+    live = int(plant.get('live_events') or 0)
+    for a in agents:
+        events += a.pop('events', None) or []
+        live += int(a.pop('live_events', None) or 0)
     if not events:
         return {}
-    return {'events': events, **({'poked': int(plant.get('live_events') or 0)} if plant.get('live_events') else {})}
+    events.sort(key=lambda e: e.get('t', 0.0))
+    return {'events': events, **({'poked': live} if live else {})}
 
 
 def check_budget(scenario, controller: str, record: bool, viz: bool, rt_priority: bool = False):
@@ -1059,7 +1065,7 @@ def cmd_run(args):
         out['degraded'] = summary['degraded']
     out.update({k: summary[k] for k in ('events', 'poked') if k in summary})     # fault events (section 5.9)
     if summary.get('poked'):
-        print(f"geonn-ros run: note: {summary['poked']} fault event(s) injected while the run went on, not in the "
+        print(f"geonn-ros run: note: {summary['poked']} event(s) set while the run went on, not in the "
               "scenario: its metrics are those of `geonn-ros sim --events-from` the recording", file=sys.stderr)
     if args.json:
         print(json.dumps(out))

@@ -40,7 +40,7 @@ from .backend import compiled
 from .controller import UPDATE_ORDERS, VARIANTS, AdaptiveParams, NNParams, NominalGains, RobustParams, nn_input_size
 from .error_functions import SE3ErrorFunction
 from .errors import plain, shown
-from .faults import FIELDS as FAULT_FIELDS
+from .faults import ALL_FIELDS as FAULT_FIELDS
 from .faults import FaultError, check_event
 from .groups import SE3
 from .groups.se3 import exp_se3, exp_se3_into, inv_se3, make_pose

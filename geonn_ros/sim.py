@@ -27,6 +27,7 @@ from .groups.so3 import wire_roundtrip_pose
 from .metrics import Formation, MetricsAccumulator
 from .model import step_rkmk4
 from .realism import PlantRealism
+from .retune import GainSchedule
 from .robust import RobustNNController
 from .scenario import Scenario
 from .summary import METRIC_KEYS
@@ -94,8 +95,19 @@ class Plant:
         self.xi = np.stack([scenario.agent(i).xi0 for i in self.ids])
         self.realism = PlantRealism(scenario.realism, scenario.seed, self.ids)
         self.u_applied = None                       # the wrenches of the last advance
-        # fault events (docs/DESIGN.md section 5.9): the scenario's `faults:`, or ``faults`` (a replay)
+        # fault and disturbance events (docs/DESIGN.md section 5.9): the scenario's `faults:`, or ``faults``
+        # (a replay); gains events are the controllers' (GainSchedule)
         self.faults = FaultSchedule(scenario.faults if faults is None else faults, self.ids)
+        self._dist_base = self.model.dist_amp.copy()  # the scenario's disturbance amplitudes (eq. dist-scale)
+
+    def boundary(self, t):
+        """At the step boundary t: the events that take effect now (each once), and the disturbance
+        amplitude s(t) * d_amp held over the step (eq. dist-scale; the scenario's own without an event)."""
+        due = self.faults.due(t)
+        if self.faults.has('disturbance'):
+            s = self.faults.multiplier(t, 'disturbance')
+            self.model.dist_amp = self._dist_base if s is None else self._dist_base * s
+        return due
 
     def efficiency(self, t):
         """diag E(t) M(t), (B, 6): the model's efficiency times the fault events' multiplier (eq. fault-mult)."""
@@ -120,6 +132,27 @@ class Plant:
         return u if m is None else u * m
 
 
+class PerAgent:
+    """One controller object per agent behind the batched interface (``step`` on the team's arrays):
+    what a gains event needs, as the agent nodes run (a gain of one agent changes, not the team's)."""
+
+    def __init__(self, ctrls):
+        self.ctrls = ctrls
+        self.name = ctrls[0].name
+
+    def step(self, t, g, xi, g_d, xi_d, dxi_d):
+        return np.concatenate([c.step(t, g[j:j + 1], xi[j:j + 1], g_d[j:j + 1], xi_d[j:j + 1], dxi_d[j:j + 1])
+                               for j, c in enumerate(self.ctrls)])
+
+    @property
+    def xi_star(self):
+        return np.concatenate([c.xi_star for c in self.ctrls])
+
+    def monitor(self):
+        mons = [c.monitor() or {} for c in self.ctrls]
+        return {k: np.concatenate([np.atleast_1d(m[k]) for m in mons]) for k in mons[0]} if mons[0] else {}
+
+
 @dataclass
 class SimResult:
     controller: str
@@ -130,7 +163,7 @@ class SimResult:
     steps: int
     agents: list
     history: dict = field(default_factory=dict)
-    events: list = field(default_factory=list)      # fault events that took effect (FaultEvent.to_dict)
+    events: list = field(default_factory=list)      # events that took effect (faults.Event.to_dict)
 
     def summary(self) -> dict:
         """The `--json` object (docs/DESIGN.md section 8); ``events`` only when a fault event took effect."""
@@ -164,7 +197,14 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
     """
     ids = scenario.agent_ids
     leader, plant = Leader(scenario), Plant(scenario, ids, faults)
-    ctrl = make_controller(controller, scenario, ids)
+    retune = GainSchedule(scenario.faults if faults is None else faults, ids)   # gains events (section 5.9)
+    if retune:                                        # one controller per agent, as the agent nodes
+        ctrl = PerAgent([make_controller(controller, scenario, [i]) for i in ids])
+        retune.check(ctrl.ctrls)                      # FaultError: a gain this controller does not have
+        law = type(ctrl.ctrls[0])
+    else:
+        ctrl = make_controller(controller, scenario, ids)
+        law = type(ctrl)
     formation = Formation(np.stack([scenario.agent(i).offset for i in ids]))
     metrics = MetricsAccumulator(ids, scenario.settle_time, scenario.diverge_pos_err)
     real = plant.realism.active
@@ -183,6 +223,8 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
         g_meas, xi_meas = plant.measure(k)
         g_seen = wire_roundtrip_pose(g_meas)
         g_d, xi_d, dxi_d = formation.desired(g0_seen, leader.xi, dxi0)
+        if retune:
+            retune.at(t, ctrl.ctrls)                # from the first step with t_k >= t_e (eq. gains-event)
         u = ctrl.step(t, g_seen, xi_meas, g_d, xi_d, dxi_d)
         # the metrics on the true state through the same wire (ideal plant: the state the controller saw)
         g_true = wire_roundtrip_pose(plant.g) if real else g_seen
@@ -196,7 +238,7 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
             hist['g0'].append(g0_seen[0].copy())
             hist['xi_tilde'].append(tracking_errors(SE3, g_true, plant.xi, g_d, xi_d)[1])
             hist['u'].append(u.copy())
-            if isinstance(ctrl, (NNController, RobustNNController, AdaptiveNNController)):
+            if issubclass(law, (NNController, RobustNNController, AdaptiveNNController)):
                 hist['xi_star'].append(ctrl.xi_star.copy())
             if real:
                 hist['g_meas'].append(g_seen.copy())
@@ -204,7 +246,7 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
         if not ok:
             break
         if plant.faults:
-            plant.faults.due(t)                     # the events that take effect at this step (as the plant node)
+            plant.boundary(t)                       # the events that take effect at this step (as the plant node)
         leader.advance(t, dt)
         plant.advance(t, dt, u)
         if history_every and real and k % history_every == 0:
@@ -218,11 +260,12 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
     agents = metrics.agents()
     if real:
         with_measured(agents, measured.agents())
-    if isinstance(ctrl, AdaptiveNNController):       # the guard's firings (eq. r2-g), as in the agent's summary
+    if issubclass(law, AdaptiveNNController):        # the guard's firings (eq. r2-g), as in the agent's summary
         fires = (ctrl.monitor() or {}).get('guard_fires')
         for i, a in enumerate(agents):
             a['guard_fires'] = None if fires is None else int(fires[i])
-    events = [e.to_dict() for e in plant.faults.applied()]
+    applied = plant.faults.applied() + (retune.schedule.applied() if retune else [])
+    events = [e.to_dict() for e in sorted(applied, key=lambda e: e.t)]
     return SimResult(controller, scenario.duration, dt, scenario.seed, wall, k + 1, agents, history, events)
 
 

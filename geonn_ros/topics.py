@@ -27,8 +27,12 @@ PLANT_EPOCH = '/plant/epoch'
 #: step boundary (geonn_ros/faults.py: the event's fields, its ``source`` and the ``step``/``applied_t``)
 PLANT_EVENTS = '/plant/events'
 PLANT_EVENTS_TYPE = 'std_msgs/msg/String'
-#: the plant's one writable parameter (rcl_interfaces SetParameters, ``ros2 param set /plant fault ...``)
+#: the plant's writable parameters (rcl_interfaces SetParameters, ``ros2 param set /plant fault ...``):
+#: an actuator fault, a disturbance change (geonn_ros/faults.py)
 PLANT_FAULT_PARAM = 'fault'
+PLANT_DISTURBANCE_PARAM = 'disturbance'
+#: an agent's writable parameter: a change of its controller's gains (``ros2 param set /agent_2 gains ...``)
+AGENT_GAINS_PARAM = 'gains'
 #: lifecycle_msgs/TransitionEvent: every managed node publishes ``/<node>/transition_event``
 TRANSITION_EVENT_SUFFIX = '/transition_event'
 
@@ -43,7 +47,7 @@ def get_state_service(node: str) -> str:
     return f'/{node.lstrip("/")}/get_state'
 
 #: the fields of an agent's own topics, as `agent(i, kind)` names them
-AGENT_KINDS = ('pose', 'twist', 'wrench', 'monitor')
+AGENT_KINDS = ('pose', 'twist', 'wrench', 'monitor', 'events')
 
 
 def agent_node(i: int) -> str:
@@ -78,14 +82,20 @@ def agent_monitor(i: int) -> str:
     return agent(i, 'monitor')
 
 
+def agent_events(i: int) -> str:
+    """std_msgs/String, reliable, transient local (as /plant/events): one JSON object per gains event of
+    agent ``i`` as it takes effect at a control step (published by the agent)."""
+    return agent(i, 'events')
+
+
 def plant_truth(i: int) -> str:
     """std_msgs/Float64MultiArray in :data:`TRUTH_LAYOUT` (ground truth, published by the plant)."""
     return f'/plant/agent_{int(i)}/truth'
 
 
 def agent_topics(i: int) -> tuple:
-    """Every topic of agent ``i``: pose, twist, wrench, monitor, truth."""
-    return agent_pose(i), agent_twist(i), agent_wrench(i), agent_monitor(i), plant_truth(i)
+    """Every topic of agent ``i``: pose, twist, wrench, monitor, events, truth."""
+    return agent_pose(i), agent_twist(i), agent_wrench(i), agent_monitor(i), agent_events(i), plant_truth(i)
 
 
 # --- Float64MultiArray rows: field names in order, ``name[n]`` for an n-vector --------------------

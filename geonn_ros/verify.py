@@ -35,13 +35,16 @@ import numpy as np
 
 from . import topics as topic_names
 from .errors import EXIT_BAD_INPUT, EXIT_FAILURE, EXIT_OK, one_line, plain
+from .faults import FaultError
 from .recording import (  # noqa: F401 - iter_steps, open_recording, Step: re-exported
     Recording,
     RecordingError,
     Step,
     complete_inputs,
+    event_topics,
     iter_steps,
     open_recording,
+    recorded_events,
 )
 from .units import NS_PER_S_FLOAT
 
@@ -169,8 +172,14 @@ def verify_recording(rec: Recording, controller: str | None = None, tolerance: f
     rec.need(topic_names.LEADER_TOPICS, 'verify')
     rec.need([topic_names.agent(i, k) for i in ids for k in ('pose', 'twist', 'wrench')], 'verify')
     sc = rec.scenario
-    # the agent node's step (no metrics); check_finite=False as there: msg_adapters decoded every value
-    core = {i: AgentCore(sc, name, i, metrics=False, check_finite=False) for i in ids}
+    # the agent node's step (no metrics); check_finite=False as there: msg_adapters decoded every value.
+    # The gains events the agents published (docs/DESIGN.md section 5.9: scheduled and set live) apply
+    # at the step they did; a recording without event topics: the scenario's own
+    events = recorded_events(rec) if event_topics(rec) else None
+    try:
+        core = {i: AgentCore(sc, name, i, metrics=False, check_finite=False, events=events) for i in ids}
+    except FaultError as exc:
+        raise RecordingError(f'{rec.path}: a recorded gains event does not fit the controller: {exc}') from None
     compared = {i: 0 for i in ids}
     missing = {i: [] for i in ids}                 # inputs without a wrench, not yet followed by one
     max_diff = 0.0

@@ -94,7 +94,7 @@ def test_a_fault_injected_live_is_applied_recorded_and_replayed_by_sim(tmp_path)
             run.kill()
             run.wait()
     assert run.returncode == 0, err
-    assert '1 fault event(s) injected while the run went on' in err
+    assert '1 event(s) set while the run went on' in err
     got = json.loads(out)
     assert got['poked'] == 1 and len(got['events']) == 1
     live = got['events'][0]

@@ -26,7 +26,7 @@ LAYERS = (
     ('math', ('geonn_ros.fast', 'geonn_ros.error_functions', 'geonn_ros.model', 'geonn_ros.controller',
               'geonn_ros.robust', 'geonn_ros.adaptive', 'geonn_ros.metrics', 'geonn_ros.realism',
               'geonn_ros.faults')),
-    ('scenario', ('geonn_ros.scenario', 'geonn_ros.sim')),
+    ('scenario', ('geonn_ros.scenario', 'geonn_ros.sim', 'geonn_ros.retune')),
     # what the nodes and run decide, without ROS: lockstep, real time, bring-up; the kernel cache
     ('decisions', ('geonn_ros.lockstep', 'geonn_ros.realtime', 'geonn_ros.bringup', 'geonn_ros.kernels',
                    'geonn_ros.viz',     # viz: what the viz node draws and the recorder's /tf holds

@@ -30,7 +30,7 @@ def test_topic_names():
     assert topics.plant_truth(12) == '/plant/agent_12/truth'
     assert topics.LEADER_TOPICS == ('/leader/pose', '/leader/twist', '/leader/accel')
     assert (topics.CLOCK, topics.DIAGNOSTICS) == ('/clock', '/diagnostics')
-    assert len(set(topics.agent_topics(1)) | set(topics.agent_topics(2))) == 10
+    assert len(set(topics.agent_topics(1)) | set(topics.agent_topics(2))) == 12
     with pytest.raises(ValueError):
         topics.agent(1, 'truth')
 

@@ -17,6 +17,11 @@ an ERROR on /diagnostics, no learning step; it recovers with the next good sampl
 input too: one too far ahead (of the newest stamp of its input streams in lockstep, of the
 system clock in real time), stale, far behind or duplicated is rejected, counted
 and logged (throttled), and a stream that went back is resynchronised (``stamp_tolerance``).
+Gains events (docs/DESIGN.md section 5.9): the scenario's ``faults:`` entries of kind ``gains`` for
+this agent and the ones set live through its one writable parameter ``gains`` (``ros2 param set
+/agent_2 gains '{kp: 2.0, at: 1.5}'``; a gain its controller does not have, NaN or out of range is
+refused with the reason) take effect at the first control step with t_k >= t and are published
+then on /agent_<id>/events (std_msgs/String JSON, transient local).
 What it decides lives in :mod:`geonn_ros.lockstep` (``AgentCore``, ``AgentSync``); this node
 wires topics, parameters and timers to it.
 """
@@ -25,20 +30,25 @@ from __future__ import annotations
 import json
 import sys
 import time
+from dataclasses import replace
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped, WrenchStamped
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 
 import msg_adapters as ma
 from msg_adapters import cdr
 
 from .. import topics
+from ..errors import one_line
+from ..faults import FaultError, check_event, event_json, parse_request
 from ..lockstep import ERROR, STREAMS, AgentCore, AgentSync
 from ..realtime import ControlTiming, CpuWait
 from ..units import NS_PER_S, NS_PER_S_FLOAT
 from .common import (
+    EVENTS_QOS,
     LOCKSTEP_QOS,
     ManagedNode,
     NodeConfigError,
@@ -79,6 +89,12 @@ class AgentNode(ManagedNode):
                                        'their stream [s] (>= (lead_steps + 1) dt)',
                                        1e-6, 3600.0, read_only=True)
         self.metrics_out = declare(self, 'metrics_out', '', 'write this agent\'s metrics JSON here on exit')
+        # the one writable parameter (docs/DESIGN.md section 5.9): each value set is a gains event
+        gains = declare(self, topics.AGENT_GAINS_PARAM, '', 'change this agent\'s controller gains while the run '
+                        'goes on: a YAML/JSON mapping {kp: 2.0, A_diag: [...], k_d: K, k_w: K, lam: L, at: T} '
+                        '(k_d, k_w, lam: nn.variant robust and adaptive; at: default the next control step); '
+                        'applied at a control step, published on /agent_<id>/events; a bad value is refused '
+                        'with the reason', read_only=False)
         if self.controller_name not in ('nn', 'pd'):
             raise NodeConfigError(f'agent: parameter `controller` must be nn or pd, got {self.controller_name!r}')
         self.scenario = sc = declare_scenario(self, config)
@@ -87,8 +103,12 @@ class AgentNode(ManagedNode):
                                   f'(agent_ids: {sc.agent_ids})')
         # check_finite=False: every value comes through the msg_adapters.cdr decoders, which reject
         # non-finite numbers and non-unit quaternions (as an error string: a bad-input step)
-        self.core = AgentCore(sc, self.controller_name, self.id, check_finite=False,
-                              dt=self.control_period if self.realtime else None)
+        try:
+            self.core = AgentCore(sc, self.controller_name, self.id, check_finite=False,
+                                  dt=self.control_period if self.realtime else None)
+        except FaultError as exc:                         # a scheduled gains event this controller does not take
+            raise NodeConfigError(f'agent: {config}: a gains event does not fit the {self.controller_name} '
+                                  f'controller: {exc}') from None
         self.starting('loading kernels')
         self._warm_up(sc)                                 # before the graph sees us (the plant waits for it)
         # lockstep: no /clock (a delivery per step saved); the input streams bound each other
@@ -107,11 +127,20 @@ class AgentNode(ManagedNode):
             self.epoch = None
             self._latest = None                           # (stamp, own, lead, received [steady ns])
             self._rt_timing = {}
+        self.pub_events = None
+        self._announced = []                              # (event, step, t) as published on /agent_<id>/events
+        self.published[topics.agent_events(self.id)] = 0
+        if gains:                                         # `-p gains:=...` at start: a request before step 0
+            answer = self._request_gains(gains)
+            if not answer.successful:
+                raise NodeConfigError(f'{name}: parameter `{topics.AGENT_GAINS_PARAM}` rejected: {answer.reason}')
+        self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def configure(self):
         self.pub_wrench = self.create_publisher(WrenchStamped, topics.agent_wrench(self.id), LOCKSTEP_QOS)
         self.pub_monitor = self.create_publisher(Float64MultiArray, topics.agent_monitor(self.id), LOCKSTEP_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, LOCKSTEP_QOS)
+        self.pub_events = self.create_publisher(String, topics.agent_events(self.id), EVENTS_QOS)
         # raw=True: the inputs are decoded straight from CDR (msg_adapters.cdr: same numbers and
         # checks as the message-object path, without building rclpy message objects each step)
         for from_leader, topic, kind, typ, conv in (
@@ -207,8 +236,61 @@ class AgentNode(ManagedNode):
         self._act(stamp - self.epoch, own, lead, wrench_stamp=now)
         timing.acted_on(received, time.monotonic_ns(), age)
 
+    # --- gains events (docs/DESIGN.md section 5.9) --------------------------------------
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        """``ros2 param set /agent_2 gains '{kp: 2.0}'``: a gains event, accepted (applied at a control
+        step) or refused with the reason. Every other parameter is read-only or checked by ROS."""
+        for p in params:
+            if p.name == topics.AGENT_GAINS_PARAM:
+                return self._request_gains(p.value)
+        return SetParametersResult(successful=True)
+
+    def _next_step(self) -> float:
+        """[s] the time of the next control step this agent has not taken (real time: after the last one)."""
+        last = self.core.last_stamp
+        if last is None:
+            return 0.0
+        return (last + (1 if self.realtime else self.scenario.dt_ns)) / NS_PER_S_FLOAT
+
+    def _request_gains(self, text) -> SetParametersResult:
+        try:
+            raw = parse_request(text, 'gains')
+            raw.setdefault('agent', self.id)
+            ev = check_event(raw, [self.id], source='live', need_t=False)
+        except FaultError as exc:
+            return SetParametersResult(successful=False, reason=one_line(f'refused: {exc}'))
+        now = self._next_step()
+        if raw.get('t') is None:
+            ev = replace(ev, t=now)
+        elif ev.t < now:
+            return SetParametersResult(successful=False, reason=f'refused: t = {ev.t:g} s is past: the next control '
+                                       f'step is t = {now:g} s')
+        if ev.t > self.scenario.duration:
+            return SetParametersResult(successful=False, reason=f'refused: t = {ev.t:g} s is after the end of the '
+                                       f'run ({self.scenario.duration:g} s)')
+        try:
+            self.core.add_gains(ev)
+        except FaultError as exc:
+            return SetParametersResult(successful=False, reason=one_line(f'refused: {exc}'))
+        self.get_logger().info(f'gains event accepted: {ev.describe()}')
+        return SetParametersResult(successful=True, reason=f'accepted: {ev.describe()}; applied at the first control '
+                                   f'step at or after it, published on {topics.agent_events(self.id)}')
+
+    def _announce_gains(self, stamp) -> None:
+        """Publish the gains events the step of ``stamp`` [ns, scenario time] applied."""
+        t = stamp / NS_PER_S_FLOAT
+        k = None if self.realtime else stamp // self.scenario.dt_ns
+        for ev in self.core.due:
+            self._announced.append((ev, k, t))
+            self.get_logger().info(f't={t:.6f} s: gains event applied: {ev.describe()}')
+            if self.pub_events is not None:
+                self.pub_events.publish(String(data=event_json(ev, step=k, applied_t=t)))
+                self.published[topics.agent_events(self.id)] += 1
+
     def _act(self, stamp, own, lead, wrench_stamp=None):
         step = self.core.step(stamp, own, lead)
+        if self.core.due:
+            self._announce_gains(stamp)
         header = stamp if wrench_stamp is None else wrench_stamp      # real time: the node's clock
         self.pub_wrench.publish(cdr.wrench_stamped_to_cdr(step.u, header, self.frame))   # serialized here
         self.published[self.pub_wrench.topic_name] += 1
@@ -267,6 +349,9 @@ class AgentNode(ManagedNode):
         out['degraded'] = {'bad_input_steps': self.core.bad_input_steps, **self.sync.counts(),
                            'duplicate_publishers': list(self.duplicate_publishers)}
         out['published'] = dict(self.published)
+        if self._announced:                               # gains events that took effect (section 5.9)
+            out['events'] = [{**ev.to_dict(), 'step': k, 'applied_t': t} for ev, k, t in self._announced]
+            out['live_events'] = sum(1 for ev, _, _ in self._announced if ev.source == 'live')
         if self.realtime:
             out.update(self.timing.summary())
             out['control_period_ms'] = self.control_period * 1e3

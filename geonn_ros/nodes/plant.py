@@ -21,10 +21,12 @@ docs/DESIGN.md section 5.8): /agent_<id>/pose|twist carry the *measured* state
 headline metrics, :class:`geonn_ros.lockstep.GroundTruth`, in the summary's ``truth_metrics``).
 Real time: delays count publish periods (output: published samples; input: ``d * publish_period``
 of wall time).
-Fault events (docs/DESIGN.md section 5.9): the scenario's ``faults:`` and the ones set live through
-the one writable parameter ``fault`` (``ros2 param set /plant fault '{agent: 2, axes: [0, 4],
-efficiency: 0.2}'``; a bad value is refused with the reason) take effect at a step boundary
-(:meth:`geonn_ros.sim.Plant.delivered`) and are published then on /plant/events.
+Fault and disturbance events (docs/DESIGN.md section 5.9): the scenario's ``faults:`` and the ones
+set live through the two writable parameters ``fault`` (``ros2 param set /plant fault '{agent: 2,
+axes: [0, 4], efficiency: 0.2}'``) and ``disturbance`` (``ros2 param set /plant disturbance
+'{agent: 2, scale: 3}'``; a bad value is refused with the reason) take effect at a step boundary
+(:meth:`geonn_ros.sim.Plant.boundary`, :meth:`~geonn_ros.sim.Plant.delivered`) and are published
+then on /plant/events.
 The barrier, the timeouts and the lost-agent logic are :class:`geonn_ros.lockstep.WrenchBarrier`
 (real time: :class:`~geonn_ros.realtime.WrenchHold`); this node wires topics and timers to them.
 The summary's ``degraded`` section counts what makes a run not a clean lockstep run.
@@ -50,7 +52,7 @@ from msg_adapters import cdr
 
 from .. import topics
 from ..errors import EXIT_FAILURE, one_line
-from ..faults import FaultError, check_event, event_json, parse_request
+from ..faults import MAX_SCALE, FaultError, check_event, event_json, parse_request
 from ..groups.so3 import quat_from_rot
 from ..lockstep import OK, WARN, GroundTruth, WrenchBarrier
 from ..model import step_rkmk4
@@ -80,6 +82,8 @@ from .common import (
     run_node,
 )
 
+#: the plant's writable parameters and the kind of event each takes (docs/DESIGN.md section 5.9)
+PARAM_KINDS = {topics.PLANT_FAULT_PARAM: 'fault', topics.PLANT_DISTURBANCE_PARAM: 'disturbance'}
 #: [ns] real time: the scenario's t = 0 lies this far after the plant publishes it on /plant/epoch
 #: (time for the message to reach the leader and the agents)
 EPOCH_LEAD_NS = 200_000_000
@@ -110,11 +114,16 @@ class PlantNode(ManagedNode):
         self.extra_readers = declare(self, 'extra_readers', 0, 'readers beyond the agents (a recorder) that must '
                                      'have matched each state and /clock writer before step 0', 0, 100)
         self.truth_every = declare(self, 'truth_every', 10, 'publish ground truth every n steps', 1, 100000)
-        # the one writable parameter (docs/DESIGN.md section 5.9): each value set is a fault event
+        # the writable parameters (docs/DESIGN.md section 5.9): each value set is a fault / disturbance event
         fault = declare(self, topics.PLANT_FAULT_PARAM, '', 'inject an actuator fault while the run goes on: a '
                         'YAML/JSON mapping {agent: 2, axes: [0, 4], efficiency: 0.2, at: T, ramp: R, duration: D} '
                         '(at: default the next step boundary); applied at a step boundary, published on '
                         f'{topics.PLANT_EVENTS}; a bad value is refused with the reason', read_only=False)
+        disturbance = declare(self, topics.PLANT_DISTURBANCE_PARAM, '', 'scale an agent\'s disturbance while the '
+                              'run goes on: a YAML/JSON mapping {agent: 2, scale: 3, axes: [3, 4, 5], at: T, ramp: '
+                              'R, duration: D} ' f'(scale in [0, {MAX_SCALE:g}]; axes: default all six; at: default '
+                              'the next step boundary); applied at a step boundary, published on '
+                              f'{topics.PLANT_EVENTS}; a bad value is refused with the reason', read_only=False)
         self.sched_priority = declare_sched_priority(self, self.realtime)
         self.scenario = sc = declare_scenario(self, config)
         self.ids = sc.agent_ids
@@ -150,10 +159,11 @@ class PlantNode(ManagedNode):
         self._wait_timer = self._timeout_timer = self._rt_timer = None
         self.pub_events = None
         self._announced = []                              # (event, step, t) as published on /plant/events
-        if fault:                                         # `-p fault:=...` at start: a request before step 0
-            answer = self._request_fault(fault)
-            if not answer.successful:
-                raise NodeConfigError(f'plant: parameter `{topics.PLANT_FAULT_PARAM}` rejected: {answer.reason}')
+        for name, value in ((topics.PLANT_FAULT_PARAM, fault), (topics.PLANT_DISTURBANCE_PARAM, disturbance)):
+            if value:                                     # `-p fault:=...` at start: a request before step 0
+                answer = self._request_event(value, PARAM_KINDS[name])
+                if not answer.successful:
+                    raise NodeConfigError(f'plant: parameter `{name}` rejected: {answer.reason}')
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def _warm_up(self, sc):
@@ -262,14 +272,14 @@ class PlantNode(ManagedNode):
                 self._finish_run()
 
     # --- stepping -----------------------------------------------------------------------
-    # --- fault events (docs/DESIGN.md section 5.9) --------------------------------------
+    # --- fault and disturbance events (docs/DESIGN.md section 5.9) ---------------------
     def _on_set_parameters(self, params) -> SetParametersResult:
-        """``ros2 param set /plant fault '{agent: 2, axes: [0, 4], efficiency: 0.2}'``: a fault event,
-        accepted (applied at a step boundary) or refused with the reason. Every other parameter is
-        read-only (ROS refuses it before this callback)."""
+        """``ros2 param set /plant fault '{agent: 2, axes: [0, 4], efficiency: 0.2}'`` (or ``disturbance
+        '{agent: 2, scale: 3}'``): an event, accepted (applied at a step boundary) or refused with the
+        reason. Every other parameter is read-only (ROS refuses it before this callback)."""
         for p in params:
-            if p.name == topics.PLANT_FAULT_PARAM:
-                return self._request_fault(p.value)
+            if p.name in PARAM_KINDS:
+                return self._request_event(p.value, PARAM_KINDS[p.name])
         return SetParametersResult(successful=True)
 
     def _next_boundary(self) -> float:
@@ -278,9 +288,9 @@ class PlantNode(ManagedNode):
             return self.t_ns / NS_PER_S
         return step_time(self.k + 1, self.dt_ns) if self.started is not None else 0.0
 
-    def _request_fault(self, text) -> SetParametersResult:
+    def _request_event(self, text, kind: str) -> SetParametersResult:
         try:
-            raw = parse_request(text)
+            raw = parse_request(text, kind)
             ev = check_event(raw, self.ids, source='live', need_t=False)
         except FaultError as exc:
             return SetParametersResult(successful=False, reason=one_line(f'refused: {exc}'))
@@ -296,15 +306,15 @@ class PlantNode(ManagedNode):
             return SetParametersResult(successful=False, reason=f'refused: t = {ev.t:g} s is after the end of the '
                                        f'run ({self.scenario.duration:g} s)')
         self.plant.faults.add(ev)
-        self.get_logger().info(f'fault event accepted: {ev.describe()}')
+        self.get_logger().info(f'{kind} event accepted: {ev.describe()}')
         return SetParametersResult(successful=True, reason=f'accepted: {ev.describe()}; applied at the first step '
                                    f'boundary at or after it, published on {topics.PLANT_EVENTS}')
 
     def _announce_faults(self, t: float, step) -> None:
         """Publish the events that take effect at this step boundary (t [s]; step: lockstep k, else None)."""
-        for ev in self.plant.faults.due(t):
+        for ev in self.plant.boundary(t):
             self._announced.append((ev, step, t))
-            self.get_logger().info(f't={t:.6f} s: fault event applied: {ev.describe()}')
+            self.get_logger().info(f't={t:.6f} s: {ev.kind} event applied: {ev.describe()}')
             if self.pub_events is not None:
                 self.pub_events.publish(String(data=event_json(ev, step=step, applied_t=t)))
 
@@ -432,7 +442,7 @@ class PlantNode(ManagedNode):
             self._u_held = u.copy() if self.truth is not None else u
             u = p.realism.apply_at(target, u, self._input_delay_ns)   # delayed, saturated (realism)
             t = self.t_ns / NS_PER_S
-            if p.faults:                                  # fault events: M(t) held over the tick (section 5.9)
+            if p.faults:                                  # events: M(t), s(t) held over the tick (section 5.9)
                 self._announce_faults(t, None)
                 u = p.delivered(t, u)
             p.g, p.xi = step_rkmk4(p.model, t, elapsed / NS_PER_S, p.g, p.xi, u, n)

@@ -81,6 +81,7 @@ def known_topics(agent_ids, viz: bool = True) -> dict[str, str]:
                        topic_names.agent_twist(i): 'geometry_msgs/msg/TwistStamped',
                        topic_names.agent_wrench(i): 'geometry_msgs/msg/WrenchStamped',
                        topic_names.agent_monitor(i): 'std_msgs/msg/Float64MultiArray',
+                       topic_names.agent_events(i): topic_names.PLANT_EVENTS_TYPE,     # gains events (5.9)
                        topic_names.plant_truth(i): 'std_msgs/msg/Float64MultiArray'})
         if viz:
             topics[topic_names.viz_errors(i)] = 'std_msgs/msg/Float64MultiArray'
