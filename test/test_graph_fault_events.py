@@ -156,3 +156,69 @@ def test_the_plant_refuses_bad_requests_with_the_reason(tmp_path):
         ok = _cli('fault', '--domain', domain, '--agent', 1, '--axes', 3, '--efficiency', 0.5, '--at', 10, timeout=60)
         assert ok.returncode == 0 and 'accepted: agent 1 axes [3] efficiency x0.5 from t = 10 s' in ok.stdout, \
             ok.stdout + ok.stderr
+
+
+def test_a_disturbance_and_a_gain_set_live_through_set_parameters_are_applied_recorded_and_replayed(tmp_path):
+    """Lockstep, 2.5 s: the plant's `disturbance` and agent 2's `gains` set over their SetParameters
+    services while the graph runs (bad requests refused with the reason, here and by `geonn-ros
+    disturb` / `gains`); each applies at a step boundary, is on its event topic in the recording,
+    in `run --json` (poked 2), verify recomputes every wrench with the gain change at its step, and
+    `sim --events-from` the recording reproduces the run's metrics exactly."""
+    from geonn_ros.inject import set_fault
+    config = _config(tmp_path, duration=2.5)
+    bag, logs = tmp_path / 'poked.mcap', tmp_path / 'logs'
+    domain = int(os.environ['ROS_DOMAIN_ID'])
+    run = subprocess.Popen([*CLI, 'run', '--config', str(config), '--json', '--quiet', '--record', str(bag),
+                            '--log-dir', str(logs)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           cwd=ROOT, env=dict(os.environ))
+    try:
+        deadline = time.monotonic() + 120.0
+        while not (logs.is_dir() and _plant_stepping(logs)):
+            assert run.poll() is None, run.communicate()[1]
+            assert time.monotonic() < deadline, 'the plant did not start stepping'
+            time.sleep(0.1)
+        for node, param, value, words in (
+                ('plant', 'disturbance', '{agent: 7, scale: 2}', 'agent: 7 is not an agent of this run'),
+                ('plant', 'disturbance', '{agent: 2, scale: .nan}', 'scale: must be a number, got NaN'),
+                ('plant', 'disturbance', '{agent: 2, scale: 1000}', 'scale: = 1000 is outside [0, 100]'),
+                ('agent_2', 'gains', '{kp: -1}', 'kp: = -1 is outside'),
+                ('agent_2', 'gains', '{k_d: 300}', 'k_d: is not a gain of nn.variant paper'),
+                ('agent_2', 'gains', '{kp: 2, agent: 3}', "3 is not this node's agent (2)")):
+            ok, reason = set_fault(domain, node, value, 30.0, param)
+            assert not ok and words in reason, (value, reason)
+        bad = _cli('gains', '--agent', 2, '--kp', 1e7, timeout=60)
+        assert bad.returncode == 2 and bad.stderr.count('\n') == 1 and 'outside [1e-06, 1e+06]' in bad.stderr, \
+            bad.stderr
+        assert set_fault(domain, 'plant', '{agent: 2, scale: 4, ramp: 0.2}', 30.0, 'disturbance') == (True, '')
+        assert set_fault(domain, 'agent_2', '{kp: 2.0, A_diag: 6.0}', 30.0, 'gains') == (True, '')
+        out, err = run.communicate(timeout=300)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    assert run.returncode == 0, err
+    assert '2 event(s) set while the run went on' in err
+    got = json.loads(out)
+    assert got['poked'] == 2 and 'degraded' not in got and [e['kind'] for e in got['events']] in (
+        ['disturbance', 'gains'], ['gains', 'disturbance'])
+    by = {e['kind']: e for e in got['events']}
+    for e in by.values():                                            # at a step boundary of the run
+        assert e['source'] == 'live' and 0 < e['t'] < 2.5 and e['step'] == round(e['t'] * 1000) and \
+            e['applied_t'] == e['t']
+    assert (by['disturbance']['agent'], by['disturbance']['scale']) == (2, 4.0)
+    assert (by['gains']['agent'], by['gains']['kp'], by['gains']['A_diag']) == (2, 2.0, [6.0] * 6)
+    assert all('events' not in a for a in got['agents'])
+    from geonn_ros.recording import open_recording, recorded_events
+    rec = open_recording(str(bag))
+    try:
+        events, counts = recorded_events(rec), (rec.counts.get('/plant/events'), rec.counts.get('/agent_2/events'))
+    finally:
+        rec.close()
+    assert counts == (1, 1) and sorted((e.kind, e.t) for e in events) == sorted((k, e['t']) for k, e in by.items())
+    ver = _cli('verify', bag, timeout=120)
+    assert ver.returncode == 0, ver.stdout + ver.stderr
+    replay = _cli('sim', '--config', config, '--json', '--quiet', '--events-from', bag)
+    assert replay.returncode == 0, replay.stderr
+    assert _metrics(json.loads(replay.stdout)) == _metrics(got)        # the poked run, reproduced in-process
+    plain = _cli('sim', '--config', config, '--json', '--quiet')
+    assert _metrics(json.loads(plain.stdout))[2] != _metrics(got)[2]

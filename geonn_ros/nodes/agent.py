@@ -256,6 +256,9 @@ class AgentNode(ManagedNode):
         try:
             raw = parse_request(text, 'gains')
             raw.setdefault('agent', self.id)
+            if raw['agent'] != self.id:
+                raise FaultError('agent', f'{raw["agent"]!r} is not this node\'s agent ({self.id}): set the gains '
+                                          f'of /agent_<id> on that node')
             ev = check_event(raw, [self.id], source='live', need_t=False)
         except FaultError as exc:
             return SetParametersResult(successful=False, reason=one_line(f'refused: {exc}'))
