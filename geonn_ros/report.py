@@ -218,14 +218,16 @@ def mark_events(ax, events, labels: bool = True) -> None:
     """The events on a time plot: a vertical line at each start (the agent's colour; a fault dash-dot,
     a disturbance change dashed, a gains change solid; labelled with agent and what changed, e.g.
     ``a2 x0.2 [0, 4]``, ``a2 d x3 [0..5]``, ``a2 kp=2``), a dotted one where an event with a duration ends."""
+    seen: dict = {}
     for e in events:
+        n = seen[e.t] = seen.get(e.t, -1) + 1              # events at one t: their labels side by side
         ax.axvline(e.t, color=color(e.agent), ls=EVENT_LINES.get(e.kind, '-.'), lw=1.0, alpha=0.8)
         if e.duration is not None:
             ax.axvline(e.t + e.duration, color=color(e.agent), ls=':', lw=1.0, alpha=0.8)
         if labels:
             live = ' (live)' if e.source == 'live' else ''
             ax.annotate(f'{e.label()}{live}', xy=(e.t, 1.0),
-                        xycoords=('data', 'axes fraction'), xytext=(2, -2), textcoords='offset points',
+                        xycoords=('data', 'axes fraction'), xytext=(2 + 8 * n, -2), textcoords='offset points',
                         fontsize=6, color=color(e.agent), va='top', rotation=90)
 
 

@@ -319,8 +319,8 @@ class PlantNode(ManagedNode):
                 self.pub_events.publish(String(data=event_json(ev, step=step, applied_t=t)))
 
     def _events_summary(self) -> dict:
-        """``events``: every fault event that took effect (with its step); ``live_events``: how many were
-        injected while the run went on (not in the scenario's ``faults:``)."""
+        """``events``: every fault and disturbance event that took effect (with its step); ``live_events``:
+        how many were set while the run went on (not in the scenario's ``faults:``)."""
         if not self._announced:
             return {}
         return {'events': [{**ev.to_dict(), 'step': k, 'applied_t': t} for ev, k, t in self._announced],
