@@ -175,3 +175,19 @@ def test_scenario_entries_of_every_kind(tmp_path):
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     with pytest.raises(ConfigError, match=r'`faults.d1.scale` = -2 is outside \[0, 100\]'):
         load_scenario(path)
+
+
+@pytest.mark.parametrize('args, words', [
+    (('disturb', '--agent', '2', '--scale', '500'), 'scale: = 500 is outside [0, 100]'),
+    (('disturb', '--agent', '2', '--scale', 'nan'), 'scale: must be a number, got NaN'),
+    (('gains', '--agent', '2', '--kp', 'nan'), 'kp: must be a number, got NaN'),
+    (('gains', '--agent', '2', '--A-diag', '1', '2'), 'A_diag: must be a list of 6'),
+    (('gains', '--agent', '2'), 'a gains event sets at least one of kp'),
+])
+def test_the_commands_refuse_a_bad_request_before_any_node_is_asked(args, words):
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', *args, '--domain', '0', '--timeout', '1'],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and r.stderr.count('\n') == 1 and words in r.stderr and 'Traceback' not in r.stderr, \
+        r.stderr
