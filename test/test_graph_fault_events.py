@@ -83,11 +83,12 @@ def test_a_fault_injected_live_is_applied_recorded_and_replayed_by_sim(tmp_path)
             assert run.poll() is None, run.communicate()[1]
             assert time.monotonic() < deadline, 'the plant did not start stepping'
             time.sleep(0.1)
-        bad = _cli('fault', '--agent', 2, '--axes', 0, 4, '--efficiency', 1.5, timeout=60)
-        assert bad.returncode == 2 and bad.stderr.count('\n') == 1 and 'efficiency' in bad.stderr, bad.stderr
+        # the good request first: the run is short (the bad one is refused before any node is asked)
         ok = _cli('fault', '--agent', 2, '--axes', 0, 4, '--efficiency', 0.2, timeout=60)
         assert ok.returncode == 0 and ok.stdout.startswith('plant (ROS_DOMAIN_ID=') and 'accepted: agent 2' in \
             ok.stdout and ok.stdout.count('\n') == 1, ok.stdout + ok.stderr
+        bad = _cli('fault', '--agent', 2, '--axes', 0, 4, '--efficiency', 1.5, timeout=60)
+        assert bad.returncode == 2 and bad.stderr.count('\n') == 1 and 'efficiency' in bad.stderr, bad.stderr
         out, err = run.communicate(timeout=300)
     finally:
         if run.poll() is None:
@@ -159,13 +160,16 @@ def test_the_plant_refuses_bad_requests_with_the_reason(tmp_path):
 
 
 def test_a_disturbance_and_a_gain_set_live_through_set_parameters_are_applied_recorded_and_replayed(tmp_path):
-    """Lockstep, 2.5 s: the plant's `disturbance` and agent 2's `gains` set over their SetParameters
-    services while the graph runs (bad requests refused with the reason, here and by `geonn-ros
-    disturb` / `gains`); each applies at a step boundary, is on its event topic in the recording,
-    in `run --json` (poked 2), verify recomputes every wrench with the gain change at its step, and
-    `sim --events-from` the recording reproduces the run's metrics exactly."""
-    from geonn_ros.inject import set_fault
-    config = _config(tmp_path, duration=2.5)
+    """Lockstep, 4 s: the plant's `disturbance` and agent 2's `gains` set over their SetParameters
+    services while the graph runs (bad requests refused with the reason); each applies at a step
+    boundary, is on its event topic in the recording, in `run --json` (poked 2), verify recomputes
+    every wrench with the gain change at its step, and `sim --events-from` the recording reproduces
+    the run's metrics exactly (the requests come first in one node: a short run ends quickly)."""
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    from geonn_ros.ros.graph_watch import GraphWatch
+    config = _config(tmp_path, duration=4.0)
     bag, logs = tmp_path / 'poked.mcap', tmp_path / 'logs'
     domain = int(os.environ['ROS_DOMAIN_ID'])
     run = subprocess.Popen([*CLI, 'run', '--config', str(config), '--json', '--quiet', '--record', str(bag),
@@ -177,20 +181,26 @@ def test_a_disturbance_and_a_gain_set_live_through_set_parameters_are_applied_re
             assert run.poll() is None, run.communicate()[1]
             assert time.monotonic() < deadline, 'the plant did not start stepping'
             time.sleep(0.1)
-        for node, param, value, words in (
-                ('plant', 'disturbance', '{agent: 7, scale: 2}', 'agent: 7 is not an agent of this run'),
-                ('plant', 'disturbance', '{agent: 2, scale: .nan}', 'scale: must be a number, got NaN'),
-                ('plant', 'disturbance', '{agent: 2, scale: 1000}', 'scale: = 1000 is outside [0, 100]'),
-                ('agent_2', 'gains', '{kp: -1}', 'kp: = -1 is outside'),
-                ('agent_2', 'gains', '{k_d: 300}', 'k_d: is not a gain of nn.variant paper'),
-                ('agent_2', 'gains', '{kp: 2, agent: 3}', "3 is not this node's agent (2)")):
-            ok, reason = set_fault(domain, node, value, 30.0, param)
-            assert not ok and words in reason, (value, reason)
-        bad = _cli('gains', '--agent', 2, '--kp', 1e7, timeout=60)
-        assert bad.returncode == 2 and bad.stderr.count('\n') == 1 and 'outside [1e-06, 1e+06]' in bad.stderr, \
-            bad.stderr
-        assert set_fault(domain, 'plant', '{agent: 2, scale: 4, ramp: 0.2}', 30.0, 'disturbance') == (True, '')
-        assert set_fault(domain, 'agent_2', '{kp: 2.0, A_diag: 6.0}', 30.0, 'gains') == (True, '')
+        with GraphWatch(domain) as watch:                           # one node for every call: quick
+
+            def ask(node, param, value):
+                def request():
+                    return SetParameters.Request(parameters=[Parameter(param, value=value).to_parameter_msg()])
+                got = watch._call_all(SetParameters, {node: f'/{node}/set_parameters'}, request, 30.0)[node]
+                assert not isinstance(got, str), (node, got)
+                return got.results[0].successful, got.results[0].reason
+            assert ask('plant', 'disturbance', '{agent: 2, scale: 4, ramp: 0.2}')[0]       # first: the run is short
+            assert ask('agent_2', 'gains', '{kp: 2.0, A_diag: 6.0}')[0]
+            for node, param, value, words in (
+                    ('plant', 'disturbance', '{agent: 7, scale: 2}', 'agent: 7 is not an agent of this run'),
+                    ('plant', 'disturbance', '{agent: 2, scale: .nan}', 'scale: must be a number, got NaN'),
+                    ('plant', 'disturbance', '{agent: 2, scale: 1000}', 'scale: = 1000 is outside [0, 100]'),
+                    ('agent_2', 'gains', '{kp: -1}', 'kp: = -1 is outside'),
+                    ('agent_2', 'gains', '{kp: 1.0e+7}', 'kp: = 1e+07 is outside [1e-06, 1e+06] (gains.kp)'),
+                    ('agent_2', 'gains', '{k_d: 300}', 'k_d: is not a gain of nn.variant paper'),
+                    ('agent_2', 'gains', '{kp: 2, agent: 3}', "3 is not this node's agent (2)")):
+                ok, reason = ask(node, param, value)
+                assert not ok and words in reason, (value, reason)
         out, err = run.communicate(timeout=300)
     finally:
         if run.poll() is None:
@@ -203,7 +213,7 @@ def test_a_disturbance_and_a_gain_set_live_through_set_parameters_are_applied_re
         ['disturbance', 'gains'], ['gains', 'disturbance'])
     by = {e['kind']: e for e in got['events']}
     for e in by.values():                                            # at a step boundary of the run
-        assert e['source'] == 'live' and 0 < e['t'] < 2.5 and e['step'] == round(e['t'] * 1000) and \
+        assert e['source'] == 'live' and 0 < e['t'] < 4.0 and e['step'] == round(e['t'] * 1000) and \
             e['applied_t'] == e['t']
     assert (by['disturbance']['agent'], by['disturbance']['scale']) == (2, 4.0)
     assert (by['gains']['agent'], by['gains']['kp'], by['gains']['A_diag']) == (2, 2.0, [6.0] * 6)
