@@ -79,7 +79,8 @@ TAU_FLOOR = 10.0                # guard, eq. r2-gw: the floor (the quietest wind
 
 # rows of the per-axis estimator / guard state E (B, N_EST, 6)
 (E_BHAT, E_KAPPA, E_Z, E_U, E_XI1, E_Y1, E_U1, E_U2, E_S1, E_FLIPS, E_SAT, E_ZA, E_VZ, E_VU, E_Z1,
- E_DU1, E_S2, E_PZ1, E_PU1, E_UA, E_GSUM, E_GPREV, E_GBASE, E_GN, E_GS, E_GM1, E_GM2, E_HOLD, E_RISE, E_WARM) = range(30)
+ E_DU1, E_S2, E_PZ1, E_PU1, E_UA, E_GSUM, E_GPREV, E_GBASE, E_GN, E_GS, E_GM1, E_GM2, E_HOLD, E_RISE,
+ E_WARM) = range(30)
 N_EST = 30
 # entries of the per-agent counters C (B, 3)
 C_STEPS, C_FREEZE, C_FIRES = range(3)
@@ -237,7 +238,7 @@ class AdaptiveNNController:
         se = LRV * SIGNIF ** 2 * np.where(uni, beta / np.maximum(1.0 - beta, 1e-300), beta / (2.0 - beta))  # eq. r2-sig
         sig = (absZ ** 2 >= se * E[:, E_VZ]) & (absU ** 2 >= se * E[:, E_VU])
         est = np.clip(absZ / (h * np.where(absU > 0, absU, 1.0)), B_LO, B_HI)
-        warm = E[:, E_WARM] > max(3.0 * p.tau_b / h, WARM_STEPS)      # warm-up: counted from the end of the start                                      # then b^ falls slowly
+        warm = E[:, E_WARM] > max(3.0 * p.tau_b / h, WARM_STEPS)  # counted from the end of the start
         sig_w = absZ ** 2 * SIGNIF ** 2 >= SIGNIF_WARM ** 2 * se * E[:, E_VZ]
         sig = sig | (~warm & (est < E[:, E_BHAT]) & sig_w)             # warm-up: falls need SIGNIF_WARM
         upd = keep & sig & (beta < 1.0) & (absU > 0) & (absZ > 0) & \
