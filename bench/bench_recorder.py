@@ -26,9 +26,10 @@ sys.path.insert(0, str(ROOT))
 
 from geonn_ros import topics  # noqa: E402
 from geonn_ros.bag import BagReader  # noqa: E402
+from geonn_ros.graph_spec import node_argv  # noqa: E402
 from geonn_ros.nodes.common import LOCKSTEP_QOS  # noqa: E402
 from geonn_ros.ros.launcher import ProcessGroup, ros_env  # noqa: E402
-from geonn_ros.run import node_argv, run_graph  # noqa: E402
+from geonn_ros.run import run_graph  # noqa: E402
 from geonn_ros.scenario import load_scenario  # noqa: E402
 
 CONFIG = ROOT / 'config' / 'paper.yaml'

@@ -36,8 +36,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from geonn_ros.graph_spec import GraphSpec  # noqa: E402
 from geonn_ros.ros.launcher import ProcessGroup, ros_env  # noqa: E402
-from geonn_ros.run import node_argv  # noqa: E402
 
 CONFIG = ROOT / 'config' / 'paper.yaml'
 CLK_TCK = os.sysconf('SC_CLK_TCK')
@@ -87,7 +87,7 @@ def echo_main(args=None):
 
 def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool, dt: float | None = None, record: bool = False) -> dict:
     from geonn_ros.ros.graph_watch import GraphWatch
-    from geonn_ros.run import bring_up, graph_topics, start_recorder, wait_recorder_matched
+    from geonn_ros.run import bring_up_graph
     from geonn_ros.scenario import load_scenario
     from geonn_ros.sim import simulate
 
@@ -97,29 +97,19 @@ def bench_rtf(sim_duration: float, log_dir: Path, quiet: bool, dt: float | None 
     simulate(sc, 'nn')
     sim_wall = time.perf_counter() - t0
 
-    common = {'config': str(CONFIG), **{k: float(v) for k, v in overrides.items()}}
+    # the graph `geonn-ros run --no-viz [--record]` starts; without a recorder the nodes start at once
+    spec = GraphSpec(sc, str(CONFIG), overrides={k: float(v) for k, v in overrides.items()}, viz=False,
+                     record=log_dir / 'rtf.mcap' if record else None, autostart=not record)
     summary_path = log_dir / 'plant.json'
     log_dir.mkdir(parents=True, exist_ok=True)
     env = ros_env()
+    domain = int(env['ROS_DOMAIN_ID'])
     with ProcessGroup(env=env, log_dir=log_dir) as rec_group, ProcessGroup(env=env, log_dir=log_dir) as group:
-        plant_params = {**common, 'summary_out': str(summary_path)}
-        leader_params = dict(common)
-        if record:                                   # as `geonn-ros run --record` brings it up
-            start_recorder(rec_group, str(log_dir / 'rtf.mcap'), common,
-                           {'controller': 'nn', 'realtime': False, 'agent_ids': list(sc.agent_ids)})
-            plant_params.update(extra_readers=1, autostart=False)
-            leader_params['extra_readers'] = 1
-        group.start('leader', node_argv('leader', leader_params))
-        for i in sc.agent_ids:
-            params = {**common, 'id': i, 'metrics_out': str(log_dir / f'agent_{i}.json')}
-            group.start(f'agent_{i}', node_argv('agent', params, remap_name=f'agent_{i}'))
-        group.start('plant', node_argv('plant', plant_params))
+        for launch in spec.launches(log_dir, domain):
+            (rec_group if launch.recorder_group else group).start(launch.name, launch.argv)
         if record:
-            with GraphWatch(int(env['ROS_DOMAIN_ID'])) as watch:       # run's order: plant last
-                bring_up(watch, ['recorder', 'plant'], 'configure', log_dir)
-                wait_recorder_matched(watch, (rec_group, group), graph_topics(sc.agent_ids, False))
-                bring_up(watch, ['recorder'], 'activate', log_dir)
-                bring_up(watch, ['plant'], 'activate', log_dir)
+            with GraphWatch(domain) as watch:                 # run's order: recorder first, plant last
+                bring_up_graph(watch, spec, (rec_group, group), log_dir)
         plant_err = group.children['plant'].stderr_path
         deadline = time.monotonic() + 120
         while 'graph up' not in plant_err.read_text(errors='replace'):
@@ -190,8 +180,9 @@ def bench_latency(samples: int, warmup: int, log_dir: Path, quiet: bool) -> dict
     env = ros_env()
     os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
     with ProcessGroup(env=env, log_dir=log_dir) as group:
-        group.start('agent_1', node_argv('agent', {'config': str(CONFIG), 'id': 1,
-                                                   'metrics_out': str(log_dir / 'agent_1.json')}, remap_name='agent_1'))
+        agent = next(launch for launch in GraphSpec(sc, str(CONFIG), autostart=True).launches(log_dir)
+                     if launch.name == 'agent_1')                # agent 1 as `geonn-ros run` starts it
+        group.start('agent_1', agent.argv)
         group.start('echo', [sys.executable, __file__, '--echo'])
         rclpy.init()
         try:

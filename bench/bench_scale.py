@@ -44,7 +44,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from geonn_ros.graph_spec import GraphSpec, agents_per_process  # noqa: E402
 from geonn_ros.ros.launcher import LEASE_ENV, DomainLease  # noqa: E402
+from geonn_ros.scenario import load_scenario  # noqa: E402
 
 CLK_TCK = os.sysconf('SC_CLK_TCK')
 CONFIGS = {1: ROOT / 'config' / 'robust.yaml', 5: ROOT / 'config' / 'realtime.yaml'}
@@ -204,11 +206,12 @@ def run_cell(n: int, period_ms: int, hosting: str, recorded: bool, sim_s: float,
              timeout: float = 900.0) -> dict:
     tag = {'agents': n, 'period_ms': period_ms, 'hosting': hosting, 'recorded': recorded, 'sim_s': sim_s}
     logs = work / f'n{n}_p{period_ms}_{hosting}_{"rec" if recorded else "norec"}'
-    argv = [sys.executable, '-m', 'geonn_ros.cli', 'run', '--config', str(CONFIGS[period_ms]), '--agents', str(n),
-            '--duration', str(sim_s), '--json', '--quiet', '--log-dir', str(logs)]
-    argv += ['--hosting', hosting]                      # explicit: run's default (auto) follows N
-    if recorded:
-        argv += ['--record', str(logs / 'run.mcap'), '--overwrite']
+    sc = load_scenario(CONFIGS[period_ms]).with_overrides(duration=sim_s).generated(n)
+    # the cell as a run spec; its command line explicit about the hosting (run's default, auto, follows N)
+    spec = GraphSpec(sc, str(CONFIGS[period_ms]), overrides={'agents': n, 'duration': sim_s},
+                     agents_per_process=agents_per_process(hosting, n), log_dir=logs,
+                     record=logs / 'run.mcap' if recorded else None, overwrite=True)
+    argv = [sys.executable, '-m', 'geonn_ros.cli', 'run', *spec.cli_argv(), '--json', '--quiet']
     t0 = time.monotonic()
     p = subprocess.Popen(argv, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          start_new_session=True)

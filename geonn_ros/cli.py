@@ -46,8 +46,8 @@ def build_parser():
     parser = _Parser(prog='geonn-ros', description='Geometric fault-tolerant NN formation control on SE(3).')
     sub = parser.add_subparsers(dest='command', required=True, parser_class=_Parser)
     _add_sim(sub)
-    from . import inject, kernels, replay, report, run, verify
-    run.add_arguments(sub)
+    from . import inject, kernels, replay, report, run_cli, verify
+    run_cli.add_arguments(sub)
     inject.add_arguments(sub)
     kernels.add_arguments(sub)
     report.add_arguments(sub)

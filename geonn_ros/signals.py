@@ -3,9 +3,10 @@
 Python's defaults end the process without a word on SIGTERM and SIGHUP, and the first seconds of
 `geonn-ros` are imports (numpy, numba, rclpy): a signal then gave exit 129 and no message.
 :func:`hold` (called by :mod:`geonn_ros.entry` before anything heavy is imported) makes each of them
-raise KeyboardInterrupt once, as SIGINT does, and remembers the first; ``run`` takes over with its own
-handler (``run._StopOnSignals``) and asks :func:`received` whether one came before it, so no stop
-signal is lost between the two. A signal the caller ignores (``nohup``, ``trap '' HUP``) stays ignored.
+raise KeyboardInterrupt once, as SIGINT does, and remembers the first; ``run`` holds them again for
+the run with the same handler (``run_cli._StopOnSignals``) and asks :func:`received` whether one
+came before it, so no stop signal is lost between the two. A signal the caller ignores (``nohup``,
+``trap '' HUP``) stays ignored.
 """
 from __future__ import annotations
 
@@ -15,18 +16,33 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _received: list[str] = []
 
 
-def _handler(signum, frame) -> None:
+def handler(signum, frame) -> None:
+    """The first stop signal raises KeyboardInterrupt; every one is remembered (repeats raise nothing)."""
     first = not _received
     _received.append(signal.Signals(signum).name)
     if first:
         raise KeyboardInterrupt
 
 
-def hold() -> None:
-    """Every stop signal not ignored by the caller raises KeyboardInterrupt (once) and is remembered."""
+def hold() -> dict:
+    """Every stop signal not ignored by the caller raises KeyboardInterrupt (once) and is remembered;
+    the handlers it replaced (signal -> handler), for :func:`release`."""
+    old = {}
     for sig in STOP_SIGNALS:
-        if signal.getsignal(sig) is not signal.SIG_IGN:
-            signal.signal(sig, _handler)
+        previous = signal.getsignal(sig)
+        if previous is not signal.SIG_IGN:
+            old[sig] = previous
+            signal.signal(sig, handler)
+    return old
+
+
+def release(old: dict, forget: bool = True) -> None:
+    """Put back the handlers :func:`hold` replaced (``old``); ``forget``: the signals received so far
+    were acted on (a later :func:`received` is None)."""
+    for sig, previous in old.items():
+        signal.signal(sig, previous)
+    if forget:
+        _received.clear()
 
 
 def received() -> str | None:

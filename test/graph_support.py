@@ -1,5 +1,6 @@
 """Helpers shared by the graph tests (test_graph, test_graph_faults, test_colcon): a probe node,
-the paper graph started as `geonn-ros run` starts it, deadlines. Not a test module: imported by
+the paper graph started as `geonn-ros run` starts it (its nodes' parameters from
+geonn_ros.graph_spec.GraphSpec, as run's), deadlines. Not a test module: imported by
 them, never one test module from another.
 
 Every node runs as its own process through :class:`geonn_ros.ros.launcher.ProcessGroup` (DDS on
@@ -16,9 +17,10 @@ import rclpy
 import yaml
 
 import msg_adapters as ma
+from geonn_ros.graph_spec import GraphSpec
 from geonn_ros.ros.graph_watch import private_node
 from geonn_ros.ros.launcher import ProcessGroup
-from geonn_ros.run import node_argv
+from geonn_ros.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper.yaml'
@@ -105,15 +107,23 @@ def write_config(path: Path, **overrides) -> Path:
     return path
 
 
-def start_graph(group: ProcessGroup, config: Path, tmp: Path, ids=IDS, plant_params=None, agent_params=None):
-    """leader, agent_<i> for each id, plant, as `geonn-ros run` starts them (run.node_argv)."""
-    common = {'config': str(config)}
-    group.start('leader', node_argv('leader', common))
-    for i in ids:
-        group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i, 'metrics_out': str(tmp / f'agent_{i}.json'),
-                                                      **(agent_params or {})}, remap_name=f'agent_{i}'))
-    group.start('plant', node_argv('plant', {**common, 'summary_out': str(tmp / 'plant.json'),
-                                             **(plant_params or {})}))
+def graph_spec(config: Path, autostart: bool = True, plant_params=None, agent_params=None) -> GraphSpec:
+    """The graph of ``config`` (leader, agent_<i> for each of its agents, plant; no recorder, no
+    viewers) as `geonn-ros run` assembles it (geonn_ros.graph_spec); ``autostart`` true: the nodes
+    configure and activate at once (false: they wait for the lifecycle services, as in a run);
+    ``plant_params``, ``agent_params``: extra node parameters."""
+    return GraphSpec(load_scenario(config), str(config), viz=False, autostart=autostart,
+                     params={'plant': dict(plant_params or {}), 'agent': dict(agent_params or {})})
+
+
+def start_graph(group: ProcessGroup, config: Path, tmp: Path, plant_params=None, agent_params=None,
+                autostart: bool = True) -> GraphSpec:
+    """Start :func:`graph_spec`'s nodes in ``group`` (plant last); their summaries (plant.json,
+    leader.json, agent_<i>.json) go in ``tmp``. The spec."""
+    spec = graph_spec(config, autostart, plant_params, agent_params)
+    for launch in spec.launches(tmp):
+        group.start(launch.name, launch.argv)
+    return spec
 
 
 def wait_stepping(probe: Probe, clock: list, group: ProcessGroup, min_t: float = 0.0, timeout: float = UP_TIMEOUT):

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from geonn_ros import budget, topics
-from geonn_ros.run import graph_topics
+from geonn_ros.graph_spec import graph_topics
 
 ROOT = Path(__file__).resolve().parents[1]
 

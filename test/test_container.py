@@ -29,9 +29,16 @@ from graph_support import (
 from rosgraph_msgs.msg import Clock
 
 from geonn_ros.bringup import StartupWatch
+from geonn_ros.graph_spec import (
+    AUTO_NODE_MAX,
+    agent_processes,
+    agents_per_process,
+    container_argv,
+    container_name,
+    node_argv,
+)
 from geonn_ros.nodes.container import parse_ids
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
-from geonn_ros.run import AUTO_NODE_MAX, agent_processes, agents_per_process, container_argv, container_name, node_argv
 
 
 def test_the_team_is_split_into_consecutive_ids_per_process():

@@ -103,7 +103,6 @@ def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
     import time
 
     from geonn_ros.ros.graph_watch import GraphWatch
-    from geonn_ros.run import node_argv
 
     config = write_config(tmp_path / 'lc.yaml', settle_time=0.1, duration=0.3)
     sim = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', str(config), '--json'],
@@ -111,16 +110,11 @@ def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
     assert sim.returncode == 0, sim.stderr
     ref = {a['id']: a for a in json.loads(sim.stdout)['agents']}
     env = ros_env()
-    common = {'config': str(config), 'autostart': False}
     names = ['leader', *(f'agent_{i}' for i in IDS), 'plant']
     with ProcessGroup(env=env, log_dir=tmp_path / 'logs') as group, Probe() as probe, \
             GraphWatch(int(env['ROS_DOMAIN_ID'])) as watch:
         clock = probe.collect(Clock, '/clock')
-        group.start('leader', node_argv('leader', common))
-        for i in IDS:
-            params = {**common, 'id': i, 'metrics_out': str(tmp_path / f'a{i}.json')}
-            group.start(f'agent_{i}', node_argv('agent', params, remap_name=f'agent_{i}'))
-        group.start('plant', node_argv('plant', common))
+        start_graph(group, config, tmp_path, autostart=False)
         for n in names:
             assert watch.state(n, timeout=UP_TIMEOUT) == 'unconfigured', n
         # every parameter is read once, at start-up: a later set is refused, not silently ignored
@@ -149,7 +143,7 @@ def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
         codes = group.poll()
     assert codes == dict.fromkeys(names, 0), codes
     for i in IDS:
-        ran = json.loads((tmp_path / f'a{i}.json').read_text())
+        ran = json.loads((tmp_path / f'agent_{i}.json').read_text())
         assert ran['steps'] == 300
         for key in METRICS:
             assert ran[key] == pytest.approx(ref[i][key], rel=0, abs=1e-9), (i, key)

@@ -123,9 +123,9 @@ def test_the_plant_refuses_bad_requests_with_the_reason(tmp_path):
     from rcl_interfaces.srv import SetParameters
     from rclpy.parameter import Parameter
 
+    from geonn_ros.graph_spec import node_argv
     from geonn_ros.ros.graph_watch import GraphWatch
     from geonn_ros.ros.launcher import ProcessGroup, ros_env
-    from geonn_ros.run import node_argv
     env = ros_env()
     domain = int(env['ROS_DOMAIN_ID'])
     with ProcessGroup(env=env, log_dir=tmp_path / 'logs') as group, GraphWatch(domain) as watch:

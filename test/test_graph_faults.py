@@ -41,9 +41,9 @@ from graph_support import (
 from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
+from geonn_ros.graph_spec import node_argv
 from geonn_ros.lockstep import AgentCore
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
-from geonn_ros.run import node_argv
 from geonn_ros.scenario import load_scenario
 from geonn_ros.sim import Leader
 

@@ -27,7 +27,7 @@ import textwrap
 import time
 
 import pytest
-from graph_support import IDS, METRICS, ROOT, expected_subscriptions, write_config
+from graph_support import IDS, METRICS, ROOT, expected_subscriptions, graph_spec, write_config
 
 from geonn_ros.ros import netns
 from geonn_ros.ros.netns import Hosts
@@ -396,7 +396,7 @@ def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(t
     summary, ev, child = out['summary'], out['ev'], out['pid']
     assert not _ours(child), 'namespaces left'
     from geonn_ros.recording import open_recording
-    from geonn_ros.run import describe_degradation
+    from geonn_ros.verdict import describe_degradation
     assert 'down' in ev and 'up' in ev, f'the link was not cut/restored: {ev}'
     outage = ev['up'] - ev['down']
     assert 0.95 <= outage <= 1.5, outage
@@ -476,14 +476,11 @@ def test_a_host_publishing_garbage_poses_for_agent_1_is_rejected_and_the_others_
     """A rogue host joins the domain and sends NaN / non-unit-quaternion poses on /agent_1/pose:
     agent 1 logs an ERROR and answers those steps with a zero wrench (no NaN reaches the plant),
     flags the second publisher; agents 2 and 3 equal `sim` exactly."""
-    from geonn_ros.run import node_argv
-
     config = write_config(tmp_path / 'rogue.yaml', settle_time=0.1, duration=0.6)
     sim = subprocess.run([*CLI, 'sim', '--config', str(config), '--json'], capture_output=True, text=True,
                          timeout=120, cwd=ROOT)
     assert sim.returncode == 0, sim.stderr
     ref = {a['id']: a for a in json.loads(sim.stdout)['agents']}
-    common = {'config': str(config)}
     names = [netns.GROUND, *(f'agent{i}' for i in IDS), 'rogue']
     with Hosts(names) as hosts:
         env = dict(os.environ)                                   # the session's leased ROS_DOMAIN_ID
@@ -495,12 +492,8 @@ def test_a_host_publishing_garbage_poses_for_agent_1_is_rejected_and_the_others_
             while not ready.exists():                                # up before the graph starts
                 assert group['rogue'].poll() is None and time.monotonic() < deadline, 'the rogue host did not start'
                 time.sleep(0.05)
-            group.start('leader', node_argv('leader', common))
-            for i in IDS:
-                group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i, 'metrics_out':
-                                                              str(tmp_path / f'agent_{i}.json')},
-                                                    remap_name=f'agent_{i}'))
-            group.start('plant', node_argv('plant', {**common, 'summary_out': str(tmp_path / 'plant.json')}))
+            for launch in graph_spec(config).launches(tmp_path):     # as `geonn-ros run` starts them
+                group.start(launch.name, launch.argv)
             assert group.wait_for('plant', timeout=120.0)['plant'] == 0
             out, _ = group['rogue'].communicate(timeout=75)     # its own bound (60 s), then some
             codes = group.stop()

@@ -30,7 +30,8 @@ LAYERS = (
     # what the nodes and run decide, without ROS: lockstep, real time, bring-up; the kernel cache
     ('decisions', ('geonn_ros.lockstep', 'geonn_ros.realtime', 'geonn_ros.bringup', 'geonn_ros.kernels',
                    'geonn_ros.viz',     # viz: what the viz node draws and the recorder's /tf holds
-                   'geonn_ros.budget')),   # budget: can this machine hold a real-time run's rates
+                   'geonn_ros.budget',     # budget: can this machine hold a real-time run's rates
+                   'geonn_ros.graph_spec')),   # graph_spec: a graph run, its nodes' parameters and argv
     # messages, recordings and rclpy's argv: the lowest layer that may import ROS (ROS_FREE_BELOW)
     ('io', ('msg_adapters', 'msg_adapters.cdr', 'geonn_ros.bag', 'geonn_ros.bag.common', 'geonn_ros.bag.definitions',
             'geonn_ros.bag.qos', 'geonn_ros.bag.reader', 'geonn_ros.bag.writer', 'geonn_ros.recording',
@@ -42,7 +43,8 @@ LAYERS = (
                'geonn_ros.nodes.plant', 'geonn_ros.nodes.recorder', 'geonn_ros.nodes.viz',
                'geonn_ros.nodes.live', 'geonn_ros.nodes.container',
                'geonn_ros.ros.graph_watch', 'geonn_ros.ros.delivery')),
-    ('tools', ('geonn_ros.run', 'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay', 'geonn_ros.inject',
+    ('tools', ('geonn_ros.verdict', 'geonn_ros.run', 'geonn_ros.run_cli',   # run: verdict, the run, its CLI
+               'geonn_ros.verify', 'geonn_ros.report', 'geonn_ros.replay', 'geonn_ros.inject',
                'geonn_ros.animation')),
     ('cli', ('geonn_ros.cli', 'geonn_ros.entry')),   # entry: the console command, holds signals first
 )

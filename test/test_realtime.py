@@ -149,7 +149,7 @@ def test_realtime_recording_holds_every_published_message(rt_run):
 def test_realtime_verdict_counts_timing_as_timing():
     """Pure: late wrenches, missed deadlines, dropped half states and the zero before the first wrench
     do not make a real-time run degraded; a wrench timeout (zero applied after silence) does."""
-    from geonn_ros.run import degradation, published_counts
+    from geonn_ros.verdict import degradation, published_counts
     plant = {'missed_steps': {'1': 0}, 'rejected_wrenches': {'1': 0},
              'degraded': {'wrench_timeouts': {'1': 0}, 'zero_wrench_ticks': {'1': 0}, 'ahead_wrenches': {'1': 0},
                           'duplicate_wrenches': {'1': 0}, 'rejected_wrenches': {'1': 0}, 'late_wrenches': {'1': 4},
@@ -217,7 +217,7 @@ def test_cpu_wait_reads_this_process_from_the_kernel():
 
 
 def test_the_starvation_line_names_the_worst_node_and_what_to_try():
-    from geonn_ros.run import describe_starvation, starvation
+    from geonn_ros.verdict import describe_starvation, starvation
     plant = {'wall_s': 8.0, 'timing': {'cpu_wait_max_ms': 1.0, 'cpu_wait_s': 0.01}}
     agents = [{'id': 1, 'cpu_wait_max_ms': 2.0, 'cpu_wait_s': 0.02},
               {'id': 2, 'cpu_wait_max_ms': 870.0, 'cpu_wait_s': 1.2}]
@@ -235,7 +235,7 @@ def test_recording_losses_count_what_the_file_lacks(tmp_path):
     from std_msgs.msg import String
 
     from geonn_ros.bag import BagWriter
-    from geonn_ros.run import recording_losses
+    from geonn_ros.verdict import recording_losses
     path = tmp_path / 'r.mcap'
     with BagWriter(path) as bag:
         bag.add_topic('/a', 'std_msgs/msg/String')

@@ -18,10 +18,11 @@ from pathlib import Path
 import pytest
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
+from geonn_ros.graph_spec import graph_topics, node_argv
 from geonn_ros.recording import REORDER_WINDOW_NS
 from geonn_ros.ros.graph_watch import GraphWatch
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
-from geonn_ros.run import graph_topics, node_argv, run_graph, wait_recorder_matched
+from geonn_ros.run import run_graph, wait_recorder_matched
 from geonn_ros.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -26,7 +26,8 @@ import pytest
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
 from geonn_ros.ros.launcher import LEASE_ENV, DomainLease
-from geonn_ros.run import _ProgressLine, _StopOnSignals, degradation, describe_degradation
+from geonn_ros.run_cli import _ProgressLine, _StopOnSignals
+from geonn_ros.verdict import degradation, describe_degradation
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper.yaml'
@@ -612,7 +613,9 @@ def test_a_swallowed_stop_signal_is_raised_again_at_the_next_check():
         assert signals.received == 'SIGTERM'
         with pytest.raises(KeyboardInterrupt):
             signals.recheck()
-    assert signal.getsignal(signal.SIGTERM) is not signals._handler   # restored on exit
+    from geonn_ros import signals as held
+    assert signal.getsignal(signal.SIGTERM) is not held.handler       # restored on exit
+    assert held.received() is None                                    # and acted on: the next run starts clean
 
 
 @pytest.mark.parametrize('sig', [signal.SIGHUP, signal.SIGTERM])
