@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from geonn_ros import topics  # noqa: E402
 from geonn_ros.bag import BagReader  # noqa: E402
-from geonn_ros.graph_spec import node_argv  # noqa: E402
+from geonn_ros.graph_spec import GraphSpec, node_argv  # noqa: E402
 from geonn_ros.nodes.common import LOCKSTEP_QOS  # noqa: E402
 from geonn_ros.ros.launcher import ProcessGroup, ros_env  # noqa: E402
 from geonn_ros.run import run_graph  # noqa: E402
@@ -89,7 +89,7 @@ def paper(duration: float, tmp: Path) -> dict:
     sc = load_scenario(CONFIG).with_overrides(duration=duration)
     bag = tmp / 'paper.mcap'
     t0 = time.perf_counter()
-    summary = run_graph(sc, str(CONFIG), 'nn', record=str(bag), overrides={'duration': duration})
+    summary = run_graph(GraphSpec(sc, str(CONFIG), 'nn', record=str(bag), overrides={'duration': duration}))
     wall = time.perf_counter() - t0
     reader = BagReader(bag)
     counts = reader.message_counts()

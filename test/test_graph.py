@@ -32,6 +32,7 @@ from graph_support import (
 from rosgraph_msgs.msg import Clock
 
 import msg_adapters as ma
+from geonn_ros.graph_spec import GraphSpec
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
 from geonn_ros.run import run_graph
 from geonn_ros.scenario import load_scenario
@@ -80,7 +81,7 @@ def test_lockstep_run_matches_in_process_sim(tmp_path):
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert sim.returncode == 0, sim.stderr
     sim = json.loads(sim.stdout)
-    run = run_graph(load_scenario(config), str(config), timeout=150.0)
+    run = run_graph(GraphSpec(load_scenario(config), str(config), timeout=150.0))
     assert run['failed'] == [] and set(run['exit_codes'].values()) == {0}, run
     assert run['mode'] == 'lockstep' and run['steps'] == 1500
     assert (run['controller'], run['duration'], run['dt'], run['seed']) == \

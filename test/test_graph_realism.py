@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from graph_support import IDS, METRICS, ROOT
 
+from geonn_ros.graph_spec import GraphSpec
 from geonn_ros.recording import iter_steps, open_recording
 from geonn_ros.ros.launcher import ros_env
 from geonn_ros.run import run_graph
@@ -41,7 +42,7 @@ def test_run_equals_sim_with_realism_and_verify_passes(tmp_path):
     assert sim.returncode == 0, sim.stderr
     ref = json.loads(sim.stdout)['agents']
     bag = tmp_path / 'realism.mcap'
-    run = run_graph(sc, str(config), record=str(bag), timeout=150.0, log_dir=str(tmp_path / 'logs'))
+    run = run_graph(GraphSpec(sc, str(config), record=str(bag), timeout=150.0, log_dir=str(tmp_path / 'logs')))
     assert run['failed'] == [] and not run['degraded'] and run['steps'] == 300, run
     assert [a['id'] for a in run['agents']] == [a['id'] for a in ref] == list(IDS)
     for ran, want in zip(run['agents'], ref):

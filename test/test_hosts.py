@@ -349,6 +349,7 @@ _OUTAGE = textwrap.dedent('''
     import json, os, sys, threading, time
     from geonn_ros import cli
     from geonn_ros.ros import netns
+    from geonn_ros.graph_spec import GraphSpec
     from geonn_ros.run import run_graph
     from geonn_ros.scenario import scenario_from_args
     config, logs, rec = sys.argv[1:4]
@@ -369,8 +370,9 @@ _OUTAGE = textwrap.dedent('''
             timers.append(threading.Timer(1.0, up))
             timers[-1].start()
     try:
-        summary = run_graph(scenario, config, controller='pd', record=rec, log_dir=logs, timeout=150,
-                            overrides={'wrench_timeout': 0.2, 'lost_after': 3}, progress=progress, hosts=True)
+        spec = GraphSpec(scenario, config, controller='pd', record=rec, log_dir=logs, timeout=150,
+                         overrides={'wrench_timeout': 0.2, 'lost_after': 3}, hosts=True)
+        summary = run_graph(spec, progress)
     finally:
         for t in timers:
             t.join(5)

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
-from geonn_ros.graph_spec import graph_topics, node_argv
+from geonn_ros.graph_spec import GraphSpec, graph_topics, node_argv
 from geonn_ros.recording import REORDER_WINDOW_NS
 from geonn_ros.ros.graph_watch import GraphWatch
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
@@ -37,8 +37,8 @@ def recorded(tmp_path_factory):
     out = tmp_path_factory.mktemp('rec')
     sc = load_scenario(CONFIG).with_overrides(duration=DURATION)
     bag = out / 'run.mcap'
-    summary = run_graph(sc, str(CONFIG), 'nn', record=str(bag), overrides={'duration': DURATION},
-                        log_dir=str(out / 'logs'))
+    summary = run_graph(GraphSpec(sc, str(CONFIG), 'nn', record=str(bag), overrides={'duration': DURATION},
+                                  log_dir=str(out / 'logs')))
     assert not summary['failed'], summary
     return bag, summary, sc
 

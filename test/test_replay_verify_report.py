@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from geonn_ros.bag import BagReader, BagWriter
+from geonn_ros.graph_spec import GraphSpec
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
 from geonn_ros.run import run_graph
 from geonn_ros.scenario import load_scenario
@@ -31,7 +32,8 @@ def recorded(tmp_path_factory):
     overrides = {'duration': DURATION, 'settle_time': SETTLE}
     sc = load_scenario(CONFIG).with_overrides(duration=DURATION)
     bag = out / 'run.mcap'
-    summary = run_graph(sc, str(CONFIG), 'nn', record=str(bag), overrides=overrides, log_dir=str(out / 'logs'))
+    summary = run_graph(GraphSpec(sc, str(CONFIG), 'nn', record=str(bag), overrides=overrides,
+                                  log_dir=str(out / 'logs')))
     assert not summary['failed'], summary
     return bag, summary
 

@@ -581,6 +581,7 @@ def test_a_foreign_node_seen_only_once_the_graph_is_up_moves_an_automatic_run(mo
     """The pre-start window missed the intruder (window 0 here): the name check before step 0 sees it,
     the graph is stopped and started again in the next free domain."""
     import geonn_ros.run as run_mod
+    from geonn_ros.graph_spec import GraphSpec
     from geonn_ros.scenario import load_scenario
     monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)
     monkeypatch.delenv(LEASE_ENV, raising=False)
@@ -589,7 +590,7 @@ def test_a_foreign_node_seen_only_once_the_graph_is_up_moves_an_automatic_run(mo
     intruder = Intruder(domain)
     try:
         sc = load_scenario(CONFIG).with_overrides(duration=0.2)
-        summary = run_mod.run_graph(sc, str(CONFIG), overrides={'duration': 0.2})
+        summary = run_mod.run_graph(GraphSpec(sc, str(CONFIG), overrides={'duration': 0.2}))
     finally:
         intruder.close()
     assert summary['ros_domain_id'] != domain and summary['steps'] == 200, summary

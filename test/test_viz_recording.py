@@ -210,10 +210,11 @@ def test_viz_leaves_the_run_alone(recording, tmp_path):
 
 
 def test_no_viz_runs_without_the_viz_node(tmp_path):
+    from geonn_ros.graph_spec import GraphSpec
     from geonn_ros.run import run_graph
     sc = load_scenario(CONFIG).with_overrides(duration=0.2)
     bag = tmp_path / 'noviz.mcap'
-    summary = run_graph(sc, str(CONFIG), 'nn', record=str(bag), overrides={'duration': 0.2}, viz=False)
+    summary = run_graph(GraphSpec(sc, str(CONFIG), 'nn', record=str(bag), overrides={'duration': 0.2}, viz=False))
     assert not summary['failed'] and 'viz' not in summary['exit_codes'], summary
     counts = BagReader(bag).message_counts()
     assert not any(t.startswith('/viz/') for t in counts), counts
