@@ -26,7 +26,7 @@ process, before any node starts (about a second of wall time):
 
 with the rates of the graph ``run`` starts (agents and leader at 1/dt, the plant's 1 kHz
 integration and its publishes at 1/dt, the agents' fallback timer at 4/dt, the viz node at
-``VIZ_RATE_HZ``, the recorder if recording) and, per topic of :func:`geonn_ros.run.graph_topics`,
+``VIZ_RATE_HZ``, the recorder if recording) and, per topic of :func:`geonn_ros.graph_spec.graph_topics`,
 its rate and readers (:func:`deliveries`). A writer pays a publish for its first reader and half
 of one for each further reader (``EXTRA_READER``, fitted on the leader's measured CPU); a recorded
 message costs the recorder one take (its write is of the order of the take: docs/REALTIME.md, the
@@ -188,7 +188,7 @@ def _round(v, nd: int = 4):
 @dataclass
 class Graph:
     """What ``run`` starts: ``ids``, control period ``dt`` [s], with a recorder, with the viz node,
-    and ``topics`` (topic -> publishers, :func:`geonn_ros.run.graph_topics`)."""
+    and ``topics`` (topic -> publishers, :func:`geonn_ros.graph_spec.graph_topics`)."""
 
     ids: list
     dt: float
