@@ -26,7 +26,8 @@ import pytest
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
 from geonn_ros.ros.launcher import LEASE_ENV, DomainLease
-from geonn_ros.run import _ProgressLine, _StopOnSignals, degradation, describe_degradation
+from geonn_ros.run_cli import _ProgressLine, _StopOnSignals
+from geonn_ros.verdict import degradation, describe_degradation
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper.yaml'
@@ -580,6 +581,7 @@ def test_a_foreign_node_seen_only_once_the_graph_is_up_moves_an_automatic_run(mo
     """The pre-start window missed the intruder (window 0 here): the name check before step 0 sees it,
     the graph is stopped and started again in the next free domain."""
     import geonn_ros.run as run_mod
+    from geonn_ros.graph_spec import GraphSpec
     from geonn_ros.scenario import load_scenario
     monkeypatch.delenv('ROS_DOMAIN_ID', raising=False)
     monkeypatch.delenv(LEASE_ENV, raising=False)
@@ -588,7 +590,7 @@ def test_a_foreign_node_seen_only_once_the_graph_is_up_moves_an_automatic_run(mo
     intruder = Intruder(domain)
     try:
         sc = load_scenario(CONFIG).with_overrides(duration=0.2)
-        summary = run_mod.run_graph(sc, str(CONFIG), overrides={'duration': 0.2})
+        summary = run_mod.run_graph(GraphSpec(sc, str(CONFIG), overrides={'duration': 0.2}))
     finally:
         intruder.close()
     assert summary['ros_domain_id'] != domain and summary['steps'] == 200, summary
@@ -612,7 +614,9 @@ def test_a_swallowed_stop_signal_is_raised_again_at_the_next_check():
         assert signals.received == 'SIGTERM'
         with pytest.raises(KeyboardInterrupt):
             signals.recheck()
-    assert signal.getsignal(signal.SIGTERM) is not signals._handler   # restored on exit
+    from geonn_ros import signals as held
+    assert signal.getsignal(signal.SIGTERM) is not held.handler       # restored on exit
+    assert held.received() is None                                    # and acted on: the next run starts clean
 
 
 @pytest.mark.parametrize('sig', [signal.SIGHUP, signal.SIGTERM])
