@@ -136,6 +136,7 @@ class FrameBuilder:
         self.exact = exact
         self.pending: _Pending | None = None
         self.recent_leader: dict = {}               # stamp -> g0 of a few recent window starts
+        self.early_wrench: dict = {}                # stamp -> {id: u}: wrenches of a frame whose truth is not in yet
         self._leader_windows = Decimator(self.decimator.period_ns)
         self.latest_leader: np.ndarray | None = None
         self.latest_wrench: dict = {}
@@ -151,7 +152,8 @@ class FrameBuilder:
 
     def wants_wrench(self, stamp_ns: int) -> bool:
         """Decode this wrench? (that of the pending frame's stamp; every one when not ``exact``)."""
-        return not self.exact or (self.pending is not None and stamp_ns == self.pending.stamp_ns)
+        return not self.exact or (self.pending is not None and stamp_ns == self.pending.stamp_ns) or \
+            self.decimator.peek(stamp_ns)          # a frame's wrench may come before its truth rows
 
     def wants_truth(self, stamp_ns: int) -> bool:
         return self.decimator.peek(stamp_ns) or (self.pending is not None and stamp_ns == self.pending.stamp_ns)
@@ -178,6 +180,10 @@ class FrameBuilder:
         if self.exact and p is not None and p.stamp_ns == stamp_ns:
             p.wrench[int(i)] = u
             return self._if_complete()
+        if self.exact and self.decimator.peek(stamp_ns):      # before the frame's first truth row: kept for it
+            self.early_wrench.setdefault(stamp_ns, {})[int(i)] = u
+            while len(self.early_wrench) > 8:
+                del self.early_wrench[next(iter(self.early_wrench))]
         return []
 
     def truth(self, i: int, stamp_ns: int, g: np.ndarray, efficiency: np.ndarray) -> list[Frame]:
@@ -193,6 +199,7 @@ class FrameBuilder:
             p = self.pending = _Pending(stamp_ns)
             if self.exact:
                 p.leader = self.recent_leader.get(stamp_ns)
+                p.wrench.update(self.early_wrench.pop(stamp_ns, {}))
         p.truth[int(i)] = (np.array(g, dtype=float), np.array(efficiency, dtype=float))
         return out + self._if_complete()
 

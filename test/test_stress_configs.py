@@ -37,6 +37,8 @@ REALISM_PREFIXES = ('plant.noise.', 'plant.u_limit', 'plant.input_delay_steps', 
 CLAIMS = {
     'light.yaml': {'plant.inertia_base': [0.12, 0.13, 0.11, 0.14], 'plant.inertia_random': 0.05,
                    'plant.inertia_osc': 0.02},
+    'tiny.yaml': {'plant.inertia_base': [0.02, 0.021, 0.019, 0.022], 'plant.inertia_random': 0.004,
+                  'plant.inertia_osc': 0.002},
     'heavy20.yaml': {'plant.inertia_base': [18.0, 19.0, 17.0, 20.0], 'plant.inertia_random': 2.0,
                      'plant.inertia_osc': 2.0, 'plant.com_shift': [0.15, 0.0, 0.0]},
     'heavy.yaml': {'plant.inertia_base': [2.1, 2.4, 1.8, 2.4], 'plant.inertia_random': 3.0,

@@ -84,6 +84,22 @@ def test_frames_are_complete_and_decimated():
     assert dict(zip(topics.VIZ_ERRORS_LAYOUT, frames[0].row(1)))['fault'] == 0.0
 
 
+def test_a_wrench_that_comes_before_its_frames_truth_rows_is_kept():
+    """DDS keeps no order between topics: an agent's wrench for stamp 0 may arrive before the plant's truth
+    rows of stamp 0 (it did in test_viz_recording under load: the first frame had no force arrows)."""
+    b = FrameBuilder(IDS, OFFSETS)
+    u = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 12.0])
+    for i in IDS:
+        assert b.wants_wrench(0)
+        assert b.wrench(i, 0, u) == []                                  # no frame yet: kept for it
+    b.leader(0, pose(0.0))
+    frames = []
+    for i in IDS:
+        frames += b.truth(i, 0, pose(float(i)), np.ones(6))
+    assert len(frames) == 1 and set(frames[0].wrench) == set(IDS)
+    np.testing.assert_array_equal(frames[0].wrench[2], u)
+
+
 def test_a_dead_agent_delays_a_frame_by_one_period_at_most():
     b = FrameBuilder(IDS, OFFSETS)
     frames = lockstep(b, 200, dead=(3,))
