@@ -49,6 +49,7 @@ from ..realtime import ControlTiming, CpuWait
 from ..units import NS_PER_S, NS_PER_S_FLOAT
 from .common import (
     EVENTS_QOS,
+    LOCKSTEP_PUB_QOS,
     LOCKSTEP_QOS,
     ManagedNode,
     NodeConfigError,
@@ -137,9 +138,9 @@ class AgentNode(ManagedNode):
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def configure(self):
-        self.pub_wrench = self.create_publisher(WrenchStamped, topics.agent_wrench(self.id), LOCKSTEP_QOS)
-        self.pub_monitor = self.create_publisher(Float64MultiArray, topics.agent_monitor(self.id), LOCKSTEP_QOS)
-        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, LOCKSTEP_QOS)
+        self.pub_wrench = self.create_publisher(WrenchStamped, topics.agent_wrench(self.id), LOCKSTEP_PUB_QOS)
+        self.pub_monitor = self.create_publisher(Float64MultiArray, topics.agent_monitor(self.id), LOCKSTEP_PUB_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, LOCKSTEP_PUB_QOS)
         self.pub_events = self.create_publisher(String, topics.agent_events(self.id), EVENTS_QOS)
         # raw=True: the inputs are decoded straight from CDR (msg_adapters.cdr: same numbers and
         # checks as the message-object path, without building rclpy message objects each step)

@@ -42,6 +42,11 @@ from ..units import NS_PER_S_FLOAT
 #: heartbeat period spans hundreds of samples (depth 10 lost samples under load, 1000 did not).
 LOCKSTEP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1000, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE)
+#: the publishers' side of it, with a deeper resend buffer: a fresh-clone `make run` beside other work
+#: (0.19x real time, load ~5) lost 2 of agent_1's 5000 wrenches to the recorder with 1000 (not repaired
+#: within 1000 newer samples, ~5 s there); the subscriptions keep 1000 (a resumed agent's backlog, §7.9)
+LOCKSTEP_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5000, reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.VOLATILE)
 #: latched state for whoever subscribes late (an orchestrator): /recorder/status
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -26,6 +26,7 @@ from ..realtime import MAX_SUBSTEP_S, CpuWait, TickStats, substeps
 from ..sim import Leader, step_time
 from ..units import NS_PER_S
 from .common import (
+    LOCKSTEP_PUB_QOS,
     LOCKSTEP_QOS,
     ManagedNode,
     PlantEpoch,
@@ -77,9 +78,9 @@ class LeaderNode(ManagedNode):
             self.ticks = TickStats(int(round(self.period * NS_PER_S)), CpuWait())
 
     def configure(self):
-        self.pub_pose = self.create_publisher(PoseStamped, topics.LEADER_POSE, LOCKSTEP_QOS)
-        self.pub_twist = self.create_publisher(TwistStamped, topics.LEADER_TWIST, LOCKSTEP_QOS)
-        self.pub_accel = self.create_publisher(AccelStamped, topics.LEADER_ACCEL, LOCKSTEP_QOS)
+        self.pub_pose = self.create_publisher(PoseStamped, topics.LEADER_POSE, LOCKSTEP_PUB_QOS)
+        self.pub_twist = self.create_publisher(TwistStamped, topics.LEADER_TWIST, LOCKSTEP_PUB_QOS)
+        self.pub_accel = self.create_publisher(AccelStamped, topics.LEADER_ACCEL, LOCKSTEP_PUB_QOS)
         if self.realtime:
             self.create_timer(self.period, self._rt_tick, clock=RclClock(clock_type=ClockType.STEADY_TIME))
             self.plant_epoch.subscribe()

@@ -69,6 +69,7 @@ from ..sim import Plant, step_count, step_time
 from ..units import NS_PER_S, NS_PER_S_FLOAT
 from .common import (
     EVENTS_QOS,
+    LOCKSTEP_PUB_QOS,
     LOCKSTEP_QOS,
     STATUS_QOS,
     ManagedNode,
@@ -192,13 +193,13 @@ class PlantNode(ManagedNode):
 
     def configure(self):
         # real time: the nodes run on the system clock (stamps epoch + t); nothing needs /clock
-        self.pub_clock = None if self.realtime else self.create_publisher(Clock, topics.CLOCK, LOCKSTEP_QOS)
+        self.pub_clock = None if self.realtime else self.create_publisher(Clock, topics.CLOCK, LOCKSTEP_PUB_QOS)
         self.pub_epoch = self.create_publisher(Clock, topics.PLANT_EPOCH, STATUS_QOS) if self.realtime else None
         self.pub_pose, self.pub_twist, self.pub_truth, self.sub_wrench = [], [], [], []
         for i in self.ids:
-            self.pub_pose.append(self.create_publisher(PoseStamped, topics.agent_pose(i), LOCKSTEP_QOS))
-            self.pub_twist.append(self.create_publisher(TwistStamped, topics.agent_twist(i), LOCKSTEP_QOS))
-            self.pub_truth.append(self.create_publisher(Float64MultiArray, topics.plant_truth(i), LOCKSTEP_QOS))
+            self.pub_pose.append(self.create_publisher(PoseStamped, topics.agent_pose(i), LOCKSTEP_PUB_QOS))
+            self.pub_twist.append(self.create_publisher(TwistStamped, topics.agent_twist(i), LOCKSTEP_PUB_QOS))
+            self.pub_truth.append(self.create_publisher(Float64MultiArray, topics.plant_truth(i), LOCKSTEP_PUB_QOS))
             self.sub_wrench.append(self.create_subscription(WrenchStamped, topics.agent_wrench(i),
                                                             self._wrench_cb(len(self.pub_pose) - 1), LOCKSTEP_QOS,
                                                             raw=True))   # decoded by msg_adapters.cdr

@@ -40,7 +40,7 @@ def measure(n_bodies: int = 3, viz: bool = True) -> dict:
 
     from msg_adapters import cdr
 
-    from ..nodes.common import LOCKSTEP_QOS
+    from ..nodes.common import LOCKSTEP_PUB_QOS, LOCKSTEP_QOS
     from .launcher import DomainLease
 
     cdr.pose_stamped_cdr(cdr.pose_stamped_to_cdr(np.eye(4), 0))      # warm: the first calls load kernels
@@ -53,7 +53,7 @@ def measure(n_bodies: int = 3, viz: bool = True) -> dict:
                                  start_parameter_services=False)
         executor = node_executor(context)
         executor.add_node(node)
-        pub = node.create_publisher(PoseStamped, '/_geonn_budget/pose', LOCKSTEP_QOS)
+        pub = node.create_publisher(PoseStamped, '/_geonn_budget/pose', LOCKSTEP_PUB_QOS)
         got = [0]
         g = np.eye(4)
 
@@ -134,12 +134,12 @@ def _viz_frame_ms(node, spin_for, n_bodies: int, MarkerArray) -> float:
     """CPU [ms] of one viz frame: FrameBuilder's frame, its markers, published to a raw reader."""
     from msg_adapters.viz import frame_to_marker_array
 
-    from ..nodes.common import LOCKSTEP_QOS
+    from ..nodes.common import LOCKSTEP_PUB_QOS, LOCKSTEP_QOS
     from ..viz import FrameBuilder
     ids = list(range(1, n_bodies + 1))
     offsets = [np.eye(4) for _ in ids]
     builder = FrameBuilder(ids, offsets, exact=False)
-    pub = node.create_publisher(MarkerArray, '/_geonn_budget/markers', LOCKSTEP_QOS)
+    pub = node.create_publisher(MarkerArray, '/_geonn_budget/markers', LOCKSTEP_PUB_QOS)
     node.create_subscription(MarkerArray, '/_geonn_budget/markers', lambda data: None, LOCKSTEP_QOS, raw=True)
     deadline = time.monotonic() + 1.0
     while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
