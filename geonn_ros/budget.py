@@ -9,7 +9,7 @@ process, before any node starts (about a second of wall time):
 - the cost of one agent control step (:class:`geonn_ros.lockstep.AgentCore`, the agent node's path,
   warm: median and p90 over a few hundred steps) for the scenario's controller and variant, and
   the leader's tick (its RKMK4 to the next tick and eq. ustar1);
-- the cost of one plant integration tick (:func:`geonn_ros.model.step_rkmk4` over one 1 ms substep
+- the cost of one plant integration tick (:func:`geonn_ros.realtime.integrate_elapsed` over one 1 ms substep
   for the N bodies, the wrench hold, the realism stage, the finiteness check);
 - the cost of one message delivery (publish + take in one process, a PoseStamped serialized raw
   with :mod:`msg_adapters.cdr` as the nodes do) and of one timer callback, on the nodes' executor;
@@ -406,8 +406,7 @@ def measure_kernels(scenario, controller: str, dt: float, steps: int = STEPS) ->
     """The warm costs [ms] of the agent's control step, the leader's tick and the plant's 1 ms tick,
     on this machine, in this process: the classes and kernels the nodes call, with their arguments."""
     from .lockstep import AgentCore
-    from .model import step_rkmk4
-    from .realtime import WrenchHold, substeps
+    from .realtime import WrenchHold, integrate_elapsed
     from .sim import Leader, Plant
     from .units import NS_PER_S
     cap = KERNEL_TIME_CAP_S / 3
@@ -421,8 +420,7 @@ def measure_kernels(scenario, controller: str, dt: float, steps: int = STEPS) ->
     leads = []
 
     def leader_tick(k):
-        n, _ = substeps(dt_ns, 1_000_000)
-        lead.g, lead.xi = step_rkmk4(lead.model, k * dt, dt, lead.g, lead.xi, lead.u, n)
+        lead.g, lead.xi, _ = integrate_elapsed(lead.model, k * dt_ns, (k + 1) * dt_ns, lead.g, lead.xi, lead.u)
         leads.append((lead.g[0].copy(), lead.xi[0].copy(), lead.control((k + 1) * dt)[0].copy()))
     leader_tick(0)                                                # warm (the nodes warm up in __init__)
     leader_ms = _timed(leader_tick, steps, cap)
@@ -458,7 +456,7 @@ def measure_kernels(scenario, controller: str, dt: float, steps: int = STEPS) ->
         t_ns = k * tick_ns
         w = hold.wrenches(t_ns)
         w = plant.realism.apply_at(t_ns, w, 0)
-        plant.g, plant.xi = step_rkmk4(plant.model, t_ns / NS_PER_S, PLANT_TICK_S, plant.g, plant.xi, w, 1)
+        plant.g, plant.xi, _ = integrate_elapsed(plant.model, t_ns, t_ns + tick_ns, plant.g, plant.xi, w)
         bool((np.isfinite(plant.g).all(axis=(1, 2)) & np.isfinite(plant.xi).all(axis=1)).all())
     plant_tick(0)
     plant_ms = _timed(plant_tick, steps, cap)

@@ -4,9 +4,10 @@ Real time: nothing waits for anything. Every node runs on its own wall-clock tim
 
 - the plant integrates on a timer at ``integration_period`` (<= 1 ms): each tick integrates
   exactly the wall time elapsed since the last one, in substeps of at most ``max_substep``
-  (:func:`substeps`), so the physics stays right when a tick is late; it publishes the states on
-  its own grid (``publish_period``) and applies each agent's latest wrench (:class:`WrenchHold`:
-  zero-order hold; zero before the first wrench and after ``wrench_timeout`` of silence);
+  (:func:`integrate_elapsed`, the leader's ticks too), so the physics stays right when a tick is
+  late; it publishes the states on its own grid (``publish_period``) and applies each agent's
+  latest wrench (:class:`WrenchHold`: zero-order hold; zero before the first wrench and after
+  ``wrench_timeout`` of silence);
 - each agent acts on its own timer (``control_period``) on its latest own state and the latest
   leader state (the bounds of :class:`geonn_ros.lockstep.AgentSync`, realtime=True);
 - the leader integrates its known model to the wall time on its own timer (``period``).
@@ -56,6 +57,23 @@ def substeps(elapsed_ns: int, max_substep_ns: int) -> tuple[int, int]:
         return 0, 0
     n = -(-int(elapsed_ns) // int(max_substep_ns))
     return n, int(elapsed_ns) // n
+
+
+#: [ns] MAX_SUBSTEP_S
+MAX_SUBSTEP_NS = int(round(MAX_SUBSTEP_S * NS_PER_S))
+
+
+def integrate_elapsed(model, t_ns: int, target_ns: int, g, xi, u, max_substep_ns: int = MAX_SUBSTEP_NS):
+    """(g, xi, n): the real-time integration of the plant's and the leader's ticks: (g, xi) at
+    scenario time ``t_ns`` advanced exactly to ``target_ns`` with ``u`` held, by RKMK4
+    (:func:`geonn_ros.model.step_rkmk4`) in the n substeps of :func:`substeps` (each at most
+    ``max_substep_ns``); nothing to integrate (``target_ns <= t_ns``): the arrays as given, n = 0."""
+    n, _ = substeps(target_ns - t_ns, max_substep_ns)
+    if n:
+        # imported here: `import geonn_ros.realtime` (the verdict's, run's) stays without numba (0.3 s, not 1.1 s)
+        from .model import step_rkmk4
+        g, xi = step_rkmk4(model, t_ns / NS_PER_S, (target_ns - t_ns) / NS_PER_S, g, xi, u, n)
+    return g, xi, n
 
 
 class CpuWait:

@@ -21,6 +21,7 @@ from geonn_ros.realtime import (
     Samples,
     TickStats,
     WrenchHold,
+    integrate_elapsed,
     substeps,
 )
 from geonn_ros.scenario import load_scenario
@@ -432,14 +433,32 @@ def test_late_ticks_integrate_the_elapsed_wall_time(sc):
     ref.g, ref.xi = step_rkmk4(ref.model, 0.0, end / S, ref.g, ref.xi, u, n_ref)
     t = 0
     for now in ticks:
-        n, _ = substeps(int(now) - t, DT)
-        rt.g, rt.xi = step_rkmk4(rt.model, t / S, (int(now) - t) / S, rt.g, rt.xi, u, n)
+        rt.g, rt.xi, _ = integrate_elapsed(rt.model, t, int(now), rt.g, rt.xi, u, DT)
         naive.g, naive.xi = step_rkmk4(naive.model, t / S, 1e-3, naive.g, naive.xi, u, 1)
         t = int(now)
     err_rt = np.abs(rt.g[:, :3, 3] - ref.g[:, :3, 3]).max()
     err_naive = np.abs(naive.g[:, :3, 3] - ref.g[:, :3, 3]).max()
     assert err_rt < 1e-6, err_rt
     assert err_naive > 0.1, err_naive                              # the physics would be wrong (0.5 m)
+
+
+def test_integrate_elapsed_is_rkmk4_in_the_substeps_of_substeps(sc):
+    """The plant's and the leader's one real-time integration: step_rkmk4 over [t, target] in
+    substeps(target - t) substeps, bit for bit; nothing elapsed: the arrays untouched, n = 0."""
+    from geonn_ros.model import step_rkmk4
+    from geonn_ros.realtime import MAX_SUBSTEP_NS, MAX_SUBSTEP_S
+    from geonn_ros.sim import Plant
+    assert MAX_SUBSTEP_NS == int(MAX_SUBSTEP_S * S) == 1_000_000
+    p = Plant(sc)
+    u = np.tile([0.1, -0.2, 0.05, 1.0, -0.5, 11.0], (3, 1))
+    t, target = 7_300_000, 10_850_001                              # 3.55 ms: 4 substeps of <= 1 ms
+    g, xi, n = integrate_elapsed(p.model, t, target, p.g, p.xi, u)
+    want_g, want_xi = step_rkmk4(p.model, t / S, (target - t) / S, p.g, p.xi, u, 4)
+    assert n == 4 == substeps(target - t, MAX_SUBSTEP_NS)[0]
+    assert np.array_equal(g, want_g) and np.array_equal(xi, want_xi)
+    for late in (t, t - 1):
+        g0, xi0, n0 = integrate_elapsed(p.model, t, late, p.g, p.xi, u)
+        assert n0 == 0 and g0 is p.g and xi0 is p.xi
 
 
 def test_tick_stats_lateness_missed_deadlines_and_skipped_periods():

@@ -70,12 +70,13 @@ def close(node) -> None:
 def plant(d: int) -> list:
     node = build('plant', 'PlantNode', d, publish_period=0.005)
     before = loaded()
-    node.epoch = time.time_ns()
-    node._steady_at_epoch = time.monotonic_ns()
+    rt = node.driver                                    # the RealtimeDriver (realtime:=true)
+    rt.epoch = time.time_ns()
+    rt.steady_at_epoch = time.monotonic_ns()
     for _ in range(30):
         for idx in range(len(node.ids)):
             node._wrench_cb(idx)(cdr.wrench_stamped_to_cdr(np.full(6, 0.1), time.time_ns()))
-        node._realtime_tick()
+        rt.tick()
         pause(0.001)
     out = late(before)
     close(node)

@@ -21,8 +21,7 @@ from msg_adapters import cdr
 
 from .. import topics
 from ..lockstep import LeaderSchedule
-from ..model import step_rkmk4
-from ..realtime import MAX_SUBSTEP_S, CpuWait, TickStats, substeps
+from ..realtime import CpuWait, TickStats, integrate_elapsed
 from ..sim import Leader, step_time
 from ..units import NS_PER_S
 from .common import (
@@ -108,11 +107,9 @@ class LeaderNode(ManagedNode):
         if target < 0:
             return
         self.ticks.tick(time.monotonic_ns())
-        n, _ = substeps(target - self.t_ns, int(MAX_SUBSTEP_S * NS_PER_S))   # as the plant's default
-        if n:
+        if target > self.t_ns:                            # in substeps of MAX_SUBSTEP_NS, as the plant's default
             lead = self.leader
-            lead.g, lead.xi = step_rkmk4(lead.model, self.t_ns / NS_PER_S, (target - self.t_ns) / NS_PER_S,
-                                         lead.g, lead.xi, lead.u, n)
+            lead.g, lead.xi, _ = integrate_elapsed(lead.model, self.t_ns, target, lead.g, lead.xi, lead.u)
             self.t_ns = target
         dxi0 = self.leader.control(self.t_ns / NS_PER_S)
         stamp = self.epoch + self.t_ns

@@ -27,8 +27,12 @@ axes: [0, 4], efficiency: 0.2}'``) and ``disturbance`` (``ros2 param set /plant 
 '{agent: 2, scale: 3}'``; a bad value is refused with the reason) take effect at a step boundary
 (:meth:`geonn_ros.sim.Plant.boundary`, :meth:`~geonn_ros.sim.Plant.delivered`) and are published
 then on /plant/events.
-The barrier, the timeouts and the lost-agent logic are :class:`geonn_ros.lockstep.WrenchBarrier`
-(real time: :class:`~geonn_ros.realtime.WrenchHold`); this node wires topics and timers to them.
+The node is the shared pieces (:class:`PlantNode`: parameters, plant model and realism, events,
+state publishing, the graph gate, the summary's common keys) and one of two drivers, chosen once
+by ``realtime``: :class:`LockstepDriver` (/clock, the barrier, the timeouts and the lost-agent
+logic of :class:`geonn_ros.lockstep.WrenchBarrier`) or :class:`RealtimeDriver` (the tick timer,
+:func:`geonn_ros.realtime.integrate_elapsed`, :class:`~geonn_ros.realtime.WrenchHold`); they wire
+topics and timers to that pure logic.
 The summary's ``degraded`` section counts what makes a run not a clean lockstep run.
 """
 from __future__ import annotations
@@ -63,7 +67,7 @@ from ..realtime import (
     PublishGrid,
     TickStats,
     WrenchHold,
-    substeps,
+    integrate_elapsed,
 )
 from ..sim import Plant, step_count, step_time
 from ..units import NS_PER_S, NS_PER_S_FLOAT
@@ -90,12 +94,18 @@ EPOCH_LEAD_NS = 200_000_000
 
 
 class PlantNode(ManagedNode):
+    """The pieces both drivers share: parameters, the plant model and its realism, the event
+    parameters and their announcements, the state and truth publishers, the wrench decoding, the
+    graph gate, divergence and the run's end. ``self.driver`` (:class:`LockstepDriver` or
+    :class:`RealtimeDriver`, chosen once by the ``realtime`` parameter) steps it."""
+
     def __init__(self):
         super().__init__('plant')
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
-        self.realtime = declare(self, 'realtime', False, 'step on a wall-clock timer instead of lockstep',
-                                read_only=True)
-        self.wrench_timeout = declare(self, 'wrench_timeout', 0.1 if self.realtime else 2.0,
+        realtime = declare(self, 'realtime', False, 'step on a wall-clock timer instead of lockstep',
+                           read_only=True)
+        driver_cls = RealtimeDriver if realtime else LockstepDriver      # the one place the mode is read
+        self.wrench_timeout = declare(self, 'wrench_timeout', driver_cls.WRENCH_TIMEOUT,
                                       'lockstep: apply zero after waiting this long for a wrench; real time: '
                                       'apply zero after this long without a new wrench [s]', 0.001, 3600.0)
         self.integration_period = declare(self, 'integration_period', 0.001, 'real time: integration timer '
@@ -124,39 +134,25 @@ class PlantNode(ManagedNode):
                               'R, duration: D} ' f'(scale in [0, {MAX_SCALE:g}]; axes: default all six; at: default '
                               'the next step boundary); applied at a step boundary, published on '
                               f'{topics.PLANT_EVENTS}; a bad value is refused with the reason', read_only=False)
-        self.sched_priority = declare_sched_priority(self, self.realtime)
+        self.sched_priority = declare_sched_priority(self, realtime)
         self.scenario = sc = declare_scenario(self, config)
         self.ids = sc.agent_ids
         self.plant = Plant(sc, self.ids)
         self.truth = GroundTruth(sc, self.ids) if self.plant.realism.active else None   # else: the agents' metrics
-        self.starting('loading kernels')
-        self._warm_up(sc)
         self.dt_ns = sc.dt_ns
         self.n_steps = step_count(sc.duration, sc.dt_ns)
-        self.k = 0
-        if self.realtime:
-            self.barrier = WrenchHold(self.ids, int(round(self.wrench_timeout * NS_PER_S)))
-            self.rt_ticks = TickStats(int(round(self.integration_period * NS_PER_S)), CpuWait())
-            self.grid = PublishGrid(int(round(self.publish_period * NS_PER_S)))
-            self.max_substep_ns = int(round(self.max_substep * NS_PER_S))
-            self.end_ns = int(round(sc.duration * NS_PER_S))
-            self.t_ns = 0                                 # scenario time of the state [ns]
-            self.epoch = None                             # scenario time origin [ns, system clock]
-            self.integrated_substeps = 0
-            self._u_held = np.zeros((len(self.ids), 6))   # the commanded wrenches held at the last tick
-            self._input_delay_ns = sc.realism.input_delay_steps * self.grid.period_ns
-        else:
-            self.barrier = WrenchBarrier(self.ids, self.wrench_timeout, self.lost_after, self.first_wrench_timeout)
+        self.driver = driver_cls(self)
+        self.starting('loading kernels')
+        self._warm_up(sc)
         self.duplicate_publishers = []
         self._throttle = Throttle()
         self.done_future = Future()
         self.started = None
         self.ended = None                                 # perf_counter at the run's last step
         self.window = [None, None]                        # [s] CLOCK_MONOTONIC at the first and the last step
-        self._paused = False
         self._wrench_topics = [topics.agent_wrench(i) for i in self.ids]
         self._ready_since = None
-        self._wait_timer = self._timeout_timer = self._rt_timer = None
+        self._wait_timer = None
         self.pub_events = None
         self._announced = []                              # (event, step, t) as published on /plant/events
         for name, value in ((topics.PLANT_FAULT_PARAM, fault), (topics.PLANT_DISTURBANCE_PARAM, disturbance)):
@@ -173,10 +169,7 @@ class PlantNode(ManagedNode):
         p = Plant(sc, self.ids)
         u = np.zeros((len(self.ids), 6))
         step_rkmk4(p.model, 0.0, 1e-3, p.g, p.xi, u, 1)
-        if self.realtime:
-            p.realism.apply_at(0, u, 0)
-        else:
-            p.realism.apply(u)
+        self.driver.warm_up_realism(p, u)
         g, xi = p.measure(0)
         cdr.pose_stamped_to_cdr(g[0], 0)
         cdr.twist_stamped_to_cdr(xi[0], 0, 'warm_up')
@@ -184,16 +177,10 @@ class PlantNode(ManagedNode):
         truth_rows(p, 0.0)
         np.isfinite(p.g).all(axis=(1, 2)) & np.isfinite(p.xi).all(axis=1)
         if self.truth is not None:
-            t = GroundTruth(sc, self.ids)
-            if self.realtime:
-                t.sample(1_000_000, p.g, p.xi, u)
-            else:
-                t.step(0, p.g, p.xi, u)
+            self.driver.warm_up_truth(GroundTruth(sc, self.ids), p, u)
 
     def configure(self):
-        # real time: the nodes run on the system clock (stamps epoch + t); nothing needs /clock
-        self.pub_clock = None if self.realtime else self.create_publisher(Clock, topics.CLOCK, LOCKSTEP_QOS)
-        self.pub_epoch = self.create_publisher(Clock, topics.PLANT_EPOCH, STATUS_QOS) if self.realtime else None
+        self.driver.configure()                           # /clock (lockstep) or /plant/epoch (real time)
         self.pub_pose, self.pub_twist, self.pub_truth, self.sub_wrench = [], [], [], []
         for i in self.ids:
             self.pub_pose.append(self.create_publisher(PoseStamped, topics.agent_pose(i), LOCKSTEP_QOS))
@@ -211,10 +198,8 @@ class PlantNode(ManagedNode):
             if self._wait_timer is None:
                 self._t_activated = time.monotonic()
                 self._wait_timer = self.create_timer(0.05, self._wait_for_graph)
-        elif self._paused:
-            self._paused = False
-            self.get_logger().info(f'active again: resuming at t={self.k * self.dt_ns / NS_PER_S_FLOAT:.6f} s')
-            self._publish_step()
+        else:
+            self.driver.resume()
 
     def deactivate(self):
         """Lockstep: pause after the step in progress. Real time cannot pause: the run ends."""
@@ -222,11 +207,8 @@ class PlantNode(ManagedNode):
             if self._wait_timer is not None:
                 self._wait_timer.cancel()
                 self._wait_timer = None
-        elif self.realtime:
-            self.get_logger().warning('deactivated: a real-time run cannot pause; it ends here')
-            self._finish_run()
         else:
-            self.get_logger().info('deactivated: pausing after the step in progress')
+            self.driver.deactivate()
 
     # --- start-up -----------------------------------------------------------------------
     def _graph_ready(self) -> bool:
@@ -239,7 +221,7 @@ class PlantNode(ManagedNode):
                     or self.pub_twist[idx].get_subscription_count() < readers:
                 return False
         return (self.count_publishers(topics.LEADER_POSE) >= 1 and self.count_subscribers(topics.LEADER_ACCEL) >= n
-                and (self.realtime or self.pub_clock.get_subscription_count() >= 1 + self.extra_readers))   # the leader
+                and self.driver.graph_ready())
 
     def _wait_for_graph(self):
         now = time.monotonic()
@@ -249,20 +231,11 @@ class PlantNode(ManagedNode):
             elif now - self._ready_since > 0.5:          # let the other pairs finish matching too
                 self._wait_timer.cancel()
                 self.get_logger().info(f'graph up: leader and agents {self.ids}; {self.n_steps} steps of '
-                                       f'{self.dt_ns / 1e6:g} ms{" in real time" if self.realtime else " in lockstep"}')
+                                       f'{self.dt_ns / 1e6:g} ms {self.driver.MODE_TEXT}')
                 self.started = time.perf_counter()
                 self.window[0] = time.monotonic()
                 self._check_publishers()
-                if self.realtime:
-                    # t = 0 a little from now, for the leader and the agents (latched: late joiners get it)
-                    self.epoch = time.time_ns() + EPOCH_LEAD_NS
-                    self.pub_epoch.publish(ma.ns_to_clock(self.epoch))
-                    self._steady_at_epoch = time.monotonic_ns() - (time.time_ns() - self.epoch)
-                    self._rt_timer = self.create_timer(self.integration_period, self._realtime_tick,
-                                                       clock=RclClock(clock_type=ClockType.STEADY_TIME))
-                else:
-                    self._timeout_timer = self.create_timer(min(0.05, self.wrench_timeout / 4), self._check_timeout)
-                    self._publish_step()
+                self.driver.start()
         else:
             self._ready_since = None
             if now - self._t_activated > self.startup_timeout:
@@ -271,7 +244,6 @@ class PlantNode(ManagedNode):
                 self.exit_code = EXIT_FAILURE
                 self._finish_run()
 
-    # --- stepping -----------------------------------------------------------------------
     # --- fault and disturbance events (docs/DESIGN.md section 5.9) ---------------------
     def _on_set_parameters(self, params) -> SetParametersResult:
         """``ros2 param set /plant fault '{agent: 2, axes: [0, 4], efficiency: 0.2}'`` (or ``disturbance
@@ -282,12 +254,6 @@ class PlantNode(ManagedNode):
                 return self._request_event(p.value, PARAM_KINDS[p.name])
         return SetParametersResult(successful=True)
 
-    def _next_boundary(self) -> float:
-        """[s] the first step boundary whose state is not published yet (real time: the next tick's start)."""
-        if self.realtime:
-            return self.t_ns / NS_PER_S
-        return step_time(self.k + 1, self.dt_ns) if self.started is not None else 0.0
-
     def _request_event(self, text, kind: str) -> SetParametersResult:
         try:
             raw = parse_request(text, kind)
@@ -296,7 +262,7 @@ class PlantNode(ManagedNode):
             return SetParametersResult(successful=False, reason=one_line(f'refused: {exc}'))
         if self.done_future.done():
             return SetParametersResult(successful=False, reason='refused: the run has ended')
-        now = self._next_boundary()
+        now = self.driver.next_boundary()
         if raw.get('t') is None:
             ev = replace(ev, t=now)
         elif ev.t < now:
@@ -326,16 +292,7 @@ class PlantNode(ManagedNode):
         return {'events': [{**ev.to_dict(), 'step': k, 'applied_t': t} for ev, k, t in self._announced],
                 'live_events': sum(1 for ev, _, _ in self._announced if ev.source == 'live')}
 
-    def _publish_step(self):
-        k, stamp = self.k, self.k * self.dt_ns
-        if self.plant.faults:
-            self._announce_faults(step_time(k, self.dt_ns), k)
-        self.pub_clock.publish(cdr.clock_to_cdr(stamp))          # serialized here: no message object per step
-        self._publish_states(k, stamp)
-        if k % self.truth_every == 0:
-            self._publish_truth(step_time(k, self.dt_ns))
-        self.barrier.open(stamp, time.monotonic())
-
+    # --- states and wrenches ------------------------------------------------------------
     def _publish_states(self, k, stamp):
         """The measured state of sample k (the true one on the ideal plant) on /agent_<id>/pose|twist."""
         g, xi = self.plant.measure(k)
@@ -349,7 +306,7 @@ class PlantNode(ManagedNode):
             self.pub_truth[idx].publish(Float64MultiArray(data=row))
 
     def _wrench_cb(self, idx):
-        barrier = self.barrier
+        barrier, offer = self.driver.barrier, self.driver.offer
 
         def cb(data):
             try:
@@ -363,17 +320,7 @@ class PlantNode(ManagedNode):
                     return
                 self._log('rejected', f'agent_{self.ids[idx]}: rejected wrench ({exc}); applying zero')
                 u = None
-            if self.realtime:
-                if self.epoch is not None:                # before the start: no wrench to hold yet
-                    barrier.offer(idx, stamp, u, time.time_ns())
-                    if barrier.events:
-                        self._flush_events()
-                return
-            complete = barrier.offer(idx, stamp, u, time.monotonic())
-            if barrier.events:
-                self._flush_events()
-            if complete:
-                self._advance()
+            offer(idx, stamp, u)
         return cb
 
     def _log(self, key, text, level=WARN):
@@ -385,92 +332,29 @@ class PlantNode(ManagedNode):
                 self.get_logger().warning(text)
 
     def _flush_events(self):
-        for level, key, text in self.barrier.events:
+        barrier = self.driver.barrier
+        for level, key, text in barrier.events:
             if key is None and level == OK:               # rare (lost / answers again): always logged
                 self.get_logger().info(text)
             elif key is None:
                 self.get_logger().warning(text)
             else:
                 self._log(key, text, level)
-        self.barrier.events.clear()
+        barrier.events.clear()
 
     def _check_publishers(self):
         for topic in duplicate_publishers(self, self._wrench_topics, self.duplicate_publishers):
             self.get_logger().error(f'{topic} has {self.count_publishers(topic)} publishers (expected 1): '
                                     'another graph or a rogue node in this domain; the run is degraded')
 
-    def _check_timeout(self):
-        if self.done_future.done():
-            return
-        if self.barrier.timed_out(time.monotonic()):
-            self.get_logger().warning(f't={self.k * self.dt_ns / NS_PER_S_FLOAT:.6f} s: no wrench from agents '
-                                      f'{self.barrier.missing()} within {self.wrench_timeout} s; applying zero '
-                                      'and going on', throttle_duration_sec=2.0)
-            self._flush_events()
-            self._advance()
-
-    def _advance(self):
-        u = self.barrier.close()
-        t = step_time(self.k, self.dt_ns)
-        if self.truth is not None:                        # true state of step k, the commanded wrenches
-            self.truth.step(self.k, self.plant.g, self.plant.xi, u)
-        self.plant.advance(t, self.scenario.dt, u)        # applied: delayed, saturated (realism)
-        self.k += 1
-        if self._diverged():
-            return
-        if self.k >= self.n_steps:
-            self._finish_run()
-        elif not self.active:
-            self._paused = True                           # deactivated: the next step waits for activate
-        else:
-            self._publish_step()
-
-    def _realtime_tick(self):
-        """Integrate exactly the wall time since the last tick (<= max_substep substeps), publish on the grid."""
-        now = time.monotonic_ns()
-        target = min(now - self._steady_at_epoch, self.end_ns)
-        if target < 0:
-            return                                        # before the run's epoch
-        self.rt_ticks.tick(now)
-        elapsed = target - self.t_ns
-        n, _ = substeps(elapsed, self.max_substep_ns)
-        if n:
-            u = self.barrier.wrenches(self.epoch + target)    # held at the tick over [t, target]
-            if self.barrier.events:
-                self._flush_events()
-            p = self.plant
-            self._u_held = u.copy() if self.truth is not None else u
-            u = p.realism.apply_at(target, u, self._input_delay_ns)   # delayed, saturated (realism)
-            t = self.t_ns / NS_PER_S
-            if p.faults:                                  # events: M(t), s(t) held over the tick (section 5.9)
-                self._announce_faults(t, None)
-                u = p.delivered(t, u)
-            p.g, p.xi = step_rkmk4(p.model, t, elapsed / NS_PER_S, p.g, p.xi, u, n)
-            self.integrated_substeps += n
-            self.t_ns = target
-            if self._diverged():
-                return
-        if self.grid.due(self.t_ns):
-            self._publish_rt_states()
-        if self.t_ns >= self.end_ns:
-            self._finish_run()
-
-    def _publish_rt_states(self):
-        stamp = self.epoch + self.t_ns
-        self._publish_states(self.grid.published - 1, stamp)      # sample n: noise and output delay by n
-        if self.truth is not None:
-            self.truth.sample(self.t_ns, self.plant.g, self.plant.xi, self._u_held)
-        if (self.grid.published - 1) % self.truth_every == 0:
-            self._publish_truth(self.t_ns / NS_PER_S)
-        self.k = self.grid.published
-
+    # --- the run's end ------------------------------------------------------------------
     def _diverged(self) -> bool:
         """A non-finite state (the closed loop blew up) ends the run with status 1; no NaN is published."""
         ok = np.isfinite(self.plant.g).all(axis=(1, 2)) & np.isfinite(self.plant.xi).all(axis=1)
         if ok.all():
             return False
         bad = [i for i, good in zip(self.ids, ok) if not good]
-        self.get_logger().error(f't={self.k * self.dt_ns / NS_PER_S_FLOAT:.6f} s: the state of agents {bad} is not '
+        self.get_logger().error(f't={self.driver.t_s():.6f} s: the state of agents {bad} is not '
                                 'finite (the closed loop diverged); stopping the run')
         self.diverged = bad
         self.exit_code = EXIT_FAILURE
@@ -481,7 +365,7 @@ class PlantNode(ManagedNode):
         if self.started is not None and self.ended is None:
             self.ended = time.perf_counter()              # the exit's flush (up to seconds of acks) is not stepping
             self.window[1] = time.monotonic()
-        for timer in (self._rt_timer, self._timeout_timer, self._wait_timer):
+        for timer in (*self.driver.timers(), self._wait_timer):
             if timer is not None:
                 timer.cancel()
         if not self.done_future.done():
@@ -490,53 +374,16 @@ class PlantNode(ManagedNode):
     def summary(self) -> dict:
         """Run figures; ``degraded`` holds the counts that make a run not a clean lockstep run."""
         wall = ((self.ended or time.perf_counter()) - self.started) if self.started is not None else 0.0
-        if self.realtime:
-            return self._rt_summary(wall)
-        steps = self.k
-        sim_s = steps * self.dt_ns / NS_PER_S_FLOAT
-        b = self.barrier
-        counts = b.counts()
-        missed = b.zero_wrench_steps
-        return {'mode': 'lockstep', 'steps': steps, 'steps_planned': self.n_steps,
-                'sim_s': sim_s, 'wall_s': wall, 'realtime_factor': sim_s / wall if wall > 0 else None,
-                'stepping_monotonic_s': list(self.window),   # system-wide clock: other processes' CPU over it
-                'achieved_rate_hz': steps / wall if wall > 0 else None,
-                'missed_steps': {str(i): int(n) for i, n in zip(self.ids, missed)},
-                'diverged': [int(i) for i in getattr(self, 'diverged', [])],
-                'rejected_wrenches': counts['rejected_wrenches'], **self._truth_summary(), **self._events_summary(),
-                'degraded': {**counts, 'duplicate_publishers': list(self.duplicate_publishers)}}
+        return self.driver.summary(wall)
+
+    def _common_summary(self, counts: dict) -> dict:
+        """The keys both drivers' summaries end with (in this order)."""
+        return {'diverged': [int(i) for i in getattr(self, 'diverged', [])],
+                'rejected_wrenches': counts['rejected_wrenches'], **self._truth_summary(), **self._events_summary()}
 
     def _truth_summary(self) -> dict:
         """With plant realism: ``truth_metrics``, the agents' metrics on the true state (GroundTruth)."""
         return {'truth_metrics': self.truth.agents()} if self.truth is not None else {}
-
-    def _rt_summary(self, wall: float) -> dict:
-        """Real time: the integration timer's jitter (tick lateness), achieved integration and publish
-        rates, the wrench hold's counts. ``missed_steps``: ticks applied as zero after a wrench timeout."""
-        b = self.barrier
-        c = b.counts()
-        sim_s = self.t_ns / NS_PER_S
-        if self.rt_ticks.ticks:                           # the run's wall time: epoch to the last tick
-            wall = (self.rt_ticks.last - self._steady_at_epoch) / NS_PER_S
-        span = (self.rt_ticks.last - self.rt_ticks.start) / NS_PER_S if self.rt_ticks.ticks > 1 else 0.0
-        n_pub = self.grid.published
-        timing = {**self.rt_ticks.summary('tick_'),
-                  'integration_rate_hz': round(self.integrated_substeps / span, 3) if span > 0 else None,
-                  'substeps': self.integrated_substeps,
-                  'publish_rate_hz': round((n_pub - 1) / span, 3) if span > 0 and n_pub > 1 else None,
-                  'integration_period_ms': self.integration_period * 1e3,
-                  'publish_period_ms': self.publish_period * 1e3}
-        published = {topics.agent_pose(i): n_pub for i in self.ids}
-        published.update({topics.agent_twist(i): n_pub for i in self.ids})
-        published.update({topics.plant_truth(i): (n_pub + self.truth_every - 1) // self.truth_every for i in self.ids})
-        not_faults = (*TIMING_NOT_DEGRADATION, 'wrenches_received')
-        return {'mode': 'realtime', 'steps': n_pub, 'steps_planned': self.n_steps, 'sim_s': sim_s, 'wall_s': wall,
-                'realtime_factor': sim_s / wall if wall > 0 else None, 'achieved_rate_hz': timing['publish_rate_hz'],
-                'missed_steps': c['zero_wrench_ticks'], 'timing': timing, 'published': published,
-                'wrenches': c, 'diverged': [int(i) for i in getattr(self, 'diverged', [])],
-                'rejected_wrenches': c['rejected_wrenches'], **self._truth_summary(), **self._events_summary(),
-                'degraded': {**{k: v for k, v in c.items() if k not in not_faults},
-                             'duplicate_publishers': list(self.duplicate_publishers)}}
 
     def finish(self):
         s = self.summary()
@@ -545,6 +392,258 @@ class PlantNode(ManagedNode):
                 json.dump(s, f)
         self.get_logger().info(f'{s["steps"]} steps, {s["wall_s"]:.2f} s wall '
                                f'({s["realtime_factor"] or 0:.3f}x real time), missed {s["missed_steps"]}')
+
+
+class LockstepDriver:
+    """Lockstep (the default): step k publishes /clock = t_k and the states, waits at the wrench
+    barrier (:class:`geonn_ros.lockstep.WrenchBarrier`) for every agent's wrench stamped t_k (or its
+    timeout), integrates one ``dt`` and takes step k + 1; a deactivation pauses after the step."""
+
+    WRENCH_TIMEOUT = 2.0                                  # [s] the ``wrench_timeout`` default
+    MODE_TEXT = 'in lockstep'
+
+    def __init__(self, node: PlantNode):
+        self.node = node
+        self.barrier = WrenchBarrier(node.ids, node.wrench_timeout, node.lost_after, node.first_wrench_timeout)
+        self.k = 0
+        self.paused = False
+        self.pub_clock = self._timeout_timer = None
+
+    def warm_up_realism(self, p: Plant, u) -> None:
+        p.realism.apply(u)
+
+    def warm_up_truth(self, truth: GroundTruth, p: Plant, u) -> None:
+        truth.step(0, p.g, p.xi, u)
+
+    def configure(self) -> None:
+        self.pub_clock = self.node.create_publisher(Clock, topics.CLOCK, LOCKSTEP_QOS)
+
+    def graph_ready(self) -> bool:
+        return self.pub_clock.get_subscription_count() >= 1 + self.node.extra_readers   # the leader
+
+    def start(self) -> None:
+        self._timeout_timer = self.node.create_timer(min(0.05, self.node.wrench_timeout / 4), self._check_timeout)
+        self._publish_step()
+
+    def timers(self) -> tuple:
+        return (self._timeout_timer,)
+
+    def t_s(self) -> float:
+        """[s] the scenario time of step k (for log lines)."""
+        return self.k * self.node.dt_ns / NS_PER_S_FLOAT
+
+    def next_boundary(self) -> float:
+        """[s] the first step boundary whose state is not published yet."""
+        return step_time(self.k + 1, self.node.dt_ns) if self.node.started is not None else 0.0
+
+    def resume(self) -> None:
+        if self.paused:
+            self.paused = False
+            self.node.get_logger().info(f'active again: resuming at t={self.t_s():.6f} s')
+            self._publish_step()
+
+    def deactivate(self) -> None:
+        self.node.get_logger().info('deactivated: pausing after the step in progress')
+
+    def offer(self, idx: int, stamp: int, u) -> None:
+        node, barrier = self.node, self.barrier
+        complete = barrier.offer(idx, stamp, u, time.monotonic())
+        if barrier.events:
+            node._flush_events()
+        if complete:
+            self._advance()
+
+    def _publish_step(self):
+        node = self.node
+        k, stamp = self.k, self.k * node.dt_ns
+        if node.plant.faults:
+            node._announce_faults(step_time(k, node.dt_ns), k)
+        self.pub_clock.publish(cdr.clock_to_cdr(stamp))          # serialized here: no message object per step
+        node._publish_states(k, stamp)
+        if k % node.truth_every == 0:
+            node._publish_truth(step_time(k, node.dt_ns))
+        self.barrier.open(stamp, time.monotonic())
+
+    def _check_timeout(self):
+        node = self.node
+        if node.done_future.done():
+            return
+        if self.barrier.timed_out(time.monotonic()):
+            node.get_logger().warning(f't={self.t_s():.6f} s: no wrench from agents '
+                                      f'{self.barrier.missing()} within {node.wrench_timeout} s; applying zero '
+                                      'and going on', throttle_duration_sec=2.0)
+            node._flush_events()
+            self._advance()
+
+    def _advance(self):
+        node = self.node
+        u = self.barrier.close()
+        t = step_time(self.k, node.dt_ns)
+        if node.truth is not None:                        # true state of step k, the commanded wrenches
+            node.truth.step(self.k, node.plant.g, node.plant.xi, u)
+        node.plant.advance(t, node.scenario.dt, u)        # applied: delayed, saturated (realism)
+        self.k += 1
+        if node._diverged():
+            return
+        if self.k >= node.n_steps:
+            node._finish_run()
+        elif not node.active:
+            self.paused = True                            # deactivated: the next step waits for activate
+        else:
+            self._publish_step()
+
+    def summary(self, wall: float) -> dict:
+        node = self.node
+        steps = self.k
+        sim_s = steps * node.dt_ns / NS_PER_S_FLOAT
+        b = self.barrier
+        counts = b.counts()
+        missed = b.zero_wrench_steps
+        return {'mode': 'lockstep', 'steps': steps, 'steps_planned': node.n_steps,
+                'sim_s': sim_s, 'wall_s': wall, 'realtime_factor': sim_s / wall if wall > 0 else None,
+                'stepping_monotonic_s': list(node.window),   # system-wide clock: other processes' CPU over it
+                'achieved_rate_hz': steps / wall if wall > 0 else None,
+                'missed_steps': {str(i): int(n) for i, n in zip(node.ids, missed)},
+                **node._common_summary(counts),
+                'degraded': {**counts, 'duplicate_publishers': list(node.duplicate_publishers)}}
+
+
+class RealtimeDriver:
+    """``realtime:=true``: a wall-clock timer (``integration_period``) integrates exactly the wall
+    time elapsed since the last tick (:func:`geonn_ros.realtime.integrate_elapsed`), on each agent's
+    held wrench (:class:`geonn_ros.realtime.WrenchHold`), and publishes the states stamped
+    ``epoch + t`` on the publish grid; no /clock; a deactivation ends the run."""
+
+    WRENCH_TIMEOUT = 0.1                                  # [s] the ``wrench_timeout`` default
+    MODE_TEXT = 'in real time'
+
+    def __init__(self, node: PlantNode):
+        self.node = node
+        sc = node.scenario
+        self.barrier = WrenchHold(node.ids, int(round(node.wrench_timeout * NS_PER_S)))
+        self.rt_ticks = TickStats(int(round(node.integration_period * NS_PER_S)), CpuWait())
+        self.grid = PublishGrid(int(round(node.publish_period * NS_PER_S)))
+        self.max_substep_ns = int(round(node.max_substep * NS_PER_S))
+        self.end_ns = int(round(sc.duration * NS_PER_S))
+        self.t_ns = 0                                     # scenario time of the state [ns]
+        self.epoch = None                                 # scenario time origin [ns, system clock]
+        self.steady_at_epoch = None                       # [ns] the epoch on CLOCK_MONOTONIC
+        self.integrated_substeps = 0
+        self._u_held = np.zeros((len(node.ids), 6))       # the commanded wrenches held at the last tick
+        self._input_delay_ns = sc.realism.input_delay_steps * self.grid.period_ns
+        self.pub_epoch = self._timer = None
+
+    def warm_up_realism(self, p: Plant, u) -> None:
+        p.realism.apply_at(0, u, 0)
+
+    def warm_up_truth(self, truth: GroundTruth, p: Plant, u) -> None:
+        truth.sample(1_000_000, p.g, p.xi, u)
+
+    def configure(self) -> None:
+        # the nodes run on the system clock (stamps epoch + t); nothing needs /clock
+        self.pub_epoch = self.node.create_publisher(Clock, topics.PLANT_EPOCH, STATUS_QOS)
+
+    def graph_ready(self) -> bool:
+        return True
+
+    def start(self) -> None:
+        # t = 0 a little from now, for the leader and the agents (latched: late joiners get it)
+        self.epoch = time.time_ns() + EPOCH_LEAD_NS
+        self.pub_epoch.publish(ma.ns_to_clock(self.epoch))
+        self.steady_at_epoch = time.monotonic_ns() - (time.time_ns() - self.epoch)
+        self._timer = self.node.create_timer(self.node.integration_period, self.tick,
+                                             clock=RclClock(clock_type=ClockType.STEADY_TIME))
+
+    def timers(self) -> tuple:
+        return (self._timer,)
+
+    def t_s(self) -> float:
+        """[s] the scenario time of the state (for log lines)."""
+        return self.t_ns / NS_PER_S
+
+    def next_boundary(self) -> float:
+        """[s] the next tick's start."""
+        return self.t_ns / NS_PER_S
+
+    def resume(self) -> None:
+        """Never paused: a deactivation ended the run."""
+
+    def deactivate(self) -> None:
+        self.node.get_logger().warning('deactivated: a real-time run cannot pause; it ends here')
+        self.node._finish_run()
+
+    def offer(self, idx: int, stamp: int, u) -> None:
+        if self.epoch is not None:                        # before the start: no wrench to hold yet
+            self.barrier.offer(idx, stamp, u, time.time_ns())
+            if self.barrier.events:
+                self.node._flush_events()
+
+    def tick(self):
+        """Integrate exactly the wall time since the last tick (<= max_substep substeps), publish on the grid."""
+        node = self.node
+        now = time.monotonic_ns()
+        target = min(now - self.steady_at_epoch, self.end_ns)
+        if target < 0:
+            return                                        # before the run's epoch
+        self.rt_ticks.tick(now)
+        if target > self.t_ns:
+            u = self.barrier.wrenches(self.epoch + target)    # held at the tick over [t, target]
+            if self.barrier.events:
+                node._flush_events()
+            p = node.plant
+            self._u_held = u.copy() if node.truth is not None else u
+            u = p.realism.apply_at(target, u, self._input_delay_ns)   # delayed, saturated (realism)
+            t = self.t_ns / NS_PER_S
+            if p.faults:                                  # events: M(t), s(t) held over the tick (section 5.9)
+                node._announce_faults(t, None)
+                u = p.delivered(t, u)
+            p.g, p.xi, n = integrate_elapsed(p.model, self.t_ns, target, p.g, p.xi, u, self.max_substep_ns)
+            self.integrated_substeps += n
+            self.t_ns = target
+            if node._diverged():
+                return
+        if self.grid.due(self.t_ns):
+            self._publish_states()
+        if self.t_ns >= self.end_ns:
+            node._finish_run()
+
+    def _publish_states(self):
+        node = self.node
+        n = self.grid.published - 1                       # sample n: noise and output delay by n
+        node._publish_states(n, self.epoch + self.t_ns)
+        if node.truth is not None:
+            node.truth.sample(self.t_ns, node.plant.g, node.plant.xi, self._u_held)
+        if n % node.truth_every == 0:
+            node._publish_truth(self.t_ns / NS_PER_S)
+
+    def summary(self, wall: float) -> dict:
+        """The integration timer's jitter (tick lateness), achieved integration and publish rates,
+        the wrench hold's counts. ``missed_steps``: ticks applied as zero after a wrench timeout."""
+        node = self.node
+        c = self.barrier.counts()
+        sim_s = self.t_ns / NS_PER_S
+        ticks = self.rt_ticks
+        if ticks.ticks:                                   # the run's wall time: epoch to the last tick
+            wall = (ticks.last - self.steady_at_epoch) / NS_PER_S
+        span = (ticks.last - ticks.start) / NS_PER_S if ticks.ticks > 1 else 0.0
+        n_pub = self.grid.published
+        timing = {**ticks.summary('tick_'),
+                  'integration_rate_hz': round(self.integrated_substeps / span, 3) if span > 0 else None,
+                  'substeps': self.integrated_substeps,
+                  'publish_rate_hz': round((n_pub - 1) / span, 3) if span > 0 and n_pub > 1 else None,
+                  'integration_period_ms': node.integration_period * 1e3,
+                  'publish_period_ms': node.publish_period * 1e3}
+        published = {topics.agent_pose(i): n_pub for i in node.ids}
+        published.update({topics.agent_twist(i): n_pub for i in node.ids})
+        published.update({topics.plant_truth(i): (n_pub + node.truth_every - 1) // node.truth_every
+                          for i in node.ids})
+        not_faults = (*TIMING_NOT_DEGRADATION, 'wrenches_received')
+        return {'mode': 'realtime', 'steps': n_pub, 'steps_planned': node.n_steps, 'sim_s': sim_s, 'wall_s': wall,
+                'realtime_factor': sim_s / wall if wall > 0 else None, 'achieved_rate_hz': timing['publish_rate_hz'],
+                'missed_steps': c['zero_wrench_ticks'], 'timing': timing, 'published': published,
+                'wrenches': c, **node._common_summary(c),
+                'degraded': {**{k: v for k, v in c.items() if k not in not_faults},
+                             'duplicate_publishers': list(node.duplicate_publishers)}}
 
 
 def truth_rows(plant: Plant, t: float) -> list:
