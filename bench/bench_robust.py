@@ -39,7 +39,10 @@ from concurrent.futures import ProcessPoolExecutor
 
 # The compiled kernels' threaded drivers (16+ agents, a batch of runs is that) spin on a shared 2-core host:
 # a batch of 75 runs took 16.5 s on them against 5.4 s on one thread (measured here, load average 4-5).
-os.environ.setdefault('GEONN_ROS_PARALLEL', '0')
+# Set when run as a script (before geonn_ros is imported), not on import: a test importing this module
+# must not change the environment of every process the test session starts after it.
+if __name__ == '__main__':
+    os.environ.setdefault('GEONN_ROS_PARALLEL', '0')
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STRESS = os.path.join(ROOT, 'config', 'stress')
 CONTROLLERS = ('paper', 'robust', 'adaptive', 'pd', 'oracle')

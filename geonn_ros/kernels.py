@@ -51,6 +51,7 @@ def cold(parallel: bool = False) -> list[str]:
     that numba's cache does not hold: empty means every node only loads. Empty on the numpy backend."""
     if backend.DEFAULT != 'numba':
         return []
+    parallel = parallel and backend.PARALLEL_MIN_AGENTS < (1 << 62)     # GEONN_ROS_PARALLEL=0: never called
     return [n for n, d in dispatchers(None if parallel else False).items() if not backend.cached(d)]
 
 

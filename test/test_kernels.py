@@ -30,6 +30,7 @@ def test_every_kernel_module_is_listed():
 def test_compile_fills_an_empty_cache_and_check_sees_it(tmp_path):
     env = {**os.environ, 'NUMBA_CACHE_DIR': str(tmp_path / 'cache')}
     env.pop('GEONN_ROS_BACKEND', None)
+    env.pop('GEONN_ROS_PARALLEL', None)                # the prange drivers are compiled too (checked below)
     before = subprocess.run(CLI + ['--check'], env=env, capture_output=True, text=True, timeout=120)
     assert before.returncode == 1, before.stderr
     assert 'geonn_ros.fast.nn_step_serial' in before.stdout.split(), before.stdout

@@ -212,6 +212,16 @@ def test_the_server_advertises_the_layouts_topics_as_ros2_channels(live_run):
     assert client.channels[topics.TF]['schemaName'] == topics.TF_TYPE
 
 
+def _transforms(payload: bytes) -> set:
+    """The transforms of one serialized TFMessage: (stamp, parent, child, translation, rotation) tuples."""
+    from rosbags.typesys import Stores, get_typestore
+    msg = get_typestore(Stores.ROS2_JAZZY).deserialize_cdr(payload, 'tf2_msgs/msg/TFMessage')
+    return {(t.header.stamp.sec, t.header.stamp.nanosec, t.header.frame_id, t.child_frame_id,
+             t.transform.translation.x, t.transform.translation.y, t.transform.translation.z,
+             t.transform.rotation.x, t.transform.rotation.y, t.transform.rotation.z, t.transform.rotation.w)
+            for t in msg.transforms}
+
+
 def test_the_client_receives_the_markers_as_published(live_run):
     from rclpy.serialization import deserialize_message, serialize_message
     from visualization_msgs.msg import MarkerArray
@@ -236,7 +246,11 @@ def test_the_client_receives_the_markers_as_published(live_run):
     gaps = [b - a for a, b in zip(stamps, stamps[1:])]
     assert max(gaps) <= 0.1 + 1e-9, gaps                            # >= 10 Hz of sim time, no frame lost
     assert stamps[-1] >= DURATION - 0.1
-    assert client.messages.get(topics.TF) and {p for _, p in client.messages[topics.TF]} <= recorded_tf
+    # the same transforms as the recording; how they are grouped into messages follows arrival order
+    # (the leader's pose and the truth rows are separate topics), which differs between two subscribers
+    assert client.messages.get(topics.TF)
+    live_tf = set().union(*(_transforms(p) for _, p in client.messages[topics.TF]))
+    assert live_tf and live_tf <= set().union(*(_transforms(p) for p in recorded_tf))
     assert len(client.messages.get(topics.viz_errors(1), [])) == len(got)
     log_times = [t for t, _ in got]
     assert log_times == sorted(log_times) and log_times[-1] <= DURATION * 1e9   # sim time, as the recording
