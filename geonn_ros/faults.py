@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -270,6 +270,19 @@ def parse_request(text: str, kind: str = 'fault') -> dict:
         raise FaultError('kind', f'this parameter takes {kind} events, got {raw["kind"]!r}')
     raw['kind'] = kind
     return raw
+
+
+def when_live(ev: Event, timed: bool, now: float, duration: float, next_what: str):
+    """The time of a live request (docs/DESIGN.md section 5.9): ``(ev, None)`` with ``ev.t`` set to ``now``
+    (the next step boundary) when the request gave none (``timed`` false); ``(None, why)`` when its t is past
+    (``next_what``: what ``now`` is, in the refusal) or it falls after the end of the run."""
+    if not timed:
+        ev = replace(ev, t=now)
+    elif ev.t < now:
+        return None, f't = {ev.t:g} s is past: the next {next_what} is t = {now:g} s'
+    if ev.t > duration:
+        return None, f't = {ev.t:g} s is after the end of the run ({duration:g} s)'
+    return ev, None
 
 
 def event_json(ev: Event, **extra) -> str:

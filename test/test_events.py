@@ -191,3 +191,17 @@ def test_the_commands_refuse_a_bad_request_before_any_node_is_asked(args, words)
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and r.stderr.count('\n') == 1 and words in r.stderr and 'Traceback' not in r.stderr, \
         r.stderr
+
+
+def test_a_live_request_is_timed_at_the_next_boundary_or_refused():
+    """when_live: the plant's and the agents' one rule for a live request's time (section 5.9)."""
+    from geonn_ros.faults import when_live
+    ev = check_event({'agent': 1, 'axes': [0], 'efficiency': 0.5}, [1], source='live', need_t=False)
+    timed, why = when_live(ev, False, 2.5, 10.0, 'step boundary')
+    assert why is None and timed.t == 2.5
+    ev4 = check_event({'agent': 1, 'axes': [0], 'efficiency': 0.5, 't': 4.0}, [1], source='live')
+    assert when_live(ev4, True, 2.5, 10.0, 'step boundary') == (ev4, None)
+    assert when_live(ev4, True, 5.0, 10.0, 'control step') == \
+        (None, 't = 4 s is past: the next control step is t = 5 s')
+    assert when_live(ev4, True, 1.0, 3.0, 'step boundary') == (None, 't = 4 s is after the end of the run (3 s)')
+    assert when_live(ev, False, 11.0, 10.0, 'step boundary') == (None, 't = 11 s is after the end of the run (10 s)')

@@ -30,7 +30,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import replace
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped, WrenchStamped
@@ -43,7 +42,7 @@ from msg_adapters import cdr
 
 from .. import topics
 from ..errors import one_line
-from ..faults import FaultError, check_event, event_json, parse_request
+from ..faults import FaultError, check_event, event_json, parse_request, when_live
 from ..lockstep import ERROR, STREAMS, AgentCore, AgentSync
 from ..realtime import ControlTiming, CpuWait
 from ..units import NS_PER_S, NS_PER_S_FLOAT
@@ -263,15 +262,10 @@ class AgentNode(ManagedNode):
             ev = check_event(raw, [self.id], source='live', need_t=False)
         except FaultError as exc:
             return SetParametersResult(successful=False, reason=one_line(f'refused: {exc}'))
-        now = self._next_step()
-        if raw.get('t') is None:
-            ev = replace(ev, t=now)
-        elif ev.t < now:
-            return SetParametersResult(successful=False, reason=f'refused: t = {ev.t:g} s is past: the next control '
-                                       f'step is t = {now:g} s')
-        if ev.t > self.scenario.duration:
-            return SetParametersResult(successful=False, reason=f'refused: t = {ev.t:g} s is after the end of the '
-                                       f'run ({self.scenario.duration:g} s)')
+        ev, why = when_live(ev, raw.get('t') is not None, self._next_step(), self.scenario.duration,
+                            'control step')
+        if why:
+            return SetParametersResult(successful=False, reason=f'refused: {why}')
         try:
             self.core.add_gains(ev)
         except FaultError as exc:

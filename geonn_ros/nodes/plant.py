@@ -40,7 +40,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-from dataclasses import replace
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped, TwistStamped, WrenchStamped
@@ -56,7 +55,7 @@ from msg_adapters import cdr
 
 from .. import topics
 from ..errors import EXIT_FAILURE, one_line
-from ..faults import MAX_SCALE, FaultError, check_event, event_json, parse_request
+from ..faults import MAX_SCALE, FaultError, check_event, event_json, parse_request, when_live
 from ..groups.so3 import quat_from_rot
 from ..lockstep import OK, WARN, GroundTruth, WrenchBarrier
 from ..model import step_rkmk4
@@ -263,15 +262,10 @@ class PlantNode(ManagedNode):
             return SetParametersResult(successful=False, reason=one_line(f'refused: {exc}'))
         if self.done_future.done():
             return SetParametersResult(successful=False, reason='refused: the run has ended')
-        now = self.driver.next_boundary()
-        if raw.get('t') is None:
-            ev = replace(ev, t=now)
-        elif ev.t < now:
-            return SetParametersResult(successful=False, reason=f'refused: t = {ev.t:g} s is past: the next step '
-                                       f'boundary is t = {now:g} s')
-        if ev.t > self.scenario.duration:
-            return SetParametersResult(successful=False, reason=f'refused: t = {ev.t:g} s is after the end of the '
-                                       f'run ({self.scenario.duration:g} s)')
+        ev, why = when_live(ev, raw.get('t') is not None, self.driver.next_boundary(), self.scenario.duration,
+                            'step boundary')
+        if why:
+            return SetParametersResult(successful=False, reason=f'refused: {why}')
         self.plant.faults.add(ev)
         self.get_logger().info(f'{kind} event accepted: {ev.describe()}')
         return SetParametersResult(successful=True, reason=f'accepted: {ev.describe()}; applied at the first step '
