@@ -247,6 +247,30 @@ class Intruder:
         self.rclpy.try_shutdown(context=self.context)
 
 
+def wait_clock_past(domain: int, t_s: float, run, timeout: float = 60.0) -> None:
+    """Until ``/clock`` in ``domain`` has passed ``t_s`` [s], heard by a node that only listens (a
+    ros2cli daemon's name: passive, so the run does not count it as foreign)."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
+
+    from geonn_ros.nodes.common import LOCKSTEP_QOS
+    probe = Intruder(domain, name='_ros2cli_daemon_0_clock')
+    seen = []
+    try:
+        probe.node.create_subscription(Clock, '/clock', lambda c: seen.append(c.clock.sec + c.clock.nanosec * 1e-9),
+                                       LOCKSTEP_QOS)
+        executor = SingleThreadedExecutor(context=probe.context)
+        executor.add_node(probe.node)
+        deadline = time.monotonic() + timeout
+        while not (seen and max(seen) > t_s):
+            assert run.popen.poll() is None, run.stderr()
+            assert time.monotonic() < deadline, f'/clock did not pass {t_s} s within {timeout} s (heard {seen[-3:]})'
+            executor.spin_once(timeout_sec=0.05)
+        executor.shutdown(timeout_sec=1.0)
+    finally:
+        probe.close()
+
+
 def test_a_domain_with_a_foreign_node_is_refused(runs):
     domain = free_domain()
     intruder = Intruder(domain)
@@ -297,14 +321,18 @@ def test_a_stopped_leader_degrades_the_run(runs, tmp_path):
     kids = run.wait_nodes(5)
     logs = run.wait_stepping()
     leader = next(p for p, c in kids.items() if 'geonn_ros.nodes.leader' in c)
+    # Stopped at step 0 the plant would wait first_wrench_timeout (10 s), longer than the run lets a
+    # node stay stopped (5 s, a failed run): stop the leader once the graph is past step 0.
+    wait_clock_past(run.domain(), 0.005, run)
     os.kill(leader, signal.SIGSTOP)
-    try:                                                      # until the plant timed out on a wrench (2 s;
-        deadline = time.monotonic() + 60                      # first_wrench_timeout, 10 s, if at step 0)
+    try:                                                      # until the plant timed out on a wrench (2 s)
+        deadline = time.monotonic() + 60
         while 'no wrench from agents' not in _read(logs / 'plant.err'):
             assert run.popen.poll() is None and time.monotonic() < deadline, run.stderr()
             time.sleep(0.05)
     finally:
-        os.kill(leader, signal.SIGCONT)
+        if alive(leader):
+            os.kill(leader, signal.SIGCONT)
     assert run.wait() == 3, run.stderr()
     lines = error_lines(run.stderr())
     assert len(lines) == 1 and lines[0].startswith('geonn-ros run: degraded lockstep run'), run.stderr()
