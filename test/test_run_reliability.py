@@ -659,12 +659,15 @@ def test_a_stop_signal_during_the_imports_is_one_line_and_exit_130(sig, tmp_path
         mask = int(next(ln.split()[1] for ln in status.splitlines() if ln.startswith('SigCgt:')), 16)
         return bool(mask >> (sig - 1) & 1)
 
+    def default_disposition():                                 # a suite under nohup ignores SIGHUP, and the
+        signal.signal(sig, signal.SIG_DFL)                      # command keeps an ignored signal ignored
+
     for delay in (0.0, 0.3, 1.0):
         err = tmp_path / f'{sig.name}-{delay}.err'
         with open(err, 'wb') as f:
             p = subprocess.Popen([*entry, 'run', '--config', str(CONFIG), '--duration', '1', '--quiet'],
                                  stdout=subprocess.DEVNULL, stderr=f, env=run_env(), cwd=ROOT,
-                                 start_new_session=True)
+                                 start_new_session=True, preexec_fn=default_disposition)
         try:
             deadline = time.monotonic() + 30
             while not catches(p.pid):                           # the interpreter's own start-up: no code of ours yet
