@@ -15,7 +15,8 @@ setup(
         ('share/' + PACKAGE + '/config', glob('config/*.yaml') + ['config/foxglove_layout.json']),
         ('share/' + PACKAGE + '/config/stress', glob('config/stress/*.yaml')),   # `extends: ../paper.yaml`
     ],
-    package_data={PACKAGE: ['data/*.yaml', 'data/share/tf2_msgs/msg/*']},   # TFMessage: no tf2_msgs wheel
+    package_data={PACKAGE: ['data/*.yaml', 'data/*.xml',                 # fastdds_writers.xml: ros_env's profile
+                           'data/share/tf2_msgs/msg/*']},              # TFMessage: no tf2_msgs wheel
     python_requires='>=3.10',
     install_requires=[
         'numpy>=1.24',

@@ -15,7 +15,15 @@ import time
 import pytest
 from domain_coordinator.impl import PORT_BASE
 
-from geonn_ros.ros.launcher import LEASE_ENV, ChildFailed, DomainLease, ProcessGroup, ros_env
+from geonn_ros.ros.launcher import (
+    FASTDDS_PROFILE,
+    LEASE_ENV,
+    PROFILE_KEYS,
+    ChildFailed,
+    DomainLease,
+    ProcessGroup,
+    ros_env,
+)
 
 PY = sys.executable
 
@@ -110,9 +118,24 @@ def test_ros_env_localhost_and_domain(monkeypatch):
     assert ros_env()['ROS_DOMAIN_ID'] == '42'                        # the user's choice is kept
     assert ros_env(domain_id=77)['ROS_DOMAIN_ID'] == '77'
     assert ros_env(base={'PATH': '/bin'}, domain_id=12) == {
-        'PATH': '/bin', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'ROS_DOMAIN_ID': '12'}
+        'PATH': '/bin', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST', 'ROS_DOMAIN_ID': '12',
+        'FASTRTPS_DEFAULT_PROFILES_FILE': str(FASTDDS_PROFILE)}
     with pytest.raises(ValueError):
         ros_env(domain_id=300)
+
+
+def test_ros_env_names_the_packaged_profile_unless_the_caller_has_one(tmp_path):
+    import xml.etree.ElementTree as ET
+    assert FASTDDS_PROFILE.is_file()
+    ns = {'p': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    writer = ET.parse(FASTDDS_PROFILE).getroot().find('p:data_writer', ns)
+    assert writer.get('is_default_profile') == 'true'
+    period = writer.find('p:times/p:heartbeatPeriod', ns)
+    assert (period.findtext('p:sec', namespaces=ns), period.findtext('p:nanosec', namespaces=ns)) == ('0', '100000000')
+    mine = str(tmp_path / 'mine.xml')
+    for key in PROFILE_KEYS:                                   # the caller's profile (either variable) wins
+        env = ros_env(base={key: mine}, domain_id=3)
+        assert env[key] == mine and [k for k in PROFILE_KEYS if k in env] == [key]
 
 
 def _claim_in_subprocess(domain_id: int, marker: str | None) -> str:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from geonn_ros.backend import HAVE_NUMBA
+from geonn_ros.batch import simulate_batch
 from geonn_ros.controller import RobustParams
 from geonn_ros.groups import SE3
 from geonn_ros.groups.se3 import make_pose
@@ -148,6 +149,10 @@ def test_variant_keys_parse_and_bad_values_are_one_line_errors():
 
 # --- issue 12 acceptance (CI subset; the full table: docs/robust_variant.md) ----------------
 
+#: the seeds of the issue 12 subset (their runs advance together)
+BOUND_SEEDS = (0, 1)
+
+
 def _stress(paper, case):
     if case == 'paper':
         return paper
@@ -163,23 +168,32 @@ def _stress(paper, case):
     raise ValueError(case)
 
 
+_RUNS: dict = {}
+
+
+def _runs(paper, case, dt, seeds, controller, duration=30.0) -> list:
+    """Worst-agent metrics of each seed's run; controller 'paper' / 'robust' (nn.variant) or 'oracle'.
+    Each run once per module; the seeds not run yet advance together (simulate_batch: simulate()'s
+    figures bit for bit, test_batch)."""
+    todo = [s for s in seeds if (case, dt, s, controller, duration) not in _RUNS]
+    if todo:
+        base = _stress(paper, case)
+        if controller != 'oracle':
+            base = replace(base, nn=replace(base.nn, variant=controller))
+        scs = [replace(base.with_overrides(seed=s, dt=dt, duration=duration), substeps=max(1, round(dt / 0.001)))
+               for s in todo]
+        for s, result in zip(todo, simulate_batch(scs, 'oracle' if controller == 'oracle' else 'nn')):
+            _RUNS[case, dt, s, controller, duration] = result.agents
+    return [_RUNS[case, dt, s, controller, duration] for s in seeds]
+
+
 def _run(paper, case, dt, seed, controller, duration=30.0):
-    """Worst-agent metrics of one run; controller 'paper' / 'robust' (nn.variant) or 'oracle'."""
-    sc = _stress(paper, case).with_overrides(seed=seed, dt=dt, duration=duration)
-    sc = replace(sc, substeps=max(1, round(dt / 0.001)))
-    if controller == 'oracle':
-        return simulate(sc, 'oracle').agents
-    return simulate(replace(sc, nn=replace(sc.nn, variant=controller)), 'nn').agents
-
-
-_ORACLE = {}
+    return _runs(paper, case, dt, (seed,), controller, duration)[0]
 
 
 def oracle_u_max(paper, case, seed):
     """The oracle's u_max on the same case and seed (at 1 ms: its peak is the t = 0 transient)."""
-    if (case, seed) not in _ORACLE:
-        _ORACLE[case, seed] = max(a['u_max'] for a in _run(paper, case, 0.001, seed, 'oracle'))
-    return _ORACLE[case, seed]
+    return max(a['u_max'] for a in _runs(paper, case, 0.001, BOUND_SEEDS, 'oracle')[BOUND_SEEDS.index(seed)])
 
 
 def _within_bounds(agents, u_oracle):
@@ -190,9 +204,9 @@ def _within_bounds(agents, u_oracle):
 
 @pytest.mark.parametrize('case,dt', [('paper', 0.00025), ('paper', 0.005), ('heavy', 0.005), ('heavy', 0.01),
                                      ('slots_yaw', 0.001), ('faults_wide', 0.002)])
-@pytest.mark.parametrize('seed', [0, 1])
+@pytest.mark.parametrize('seed', BOUND_SEEDS)
 def test_robust_meets_the_issue_12_bounds(paper, case, dt, seed):
-    agents = _run(paper, case, dt, seed, 'robust')
+    agents = _runs(paper, case, dt, BOUND_SEEDS, 'robust')[BOUND_SEEDS.index(seed)]
     assert _within_bounds(agents, oracle_u_max(paper, case, seed)), agents
 
 

@@ -6,7 +6,6 @@ a tangent vector ``(..., n)``.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 
 class MatrixLieGroup:
@@ -76,6 +75,7 @@ class GenericMatrixLieGroup(MatrixLieGroup):
         return X.reshape(X.shape[:-2] + (-1,)) @ self._vee.T
 
     def exp(self, xi):
+        import scipy.linalg  # here: 0.4 s of every node's start-up, for the generic path only
         X = self.hat(np.asarray(xi, dtype=float))
         out = np.empty_like(X)
         for idx in np.ndindex(X.shape[:-2]):
@@ -83,6 +83,7 @@ class GenericMatrixLieGroup(MatrixLieGroup):
         return out
 
     def log(self, g):
+        import scipy.linalg
         out = np.empty_like(np.asarray(g, dtype=float))
         for idx in np.ndindex(out.shape[:-2]):
             out[idx] = np.real(scipy.linalg.logm(g[idx]))

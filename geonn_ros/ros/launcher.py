@@ -131,16 +131,27 @@ def _skipping(skip: set[int]):
 _PROCESS_LEASE: list[DomainLease] = []     # the domain ros_env() chose for this process, held until exit
 
 
+#: Fast DDS's default XML profile for every process started through :func:`ros_env`: a reliable
+#: writer heartbeats every 100 ms, not every 3 s (Fast DDS's default), so a node's exit flush and the
+#: repair of a sample lost under load take 0.1 s, not up to 3 s (a 0.2 s run's plant waited 2.3 s
+#: for its last acknowledgements). The variable Jazzy's Fast DDS 2.x reads; FASTDDS_... is 3.x's.
+FASTDDS_PROFILE = Path(__file__).resolve().parent.parent / 'data' / 'fastdds_writers.xml'
+PROFILE_KEYS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+
+
 def ros_env(domain_id: int | None = None, base: dict | None = None) -> dict[str, str]:
     """A copy of ``base`` (default ``os.environ``) that keeps DDS discovery on this host.
 
     ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``; ``ROS_DOMAIN_ID`` is ``domain_id`` if given,
     else the caller's ``ROS_DOMAIN_ID`` if set, else a free domain leased for the rest of this
     process (:class:`DomainLease`, one per process). Removes ``ROS_STATIC_PEERS`` (static peers
-    are contacted whatever the range) and the deprecated ``ROS_LOCALHOST_ONLY``.
+    are contacted whatever the range) and the deprecated ``ROS_LOCALHOST_ONLY``. Unless the caller
+    names a Fast DDS profile file, the package's (:data:`FASTDDS_PROFILE`: writers' heartbeat 100 ms).
     """
     env = dict(os.environ if base is None else base)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if not any(env.get(k, '').strip() for k in PROFILE_KEYS):
+        env['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(FASTDDS_PROFILE)
     env.pop('ROS_STATIC_PEERS', None)
     env.pop('ROS_LOCALHOST_ONLY', None)
     if domain_id is None:
