@@ -224,11 +224,12 @@ def test_sigkill_leaves_a_readable_file(tmp_path):
         group.start('leader', node_argv('leader', {**common, 'extra_readers': 1}))
         for i in (1, 2, 3):
             group.start(f'agent_{i}', node_argv('agent', {**common, 'id': i}, remap_name=f'agent_{i}'))
-        # the plant waits to be activated (as geonn-ros run brings it up), once the recorder has
-        # matched every publisher (its /recorder/status)
+        # the plant is brought up as geonn-ros run does it: configured (its publishers exist from
+        # then on), activated once the recorder has matched every publisher (its /recorder/status)
         group.start('plant', node_argv('plant', {**common, 'extra_readers': 1, 'autostart': False}))
-        wait_recorder_matched(watch, (group,), graph_topics([1, 2, 3]))
         assert watch.change_state(['plant'], 'configure', 30.0) == []
+        wait_recorder_matched(watch, (group,), graph_topics([1, 2, 3]), timeout=30.0)
+        assert watch.recorder_matched(graph_topics([1, 2, 3])), 'the recorder did not match every publisher'
         assert watch.change_state(['plant'], 'activate', 30.0) == []
         deadline = time.monotonic() + 60
         while not bag.exists() or bag.stat().st_size < 300_000:
