@@ -34,8 +34,9 @@ run: $(STAMP)
 	@echo "metrics: $(OUT)/run.json (graph), $(OUT)/sim.json (in-process), $(OUT)/sim_robust.json (nn.variant robust); figures: $(OUT)/report/; timings: $(OUT)/timings.json"
 	@cat $(OUT)/run.json
 
+# --durations=15: the slowest tests and their times at the end (where the suite's time goes)
 test: $(STAMP)
-	$(VPY) -m pytest -q test
+	$(VPY) -m pytest -q --durations=15 test
 
 # The fast subset (about 4 min of CPU; 7.5 min on 2 shared cores): no node processes, no DDS, no paper-length runs (markers: pytest.ini).
 test-unit: $(STAMP)
