@@ -46,6 +46,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 TOPIC_PING = '/bench/ping'
 TOPIC_PONG = '/bench/pong'
@@ -589,9 +590,11 @@ def role_blocked(args) -> int:
 # ====================================================================== orchestrator (no rclpy)
 
 def _env(domain: int) -> dict:
-    env = dict(os.environ)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env['ROS_DOMAIN_ID'] = str(domain)
+    """The environment geonn-ros gives its nodes (geonn_ros.ros.launcher.ros_env: DDS on this host, the
+    package's Fast DDS profile), so the ceiling is measured with the graph's DDS settings."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from geonn_ros.ros.launcher import ros_env
+    env = ros_env(domain)
     env['PYTHONUNBUFFERED'] = '1'
     return env
 
