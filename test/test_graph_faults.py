@@ -250,10 +250,11 @@ def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
     with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
         clock = probe.collect(Clock, '/clock', qos=latest_qos())     # the plant's newest step, not a backlog
         probe.publisher(WrenchStamped, '/agent_3/wrench')      # a second (silent) publisher: flagged, harmless
-        # 0.5 s, not 0.2: the SIGKILL of agent 2 can block its peers' Fast DDS shared-memory writers
-        # for a few hundred ms (the port health check of a dead reader; seen: agents 1 and 3 missed
-        # 3 steps each at 0.2 s under load), which is DDS's, not the plant's
-        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.5})
+        # 1 s, not 0.2: the SIGKILL of agent 2 can block its peers' Fast DDS shared-memory writers
+        # for hundreds of ms (the port health check of a dead reader; seen: agents 1 and 3 missed
+        # 3 steps each at 0.2 s under load, and 1 step each once at 0.5 s), which is DDS's, not the
+        # plant's (the default wrench_timeout is 2 s)
+        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 1.0})
         wait_stepping(probe, clock, group, min_t=0.1)
         group.children[f'agent_{killed}'].signal_group(signal.SIGKILL)
         rc = group.wait_for('plant', timeout=60.0)['plant']
