@@ -253,16 +253,17 @@ def wait_clock_past(domain: int, t_s: float, run, timeout: float = 60.0) -> None
     from rclpy.executors import SingleThreadedExecutor
     from rosgraph_msgs.msg import Clock
 
+    import msg_adapters as ma
     from geonn_ros.nodes.common import LOCKSTEP_QOS
+    from geonn_ros.units import NS_PER_S
     probe = Intruder(domain, name='_ros2cli_daemon_0_clock')
     seen = []
     try:
-        probe.node.create_subscription(Clock, '/clock', lambda c: seen.append(c.clock.sec + c.clock.nanosec * 1e-9),
-                                       LOCKSTEP_QOS)
+        probe.node.create_subscription(Clock, '/clock', lambda c: seen.append(ma.clock_to_ns(c)), LOCKSTEP_QOS)
         executor = SingleThreadedExecutor(context=probe.context)
         executor.add_node(probe.node)
         deadline = time.monotonic() + timeout
-        while not (seen and max(seen) > t_s):
+        while not (seen and max(seen) > t_s * NS_PER_S):
             assert run.popen.poll() is None, run.stderr()
             assert time.monotonic() < deadline, f'/clock did not pass {t_s} s within {timeout} s (heard {seen[-3:]})'
             executor.spin_once(timeout_sec=0.05)
