@@ -81,6 +81,20 @@ class Probe:
             return None
         return {t for t, _ in subs}, {t for t, _ in pubs}
 
+    def wait_topics(self, node_name: str, subs=frozenset(), pubs=frozenset(), timeout: float = 10.0,
+                    namespace: str = '/'):
+        """(subscribed, published) topics of a node once it is seen with at least ``subs`` and ``pubs``.
+
+        Discovery announces a node's readers and writers one endpoint at a time, so a probe can see
+        a node's subscriptions before its publishers (CI did: agent_1 seen with its five readers but
+        not yet its wrench writer); waiting for both keeps the later equality checks about the node,
+        not about the probe's discovery."""
+        def seen():
+            t = self.topics_of(node_name, namespace)
+            return t if t and set(subs) <= t[0] and set(pubs) <= t[1] else None
+        return self.spin_until(seen, timeout, f'{node_name} with subscriptions {sorted(subs)} '
+                               f'and publishers {sorted(pubs)}')
+
 
 def _lockstep_qos():
     from geonn_ros.nodes.common import LOCKSTEP_QOS

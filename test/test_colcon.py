@@ -98,12 +98,10 @@ def test_ros2_run_agent_takes_its_parameters(workspace, tmp_path):
 
     with ProcessGroup(env=env, log_dir=tmp_path / 'logs', cwd=tmp_path) as group, Probe('colcon_probe') as probe:
         group.start('agent', [str(exe), '--ros-args', '-p', 'id:=2', '-p', 'monitor_every:=7'])
-        topics = probe.spin_until(lambda: (t := probe.topics_of('agent')) and
-                                  expected_subscriptions(2) <= t[0] and t, UP_TIMEOUT, 'installed agent up')
+        subs, pubs = probe.wait_topics('agent', expected_subscriptions(2),
+                                       {'/agent_2/wrench', '/agent_2/monitor', '/diagnostics'}, UP_TIMEOUT)
         assert group['agent'].poll() is None
-        subs, pubs = topics
         assert subs == expected_subscriptions(2)
-        assert {'/agent_2/wrench', '/agent_2/monitor', '/diagnostics'} <= pubs
         assert not any(t.startswith('/agent_1/') for t in subs | pubs)
         client = AsyncParameterClient(probe.node, 'agent')
         probe.spin_until(lambda: client.services_are_ready(), 10.0, 'parameter services')

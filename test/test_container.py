@@ -100,10 +100,9 @@ def test_agents_in_a_container_are_nodes_of_their_own_with_only_their_own_topics
         ours = {n for n in probe.node.get_node_names() if n != 'graph_probe'}
         assert ours == names, f'the graph holds {sorted(ours)}'
         for i in ids:
-            subs, pubs = probe.spin_until(lambda i=i: (t := probe.topics_of(f'agent_{i}')) and
-                                          expected_subscriptions(i) <= t[0] and t, 10.0, f'agent_{i} subscriptions')
+            subs, pubs = probe.wait_topics(f'agent_{i}', expected_subscriptions(i),
+                                           {f'/agent_{i}/wrench', '/diagnostics'})
             assert subs == expected_subscriptions(i), f'agent_{i} subscribes to {sorted(subs)}'
-            assert {f'/agent_{i}/wrench', '/diagnostics'} <= pubs, f'agent_{i} publishes {sorted(pubs)}'
             others = [t for t in subs | pubs for j in ids if j != i and t.startswith(f'/agent_{j}/')]
             assert not others, f'agent_{i} touches other agents\' topics: {others}'
         codes, _ = stop_each_with(group, signal.SIGINT)

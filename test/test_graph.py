@@ -50,17 +50,14 @@ def test_graph_is_decentralized_and_stops_cleanly_on(sig, tmp_path):
         probe.spin_until(lambda: names <= set(probe.node.get_node_names()), UP_TIMEOUT, f'nodes {sorted(names)}')
         wait_stepping(probe, clock, group, min_t=0.02)
         for i in IDS:
-            topics = probe.spin_until(lambda i=i: (t := probe.topics_of(f'agent_{i}')) and
-                                      expected_subscriptions(i) <= t[0] and t, 10.0, f'agent_{i} subscriptions')
-            subs, pubs = topics
+            subs, pubs = probe.wait_topics(f'agent_{i}', expected_subscriptions(i),
+                                           {f'/agent_{i}/wrench', '/diagnostics'})
             assert subs == expected_subscriptions(i), f'agent_{i} subscribes to {sorted(subs)}'
-            assert {f'/agent_{i}/wrench', '/diagnostics'} <= pubs, f'agent_{i} publishes {sorted(pubs)}'
             others = [t for t in subs | pubs for j in IDS if j != i and t.startswith(f'/agent_{j}/')]
             assert not others, f'agent_{i} touches other agents\' topics: {others}'
         # the plant drives: it publishes /clock and every agent's state, and reads every wrench
-        subs, pubs = probe.topics_of('plant')
-        assert '/clock' in pubs and {f'/agent_{i}/wrench' for i in IDS} <= subs
-        assert {'/leader/pose', '/leader/twist', '/leader/accel'} <= probe.topics_of('leader')[1]
+        probe.wait_topics('plant', {f'/agent_{i}/wrench' for i in IDS}, {'/clock'})
+        probe.wait_topics('leader', pubs={'/leader/pose', '/leader/twist', '/leader/accel'})
         t_before = ma.clock_to_ns(clock[-1][1])
         probe.spin_for(0.3)
         assert ma.clock_to_ns(clock[-1][1]) > t_before, 'lockstep stalled'
