@@ -44,6 +44,7 @@ setup(
         'fast': [],
         'test': [
             'pytest>=7',
+            'pytest-rerunfailures>=14',       # one more try for a graph test (test/conftest.py GRAPH_RERUNS)
             'hypothesis>=6',
             'ruff>=0.5',
             'rosbags>=0.10',

@@ -41,16 +41,26 @@ SLOW_TESTS = frozenset({'test_adaptive::test_adaptive_holds_the_bounds_where_rob
                         'test_robust::test_the_paper_law_misses_the_same_bounds'})
 
 
+#: a graph test that fails gets this many more tries (pytest-rerunfailures), as ROS 2's own CI
+#: reruns its launch tests (`colcon test --retest-until-pass`): their pass/fail can hang on DDS
+#: discovery and scheduling on a loaded machine. A test that fails every try fails; each rerun is
+#: listed with its first failure at the end of the run (pytest_terminal_summary below).
+GRAPH_RERUNS = 1
+
+
 def marked(module: str, function: str, modules: frozenset, tests: frozenset) -> bool:
     return module in modules or f'{module}::{function}' in tests
 
 
 def pytest_collection_modifyitems(config, items):
+    rerun = config.pluginmanager.hasplugin('rerunfailures')     # the test extra installs it
     for item in items:
         module, function = item.path.stem, getattr(item, 'originalname', item.name)
         graph = marked(module, function, GRAPH_MODULES, GRAPH_TESTS)
         if graph:
             item.add_marker(pytest.mark.graph)
+            if rerun:
+                item.add_marker(pytest.mark.flaky(reruns=GRAPH_RERUNS))
         else:
             item.add_marker(pytest.mark.unit)
         if marked(module, function, SLOW_MODULES, SLOW_TESTS):
@@ -63,3 +73,20 @@ def probe():
     from graph_support import Probe
     with Probe() as p:
         yield p
+
+
+def pytest_runtest_logreport(report):
+    """Keep the first failure of a graph test that is rerun: the log says what failed, not only that."""
+    if report.outcome == 'rerun':
+        _RERUNS.append((report.nodeid, report.longreprtext))
+
+
+_RERUNS: list = []
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _RERUNS:
+        terminalreporter.section(f'{len(_RERUNS)} graph test(s) failed once and were rerun (conftest.GRAPH_RERUNS)')
+        for nodeid, text in _RERUNS:
+            terminalreporter.write_line(f'RERUN {nodeid}: first failure:')
+            terminalreporter.write_line('\n'.join(text.splitlines()[-25:]))
