@@ -43,6 +43,7 @@ from .backend import announce_compile as _announce
 from .controller import (
     AdaptiveParams,
     NominalGains,
+    error_rows,
     hidden,
     init_nn,
     nn_input,
@@ -161,6 +162,8 @@ class AdaptiveNNController:
         self._last = {}
         self._mon = np.zeros((B, len(self.MONITOR_COLUMNS)))
         self._u = np.zeros((B, n))
+        self._err = np.zeros((B, fast.ERR_SIZE))
+        self.errors = None                             # the last step's error_rows (numba: fast._error_row)
         if self.backend == 'numba':
             self._state = AdaptiveState(self.W, self.V, self.g_star, self.xi_star, self.first, self.E, self.C)
             self._law = nominal_law(self.gains, self.err_fn)
@@ -181,14 +184,16 @@ class AdaptiveNNController:
             f64 = np.ascontiguousarray
             _announce(adaptive_step_serial)
             adaptive_step_se3(self._state, f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float),
-                              f64(dxi_d, float), self._law, self._rates, self._u, self._mon)
+                              f64(dxi_d, float), self._law, self._rates, self._u, self._mon, self._err)
             self.k += 1
             self._last = None
+            self.errors = self._err
             return self._u.copy()
         grp, ef, p, h = self.group, self.err_fn, self.p, self.dt
         E, C = self.E, self.C
         xi = np.asarray(xi, dtype=float)
         g_tilde, xi_tilde = tracking_errors(grp, g, xi, g_d, xi_d)
+        self.errors = error_rows(grp, g_tilde, xi_tilde)
         first = self.first
         self.g_star[first], self.xi_star[first] = g_tilde[first], xi_tilde[first]
         self.first[:] = False
@@ -365,8 +370,9 @@ class AdaptiveState(NamedTuple):
 
 
 @njit
-def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
-    """AdaptiveNNController.step for agent b of the state S, in place (u_out (6,), mon_out (10,))."""
+def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out):
+    """AdaptiveNNController.step for agent b of the state S, in place (u_out (6,), mon_out (10,),
+    err_out (fast.ERR_SIZE,) the tracking-error row)."""
     W, V, g_star, xi_star, E, C = S.W[b], S.V[b], S.g_star[b], S.xi_star[b], S.E[b], S.C[b]
     kp, A, chi, K = law.kp, law.A, law.chi, law.K
     h = rates.dt
@@ -380,6 +386,7 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
     phi = np.empty(m)
     s = np.empty(6)
     fast._tracking_error(g[:3, :], xi, g_d[:3, :], xi_d, g_tilde, xi_tilde)   # eqs. conferr, velerr
+    fast._error_row(g_tilde, xi_tilde, err_out)                    # the tracking-error row (metrics, monitor)
     fast._nominal_start(S.first, b, g_star, xi_star, g_tilde, xi_tilde)
     fast._nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x)         # eq. xx
     nV2 = fast._hidden(V, x, phi)                                   # sigma = tanh(V x), and ||V||^2
@@ -554,27 +561,29 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
 
 
 @njit
-def adaptive_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+def adaptive_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """One AdaptiveNNController.step for every agent b; rec = (*AdaptiveState, *NominalLaw, *AdaptiveRates)."""
     S, law, rates = AdaptiveState(*rec[0:7]), NominalLaw(*rec[7:12]), AdaptiveRates(*rec[12:24])
     for b in range(S.W.shape[0]):
-        _adaptive_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
+        _adaptive_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b],
+                        err_out[b])
 
 
 @njit_parallel
-def adaptive_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+def adaptive_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """adaptive_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
     S, law, rates = AdaptiveState(*rec[0:7]), NominalLaw(*rec[7:12]), AdaptiveRates(*rec[12:24])
     for j in prange(S.W.shape[0]):
         b = np.int64(j)
-        _adaptive_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
+        _adaptive_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b],
+                        err_out[b])
 
 
-def adaptive_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, parallel=None):
+def adaptive_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out, parallel=None):
     """The adaptive step for every agent; large teams take the threaded driver (``parallel`` forces it)."""
     parallel = S.W.shape[0] >= PARALLEL_MIN_AGENTS if parallel is None else parallel
     (adaptive_step_parallel if parallel else adaptive_step_serial)(g, xi, g_d, xi_d, dxi_d, u_out, mon_out,
-                                                                   *S, *law, *rates)
+                                                                   err_out, *S, *law, *rates)
 
 
 assert (len(AdaptiveState._fields), len(NominalLaw._fields), len(AdaptiveRates._fields)) == (7, 5, 12)

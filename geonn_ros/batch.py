@@ -262,9 +262,10 @@ def _run_batch(runs, controller: str, progress=None):
         g_d, xi_d, dxi_d = formation.desired(g0_seen, leader.xi, dxi0)
         u = ctrl.step(t, g_seen, xi_meas, g_d, xi_d, dxi_d)
         g_true = wire_roundtrip_pose(g) if real else g_seen
-        metrics.update(t, g_true, xi, g_d, xi_d, u)
+        errors = ctrl.errors                       # the controller's, on what it saw (as in simulate)
+        metrics.update(t, g_true, xi, g_d, xi_d, u, errors=None if real else errors)
         if real:
-            measured.update(t, g_seen, xi_meas, g_d, xi_d, u)
+            measured.update(t, g_seen, xi_meas, g_d, xi_d, u, errors=errors)
         new = metrics.diverged & ~dead
         if new.any():                              # simulate() stops a run at the step one of its agents diverged
             for j in np.unique(row_run[new]):

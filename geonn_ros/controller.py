@@ -14,6 +14,7 @@ from . import fast
 from .backend import compiled
 from .error_functions import SE3ErrorFunction
 from .groups.se3 import SE3Group
+from .groups.so3 import rotation_angle
 
 
 @dataclass(frozen=True)
@@ -146,6 +147,21 @@ def tracking_errors(group, g, xi, g_d, xi_d):
     return g_tilde, xi_tilde
 
 
+def error_rows(group, g_tilde, xi_tilde):
+    """(B, fast.ERR_SIZE) tracking-error rows of (g~, xi~) on SE(3): |p~| [m], angle(R~) [rad],
+    |v~| [m/s], then xi~ (the numpy twin of fast._error_row). Every controller leaves its last
+    step's rows in ``errors`` and the metrics and the agent's monitor read them there, so the
+    errors of a step are computed once; None on another group (the metrics are SE(3)'s)."""
+    if not isinstance(group, SE3Group):
+        return None
+    out = np.empty((g_tilde.shape[0], fast.ERR_SIZE))
+    out[:, fast.ERR_POS] = np.linalg.norm(g_tilde[..., :3, 3], axis=-1)
+    out[:, fast.ERR_ROT] = rotation_angle(g_tilde[..., :3, :3])
+    out[:, fast.ERR_VEL] = np.linalg.norm(xi_tilde[..., 3:], axis=-1)
+    out[:, fast.ERR_XI:] = xi_tilde
+    return out
+
+
 def nn_input(group, g_tilde, xi_tilde, g_d, xi_d, dxi_d):
     """NN input x = [breve(g~), xi~, breve(g_d), xi_d, dxi_d] (eq. xx), (B, M); every NN law's
     (the numba kernels: fast._nn_input, the same blocks at the offsets fast._X_*)."""
@@ -222,6 +238,9 @@ class PDController:
     def __init__(self, group, err_fn, gains: NominalGains, batch: int):
         self.group, self.err_fn, self.gains, self.batch = group, err_fn, gains, batch
         self._last = {}
+        # no error rows: the baseline's numpy errors would differ in the last bits from the compiled
+        # metrics they would replace (the metrics compute their own; a baseline, not the product's law)
+        self.errors = None
 
     def reset(self):
         self._last = {}
@@ -244,6 +263,7 @@ class OracleController:
     def __init__(self, group, err_fn, gains: NominalGains, model):
         self.group, self.err_fn, self.gains, self.model = group, err_fn, gains, model
         self.batch = model.batch
+        self.errors = None                             # no error rows (as pd): the metrics compute them
 
     def reset(self):
         pass
@@ -307,7 +327,9 @@ class NNController:
         self.xi_star = None
         self.k = 0
         self._last = {}
+        self.errors = None                             # the last step's error_rows (numba: fast._error_row)
         if self.backend == 'numba':
+            self._err = np.zeros((B, fast.ERR_SIZE))
             self.g_star = np.tile(np.eye(4), (B, 1, 1))
             self.xi_star = np.zeros((B, n))
             p = self.p
@@ -324,6 +346,7 @@ class NNController:
         grp, ef, p, kp, dt = self.group, self.err_fn, self.p, self.gains.kp, self.dt
         n, m = self.n, self.m
         g_tilde, xi_tilde = tracking_errors(grp, g, xi, g_d, xi_d)
+        self.errors = error_rows(grp, g_tilde, xi_tilde)
         if self.g_star is None:                        # nominal error starts at the actual error
             self.g_star, self.xi_star = g_tilde.copy(), xi_tilde.copy()
         x = nn_input(grp, g_tilde, xi_tilde, g_d, xi_d, dxi_d)     # eq. xx
@@ -374,9 +397,10 @@ class NNController:
         f64 = np.ascontiguousarray
         fast.announce_compile()
         fast.nn_step_se3(self._state, f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float),
-                         f64(dxi_d, float), self._law, self._rates, self._u, self._mon)
+                         f64(dxi_d, float), self._law, self._rates, self._u, self._mon, self._err)
         self.k += 1
         self._last = None                              # built from self._mon on demand
+        self.errors = self._err
         return self._u.copy()
 
     #: the columns of the compiled kernels' monitor rows, in order

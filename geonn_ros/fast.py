@@ -178,6 +178,30 @@ def _tracking_error(g, xi, g_d, xi_d, g_tilde, xi_tilde):
         xi_tilde[i] = xi[i] - xi_tilde[i]
 
 
+#: the tracking-error row of one agent: every NN kernel writes it (``err_out``) from the errors its
+#: law computed, and the metrics and the agent's monitor read it instead of computing them again
+#: (controller.error_rows is the numpy twin): |p~| [m], angle(R~) [rad], |v~| [m/s], then xi~ (6)
+ERR_POS, ERR_ROT, ERR_VEL, ERR_XI = 0, 1, 2, 3
+ERR_SIZE = ERR_XI + 6
+
+
+@njit
+def _error_norms(g_tilde, xi_tilde, out):
+    """out[ERR_POS], out[ERR_ROT], out[ERR_VEL] = |p~|, angle(R~), |v~| of g~ ((3, 4) block) and xi~."""
+    gt = g_tilde
+    out[ERR_POS] = math.sqrt(gt[0, 3] * gt[0, 3] + gt[1, 3] * gt[1, 3] + gt[2, 3] * gt[2, 3])
+    out[ERR_ROT] = rotation_angle_elems(gt[0, 0], gt[1, 1], gt[2, 2])
+    out[ERR_VEL] = math.sqrt(xi_tilde[3] * xi_tilde[3] + xi_tilde[4] * xi_tilde[4] + xi_tilde[5] * xi_tilde[5])
+
+
+@njit
+def _error_row(g_tilde, xi_tilde, out):
+    """out (ERR_SIZE,): the norms of _error_norms, and xi~ from ERR_XI on."""
+    _error_norms(g_tilde, xi_tilde, out)
+    for i in range(6):
+        out[ERR_XI + i] = xi_tilde[i]
+
+
 # --- building blocks of every NN law (paper, robust, adaptive): one copy each ------------------
 
 @njit
@@ -255,12 +279,12 @@ def _nominal_step(g_star, xi_star, A, kp, chi, K, h):
 # --- the NN controller (controller.NNController.step) --------------------------------------------
 
 @njit
-def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
+def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out):
     """NNController.step for agent b of the state S (eqs. w3, v3, gradwg1, ideal-error-dynamics), in place.
 
     g / g_d (4, 4), xi / xi_d / dxi_d (6,). Out: u_out (6,), mon_out (4,) = ||W||, ||V||, psi(g~),
-    ||xi~ - xi*|| before the update. grad_W_g and V are each swept twice (a read pass, then the
-    update), the memory-bound minimum.
+    ||xi~ - xi*|| before the update, err_out (ERR_SIZE,) the tracking-error row. grad_W_g and V are
+    each swept twice (a read pass, then the update), the memory-bound minimum.
     """
     W, V, grad_W_g, g_star, xi_star = S.W[b], S.V[b], S.grad_W_g[b], S.g_star[b], S.xi_star[b]
     kp, A, A_inv, chi, K = law.kp, law.A, law.A_inv, law.chi, law.K
@@ -283,6 +307,7 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
     c2 = kp * rho1 * rates.alpha1
     c3 = rho1 * rates.alpha2
     _tracking_error(g[:3, :], xi, g_d[:3, :], xi_d, g_tilde, xi_tilde)   # eqs. conferr, velerr
+    _error_row(g_tilde, xi_tilde, err_out)
     _nominal_start(S.first, b, g_star, xi_star, g_tilde, xi_tilde)
     _nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x)              # eq. xx
     nV2 = _hidden(V, x, sigma)                                      # eq. sigma (tanh form), and ||V||^2
@@ -367,27 +392,28 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
 
 
 @njit
-def nn_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+def nn_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """One NNController.step for every agent b (arrays with a leading agent axis, see _nn_agent);
     rec = (*NNState, *NominalLaw, *NNRates)."""
     S, law, rates = NNState(*rec[0:6]), NominalLaw(*rec[6:11]), NNRates(*rec[11:20])
     for b in range(S.W.shape[0]):
-        _nn_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
+        _nn_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b], err_out[b])
 
 
 @njit_parallel
-def nn_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+def nn_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """nn_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
     S, law, rates = NNState(*rec[0:6]), NominalLaw(*rec[6:11]), NNRates(*rec[11:20])
     for j in prange(S.W.shape[0]):
         b = np.int64(j)                  # prange counts in uint64: as int64 the serial per-agent code is reused
-        _nn_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
+        _nn_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b], err_out[b])
 
 
-def nn_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, parallel=None):
+def nn_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out, parallel=None):
     """The NN step for every agent; large teams take the threaded driver (``parallel`` forces it)."""
     parallel = S.W.shape[0] >= PARALLEL_MIN_AGENTS if parallel is None else parallel
-    (nn_step_parallel if parallel else nn_step_serial)(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *S, *law, *rates)
+    (nn_step_parallel if parallel else nn_step_serial)(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out,
+                                                       *S, *law, *rates)
 
 
 # --- the plant (model.RigidBodyModel, model.step_rkmk4) -----------------------------------------
@@ -615,10 +641,7 @@ def error_norms_into(g, xi, g_d, xi_d, out):
     xi_tilde = np.empty(6)
     for b in range(g.shape[0]):
         _tracking_error(g[b, :3, :], xi[b], g_d[b, :3, :], xi_d[b], g_tilde, xi_tilde)
-        gt = g_tilde
-        out[b, 0] = math.sqrt(gt[0, 3] * gt[0, 3] + gt[1, 3] * gt[1, 3] + gt[2, 3] * gt[2, 3])
-        out[b, 1] = rotation_angle_elems(gt[0, 0], gt[1, 1], gt[2, 2])
-        out[b, 2] = math.sqrt(xi_tilde[3] * xi_tilde[3] + xi_tilde[4] * xi_tilde[4] + xi_tilde[5] * xi_tilde[5])
+        _error_norms(g_tilde, xi_tilde, out[b])
 
 
 @njit

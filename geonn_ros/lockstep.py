@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import topics
+from . import fast, topics
 from .controller import tracking_errors
 from .groups import SE3
 from .groups.so3 import wire_roundtrip_pose
@@ -70,6 +70,7 @@ class AgentStep:
     xi: np.ndarray | None = None        # (1, 6) own body twist [omega; v]
     g_d: np.ndarray | None = None       # (1, 4, 4) formation reference
     xi_d: np.ndarray | None = None      # (1, 6)
+    errors: np.ndarray | None = None    # (1, fast.ERR_SIZE) the controller's tracking-error row of this step
 
 
 class AgentCore:
@@ -130,9 +131,10 @@ class AgentCore:
             g_d, xi_d, dxi_d = self.formation.desired(lead['pose'], lead['twist'], lead['accel'])
             u = self.ctrl.step(t, g, xi, g_d, xi_d, dxi_d)
             if np.all(np.isfinite(u)):
+                errors = self.ctrl.errors
                 if self.metrics is not None:
-                    self.metrics.update(t, g, xi, g_d, xi_d, u)
-                return AgentStep(stamp, u[0], None, g, xi, g_d, xi_d)
+                    self.metrics.update(t, g, xi, g_d, xi_d, u, errors=errors)
+                return AgentStep(stamp, u[0], None, g, xi, g_d, xi_d, None if errors is None else errors.copy())
             bad = 'controller output is not finite'
         self.bad_input_steps += 1
         return AgentStep(stamp, np.zeros(6), bad)
@@ -155,7 +157,10 @@ class AgentCore:
     def monitor(self, step: AgentStep):
         """(monitor row per MONITOR_LAYOUT or None if not finite, diagnostic level, message, values)."""
         mon = self.ctrl.monitor()
-        _, xi_tilde = tracking_errors(SE3, step.g, step.xi, step.g_d, step.xi_d)
+        if step.errors is not None:                 # the controller's own, of this step
+            xi_tilde = step.errors[:, fast.ERR_XI:]
+        else:
+            _, xi_tilde = tracking_errors(SE3, step.g, step.xi, step.g_d, step.xi_d)
         xi_star = getattr(self.ctrl, 'xi_star', None)
         xi_star = np.zeros(6) if xi_star is None else xi_star[0]
         vals = {k: float(np.asarray(v)[0]) for k, v in mon.items()}

@@ -10,10 +10,9 @@ import numpy as np
 
 from . import fast
 from .backend import compiled
-from .controller import tracking_errors
+from .controller import error_rows, tracking_errors
 from .groups import SE3
 from .groups.se3 import Ad_se3, inv_se3
-from .groups.so3 import rotation_angle
 
 
 class Formation:
@@ -44,9 +43,8 @@ def error_norms(g, xi, g_d, xi_d, backend='auto'):
         c = np.ascontiguousarray
         fast.error_norms_into(c(g, float), c(xi, float), c(g_d, float), c(xi_d, float), out)
         return out[:, 0], out[:, 1], out[:, 2]
-    g_tilde, xi_tilde = tracking_errors(SE3, g, xi, g_d, xi_d)
-    return (np.linalg.norm(g_tilde[..., :3, 3], axis=-1), rotation_angle(g_tilde[..., :3, :3]),
-            np.linalg.norm(xi_tilde[..., 3:], axis=-1))
+    rows = error_rows(SE3, *tracking_errors(SE3, g, xi, g_d, xi_d))
+    return rows[:, fast.ERR_POS], rows[:, fast.ERR_ROT], rows[:, fast.ERR_VEL]
 
 
 class MetricsAccumulator:
@@ -66,8 +64,19 @@ class MetricsAccumulator:
         self.n = 0
         self.diverged = np.zeros(B, bool)
 
-    def update(self, t, g, xi, g_d, xi_d, u, backend='auto'):
-        """Add one sample from the poses and twists the controllers saw; True while none diverged."""
+    def update(self, t, g, xi, g_d, xi_d, u, backend='auto', errors=None):
+        """Add one sample from the poses and twists the controllers saw; True while none diverged.
+
+        ``errors``: the controller's tracking-error rows of this very sample (its ``errors``,
+        controller.error_rows, computed on these g, xi, g_d, xi_d): read, not computed again."""
+        if errors is not None:
+            if compiled(backend):
+                self.n += 1
+                self.n_settled += fast.accumulate_metrics(
+                    float(t), self.settle_time, self.diverge_pos_err, errors, np.ascontiguousarray(u, float),
+                    self.pos_max, self.pos_sq, self.rot_max, self.vel_sq, self.u_max, self.diverged)
+                return not bool(self.diverged.any())
+            return self.update_norms(t, errors[:, fast.ERR_POS], errors[:, fast.ERR_ROT], errors[:, fast.ERR_VEL], u)
         if compiled(backend):
             c = np.ascontiguousarray
             norms = np.empty((len(self.ids), 3))

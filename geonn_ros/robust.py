@@ -27,6 +27,7 @@ from .backend import announce_compile as _announce
 from .controller import (
     NominalGains,
     RobustParams,
+    error_rows,
     hidden,
     init_nn,
     nn_input,
@@ -75,7 +76,9 @@ class RobustNNController:
         self.xi_star = None
         self.k = 0
         self._last = {}
+        self.errors = None                             # the last step's error_rows (numba: fast._error_row)
         if self.backend == 'numba':
+            self._err = np.zeros((B, fast.ERR_SIZE))
             self.g_star = np.tile(np.eye(4), (B, 1, 1))
             self.xi_star = np.zeros((B, n))
             self._state = RobustState(self.W, self.V, self.g_star, self.xi_star, np.ones(B, np.bool_))
@@ -92,6 +95,7 @@ class RobustNNController:
             return self._step_numba(g, xi, g_d, xi_d, dxi_d)
         grp, ef, p, h = self.group, self.err_fn, self.p, self.dt
         g_tilde, xi_tilde = tracking_errors(grp, g, xi, g_d, xi_d)
+        self.errors = error_rows(grp, g_tilde, xi_tilde)
         if self.g_star is None:                        # nominal error starts at the actual error
             self.g_star, self.xi_star = g_tilde.copy(), xi_tilde.copy()
         x = nn_input(grp, g_tilde, xi_tilde, g_d, xi_d, dxi_d)     # eq. xx
@@ -120,9 +124,10 @@ class RobustNNController:
         f64 = np.ascontiguousarray
         _announce(robust_step_serial)
         robust_step_se3(self._state, f64(g, float), f64(xi, float), f64(g_d, float), f64(xi_d, float),
-                        f64(dxi_d, float), self._law, self._rates, self._u, self._mon)
+                        f64(dxi_d, float), self._law, self._rates, self._u, self._mon, self._err)
         self.k += 1
         self._last = None                              # built from self._mon on demand
+        self.errors = self._err
         return self._u.copy()
 
     #: the columns of the compiled kernel's monitor rows, in order
@@ -157,10 +162,11 @@ class RobustState(NamedTuple):
 
 
 @njit
-def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
+def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out):
     """RobustNNController.step for agent b of the state S, in place.
 
-    Out: u_out (6,), mon_out (5,) = ||W||, ||V||, psi(g~), ||Xi||, ||s|| before the update.
+    Out: u_out (6,), mon_out (5,) = ||W||, ||V||, psi(g~), ||Xi||, ||s|| before the update,
+    err_out (fast.ERR_SIZE,) the tracking-error row.
     """
     W, V, g_star, xi_star = S.W[b], S.V[b], S.g_star[b], S.xi_star[b]
     kp, A, chi, K = law.kp, law.A, law.chi, law.K
@@ -175,6 +181,7 @@ def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
     phi = np.empty(m)
     s = np.empty(6)
     fast._tracking_error(g[:3, :], xi, g_d[:3, :], xi_d, g_tilde, xi_tilde)   # eqs. conferr, velerr
+    fast._error_row(g_tilde, xi_tilde, err_out)                    # the tracking-error row (metrics, monitor)
     fast._nominal_start(S.first, b, g_star, xi_star, g_tilde, xi_tilde)
     fast._nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x)         # eq. xx
     nV2 = fast._hidden(V, x, phi)                                   # sigma = tanh(V x), and ||V||^2
@@ -206,26 +213,28 @@ def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
 
 
 @njit
-def robust_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+def robust_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """One RobustNNController.step for every agent b; rec = (*RobustState, *NominalLaw, *RobustRates)."""
     S, law, rates = RobustState(*rec[0:5]), NominalLaw(*rec[5:10]), RobustRates(*rec[10:16])
     for b in range(S.W.shape[0]):
-        _robust_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
+        _robust_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b],
+                      err_out[b])
 
 
 @njit_parallel
-def robust_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, *rec):
+def robust_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """robust_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
     S, law, rates = RobustState(*rec[0:5]), NominalLaw(*rec[5:10]), RobustRates(*rec[10:16])
     for j in prange(S.W.shape[0]):
         b = np.int64(j)                  # prange counts in uint64: as int64 the serial per-agent code is reused
-        _robust_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b])
+        _robust_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b],
+                      err_out[b])
 
 
-def robust_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, parallel=None):
+def robust_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out, parallel=None):
     """The robust step for every agent; large teams take the threaded driver (``parallel`` forces it)."""
     parallel = S.W.shape[0] >= PARALLEL_MIN_AGENTS if parallel is None else parallel
-    (robust_step_parallel if parallel else robust_step_serial)(g, xi, g_d, xi_d, dxi_d, u_out, mon_out,
+    (robust_step_parallel if parallel else robust_step_serial)(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out,
                                                                *S, *law, *rates)
 
 

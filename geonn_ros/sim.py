@@ -151,6 +151,11 @@ class PerAgent:
     def xi_star(self):
         return np.concatenate([c.xi_star for c in self.ctrls])
 
+    @property
+    def errors(self):
+        rows = [c.errors for c in self.ctrls]
+        return None if any(r is None for r in rows) else np.concatenate(rows)
+
     def monitor(self):
         mons = [c.monitor() or {} for c in self.ctrls]
         return {k: np.concatenate([np.atleast_1d(m[k]) for m in mons]) for k in mons[0]} if mons[0] else {}
@@ -229,11 +234,13 @@ def simulate(scenario: Scenario, controller: str = 'nn', progress=None, history_
         if retune:
             retune.at(t, ctrl.ctrls)                # from the first step with t_k >= t_e (eq. gains-event)
         u = ctrl.step(t, g_seen, xi_meas, g_d, xi_d, dxi_d)
-        # the metrics on the true state through the same wire (ideal plant: the state the controller saw)
+        # the metrics on the true state through the same wire (ideal plant: the state the controller
+        # saw, so its tracking errors are read from the controller, not computed again)
         g_true = wire_roundtrip_pose(plant.g) if real else g_seen
-        ok = metrics.update(t, g_true, plant.xi, g_d, xi_d, u)
+        errors = ctrl.errors
+        ok = metrics.update(t, g_true, plant.xi, g_d, xi_d, u, errors=None if real else errors)
         if real:
-            measured.update(t, g_seen, xi_meas, g_d, xi_d, u)
+            measured.update(t, g_seen, xi_meas, g_d, xi_d, u, errors=errors)
         if history_every and k % history_every == 0:
             hist['t'].append(t)
             hist['g'].append(g_true.copy())

@@ -118,7 +118,7 @@ def test_parallel_kernels_give_the_serial_numbers(sc):
         r = np.random.default_rng(9)
         for _ in range(5):
             args = [np.ascontiguousarray(a) for a in near_identity_inputs(r, len(ids))]
-            fast.nn_step_se3(c._state, *args, c._law, c._rates, c._u, c._mon, parallel=parallel)
+            fast.nn_step_se3(c._state, *args, c._law, c._rates, c._u, c._mon, c._err, parallel=parallel)
         states.append((c.W.copy(), c.V.copy(), c.grad_W_g.copy(), c._u.copy()))
     for x, y in zip(*states):
         assert np.array_equal(x, y)
@@ -145,9 +145,9 @@ def test_robust_parallel_driver_gives_the_serial_numbers(sc):
         r = np.random.default_rng(4)
         for _ in range(5):
             args = [np.ascontiguousarray(a) for a in near_identity_inputs(r, len(big.agent_ids))]
-            robust.robust_step_se3(ctrl._state, *args, ctrl._law, ctrl._rates, ctrl._u, ctrl._mon,
+            robust.robust_step_se3(ctrl._state, *args, ctrl._law, ctrl._rates, ctrl._u, ctrl._mon, ctrl._err,
                                    parallel=parallel)
-        outs.append((ctrl.W.copy(), ctrl._u.copy(), ctrl._mon.copy()))
+        outs.append((ctrl.W.copy(), ctrl._u.copy(), ctrl._mon.copy(), ctrl._err.copy()))
     for x, y in zip(*outs):
         assert np.array_equal(x, y)
     assert simulate(big, 'nn').steps == 5                   # sim --agents 20 with the robust variant
@@ -273,3 +273,36 @@ def test_bad_backend_env_is_one_line_exit_2():
                           '--duration', '0.01', '--quiet'], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 2 and 'Traceback' not in out.stderr
     assert out.stderr.strip().count('\n') == 0 and 'GEONN_ROS_BACKEND' in out.stderr
+
+
+
+@pytest.mark.parametrize('variant', ['paper', 'robust', 'adaptive'])
+def test_every_nn_law_leaves_the_tracking_errors_the_metrics_would_compute(sc, variant, monkeypatch):
+    """``ctrl.errors`` (fast._error_row in the kernels, controller.error_rows in numpy) is what the
+    metrics read instead of computing the errors again: on each backend its norms equal, bit for
+    bit, the ones the metrics compute themselves (error_norms), its xi~ is tracking_errors' (numpy:
+    bit for bit), and the two backends agree to 1e-12."""
+    from dataclasses import replace
+
+    from geonn_ros.controller import tracking_errors
+    scv = replace(sc, nn=replace(sc.nn, variant=variant))
+    ctrls = {}
+    for name in ('numba', 'numpy'):
+        monkeypatch.setattr(backend, 'DEFAULT', name)          # the backend is chosen at construction
+        ctrls[name] = make_controller('nn', scv, scv.agent_ids)
+        assert ctrls[name].backend == name and ctrls[name].errors is None
+    rng = np.random.default_rng(11)
+    for k in range(10):
+        args = near_identity_inputs(rng, 3)
+        _, xi_tilde = tracking_errors(SE3, *args[:4])
+        rows = {}
+        for name, ctrl in ctrls.items():
+            ctrl.step(k * sc.dt, *args)
+            e = ctrl.errors
+            assert e.shape == (3, fast.ERR_SIZE)
+            for col, want in zip((fast.ERR_POS, fast.ERR_ROT, fast.ERR_VEL), error_norms(*args[:4], backend=name)):
+                assert np.array_equal(e[:, col], want), (name, col)
+            assert np.array_equal(e[:, fast.ERR_XI:], xi_tilde) if name == 'numpy' else \
+                close(e[:, fast.ERR_XI:], xi_tilde, 1e-13)
+            rows[name] = e.copy()
+        assert close(rows['numba'], rows['numpy'], 1e-12)
