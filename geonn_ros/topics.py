@@ -50,6 +50,10 @@ def get_state_service(node: str) -> str:
 AGENT_KINDS = ('pose', 'twist', 'wrench', 'monitor', 'events')
 
 
+#: the virtual leader's node name; the plant's step-0 gate looks for its /clock reader by it
+LEADER_NODE = 'leader'
+
+
 def agent_node(i: int) -> str:
     """The node name of agent ``i``: ``agent_<i>`` (its topics are ``/agent_<i>/...``)."""
     return f'agent_{int(i)}'

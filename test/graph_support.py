@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper.yaml'
 IDS = (1, 2, 3)
 METRICS = ('pos_err_max_settled', 'pos_err_rms_settled', 'rot_err_max_settled', 'vel_err_rms_settled', 'u_max')
-UP_TIMEOUT = 40.0                       # [s] wall: nodes imported and discovered (2 vCPUs, loaded CI)
+UP_TIMEOUT = 90.0                       # [s] wall: nodes imported and discovered (6.6 s here; a loaded CI 5x)
 
 
 class Probe:
@@ -34,6 +34,7 @@ class Probe:
 
     def __init__(self, name: str = 'graph_probe'):
         self.context, self.node, self.executor = private_node(name)
+        self.readers: dict = {}                        # topic -> the Subscription collect() made
 
     def __enter__(self) -> Probe:
         return self
@@ -49,8 +50,8 @@ class Probe:
     def collect(self, msg_type, topic: str, qos=None) -> list:
         """Subscribe; returns the list every received message is appended to (with its arrival time)."""
         got: list = []
-        self.node.create_subscription(msg_type, topic, lambda m: got.append((time.monotonic(), m)),
-                                      qos or _lockstep_qos())
+        self.readers[topic] = self.node.create_subscription(
+            msg_type, topic, lambda m: got.append((time.monotonic(), m)), qos or _lockstep_qos())
         return got
 
     def publisher(self, msg_type, topic: str):
@@ -149,8 +150,15 @@ def wait_stepping(probe: Probe, clock: list, group: ProcessGroup, min_t: float =
     probe.spin_until(ok, timeout, f'/clock past {min_t} s')
 
 
-def stop_each_with(group: ProcessGroup, sig: int, timeout: float = 5.0) -> tuple[dict, float]:
-    """Send ``sig`` to every child's process group; (exit codes, seconds until the last one exited)."""
+def stop_each_with(group: ProcessGroup, sig: int, timeout: float | None = None) -> tuple[dict, float]:
+    """Send ``sig`` to every child's process group; (exit codes, seconds until the last one exited).
+
+    ``timeout`` defaults to the grace `run` gives its nodes at the end (run.END_STOP_GRACE_S):
+    each node spends ~0.45 CPU-s exiting (flush, DDS teardown), 1.3-2.2 s for five on 2 idle
+    cores, several times that on a loaded CI machine."""
+    if timeout is None:
+        from geonn_ros.run import END_STOP_GRACE_S
+        timeout = END_STOP_GRACE_S
     t0 = time.monotonic()
     for child in group.children.values():
         child.signal_group(sig)

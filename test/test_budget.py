@@ -165,7 +165,7 @@ def test_measurement_on_this_machine_is_quick_finite_and_positive():
     t0 = time.monotonic()
     b = budget.measure(sc, 'nn', graph(), lambda: delivery.measure(3, True))
     wall = time.monotonic() - t0
-    assert wall < 15.0 and b.wall_s <= wall
+    assert wall < 30.0 and b.wall_s <= wall          # 2.1 s here; guards against minutes, not load
     costs = vars(b.costs)
     assert all(math.isfinite(v) and v > 0 for v in costs.values()), costs
     assert b.machine.cores >= 1 and 0 <= b.machine.others_busy <= b.machine.cores

@@ -19,6 +19,7 @@ from graph_support import UP_TIMEOUT, Probe, expected_subscriptions
 from rclpy.parameter_client import AsyncParameterClient
 
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
+from geonn_ros.run import END_STOP_GRACE_S
 from geonn_ros.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -109,7 +110,7 @@ def test_ros2_run_agent_takes_its_parameters(workspace, tmp_path):
         probe.spin_until(future.done, 10.0, 'get_parameters')
         values = [v.integer_value or v.string_value for v in future.result().values]
         assert values == [2, 7, config]
-        codes = group.stop()
+        codes = group.stop(sigint_timeout=END_STOP_GRACE_S)    # the grace `run` gives its nodes
     assert codes == {'agent': 0}, (group.children['agent'].stderr_path.read_text())
 
     # and a bad -p reaches the installed node's validation: one line naming it, exit 2

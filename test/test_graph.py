@@ -34,7 +34,7 @@ from rosgraph_msgs.msg import Clock
 import msg_adapters as ma
 from geonn_ros.graph_spec import GraphSpec
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
-from geonn_ros.run import run_graph
+from geonn_ros.run import END_STOP_GRACE_S, run_graph
 from geonn_ros.scenario import load_scenario
 
 # ----------------------------------------------------------------------------------------------
@@ -64,7 +64,7 @@ def test_graph_is_decentralized_and_stops_cleanly_on(sig, tmp_path):
 
         codes, elapsed = stop_each_with(group, sig)
         assert codes == {n: 0 for n in codes}, f'exit codes after {sig.name}: {codes}; logs in {group.log_dir}'
-        assert elapsed < 5.0, f'{sig.name}: nodes took {elapsed:.2f} s to exit'
+        assert elapsed < END_STOP_GRACE_S, f'{sig.name}: nodes took {elapsed:.2f} s to exit'
         assert not group.running()
         assert 'Traceback' not in ''.join(log_of(group, n) for n in names)
 
@@ -126,7 +126,7 @@ def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
             assert not isinstance(got, str), got
             assert not got.results[0].successful and 'read-only' in got.results[0].reason, (node, name, got)
         assert watch.change_state(names, 'configure', 30.0) == []
-        assert {n: watch.state(n) for n in names} == dict.fromkeys(names, 'inactive')
+        assert {n: watch.state(n, timeout=30.0) for n in names} == dict.fromkeys(names, 'inactive')
         probe.spin_for(1.0)
         assert clock == [], 'an inactive plant stepped'
         assert watch.change_state(names[:-1], 'activate', 30.0) == []
@@ -135,7 +135,7 @@ def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
         probe.spin_until(lambda: len(clock) >= 300, 10.0, 'every /clock of the run')
         assert len(clock) == 300
         assert watch.change_state(names[:-1], 'shutdown', 30.0) == []
-        deadline = time.monotonic() + 10.0
+        deadline = time.monotonic() + 60.0                  # four exits of ~0.45 CPU-s each, loaded CI
         while any(rc is None for rc in group.poll().values()) and time.monotonic() < deadline:
             time.sleep(0.05)
         codes = group.poll()

@@ -44,6 +44,7 @@ import msg_adapters as ma
 from geonn_ros.graph_spec import node_argv
 from geonn_ros.lockstep import AgentCore
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
+from geonn_ros.run import END_STOP_GRACE_S
 from geonn_ros.scenario import load_scenario
 from geonn_ros.sim import Leader
 
@@ -110,10 +111,10 @@ class AgentDriver:
         self.diag = probe.collect(DiagnosticArray, '/diagnostics')
 
     def wait_matched(self, timeout=UP_TIMEOUT):
+        wrench = self.probe.readers[f'/agent_{self.aid}/wrench']
         self.probe.spin_until(lambda: all(p.get_subscription_count() >= 1 for p in self.pubs.values())
-                              and self.probe.node.count_publishers(f'/agent_{self.aid}/wrench') >= 1,
-                              timeout, f'agent_{self.aid} matched')
-        self.probe.spin_for(0.5)                  # let the reverse direction of each pair match too
+                              and wrench.get_publisher_count() >= 1, timeout, f'agent_{self.aid} matched')
+        self.probe.spin_for(0.5)                  # let the agent's side of each pair match too
 
     def messages(self, k: int) -> dict:
         """Good inputs of step k (leader on its real trajectory; the agent at rest at its start)."""
@@ -209,7 +210,7 @@ def test_bad_samples_give_zero_wrench_error_and_recovery(tmp_path):
         assert any('pose' in m.lower() or 'finite' in m.lower() for m in errors), errors
         assert all(np.all(np.isfinite(ma.wrench_to_u(m))) for _, m in drv.wrench)   # nothing non-finite ever
         assert group['agent_1'].poll() is None, 'agent died on bad input'
-        codes = group.stop()
+        codes = group.stop(sigint_timeout=END_STOP_GRACE_S)    # the grace `run` gives its nodes
     assert codes == {'agent_1': 0}
     err = log_of(group, 'agent_1')
     assert 'Traceback' not in err and 'bad input' in err
@@ -230,7 +231,7 @@ def test_silent_leader_agent_waits_and_warns(tmp_path):
         assert group['agent_1'].poll() is None
         drv.publish(msgs, only=('lpose', 'ltwist', 'laccel'))   # the leader speaks: the agent acts
         np.testing.assert_allclose(drv.wrench_at(0), drv.reference_u(0, msgs), rtol=0, atol=1e-9)
-        codes = group.stop()
+        codes = group.stop(sigint_timeout=END_STOP_GRACE_S)    # the grace `run` gives its nodes
     assert codes == {'agent_1': 0}
     warning = [ln for ln in log_of(group, 'agent_1').splitlines() if 'no leader state' in ln]
     assert warning and 'WARN' in warning[0], warning
@@ -259,7 +260,7 @@ def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
         group.children[f'agent_{killed}'].signal_group(signal.SIGKILL)
         rc = group.wait_for('plant', timeout=60.0)['plant']
         assert rc == 0, log_of(group, 'plant')
-        codes = group.stop()
+        codes = group.stop(sigint_timeout=END_STOP_GRACE_S)    # the grace `run` gives its nodes
     assert codes[f'agent_{killed}'] == -signal.SIGKILL
     assert all(rc == 0 for n, rc in codes.items() if n != f'agent_{killed}'), codes
     summary = json.loads((tmp_path / 'plant.json').read_text())
@@ -306,7 +307,9 @@ def test_stalled_agent_is_dropped_then_readmitted(tmp_path):
     lost_line = 'agent_2: 3 wrench timeouts in a row'
     with ProcessGroup(env=ros_env(), log_dir=tmp_path / 'logs') as group, Probe() as probe:
         clock = probe.collect(Clock, '/clock')
-        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 0.5, 'lost_after': 3},
+        # 1 s: agents 1 and 3 must never miss a step (0.5 s: the margin a descheduled agent needs
+        # on a loaded machine is the killed-agent test's, which needed 1 s)
+        start_graph(group, config, tmp_path, plant_params={'wrench_timeout': 1.0, 'lost_after': 3},
                     agent_params={'controller': 'pd'})
         wait_stepping(probe, clock, group, min_t=0.1)
         group.children[stalled].signal_group(signal.SIGSTOP)
@@ -318,7 +321,7 @@ def test_stalled_agent_is_dropped_then_readmitted(tmp_path):
         finally:
             group.children[stalled].signal_group(signal.SIGCONT)
         assert group.wait_for('plant', timeout=60.0)['plant'] == 0, log_of(group, 'plant')
-        codes = group.stop()
+        codes = group.stop(sigint_timeout=END_STOP_GRACE_S)    # the grace `run` gives its nodes
     assert set(codes.values()) == {0}, codes
     summary = json.loads((tmp_path / 'plant.json').read_text())
     missed = summary['missed_steps']
@@ -365,7 +368,7 @@ def test_realtime_future_stamp_is_rejected_and_the_agent_goes_on(tmp_path):
                 rogue_twist.publish(ma.xi_to_twist_stamped(np.zeros(6), future))
                 rogue_pose.publish(ma.matrix_to_pose_stamped(np.eye(4), future))
         probe.spin_for(1.2)                                       # the duplicate-publisher check runs every 0.5 s
-        codes = group.stop()
+        codes = group.stop(sigint_timeout=END_STOP_GRACE_S)    # the grace `run` gives its nodes
     assert codes == {'agent_1': 0}
     err = log_of(group, 'agent_1')
     assert 'Traceback' not in err and 'rejected own' in err and 'ahead' in err, err

@@ -31,6 +31,7 @@ from graph_support import IDS, METRICS, ROOT, expected_subscriptions, graph_spec
 
 from geonn_ros.ros import netns
 from geonn_ros.ros.netns import Hosts
+from geonn_ros.run import END_STOP_GRACE_S
 
 _REASON = netns.unavailable()
 needs_hosts = pytest.mark.skipif(_REASON is not None, reason=_REASON or '')
@@ -276,8 +277,9 @@ _PROBE = textwrap.dedent('''
             subs = {t for t, _ in node.get_subscriber_names_and_types_by_node('agent_1', '/')}
         except Exception:
             continue
-        names = [e.node_name for j in ids for e in node.get_subscriptions_info_by_topic(f'/agent_{j}/pose')]
-        if want <= subs and all(node.count_subscribers(f'/agent_{j}/pose') for j in ids) \
+        state = [f'/agent_{j}/{k}' for j in ids for k in ('pose', 'twist')]   # what is asserted below
+        names = [e.node_name for t in state for e in node.get_subscriptions_info_by_topic(t)]
+        if want <= subs and all(node.count_subscribers(t) for t in state) \
                 and '_NODE_NAME_UNKNOWN_' not in names:       # node names come with discovery, later
             break
     others = {}
@@ -343,9 +345,10 @@ def test_agent_1s_host_sees_only_its_own_state_and_sigterm_leaves_nothing(tmp_pa
 
 # ---------------------------------------------------------------------------------------- faults across hosts
 
+OUTAGE_S = 2.5                           # [s] wall: agent 2's link down (the plant gives up after 1.5 s)
 _OUTAGE = textwrap.dedent('''
     # one `run --hosts --record` (PD agents) whose progress callback takes agent 2's link down for
-    # 1 s once the run is past sim t = 0.3 s; prints {summary, ev, pid} as one JSON line
+    # OUTAGE_S (argv[4]) once the run is past sim t = 0.3 s; prints {summary, ev, pid} as one JSON line
     import json, os, sys, threading, time
     from geonn_ros import cli
     from geonn_ros.ros import netns
@@ -353,6 +356,7 @@ _OUTAGE = textwrap.dedent('''
     from geonn_ros.run import run_graph
     from geonn_ros.scenario import scenario_from_args
     config, logs, rec = sys.argv[1:4]
+    OUTAGE_S = float(sys.argv[4])
     args = cli.build_parser().parse_args(['run', '--config', config])
     args.agents = None
     scenario = scenario_from_args(args)
@@ -367,11 +371,11 @@ _OUTAGE = textwrap.dedent('''
             def up():
                 netns.set_namespace_link(ns, True)
                 ev.update(up=time.monotonic(), up_wall=time.time())
-            timers.append(threading.Timer(1.0, up))
+            timers.append(threading.Timer(OUTAGE_S, up))
             timers[-1].start()
     try:
         spec = GraphSpec(scenario, config, controller='pd', record=rec, log_dir=logs, timeout=150,
-                         overrides={'wrench_timeout': 0.2, 'lost_after': 3}, hosts=True)
+                         overrides={'wrench_timeout': 0.5, 'lost_after': 3}, hosts=True)
         summary = run_graph(spec, progress)
     finally:
         for t in timers:
@@ -382,16 +386,19 @@ _OUTAGE = textwrap.dedent('''
 
 
 @needs_hosts
-def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(tmp_path):
-    """agent 2's veth down for 1 s wall at sim t >= 0.3 s of a 1.5 s lockstep run (wrench_timeout
-    0.2 s, lost_after 3). PD controller: with the NN controller the 0.4 s of free fall that the
-    outage costs drives agent 2 to a non-finite state after it rejoins (measured; the run then
-    fails with exit 1, a property of the controller, not of the transport). The run is a process
+def test_an_agents_link_down_the_plant_goes_on_with_zero_and_it_rejoins(tmp_path):
+    """agent 2's veth down for 2.5 s wall at sim t >= 0.3 s of a 1.5 s lockstep run (wrench_timeout
+    0.5 s, lost_after 3: given up on after 1.5 s; a 0.2 s timeout left agents 1 and 3 too little
+    margin on a loaded machine, where one late answer is a missed step). PD controller: with the
+    paper's NN law a 1 s outage (0.4 s of free fall) drove agent 2 to a non-finite state after it
+    rejoined (measured; the run then fails with exit 1, a property of that law, not of the
+    transport). The run is a process
     of its own: its graph watch must be the first DDS participant of its process (this pytest
     process has made others, with this machine's LOCALHOST settings)."""
     config = write_config(tmp_path / 'outage.yaml', settle_time=0.1, duration=1.5)
     logs, rec = tmp_path / 'logs', tmp_path / 'outage.mcap'
-    proc = subprocess.run([sys.executable, '-c', _OUTAGE, str(config), str(logs), str(rec)], capture_output=True,
+    proc = subprocess.run([sys.executable, '-c', _OUTAGE, str(config), str(logs), str(rec), str(OUTAGE_S)],
+                          capture_output=True,
                           text=True, timeout=300, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -401,7 +408,7 @@ def test_an_agents_link_down_for_1s_the_plant_goes_on_with_zero_and_it_rejoins(t
     from geonn_ros.verdict import describe_degradation
     assert 'down' in ev and 'up' in ev, f'the link was not cut/restored: {ev}'
     outage = ev['up'] - ev['down']
-    assert 0.95 <= outage <= 1.5, outage
+    assert OUTAGE_S - 0.05 <= outage <= OUTAGE_S + 1.5, outage     # the timer and `ip`, on a loaded host
     steps = 1500
     assert summary['steps'] == steps and not summary['failed'] and not summary['diverged_agents'], summary
     missed = {a['id']: a['missed_steps'] for a in summary['agents']}
@@ -498,7 +505,7 @@ def test_a_host_publishing_garbage_poses_for_agent_1_is_rejected_and_the_others_
                 group.start(launch.name, launch.argv)
             assert group.wait_for('plant', timeout=120.0)['plant'] == 0
             out, _ = group['rogue'].communicate(timeout=75)     # its own bound (60 s), then some
-            codes = group.stop()
+            codes = group.stop(sigint_timeout=END_STOP_GRACE_S)    # the grace `run` gives its nodes
         logs = {n: '\n'.join(p.read_text(errors='replace') for p in (c.stdout_path, c.stderr_path)
                              if p and p.exists()) for n, c in group.children.items()}
     assert int(out.decode().split()[-1]) == 20, logs['rogue']

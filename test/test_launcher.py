@@ -268,6 +268,10 @@ def test_wait_for_exit_codes_and_timeout(tmp_path):
         group.start('bad', [PY, '-c', 'import sys; sys.exit(3)'])
         group.start('slow', SLEEPER)
         assert group.wait_for(['ok', 'bad'], timeout=10) == {'ok': 0, 'bad': 3}
+        # the SIGINT of the group's stop must find it started (else it dies before its handler)
+        deadline = time.monotonic() + 30.0
+        while (tmp_path / 'slow.out').read_text() != 'ready\n' and time.monotonic() < deadline:
+            time.sleep(0.02)
         with pytest.raises(TimeoutError, match='slow'):
             group.wait_for('slow', timeout=0.2)
         assert group.running() == ['slow']

@@ -127,7 +127,8 @@ def test_replay_publishes_the_recorded_bytes(recorded, tmp_path):
             deadline = time.monotonic() + 60
             while proc.poll() is None and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=0.05)
-            for _ in range(20):
+            deadline = time.monotonic() + 30                     # what is still queued for this listener
+            while any(len(v) < 200 for v in got.values()) and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=0.05)
             assert proc.poll() == 0, (tmp_path / 'logs' / 'replay.err').read_text()
         node.destroy_node()

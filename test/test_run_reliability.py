@@ -11,6 +11,7 @@ the domain; the `runs` fixture kills, by PID, whatever a test left running (the 
 """
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -33,6 +34,13 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper.yaml'
 CLI = [sys.executable, '-m', 'geonn_ros.cli', 'run', '--config', str(CONFIG)]
 UP_TIMEOUT = 90.0                       # [s] wall: six processes importing on 2 loaded vCPUs
+#: [s] wall for every node of a failed run to be gone: `run` gives them its end grace
+#: (run.END_STOP_GRACE_S, 20 s) before SIGKILL; ~0.45 CPU-s each to exit, on a loaded CI machine
+GONE_S = 30.0
+#: [s] a run that fails "at once" (a node killed or stopped mid-run): 5 s to notice a stopped node,
+#: then the stop's stages (a stopped leader holds its peers' exit flush); the rest of the 30 s
+#: run is 130 s of wall time or more here, so this still tells "at once" from "at the end"
+AT_ONCE_S = 45.0
 
 
 def run_env(domain: int | None = None) -> dict:
@@ -135,8 +143,7 @@ class Run:
             self.popen.kill()
             self.popen.wait(10)
         for p in self.seen:
-            if alive(p):
-                os.kill(p, signal.SIGKILL)
+            signal_if_alive(p, signal.SIGKILL)
 
 
 def _read(path: Path) -> str:
@@ -144,6 +151,14 @@ def _read(path: Path) -> str:
         return path.read_text(errors='replace')
     except OSError:
         return ''
+
+
+def signal_if_alive(pid: int, sig: int) -> None:
+    """``sig`` to ``pid`` if it is still there (cleanup: `run` may have killed it meanwhile, and a
+    ProcessLookupError in a ``finally`` would hide the test's own failure)."""
+    if alive(pid):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, sig)
 
 
 def alive(pid: int) -> bool:
@@ -190,7 +205,7 @@ def test_stopping_run_leaves_no_node_and_a_finalized_recording(sig, runs, tmp_pa
     run.children()
     os.kill(run.pid, sig)
     rc = run.wait(60)
-    deadline = time.monotonic() + 15.0
+    deadline = time.monotonic() + GONE_S
     while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
         time.sleep(0.05)
     left = {p: kids.get(p, '?') for p in run.seen if alive(p)}
@@ -332,8 +347,7 @@ def test_a_stopped_leader_degrades_the_run(runs, tmp_path):
             assert run.popen.poll() is None and time.monotonic() < deadline, run.stderr()
             time.sleep(0.05)
     finally:
-        if alive(leader):
-            os.kill(leader, signal.SIGCONT)
+        signal_if_alive(leader, signal.SIGCONT)
     assert run.wait() == 3, run.stderr()
     lines = error_lines(run.stderr())
     assert len(lines) == 1 and lines[0].startswith('geonn-ros run: degraded lockstep run'), run.stderr()
@@ -361,7 +375,12 @@ def test_a_rogue_nan_pose_publisher_degrades_the_run(runs):
         msg.pose.position.x = math.nan
         msg.pose.orientation.w = 1.0
 
+        sent = []
+
         def on_clock(c):                                       # a NaN pose for this step and the next
+            if len(sent) >= 20:                                # a few: agent_1 is not zeroed all run
+                return
+            sent.append(c)
             for dt_ns in (0, 1_000_000):
                 ns = c.clock.sec * 1_000_000_000 + c.clock.nanosec + dt_ns
                 msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 1_000_000_000)
@@ -369,7 +388,9 @@ def test_a_rogue_nan_pose_publisher_degrades_the_run(runs):
         rogue.node.create_subscription(Clock, '/clock', on_clock, LOCKSTEP_QOS)
         executor = SingleThreadedExecutor(context=rogue.context)
         executor.add_node(rogue.node)
-        end = time.monotonic() + 4.0                           # > 1 s: the run checks publishers each second
+        # in the graph until the run ends: the run counts publishers once a second, and a watch
+        # that discovers the rogue late on a loaded machine must still see it
+        end = time.monotonic() + 300.0
         while time.monotonic() < end and run.popen.poll() is None:
             executor.spin_once(timeout_sec=0.05)
         executor.shutdown(timeout_sec=1.0)
@@ -391,7 +412,7 @@ def test_gave_up_after_timeout_names_kept_logs(runs):
     assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: gave up after --timeout 3 s'), lines
     logs = Path(lines[0].rsplit('logs in ', 1)[1])
     assert logs.is_dir() and (logs / 'plant.err').exists(), lines       # named, so kept
-    deadline = time.monotonic() + 15.0
+    deadline = time.monotonic() + GONE_S
     while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not [p for p in run.seen if alive(p)]
@@ -421,7 +442,7 @@ def test_a_node_killed_during_start_up_fails_the_run_at_once_naming_it(runs):
     assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: agent_2: was killed by SIGKILL while '
                                                    'the run waited for '), lines
     assert time.monotonic() - t < 30.0                          # not the --timeout (170 s)
-    deadline = time.monotonic() + 15.0
+    deadline = time.monotonic() + GONE_S
     while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not [p for p in run.seen if alive(p)]
@@ -434,12 +455,11 @@ def test_a_node_that_hangs_before_configure_fails_the_run_naming_what_it_did(run
     try:
         assert run.wait(120) == 1, run.stderr()
     finally:
-        if alive(pid):
-            os.kill(pid, signal.SIGKILL)
+        signal_if_alive(pid, signal.SIGKILL)
     lines = error_lines(run.stderr())
     assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: agent_1: still '), lines
     assert 'without progress (the run waited for ' in lines[0], lines
-    deadline = time.monotonic() + 15.0
+    deadline = time.monotonic() + GONE_S
     while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not [p for p in run.seen if alive(p)]
@@ -449,7 +469,7 @@ def test_a_node_that_hangs_before_configure_fails_the_run_naming_what_it_did(run
 # while stepping: a node that dies or stays stopped, a plant shut down from outside: exit 1 at once
 
 def _wait_gone(run):
-    deadline = time.monotonic() + 15.0
+    deadline = time.monotonic() + GONE_S
     while any(alive(p) for p in run.seen) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not [p for p in run.seen if alive(p)]
@@ -461,7 +481,7 @@ def test_an_agent_killed_mid_run_ends_the_run_at_once_naming_it(runs):
     os.kill(_node_pid(run, 'agent_3'), signal.SIGKILL)
     t = time.monotonic()
     assert run.wait(120) == 1, run.stderr()
-    assert time.monotonic() - t < 20.0                          # not the rest of the 30 s run
+    assert time.monotonic() - t < AT_ONCE_S                     # not the rest of the 30 s run
     lines = error_lines(run.stderr())
     assert len(lines) == 1 and lines[0].startswith('geonn-ros run: error: agent_3 was killed by SIGKILL at sim '
                                                    'time '), lines
@@ -477,9 +497,8 @@ def test_a_node_stopped_mid_run_ends_the_run_within_seconds(runs):
     try:
         assert run.wait(120) == 1, run.stderr()
     finally:
-        if alive(pid):
-            os.kill(pid, signal.SIGKILL)
-    assert time.monotonic() - t < 20.0
+        signal_if_alive(pid, signal.SIGKILL)
+    assert time.monotonic() - t < AT_ONCE_S
     lines = error_lines(run.stderr())
     assert len(lines) == 1 and 'leader has been stopped (SIGSTOP or a debugger) for 5 s' in lines[0], lines
     _wait_gone(run)
@@ -679,7 +698,8 @@ def test_a_stop_signal_during_the_imports_is_one_line_and_exit_130(sig, tmp_path
             code = p.wait(timeout=120)
         finally:
             if p.poll() is None:
-                os.killpg(p.pid, signal.SIGKILL)
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
                 p.wait()
         text = err.read_text()
         assert code == 130, (delay, code, text)

@@ -40,7 +40,7 @@ from .common import (
 
 class LeaderNode(ManagedNode):
     def __init__(self):
-        super().__init__('leader')
+        super().__init__(topics.LEADER_NODE)
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
         self.lead_steps = declare(self, 'lead_steps', 1, 'steps published ahead of /clock', 0, 100)
         self.realtime = declare(self, 'realtime', False, 'run on a wall-clock timer instead of /clock',

@@ -414,7 +414,12 @@ class LockstepDriver:
         self.pub_clock = self.node.create_publisher(Clock, topics.CLOCK, LOCKSTEP_PUB_QOS)
 
     def graph_ready(self) -> bool:
-        return self.pub_clock.get_subscription_count() >= 1 + self.node.extra_readers   # the leader
+        """The leader's /clock reader and the extra ones (a recorder) matched. Counted readers alone
+        are not enough: any other /clock reader (a probe, `ros2 bag record`) could stand in for the
+        leader, which would then miss /clock 0 (volatile) and cost every agent step 0."""
+        readers = self.node.get_subscriptions_info_by_topic(topics.CLOCK)
+        leader = any(e.node_name == topics.LEADER_NODE for e in readers)
+        return leader and self.pub_clock.get_subscription_count() >= 1 + self.node.extra_readers
 
     def start(self) -> None:
         self._timeout_timer = self.node.create_timer(min(0.05, self.node.wrench_timeout / 4), self._check_timeout)

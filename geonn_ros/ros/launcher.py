@@ -372,7 +372,9 @@ class ProcessGroup:
         SIGKILL after a further ``sigterm_timeout`` [s]. Returns name -> exit status of each
         direct child (negative: killed by that signal, as in Popen). Idempotent.
 
-        All groups get each signal together, so the deadlines do not add up per child.
+        All groups get each signal together, so the deadlines do not add up per child. SIGINT
+        and SIGTERM come with a SIGCONT: a stopped child (SIGSTOP, a debugger) acts on them
+        instead of holding its peers' exit flush (they wait for its acknowledgements) until SIGKILL.
         """
         stages = [(signal.SIGINT, sigint_timeout), (signal.SIGTERM, sigterm_timeout),
                   (signal.SIGKILL, sigkill_timeout)]
@@ -382,6 +384,8 @@ class ProcessGroup:
                 break
             for c in alive:
                 c.signal_group(sig)
+                if sig != signal.SIGKILL:
+                    c.signal_group(signal.SIGCONT)     # a stopped child cannot act on SIGINT / SIGTERM
             deadline = time.monotonic() + timeout
             while alive and time.monotonic() < deadline:
                 time.sleep(0.01)
