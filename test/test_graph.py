@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
 
 import pytest
+import rclpy
 from graph_support import (
     IDS,
     METRICS,
@@ -94,6 +96,48 @@ def test_lockstep_run_matches_in_process_sim(tmp_path):
 
 # ----------------------------------------------------------------------------------------------
 # managed nodes: brought up over the standard lifecycle services, as any orchestrator can
+
+@pytest.mark.parametrize('state_after, failed', [('inactive', []), ('unconfigured', ['mute (no answer)'])])
+def test_a_lost_transition_answer_is_recovered_from_the_nodes_state(monkeypatch, state_after, failed):
+    """A change_state call whose response never comes (rmw_fastrtps drops it when the server's
+    response writer has not matched the client yet; here: a server nobody spins): after
+    LOST_ANSWER_S the watch asks GetState; the goal state counts as done, any other state leaves
+    the call unanswered."""
+    import threading
+
+    from lifecycle_msgs.msg import State
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    from geonn_ros.ros import graph_watch
+    from geonn_ros.ros.graph_watch import GraphWatch, private_node
+    monkeypatch.setattr(graph_watch, 'LOST_ANSWER_S', 0.5)
+    mute = private_node('mute_transitions')                 # never spun: requests taken by nobody
+    mute[1].create_service(ChangeState, '/mute/change_state', lambda req, resp: resp)
+    served = private_node('mute_state')
+
+    def get_state(request, response):
+        response.current_state = State(label=state_after)
+        return response
+
+    served[1].create_service(GetState, '/mute/get_state', get_state)
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            served[2].spin_once(timeout_sec=0.05)
+    spinner = threading.Thread(target=spin)
+    spinner.start()
+    try:
+        with GraphWatch(int(os.environ['ROS_DOMAIN_ID'])) as watch:
+            assert watch.change_state(['mute'], 'configure', 5.0 if failed else 30.0) == failed
+    finally:
+        stop.set()
+        spinner.join(5)
+        for ctx, node, executor in (mute, served):
+            executor.shutdown(timeout_sec=1.0)
+            node.destroy_node()
+            rclpy.try_shutdown(context=ctx)
+
 
 def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
     """autostart:=false: every node waits unconfigured; configured, the plant does not step;

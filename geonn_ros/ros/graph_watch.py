@@ -40,6 +40,13 @@ from ..nodes.common import STATUS_QOS, declare_scenario
 #: hidden (leading underscore) like every ros2cli daemon; passive ros2cli daemons are not foreign
 PASSIVE_PREFIXES = ('_ros2cli_daemon',)
 PASSIVE_TOPICS = frozenset({'/rosout', '/parameter_events'})
+#: [s] a service call unanswered this long is checked another way (GetState for a lifecycle
+#: transition): rmw_fastrtps drops a response when the server's response writer has not matched
+#: the client's reader within its blocking time ("client will not receive response"), which a
+#: client's service_is_ready() cannot see, and a loaded machine makes likely
+LOST_ANSWER_S = 10.0
+#: the state a lifecycle transition ends in when it succeeds
+TRANSITION_GOALS = {'configure': 'inactive', 'activate': 'active', 'deactivate': 'inactive', 'cleanup': 'unconfigured'}
 LATEST_ONLY = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
                          durability=DurabilityPolicy.VOLATILE)
 
@@ -150,25 +157,34 @@ class GraphWatch:
             self._clients[name] = self.node.create_client(srv_type, name)
         return self._clients[name]
 
-    def _call_all(self, srv_type, services: dict, request, timeout: float, check=None) -> dict:
+    def _call_all(self, srv_type, services: dict, request, timeout: float, check=None, recover=None) -> dict:
         """Call ``services`` (name -> service) with ``request()`` each, all at once; name -> the
         response, or the string 'no service' / 'no answer' if there was none within ``timeout`` [s].
         ``check(names)``, if given, is called while waiting with the names not answered yet (it
-        may raise: a node that died or stalled, geonn_ros/bringup.py)."""
+        may raise: a node that died or stalled, geonn_ros/bringup.py). ``recover(name)``, if
+        given, is asked every LOST_ANSWER_S for a call still unanswered; a value it returns is
+        taken as the answer (a response Fast DDS dropped, see :data:`LOST_ANSWER_S`)."""
         deadline = time.monotonic() + timeout
         pending = {n: self._client(srv_type, srv) for n, srv in services.items()}
-        futures, out = {}, {}
+        futures, out, asked = {}, {}, {}
         while pending or futures:
             if check is not None:
                 check([*pending, *futures])
             for n, c in list(pending.items()):
                 if c.service_is_ready():
                     futures[n] = c.call_async(request())
+                    asked[n] = time.monotonic()
                     del pending[n]
             for n, f in list(futures.items()):
                 if f.done():
                     del futures[n]
                     out[n] = f.result() if f.result() is not None else 'no answer'
+                elif recover is not None and time.monotonic() - asked[n] > LOST_ANSWER_S:
+                    asked[n] = time.monotonic()
+                    got = recover(n)
+                    if got is not None:
+                        del futures[n]
+                        out[n] = got
             if time.monotonic() > deadline:
                 out.update({n: 'no service' for n in pending})
                 out.update({n: 'no answer' for n in futures})
@@ -185,8 +201,14 @@ class GraphWatch:
             req = ChangeState.Request()
             req.transition.label = transition
             return req
+        goal = TRANSITION_GOALS.get(transition)
+
+        def recover(n):                    # the transition happened, its answer was lost: as if answered
+            if goal is not None and self.state(n, timeout=5.0) == goal:
+                return ChangeState.Response(success=True)
+            return None
         got = self._call_all(ChangeState, {n: topics.change_state_service(n) for n in nodes}, request, timeout,
-                             check)
+                             check, recover)
         failed = {}
         for n, r in got.items():
             if r == 'no service':
