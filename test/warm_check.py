@@ -88,7 +88,7 @@ def leader(d: int) -> list:
     before = loaded()
     node._matched = True                                # no agents here to match
     for _ in range(10):
-        node._rt_tick()
+        node.driver.tick()                              # the RealtimeLeader (realtime:=true)
         pause(0.005)
     out = late(before)
     close(node)
