@@ -76,12 +76,15 @@ GUARD_WIN = 3                   # guard, eq. r2-gw: growing windows above the fl
 GUARD_SUST = 6                  # guard, eq. r2-gw: windows above the floor in a row that fire it (a limit cycle)
 OSC = 0.45                      # guard, eq. r2-gw: a window counts only when RMS(D s) > OSC RMS(s - its mean)
 TAU_FLOOR = 10.0                # guard, eq. r2-gw: the floor (the quietest window) rises by e per TAU_FLOOR tau_b
+FAR = 0.5                       # estimator, eq. r2-far: an estimate below FAR b^ is a real fall, not the delay's ...
+FALL_FAR = 0.2                  # ... and b^ falls by up to this fraction per step (ends >= b for delays <= 2)
+COH = 0.2                       # estimator, eq. r2-coh: residual RMS of q^z - (Z/U) q^u below COH x RMS(q^z)
 
 # rows of the per-axis estimator / guard state E (B, N_EST, 6)
 (E_BHAT, E_KAPPA, E_Z, E_U, E_XI1, E_Y1, E_U1, E_U2, E_S1, E_FLIPS, E_SAT, E_ZA, E_VZ, E_VU, E_Z1,
  E_DU1, E_S2, E_PZ1, E_PU1, E_UA, E_GSUM, E_GPREV, E_GBASE, E_GN, E_GS, E_GM1, E_GM2, E_HOLD, E_RISE,
- E_WARM) = range(30)
-N_EST = 30
+ E_WARM, E_CZU) = range(31)
+N_EST = 31
 # entries of the per-agent counters C (B, 3)
 C_STEPS, C_FREEZE, C_FIRES = range(3)
 
@@ -229,6 +232,7 @@ class AdaptiveNNController:
         pu, E[:, E_PU1] = np.where(keep, 0.5 * (pu + E[:, E_PU1]), pu), np.where(keep, pu, E[:, E_U])
         beta_v = np.maximum(h / (TAU_V * p.tau_b), 1.0 / np.maximum(steps - 2.0, 1.0))[:, None]
         for row, x, b_ in ((E_VZ, (pz - E[:, E_Z]) ** 2, beta_v), (E_VU, (pu - E[:, E_U]) ** 2, beta_v),
+                           (E_CZU, (pz - E[:, E_Z]) * (pu - E[:, E_U]), beta_v),
                            (E_Z, pz, beta), (E_U, pu, beta)):                            # eq. r2-lockin
             E[:, row] = np.where(keep, (1 - b_) * E[:, row] + b_ * x, E[:, row])
         absU, absZ = np.abs(E[:, E_U]), np.abs(E[:, E_Z])
@@ -237,14 +241,25 @@ class AdaptiveNNController:
         uni = beta > h / p.tau_b
         se = LRV * SIGNIF ** 2 * np.where(uni, beta / np.maximum(1.0 - beta, 1e-300), beta / (2.0 - beta))  # eq. r2-sig
         sig = (absZ ** 2 >= se * E[:, E_VZ]) & (absU ** 2 >= se * E[:, E_VU])
+        # eq. r2-coh: z follows du sample by sample (the loop's own Nyquist content, not noise): the residual of
+        # the ratio, not z's own spread, is the standard error of b^
+        a = E[:, E_Z] / np.where(absU > 0, E[:, E_U], 1.0)
+        vr = np.maximum(E[:, E_VZ] - 2.0 * a * E[:, E_CZU] + a * a * E[:, E_VU], 0.0)
+        coh = (absU > 0) & (vr <= COH * COH * E[:, E_VZ]) & (absZ ** 2 >= se * vr)
         est = np.clip(absZ / (h * np.where(absU > 0, absU, 1.0)), B_LO, B_HI)
+        sig = sig | (coh & (est < E[:, E_BHAT]))
+        far = sig & (est < FAR * E[:, E_BHAT])                          # eq. r2-far: a real fall, at SIGNIF
         warm = E[:, E_WARM] > max(3.0 * p.tau_b / h, WARM_STEPS)  # counted from the end of the start
         sig_w = absZ ** 2 * SIGNIF ** 2 >= SIGNIF_WARM ** 2 * se * E[:, E_VZ]
         sig = sig | (~warm & (est < E[:, E_BHAT]) & sig_w)             # warm-up: falls need SIGNIF_WARM
         upd = keep & sig & (beta < 1.0) & (absU > 0) & (absZ > 0) & \
             (absU >= 0.5 * p.dither * E[:, E_KAPPA] / E[:, E_BHAT])
-        fall = np.where(warm, min(FALL * h / p.tau_b, FALL_STEP), FALL_STEP)            # eq. r2-fall
+        step_ = np.where(far, FALL_FAR, FALL_STEP)                                      # eq. r2-far
+        fall = np.where(warm, np.minimum(FALL * h / p.tau_b, step_), step_)            # eq. r2-fall
         est = np.maximum(est, E[:, E_BHAT] * (1.0 - fall))
+        # eq. r2-abs: a rise of b^ keeps kappa / b^ while kappa < 1 (rho never rises with b^)
+        E[:, E_KAPPA] = np.where(upd & (est > E[:, E_BHAT]), np.minimum(
+            1.0, E[:, E_KAPPA] * est / E[:, E_BHAT]), E[:, E_KAPPA])
         E[:, E_BHAT] = np.where(upd, est, E[:, E_BHAT])
         E[:, E_Y1] = np.where((steps >= 1)[:, None], y, 0.0)
         E[:, E_XI1] = xi
@@ -433,6 +448,7 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
                 du_ = pu - E[E_U, i]
                 E[E_VZ, i] = (1 - beta_v) * E[E_VZ, i] + beta_v * dz_ * dz_
                 E[E_VU, i] = (1 - beta_v) * E[E_VU, i] + beta_v * du_ * du_
+                E[E_CZU, i] = (1 - beta_v) * E[E_CZU, i] + beta_v * dz_ * du_
                 E[E_Z, i] = (1 - beta) * E[E_Z, i] + beta * pz     # eq. r2-lockin
                 E[E_U, i] = (1 - beta) * E[E_U, i] + beta * pu
                 absU = abs(E[E_U, i])
@@ -442,15 +458,27 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out):
                 else:
                     se = LRV * SIGNIF * SIGNIF * beta / (2.0 - beta)
                 sig = absZ * absZ >= se * E[E_VZ, i] and absU * absU >= se * E[E_VU, i]
+                if absU > 0:                                        # eq. r2-coh (see the numpy code)
+                    a = E[E_Z, i] / E[E_U, i]
+                    vr = max(E[E_VZ, i] - 2.0 * a * E[E_CZU, i] + a * a * E[E_VU, i], 0.0)
+                    coh = vr <= COH * COH * E[E_VZ, i] and absZ * absZ >= se * vr
+                else:
+                    coh = False
                 warm = E[E_WARM, i] > max(3.0 * rates.tau_b / h, WARM_STEPS)   # counted from the end of the start
                 est = min(max(absZ / (h * absU), B_LO), B_HI) if absU > 0 else B_HI
+                if coh and est < E[E_BHAT, i]:
+                    sig = True
+                far = sig and est < FAR * E[E_BHAT, i]              # eq. r2-far: a real fall, at SIGNIF
                 if not warm and est < E[E_BHAT, i] and \
                         absZ * absZ * SIGNIF * SIGNIF >= SIGNIF_WARM * SIGNIF_WARM * se * E[E_VZ, i]:
                     sig = True                                      # warm-up: falls need SIGNIF_WARM
                 if sig and beta < 1.0 and absU > 0 and absZ > 0 and \
                         absU >= 0.5 * rates.dither * E[E_KAPPA, i] / E[E_BHAT, i]:
-                    fall = min(FALL * h / rates.tau_b, FALL_STEP) if warm else FALL_STEP   # eq. r2-fall
+                    step_ = FALL_FAR if far else FALL_STEP                                # eq. r2-far
+                    fall = min(FALL * h / rates.tau_b, step_) if warm else step_          # eq. r2-fall
                     est = max(est, E[E_BHAT, i] * (1.0 - fall))
+                    if est > E[E_BHAT, i]:                          # eq. r2-abs (see the numpy code)
+                        E[E_KAPPA, i] = min(1.0, E[E_KAPPA, i] * est / E[E_BHAT, i])
                     E[E_BHAT, i] = est
         E[E_Y1, i] = y if steps >= 1 else 0.0
         E[E_XI1, i] = xi[i]

@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from geonn_ros.adaptive import AdaptiveNNController, discrete_gains, reduced_loop_radius
+from geonn_ros.adaptive import E_KAPPA, AdaptiveNNController, discrete_gains, reduced_loop_radius
 from geonn_ros.backend import HAVE_NUMBA
 from geonn_ros.controller import AdaptiveParams
 from geonn_ros.groups import SE3
@@ -259,6 +259,44 @@ def test_estimator_skips_the_outlier_of_a_step_in_the_input_gain(paper, backend)
     assert np.allclose(bh[-1], 1.0, rtol=0.1), bh[-1]
 
 
+@pytest.mark.parametrize('backend', ['numpy', pytest.param('numba', marks=pytest.mark.skipif(
+    not HAVE_NUMBA, reason='numba not installed'))])
+@pytest.mark.parametrize('push', [5.0, 20.0])
+def test_estimate_of_a_heavy_body_falls_within_a_second_at_10ms(paper, backend, push):
+    """b = 0.05, 20x below b_init (config/stress/heavy20.yaml), at 10 ms: z follows du sample by sample, so the
+    residual of the ratio (eq. r2-coh), not z's own spread, decides, and an estimate below FAR b^ falls by FALL_FAR
+    per step (eq. r2-far). Measured: within 10 % of b on every axis from step 75-79 (0.8 s); before, still 12-18x
+    after 3 s. The fall stays on the safe side: b^ never below 0.9 b."""
+    c = ctrl(paper, 0.01, backend)
+    bh = _axis_plant(c, 300, lambda k: 0.05, push=push)
+    assert np.all(np.abs(bh[120:] / 0.05 - 1.0) < 0.1), bh[120:].max() / 0.05
+    assert bh.min() >= 0.9 * 0.05
+
+
+@pytest.mark.parametrize('backend', ['numpy', pytest.param('numba', marks=pytest.mark.skipif(
+    not HAVE_NUMBA, reason='numba not installed'))])
+def test_a_rise_of_the_estimate_gives_back_the_guards_cut(paper, backend):
+    """kappa cut to 0.25 (as by the guard) when b quadruples: each rise of b^ multiplies kappa by the same factor
+    up to 1 (eq. r2-abs), so the loop gain rho = kappa b / b^ does not drop to 0.25 as b^ catches up (it did: kappa
+    then recovered at h / (10 tau_b) per step, 0.42 after 0.5 s). Measured: kappa 1 and b^ >= 3.33 on every axis at
+    0.5 s (before: kappa 0.42, b^ 1.71 on axis 0), rho <= 1.34 throughout."""
+    c = ctrl(paper, 0.01, backend)
+    eye = np.tile(np.eye(4), (c.batch, 1, 1))
+    z = np.zeros((c.batch, 6))
+    xi = np.zeros((c.batch, 6))
+    rho = []
+    for k in range(400):
+        b = 1.0 if k < 200 else 4.0
+        if k == 200:
+            c.E[:, E_KAPPA] = 0.25                  # the compiled state holds the same array
+        u = c.step(0.0, eye, xi, eye, z, z)
+        xi = xi + c.dt * (b * u - 5.0)
+        if k == 250:
+            assert np.all(c.E[:, E_KAPPA] == 1.0) and c.b_hat.min() >= 0.75 * 4.0, c.b_hat.min()
+        rho.append(c.E[:, E_KAPPA] * b / c.b_hat)
+    assert np.max(rho[201:]) <= 1.5 and np.allclose(c.b_hat, 4.0, rtol=0.05)
+
+
 @pytest.mark.parametrize('h', [0.001, 0.01])
 def test_estimator_and_guard_hold_under_sensor_noise(paper, h):
     """0.02 std of white noise on the measured twist (config/stress/noise.yaml): the estimate cannot be resolved
@@ -294,6 +332,7 @@ def test_per_axis_limits_from_the_plant_and_both_backends_agree():
 
 @pytest.mark.parametrize('case,dt,duration', [('slots_yaw', 0.01, 30.0), ('faults_wide', 0.01, 30.0),
                                               ('light', 0.01, 30.0), ('delay1', 0.01, 30.0), ('delay2', 0.01, 30.0),
+                                              ('heavy', 0.01, 30.0),
                                               ('tiny', 0.005, 10.0), ('noise', 0.001, 8.0), ('sat10', 0.005, 5.0)])
 def test_adaptive_acceptance_subset(case, dt, duration, monkeypatch):
     """Bounds of issue 18 on the true position error (settled window t >= 3 s; at 10 ms the bench's 30 s, which
