@@ -12,9 +12,13 @@ of each axis estimated online from the measured response instead of bounded by t
     Z <- (1 - beta) Z + beta q^z_k,  U <- (1 - beta) U + beta q^u_k,  V <- (1 - beta_v) V + beta_v (q - mean)^2
                                                                           # eq. r2-lockin
     significant: Z^2 >= LRV SIGNIF^2 beta/(2-beta) V_Z  and the same for U                          # eq. r2-sig
+    a fall is also significant when z follows du sample by sample: with a = Z / U and C the covariance of q^z, q^u,
+        V_r = V_Z - 2 a C + a^2 V_U <= COH^2 V_Z  and  Z^2 >= LRV SIGNIF^2 beta/(2-beta) V_r        # eq. r2-coh
     b^ = clip(|Z| / (h |U|), B_LO, B_HI)    when significant and |U| >= dither kappa / (2 b^)        # eq. r2-b
          (during warm-up, max(3 tau_b, WARM_STEPS) from the end of the cautious start: a fall of b^ needs only
          SIGNIF_WARM; b^ falls by at most min(FALL h / tau_b, FALL_STEP) per step: the safe side is high)  # eq. r2-fall
+         an estimate below FAR b^, significant at SIGNIF, falls by up to FALL_FAR per step instead     # eq. r2-far
+    a rise of b^ while kappa < 1: kappa <- min(1, kappa b^_new / b^_old) (rho never rises with b^)  # eq. r2-abs
     W_{k+1} = (W_k - h k_w,h dz(|s|) [not wound up] s phi^T) / (1 + h nu |s|)              # eq. r2-wk
     nu_k = W_{k+1} phi - k_d,h s + dither p_k,   u_k = clip(kappa nu_k / b^, +-u_limit_i)  # eq. r2-u, r2-aw
     k_d,h = k_d / (1 + c_d h k_d), lam_h = lam / (1 + c_d h k_d), k_w,h = k_w / (1 + c_w h^2 k_w)   # eq. r2-h
@@ -77,7 +81,7 @@ GUARD_SUST = 6                  # guard, eq. r2-gw: windows above the floor in a
 OSC = 0.45                      # guard, eq. r2-gw: a window counts only when RMS(D s) > OSC RMS(s - its mean)
 TAU_FLOOR = 10.0                # guard, eq. r2-gw: the floor (the quietest window) rises by e per TAU_FLOOR tau_b
 FAR = 0.5                       # estimator, eq. r2-far: an estimate below FAR b^ is a real fall, not the delay's ...
-FALL_FAR = 0.2                  # ... and b^ falls by up to this fraction per step (ends >= b for delays <= 2)
+FALL_FAR = 0.2                  # ... falling by up to this per step (self-fed it ends at b^ >= 1.02 b for L = 3)
 COH = 0.2                       # estimator, eq. r2-coh: residual RMS of q^z - (Z/U) q^u below COH x RMS(q^z)
 
 # rows of the per-axis estimator / guard state E (B, N_EST, 6)
