@@ -117,3 +117,28 @@ def wait_for_messages(path, n: int, timeout: float, alive=lambda: True) -> int:
             return got
         assert alive() and time.monotonic() < deadline, f'{path}: {got} of {n} messages after {timeout} s'
         time.sleep(0.02)
+
+
+def in_process(args):
+    """`geonn-ros <args>` in this process through ``cli.main`` (the code the entry point runs, without
+    ~1.2 s of interpreter start-up and imports per call): an object with the ``returncode``,
+    ``stdout`` and ``stderr`` a process would give. Warnings are recorded with ``always`` and
+    printed into its stderr, as a fresh process prints them (pytest would swallow them), so a
+    one-line check stays as strict. For commands that start no ROS context (sim, verify, report).
+    """
+    import contextlib
+    import io
+    import types
+    import warnings
+
+    from geonn_ros import cli
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
+            warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter('always')                 # every warning printed, as a fresh process would
+        try:
+            code = cli.main(args)
+        except SystemExit as exc:                       # what the entry point would exit with
+            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    shown = ''.join(warnings.formatwarning(w.message, w.category, w.filename, w.lineno) for w in caught)
+    return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue() + shown)

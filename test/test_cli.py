@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from support import in_process
 
 CMD = [sys.executable, '-m', 'geonn_ros.cli']
 ROOT = Path(__file__).resolve().parents[1]
@@ -15,10 +16,9 @@ AGENT_KEYS = {'id', 'pos_err_max_settled', 'pos_err_rms_settled', 'rot_err_max_s
 
 
 def run(*args, **kw):
-    """`geonn-ros <args>`: `sim` in this process through ``cli.main`` (the code the entry point runs,
-    without ~1.2 s of interpreter start-up and imports per call; warnings go to its stderr as a
-    process would print them); any other command, or a call with subprocess options, as a process
-    of its own (test_the_entry_point_process_answers_as_main_does: the two agree)."""
+    """`geonn-ros <args>`: `sim` in this process (support.in_process); any other command, or a call
+    with subprocess options, as a process of its own (test_the_entry_point_process_answers_as_main_does:
+    the two agree)."""
     args = [str(a) for a in args]
     if args[:1] == ['sim'] and not kw:
         return in_process(args)
@@ -27,25 +27,6 @@ def run(*args, **kw):
 
 def run_process(*args, **kw):
     return subprocess.run(CMD + [str(a) for a in args], capture_output=True, text=True, timeout=300, **kw)
-
-
-def in_process(args):
-    import contextlib
-    import io
-    import types
-    import warnings
-
-    from geonn_ros import cli
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
-            warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter('always')                 # every warning printed, as a fresh process would
-        try:
-            code = cli.main(args)
-        except SystemExit as exc:                       # what the entry point would exit with
-            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-    shown = ''.join(warnings.formatwarning(w.message, w.category, w.filename, w.lineno) for w in caught)
-    return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue() + shown)
 
 
 @pytest.mark.parametrize('args', [

@@ -5,7 +5,9 @@ exits 130 when interrupted, a control character in a path stays on one line.
 
 Recordings are made in process (support.write_recording: the simulator's leader and plant, the
 agent node's step, the recorder's topics and metadata), then cut, holed or duplicated with the
-project's own writer. The CLI runs as a subprocess, as a user runs it.
+project's own writer. `verify` and `report` run in this process through the CLI's ``main``
+(support.in_process: the same exit status and output as the process; test_cli checks the two
+agree), `replay` (a ROS context) as a subprocess, as a user runs it.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import subprocess
 import sys
 
 import pytest
-from support import copy_recording, header_stamp, write_recording
+from support import copy_recording, header_stamp, in_process, write_recording
 
 from geonn_ros.bag import BagReader, BagWriter
 from geonn_ros.ros.launcher import ros_env
@@ -25,8 +27,10 @@ DURATION = 0.3                                         # 300 steps of 1 ms, agen
 
 
 def cli(*argv, timeout=120):
-    return subprocess.run(CLI + [str(a) for a in argv], capture_output=True, text=True, env=ros_env(),
-                          timeout=timeout)
+    argv = [str(a) for a in argv]
+    if argv[:1] in (['verify'], ['report']):
+        return in_process(argv)
+    return subprocess.run(CLI + argv, capture_output=True, text=True, env=ros_env(), timeout=timeout)
 
 
 def error_line(r, command, status=2):
