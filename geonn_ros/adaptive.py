@@ -4,7 +4,10 @@ The robust law (geonn_ros/robust.py) written in acceleration units, with the inp
 of each axis estimated online from the measured response instead of bounded by the user:
 
     phi = sigma / sqrt(eps + |sigma|^2)                                   # eq. r-phi
-    s   = (xi~ - xi*) + lam_h (d^L psi((g*)^-1 g~))^T                    # eq. r2-s
+    s_i = (xi~ - xi*)_i + lam_i (d^L psi((g*)^-1 g~))^T_i                # eq. r2-s
+    1 / lam_i = (1 - T_i) / lam_h + T_i / lam_t,  lam_t = min(lam, LAM_TRUST lam_h): the trust T_i rises by
+        h / (TRUST tau_b) per step while kappa_i = 1, nothing is frozen and the warm-up is over; a firing on
+        axis i sets it to 0                                                                         # eq. r2-lt
     z_k = D^3 xi_k,  du_k = D^2 u_{k-1}   (D: backward difference, u as applied, per axis)          # eq. r2-z
     |z_k| > OUTLIER zbar_k or |du_k| > OUTLIER dubar_k: that sample and the next D_MAX are skipped;
         zbar <- (1-beta) zbar + beta min(|z|, OUTLIER zbar)  (the same for dubar)                  # eq. r2-out
@@ -84,12 +87,14 @@ TAU_FLOOR = 10.0                # guard, eq. r2-gw: the floor (the quietest wind
 FAR = 0.5                       # estimator, eq. r2-far: an estimate below FAR b^ is a real fall, not the delay's ...
 FALL_FAR = 0.2                  # ... falling by up to this per step (self-fed it ends at b^ >= 1.02 b for L = 3)
 COH = 0.2                       # estimator, eq. r2-coh: residual RMS of q^z - (Z/U) q^u below COH x RMS(q^z)
+TRUST = 5.0                     # eq. r2-lt: the trust T_i rises from 0 to 1 over TRUST tau_b of a settled loop ...
+LAM_TRUST = 6.0                 # ... to lam_t = min(lam, LAM_TRUST lam_h): Routh's rho > lam K / k_d (0.025), x 6
 
 # rows of the per-axis estimator / guard state E (B, N_EST, 6)
 (E_BHAT, E_KAPPA, E_Z, E_U, E_XI1, E_Y1, E_U1, E_U2, E_S1, E_FLIPS, E_SAT, E_ZA, E_VZ, E_VU, E_Z1,
  E_DU1, E_S2, E_PZ1, E_PU1, E_UA, E_GSUM, E_GPREV, E_GBASE, E_GN, E_GS, E_GM1, E_GM2, E_HOLD, E_RISE,
- E_WARM, E_CZU) = range(31)
-N_EST = 31
+ E_WARM, E_CZU, E_TRUST) = range(32)
+N_EST = 32
 # entries of the per-agent counters C (B, 3)
 C_STEPS, C_FREEZE, C_FIRES = range(3)
 
@@ -105,11 +110,21 @@ def discrete_gains(p: AdaptiveParams, h: float):
     return p.k_d / shrink, p.lam / shrink, p.k_w / (1.0 + p.c_w * h * h * p.k_w)
 
 
-def reduced_loop_radius(p: AdaptiveParams, h: float, rho: float, delay: int = 0, q: float = 1.0, K: float = 5.0):
+def trusted_lam(p: AdaptiveParams, h: float) -> float:
+    """The weight of s on a trusted axis (eq. r2-lt): min(lam, LAM_TRUST lam_h). lam_h keeps Part I's Routh
+    bound rho > lam_h K / k_d,h = lam K / k_d (0.025) at every h; trusted, the bound is LAM_TRUST times that
+    (0.15), and lam_t = lam wherever c_d h k_d <= LAM_TRUST - 1 (h <= 8.3 ms at the defaults)."""
+    return min(p.lam, LAM_TRUST * discrete_gains(p, h)[1])
+
+
+def reduced_loop_radius(p: AdaptiveParams, h: float, rho: float, delay: int = 0, q: float = 1.0, K: float = 5.0,
+                        trust: float = 0.0):
     """Spectral radius of the one-axis sampled loop (docs/robust_variant.md II.4): position deviation delta,
     velocity deviation Xi, U = W phi (|phi|^2 = q), exact zero-order hold of delta' = Xi, Xi' = rho u,
-    the controller's order (W first, then u), the measurement ``delay`` control periods old."""
+    the controller's order (W first, then u), the measurement ``delay`` control periods old; the weight of s
+    at trust T (eq. r2-lt: lam_h at 0, lam_t at 1)."""
     kd, lm, kw = discrete_gains(p, h)
+    lm = _lam_trust(lm, trusted_lam(p, h), trust)
     n = 3 + 2 * delay
     A = np.zeros((n, n))
     im = (0, 1) if delay == 0 else (3 + 2 * (delay - 1), 4 + 2 * (delay - 1))
@@ -147,6 +162,7 @@ class AdaptiveNNController:
                  u_limit=None):
         init_nn(self, group, err_fn, gains, params, dt, V0, backend)
         self.k_d_h, self.lam_h, self.k_w_h = discrete_gains(params, dt)
+        self.lam_t = trusted_lam(params, dt)
         # per-axis actuator limits (eq. r2-aw): ``u_limit`` (6 values, 0: none) if given, else nn.adaptive.u_limit
         lim = np.full(self.n, params.u_limit) if u_limit is None else np.broadcast_to(
             np.asarray(u_limit, float), (self.n,)).copy()
@@ -176,7 +192,7 @@ class AdaptiveNNController:
             self._law = nominal_law(self.gains, self.err_fn)
             p = self.p
             self._rates = AdaptiveRates(self.k_w_h, self.k_d_h, self.lam_h, p.eps, p.nu, float(self.dt), p.dither,
-                                        p.tau_b, self.u_lim, p.s_dead, p.guard_n, self.r1())
+                                        p.tau_b, self.u_lim, p.s_dead, p.guard_n, self.r1(), self.lam_t)
 
     def r1(self) -> float:
         return self.p.k_w / self.p.nu
@@ -208,7 +224,9 @@ class AdaptiveNNController:
         sigma = hidden(self.V, x)                                                     # eq. sigma (tanh form)
         phi = normalize_features(sigma, p.eps)                                        # eq. r-phi
         Xi = xi_tilde - self.xi_star
-        s = Xi + self.lam_h * ef.dpsi(grp.inv(self.g_star) @ g_tilde)                    # eq. r2-s
+        T = E[:, E_TRUST]                                                                # eq. r2-lt
+        lam_i = 1.0 / ((1.0 - T) / self.lam_h + T / self.lam_t) if self.lam_t > 0 else np.zeros_like(T)
+        s = Xi + lam_i * ef.dpsi(grp.inv(self.g_star) @ g_tilde)                         # eq. r2-s
         norm_s = np.linalg.norm(s, axis=-1)
         W_norm = np.linalg.norm(self.W, axis=(-2, -1))
         steps = C[:, C_STEPS]
@@ -308,6 +326,10 @@ class AdaptiveNNController:
         cut = np.where(flips, 1.0 + np.abs(s) / np.maximum(np.abs(s1), 1e-300), 2.0)
         rise = np.where(E[:, E_RISE] > 0, KAPPA_RISE, h / (10.0 * p.tau_b))        # a cautious start (eq. r2-g0)
         kap = np.where(fire, np.maximum(E[:, E_KAPPA] / cut, KAPPA_MIN), np.minimum(1.0, E[:, E_KAPPA] * (1.0 + rise)))
+        # eq. r2-lt: trust rises on a settled loop (kappa 1, nothing frozen, warm-up over); a firing withdraws it
+        settled = (E[:, E_KAPPA] >= 1.0) & (C[:, C_FREEZE] <= 0)[:, None] & warm
+        E[:, E_TRUST] = np.where(fire, 0.0, np.where(settled, np.minimum(1.0, E[:, E_TRUST] + h / (TRUST * p.tau_b)),
+                                                     E[:, E_TRUST]))
         E[:, E_RISE] = np.where(fire | (kap >= 1.0), 0.0, E[:, E_RISE])
         E[:, E_WARM] += np.where(E[:, E_RISE] <= 0, 1.0, 0.0)
         E[:, E_KAPPA] = kap
@@ -374,6 +396,7 @@ class AdaptiveRates(NamedTuple):
     s_dead: float
     guard_n: float
     r1: float                     # k_w / nu, the bound of ||W_hat|| (eq. r2-wk)
+    lam_t: float                  # the trusted weight of s, min(lam, LAM_TRUST lam_h) (eq. r2-lt)
 
 
 class AdaptiveState(NamedTuple):
@@ -386,6 +409,14 @@ class AdaptiveState(NamedTuple):
     first: np.ndarray
     E: np.ndarray
     C: np.ndarray
+
+
+@njit
+def _lam_trust(lam_h, lam_t, trust):
+    """eq. r2-lt: 1 / lam_i = (1 - T_i) / lam_h + T_i / lam_t (lam_h at T = 0, lam_t at T = 1)."""
+    if lam_t <= 0:
+        return 0.0
+    return 1.0 / ((1.0 - trust) / lam_h + trust / lam_t)
 
 
 @njit
@@ -417,7 +448,7 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, e
     for i in range(6):                                              # eq. r2-s
         Xi = xi_tilde[i] - xi_star[i]
         Xi2 += Xi * Xi
-        s[i] = Xi + rates.lam_h * e_g[i]
+        s[i] = Xi + _lam_trust(rates.lam_h, rates.lam_t, E[E_TRUST, i]) * e_g[i]   # eq. r2-lt
         s2 += s[i] * s[i]
     norm_s = math.sqrt(s2)
     W_norm = fast._fro(W)
@@ -535,8 +566,11 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, e
             E[E_KAPPA, i] = max(E[E_KAPPA, i] / cut, KAPPA_MIN)
             E[E_RISE, i] = 0.0
             E[E_FLIPS, i] = 0.0
+            E[E_TRUST, i] = 0.0                                     # eq. r2-lt: a firing withdraws the trust
             fires += 1.0
         else:
+            if E[E_KAPPA, i] >= 1.0 and C[C_FREEZE] <= 0 and E[E_WARM, i] > max(3.0 * rates.tau_b / h, WARM_STEPS):
+                E[E_TRUST, i] = min(1.0, E[E_TRUST, i] + h / (TRUST * rates.tau_b))   # eq. r2-lt
             rise = KAPPA_RISE if E[E_RISE, i] > 0 else h / (10.0 * rates.tau_b)   # a cautious start (eq. r2-g0)
             E[E_KAPPA, i] = min(1.0, E[E_KAPPA, i] * (1.0 + rise))
             if E[E_KAPPA, i] >= 1.0:
@@ -595,7 +629,7 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, e
 @njit
 def adaptive_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """One AdaptiveNNController.step for every agent b; rec = (*AdaptiveState, *NominalLaw, *AdaptiveRates)."""
-    S, law, rates = AdaptiveState(*rec[0:7]), NominalLaw(*rec[7:12]), AdaptiveRates(*rec[12:24])
+    S, law, rates = AdaptiveState(*rec[0:7]), NominalLaw(*rec[7:12]), AdaptiveRates(*rec[12:25])
     for b in range(S.W.shape[0]):
         _adaptive_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b],
                         err_out[b])
@@ -604,7 +638,7 @@ def adaptive_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec)
 @njit_parallel
 def adaptive_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """adaptive_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
-    S, law, rates = AdaptiveState(*rec[0:7]), NominalLaw(*rec[7:12]), AdaptiveRates(*rec[12:24])
+    S, law, rates = AdaptiveState(*rec[0:7]), NominalLaw(*rec[7:12]), AdaptiveRates(*rec[12:25])
     for j in prange(S.W.shape[0]):
         b = np.int64(j)
         _adaptive_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b],
@@ -618,4 +652,4 @@ def adaptive_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, er
                                                                    err_out, *S, *law, *rates)
 
 
-assert (len(AdaptiveState._fields), len(NominalLaw._fields), len(AdaptiveRates._fields)) == (7, 5, 12)
+assert (len(AdaptiveState._fields), len(NominalLaw._fields), len(AdaptiveRates._fields)) == (7, 5, 13)

@@ -5,7 +5,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from geonn_ros.adaptive import E_KAPPA, AdaptiveNNController, discrete_gains, reduced_loop_radius
+from geonn_ros.adaptive import (
+    E_KAPPA,
+    E_TRUST,
+    AdaptiveNNController,
+    _lam_trust,
+    discrete_gains,
+    reduced_loop_radius,
+    trusted_lam,
+)
 from geonn_ros.backend import HAVE_NUMBA
 from geonn_ros.controller import AdaptiveParams
 from geonn_ros.groups import SE3
@@ -53,6 +61,14 @@ def test_reduced_loop_is_stable_with_two_periods_of_delay(h):
         for d in (1, 2):
             assert all(reduced_loop_radius(p, h, r, d, q) < 1 for r in np.linspace(0.8, 1.25, 4))
     assert reduced_loop_radius(p, h, 3.0, max(2, round(0.03 / h))) > 1    # the check can fail: 30 ms of delay
+    # trusted (eq. r2-lt, lam_t = min(lam, 6 lam_h) instead of lam_h): rho in [0.13, 3] without delay (the Routh
+    # bound 6 x 0.025), [0.8, 1.25] with one or two periods
+    assert np.isclose(trusted_lam(p, h), min(p.lam, 6.0 * discrete_gains(p, h)[1]))
+    for q in (0.05, 0.3, 1.0):
+        assert all(reduced_loop_radius(p, h, r, 0, q, trust=1.0) < 1 for r in np.geomspace(0.13, 3.0, 9))
+        for d in (1, 2):
+            assert all(reduced_loop_radius(p, h, r, d, q, trust=1.0) < 1 for r in np.linspace(0.8, 1.25, 4))
+    assert reduced_loop_radius(p, h, 0.05, 0, 1.0, trust=1.0) > 1 or h < 0.002   # the price: rho 0.05 needs T = 0
 
 
 def test_input_gain_estimate_is_the_plants_finite_difference_sensitivity(paper):
@@ -185,9 +201,11 @@ def test_adaptive_kernel_matches_numpy_per_step(paper, kw):
 
 
 @pytest.mark.skipif(not HAVE_NUMBA, reason='numba not installed')
-def test_adaptive_kernel_matches_numpy_in_closed_loop(paper, monkeypatch):
+@pytest.mark.parametrize('dt,duration', [(0.001, 0.15), (0.01, 2.0)])     # 2 s at 10 ms: the trust (eq. r2-lt) at 1
+def test_adaptive_kernel_matches_numpy_in_closed_loop(paper, monkeypatch, dt, duration):
     import geonn_ros.sim as sim_mod
-    sc = adaptive(paper).with_overrides(duration=0.15)
+    sc = adaptive(paper).with_overrides(duration=duration, dt=dt)
+    sc = sc.replace(substeps=round(dt / 0.001))
     results = {}
     for backend in ('numpy', 'numba'):
         def make(name, scenario, ids=None, dt=None, _b=backend):
@@ -297,6 +315,33 @@ def test_a_rise_of_the_estimate_gives_back_the_guards_cut(paper, backend):
     assert np.max(rho[201:]) <= 1.5 and np.allclose(c.b_hat, 4.0, rtol=0.05)
 
 
+@pytest.mark.parametrize('backend', ['numpy', pytest.param('numba', marks=pytest.mark.skipif(
+    not HAVE_NUMBA, reason='numba not installed'))])
+def test_trust_gives_the_settled_loop_lam_and_a_firing_withdraws_it(paper, backend):
+    """eq. r2-lt at 10 ms: on a settled axis (kappa 1, warm-up over) the trust T rises to 1 over TRUST tau_b, so
+    the weight of s goes from lam_h = lam / 7 to lam_t = 6 lam_h; a growing sampling-rate flip fires the guard and
+    sets T to 0.
+    (Step-by-step agreement of the backends: test_adaptive_kernel_matches_numpy_per_step; this loop amplifies
+    rounding, so each backend runs its own.)"""
+    c = ctrl(paper, 0.01, backend)
+    eye = np.tile(np.eye(4), (c.batch, 1, 1))
+    z = np.zeros((c.batch, 6))
+    xi = np.zeros((c.batch, 6))
+    trust = []
+    for k in range(400):
+        flip = 1e-3 * 1.6 ** (k - 300) * (-1) ** k if 300 <= k < 320 else 0.0   # fires the guard after k = 300
+        u = c.step(0.0, eye, xi + flip, eye, z, z)
+        xi = xi + c.dt * (1.0 * u - 5.0)
+        trust.append(c.E[:, E_TRUST].copy())
+    trust = np.array(trust)
+    assert np.all(trust[:60] == 0.0) and np.all(trust[250:300] == 1.0), trust[250]
+    assert np.all(c.monitor()['guard_fires'] > 0) and np.all(trust[300:].min(axis=0) == 0.0)
+    lam_h, lam_t = discrete_gains(c.p, 0.01)[1], trusted_lam(c.p, 0.01)
+    assert np.isclose(lam_t, 6.0 * lam_h) and np.isclose(trusted_lam(c.p, 0.005), c.p.lam)
+    assert np.isclose(_lam_trust(lam_h, lam_t, 0.0), lam_h) and np.isclose(_lam_trust(lam_h, lam_t, 1.0), lam_t)
+    assert _lam_trust(0.0, 0.0, 0.5) == 0.0
+
+
 @pytest.mark.parametrize('h', [0.001, 0.01])
 def test_estimator_and_guard_hold_under_sensor_noise(paper, h):
     """0.02 std of white noise on the measured twist (config/stress/noise.yaml): the estimate cannot be resolved
@@ -332,7 +377,7 @@ def test_per_axis_limits_from_the_plant_and_both_backends_agree():
 
 @pytest.mark.parametrize('case,dt,duration', [('slots_yaw', 0.01, 30.0), ('faults_wide', 0.01, 30.0),
                                               ('light', 0.01, 30.0), ('delay1', 0.01, 30.0), ('delay2', 0.01, 30.0),
-                                              ('heavy', 0.01, 30.0),
+                                              ('heavy', 0.01, 30.0), ('heavy20', 0.01, 30.0), ('tiny', 0.01, 30.0),
                                               ('tiny', 0.005, 10.0), ('noise', 0.001, 8.0), ('sat10', 0.005, 5.0)])
 def test_adaptive_acceptance_subset(case, dt, duration, monkeypatch):
     """Bounds of issue 18 on the true position error (settled window t >= 3 s; at 10 ms the bench's 30 s, which
@@ -360,3 +405,14 @@ def test_config_adaptive_is_the_paper_scenario_with_the_adaptive_law():
     assert sc.nn.variant == 'adaptive' and paper.nn.variant == 'paper'
     assert {k: v for k, v in sc.params.items() if k != 'nn.variant'} == \
         {k: v for k, v in paper.params.items() if k != 'nn.variant'}
+
+
+def test_a_gains_event_rediscretizes_the_trusted_weight(paper):
+    """A gains event (geonn_ros/retune.py) on lam / k_d sets lam_h and lam_t (eq. r2-lt) as a fresh controller's."""
+    from geonn_ros.retune import apply_gains
+    c = ctrl(paper, 0.01, 'auto')
+    apply_gains(c, (('lam', 2.0), ('k_d', 100.0)))
+    fresh = ctrl(paper, 0.01, 'auto', lam=2.0, k_d=100.0)
+    assert (c.lam_h, c.lam_t) == (fresh.lam_h, fresh.lam_t) and c.lam_t == trusted_lam(fresh.p, 0.01)
+    if c.backend == 'numba':
+        assert c._rates.lam_t == fresh._rates.lam_t
