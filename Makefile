@@ -38,7 +38,7 @@ run: $(STAMP)
 test: $(STAMP)
 	$(VPY) -m pytest -q --durations=15 test
 
-# The fast subset (570 tests, 4 min 15 s here on 2026-12-17): no node processes, no DDS, no paper-length runs (markers: pytest.ini).
+# The fast subset (584 tests, 3 min 34 s here on 2026-12-17): no node processes, no DDS, no paper-length runs (markers: pytest.ini).
 test-unit: $(STAMP)
 	$(VPY) -m pytest -q -m "not graph and not slow" test
 
