@@ -361,7 +361,9 @@ def test_realtime_future_stamp_is_rejected_and_the_agent_goes_on(tmp_path):
             before = len(drv.wrench)
             drv.publish(msgs, only=('lpose', 'ltwist', 'laccel'))
             drv.publish(msgs, only=('twist', 'pose'))
-            probe.spin_until(lambda: len(drv.wrench) > before, 10.0, f'a wrench after state {k}')
+            # the first: matched is not yet acting on a loaded machine (CI once took > 10 s for it)
+            probe.spin_until(lambda: len(drv.wrench) > before, UP_TIMEOUT if k == 0 else 10.0,
+                             f'a wrench after state {k}')
             u = np.array([getattr(drv.wrench[-1][1].wrench.torque, a) for a in 'xyz'])
             assert np.all(np.isfinite(u)), (k, u)
             if k == 5:

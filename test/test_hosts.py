@@ -516,8 +516,10 @@ def test_a_host_publishing_garbage_poses_for_agent_1_is_rejected_and_the_others_
     assert plant['steps'] == 600 and plant['missed_steps'] == {'1': 0, '2': 0, '3': 0}, plant
     assert plant['rejected_wrenches'] == {'1': 0, '2': 0, '3': 0}, plant      # no NaN wrench ever
     a1 = json.loads((tmp_path / 'agent_1.json').read_text())
-    assert a1['bad_input_steps'] >= 15 and a1['degraded']['duplicate_publishers'] == ['/agent_1/pose'], a1
-    assert a1['degraded']['rejected_stamps']['duplicate'] >= 15, a1        # the plant's own pose came second
+    # most of the 20 arrive first (a garbage pose that a descheduled rogue host sends after the plant
+    # has run 20 steps on comes second and is the duplicate instead: CI once saw 13 of 20 first)
+    assert a1['bad_input_steps'] >= 10 and a1['degraded']['duplicate_publishers'] == ['/agent_1/pose'], a1
+    assert a1['degraded']['rejected_stamps']['duplicate'] >= 10, a1        # the plant's own pose came second
     assert 'bad input' in logs['agent_1'] and 'Traceback' not in logs['agent_1'], logs['agent_1']
     for i in (2, 3):
         a = json.loads((tmp_path / f'agent_{i}.json').read_text())
