@@ -31,6 +31,15 @@ def adaptive(sc, **kw):
     return replace(sc, nn=replace(sc.nn, variant='adaptive', adaptive=replace(sc.nn.adaptive, **kw)))
 
 
+#: both backends of a test that runs each on its own (numba only where it is installed)
+BACKENDS = ['numpy', pytest.param('numba', marks=pytest.mark.skipif(not HAVE_NUMBA, reason='numba not installed'))]
+
+
+def at_rest(c):
+    """(g = g_d = I, a zero (B, 6)) for the controller ``c``'s team: the reference the axis tests run on."""
+    return np.tile(np.eye(4), (c.batch, 1, 1)), np.zeros((c.batch, 6))
+
+
 def ctrl(sc, dt, backend='numpy', **kw):
     p = replace(sc.nn.adaptive, **kw)
     V0 = np.stack([sc.initial_V(i) for i in sc.agent_ids])
@@ -104,8 +113,7 @@ def test_input_gain_estimate_is_the_plants_finite_difference_sensitivity(paper):
 
 def _drive(c, s_of_k, n):
     """Feed velocities whose deviation is s_of_k(k) (g = g_d = I, xi_d = 0): s = xi - xi*."""
-    eye = np.tile(np.eye(4), (c.batch, 1, 1))
-    z = np.zeros((c.batch, 6))
+    eye, z = at_rest(c)
     for k in range(n):
         c.step(0.0, eye, s_of_k(k) + c.xi_star, eye, z, z)
     return c.monitor()
@@ -141,8 +149,7 @@ def test_guard_stays_quiet_on_a_converging_loop(paper):
 
 def _saturating_run(c, n, push=5.0):
     """A double integrator per axis, xi_{k+1} = xi_k + h (u_k - push e_0): axis 0 needs u_0 = push."""
-    eye = np.tile(np.eye(4), (c.batch, 1, 1))
-    z = np.zeros((c.batch, 6))
+    eye, z = at_rest(c)
     xi = np.zeros((c.batch, 6))
     rows, sat = [], []
     for _ in range(n):
@@ -253,8 +260,7 @@ def _axis_plant(c, n, b_of_k, noise=0.0, push=5.0, seed=0):
 
     Returns b^ after every step (n, B, 6)."""
     rng = np.random.default_rng(seed)
-    eye = np.tile(np.eye(4), (c.batch, 1, 1))
-    z = np.zeros((c.batch, 6))
+    eye, z = at_rest(c)
     xi = np.zeros((c.batch, 6))
     out = []
     for k in range(n):
@@ -264,8 +270,7 @@ def _axis_plant(c, n, b_of_k, noise=0.0, push=5.0, seed=0):
     return np.array(out)
 
 
-@pytest.mark.parametrize('backend', ['numpy', pytest.param('numba', marks=pytest.mark.skipif(
-    not HAVE_NUMBA, reason='numba not installed'))])
+@pytest.mark.parametrize('backend', BACKENDS)
 def test_estimator_skips_the_outlier_of_a_step_in_the_input_gain(paper, backend):
     """b halves at k = 200 while u holds a large drift: the step's one-sample spike in z no longer throws b^ up
     (it went to 30x b at 10 ms; now at most 1.07x). b^ then falls to the new b within 4 s: slowly, on the safe side
@@ -277,8 +282,7 @@ def test_estimator_skips_the_outlier_of_a_step_in_the_input_gain(paper, backend)
     assert np.allclose(bh[-1], 1.0, rtol=0.1), bh[-1]
 
 
-@pytest.mark.parametrize('backend', ['numpy', pytest.param('numba', marks=pytest.mark.skipif(
-    not HAVE_NUMBA, reason='numba not installed'))])
+@pytest.mark.parametrize('backend', BACKENDS)
 @pytest.mark.parametrize('push', [5.0, 20.0])
 def test_estimate_of_a_heavy_body_falls_within_a_second_at_10ms(paper, backend, push):
     """b = 0.05, 20x below b_init (config/stress/heavy20.yaml), at 10 ms: z follows du sample by sample, so the
@@ -291,16 +295,14 @@ def test_estimate_of_a_heavy_body_falls_within_a_second_at_10ms(paper, backend, 
     assert bh.min() >= 0.9 * 0.05
 
 
-@pytest.mark.parametrize('backend', ['numpy', pytest.param('numba', marks=pytest.mark.skipif(
-    not HAVE_NUMBA, reason='numba not installed'))])
+@pytest.mark.parametrize('backend', BACKENDS)
 def test_a_rise_of_the_estimate_gives_back_the_guards_cut(paper, backend):
     """kappa cut to 0.25 (as by the guard) when b quadruples: each rise of b^ multiplies kappa by the same factor
     up to 1 (eq. r2-abs), so the loop gain rho = kappa b / b^ does not drop to 0.25 as b^ catches up (it did: kappa
     then recovered at h / (10 tau_b) per step, 0.42 after 0.5 s). Measured: kappa 1 and b^ >= 3.33 on every axis at
     0.5 s (before: kappa 0.42, b^ 1.71 on axis 0), rho <= 1.34 throughout."""
     c = ctrl(paper, 0.01, backend)
-    eye = np.tile(np.eye(4), (c.batch, 1, 1))
-    z = np.zeros((c.batch, 6))
+    eye, z = at_rest(c)
     xi = np.zeros((c.batch, 6))
     rho = []
     for k in range(400):
@@ -315,8 +317,7 @@ def test_a_rise_of_the_estimate_gives_back_the_guards_cut(paper, backend):
     assert np.max(rho[201:]) <= 1.5 and np.allclose(c.b_hat, 4.0, rtol=0.05)
 
 
-@pytest.mark.parametrize('backend', ['numpy', pytest.param('numba', marks=pytest.mark.skipif(
-    not HAVE_NUMBA, reason='numba not installed'))])
+@pytest.mark.parametrize('backend', BACKENDS)
 def test_trust_gives_the_settled_loop_lam_and_a_firing_withdraws_it(paper, backend):
     """eq. r2-lt at 10 ms: on a settled axis (kappa 1, warm-up over) the trust T rises to 1 over TRUST tau_b, so
     the weight of s goes from lam_h = lam / 7 to lam_t = 6 lam_h; a growing sampling-rate flip fires the guard and
@@ -324,8 +325,7 @@ def test_trust_gives_the_settled_loop_lam_and_a_firing_withdraws_it(paper, backe
     (Step-by-step agreement of the backends: test_adaptive_kernel_matches_numpy_per_step; this loop amplifies
     rounding, so each backend runs its own.)"""
     c = ctrl(paper, 0.01, backend)
-    eye = np.tile(np.eye(4), (c.batch, 1, 1))
-    z = np.zeros((c.batch, 6))
+    eye, z = at_rest(c)
     xi = np.zeros((c.batch, 6))
     trust = []
     for k in range(400):
