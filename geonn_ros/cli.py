@@ -32,8 +32,8 @@ def _add_sim(sub):
     p.add_argument(OPTION_NAMES['seed'], type=int, help='seed for inertia draws and V_hat(0) (default: the config)')
     p.add_argument(OPTION_NAMES['dt'], type=float, help='control period [s] (default: the config)')
     p.add_argument(OPTION_NAMES['agents'], type=int,
-                   help='team size: the first N agents of the config, or a generated ring of N if N is larger '
-                        f'(at most {MAX_AGENTS})')
+                   help='team size: the first N agents of the config, or N generated agents (slots on a 5 m '
+                        f'lattice) if N is larger (at most {MAX_AGENTS})')
     p.add_argument('--json', action='store_true', help='print the metrics JSON object on stdout')
     p.add_argument('--quiet', action='store_true', help='no progress bar')
     p.add_argument('--events-from', metavar='REC.mcap', help='apply the events of this recording (faults and '

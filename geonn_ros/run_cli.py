@@ -42,7 +42,7 @@ def add_arguments(sub):
     p.add_argument(OPTION_NAMES['seed'], type=int, help='seed (default: the config)')
     p.add_argument(OPTION_NAMES['dt'], type=float, help='control period [s] (default: the config)')
     p.add_argument(OPTION_NAMES['agents'], type=int, help='team size: the first N agents of the config, or a '
-                   'generated ring of N if N is larger (as `geonn-ros sim --agents N`)')
+                   'generated team of N if N is larger (as `geonn-ros sim --agents N`)')
     p.add_argument('--record', metavar='FILE.mcap', help='record every topic to this MCAP file (not an existing '
                    'file unless --overwrite)')
     p.add_argument('--overwrite', action='store_true', help='let --record replace an existing file')

@@ -293,24 +293,46 @@ class Scenario:
         return RigidBodyModel(inertia_diag=self.leader.inertia_diag[None, :], inertia_osc=np.zeros(1))
 
     def generated(self, n_agents: int, source: str = COMMAND_LINE) -> 'Scenario':
-        """A team of n agents: the first n of the file, or (n larger) a ring of n generated agents.
+        """A team of n agents: the first n of the file, or (n larger) n generated agents.
 
         Generated agent k copies agent ((k-1) mod K)+1 of the file (fault, initial error relative
-        to its slot, initial twist); slots lie on a ring in the leader's x-y plane with neighbours
-        at least 5 m apart (radius >= 10 m).
+        to its slot, initial twist); the slots are :func:`lattice_slots`.
         """
         n = _ranged_int('agents', n_agents, source)
         if n <= len(self.agents):
             return replace(self, agents=self.agents[:n])
-        radius = max(10.0, 5.0 * n / (2 * math.pi))
         agents = []
-        for k in range(1, n + 1):
+        for k, p in enumerate(lattice_slots(n), start=1):
             tmpl = self.agents[(k - 1) % len(self.agents)]
-            ang = 2 * math.pi * (k - 1) / n
-            offset = make_pose(p=[radius * math.cos(ang), radius * math.sin(ang), 0.0])
+            offset = make_pose(p=p)
             g0 = offset @ inv_se3(tmpl.offset) @ tmpl.g0
             agents.append(replace(tmpl, id=k, offset=offset, g0=g0))
         return replace(self, agents=tuple(agents))
+
+
+#: generated slots: the lattice spacing (the least distance between two agents) and the least
+#: distance of a slot from the leader [m]
+SLOT_SPACING, SLOT_MIN_RADIUS = 5.0, 10.0
+
+
+def lattice_slots(n: int) -> list:
+    """n slot positions [m] in the leader's frame: the points of a cubic lattice of spacing 5 m
+    that lie at least 10 m from the leader, nearest first (ties: larger x, then y, then z first).
+    Neighbours are at least 5 m apart and the team's radius grows as n^(1/3): about 31 m for 1000
+    agents. (A single ring would grow as n: 796 m for 1000, and the leader's first swing of
+    1 rad then carries its far slots hundreds of metres.)"""
+    lo = int(SLOT_MIN_RADIUS / SLOT_SPACING) ** 2                # in lattice units, squared
+    half = int(SLOT_MIN_RADIUS / SLOT_SPACING) + int((3 * n / (4 * math.pi)) ** (1 / 3)) + 1
+    while True:
+        pts = sorted(((i * i + j * j + k * k, -i, -j, -k)
+                      for i in range(-half, half + 1) for j in range(-half, half + 1)
+                      for k in range(-half, half + 1) if i * i + j * j + k * k >= lo),
+                     key=lambda q: q)
+        # every point nearer than the cube's half-width is in: the first n are the nearest n
+        inside = [q for q in pts if q[0] <= half * half]
+        if len(inside) >= n:
+            return [[SLOT_SPACING * -q[1], SLOT_SPACING * -q[2], SLOT_SPACING * -q[3]] for q in inside[:n]]
+        half += 1
 
 
 # --- loading and validation ------------------------------------------------------------------

@@ -163,6 +163,40 @@ def test_large_team_setup_is_linear():
     assert large < 25 * small, (small, large)
 
 
+@pytest.mark.parametrize('n', [1, 4, 12, 13, 100, 1000])
+def test_generated_slots_are_a_compact_lattice(n):
+    """Generated slots: n of them, each >= 10 m from the leader and >= 5 m from every other, nearest
+    first, on the 5 m lattice, and the team's radius grows as n^(1/3) (a ring's grew as n)."""
+    import numpy as np
+
+    from geonn_ros.scenario import lattice_slots
+    p = np.array(lattice_slots(n))
+    assert p.shape == (n, 3)
+    r = np.linalg.norm(p, axis=1)
+    assert r.min() >= 10.0 and np.all(np.diff(r) >= 0)
+    assert np.array_equal(p, np.round(p / 5.0) * 5.0)
+    if n > 1:
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(n) * 1e9
+        assert d.min() >= 5.0 - 1e-12
+    # every lattice point nearer than the farthest slot is a slot: nothing nearer was skipped
+    k = int(r.max() / 5.0) + 1
+    g = np.stack(np.meshgrid(*[np.arange(-k, k + 1) * 5.0] * 3, indexing='ij'), -1).reshape(-1, 3)
+    gr = np.linalg.norm(g, axis=1)
+    assert np.sum((gr >= 10.0) & (gr < r.max() - 1e-9)) <= n
+    assert r.max() <= 10.0 + 5.0 * (3 * n / (4 * np.pi)) ** (1 / 3)
+
+
+def test_a_large_generated_team_of_the_paper_law_does_not_diverge():
+    """300 generated agents, paper law: the team stays compact, so no slot asks for hundreds of m/s^2
+    when the leader sets off (with one ring of radius 239 m, two agents diverged within 0.09 s)."""
+    from geonn_ros.scenario import load_scenario
+    from geonn_ros.sim import simulate
+    sc = load_scenario(ROOT / 'config' / 'paper.yaml').with_overrides(duration=0.15).generated(300)
+    r = simulate(sc, 'nn')
+    assert r.steps == 150 and not any(a['diverged'] for a in r.agents)
+    assert max(a['u_max'] for a in r.agents) < 1e4
+
+
 @pytest.mark.parametrize('content,needle', [
     ('/**:\n  ros__parameters:\n    seed: [1\n', 'malformed YAML'),
     ('- 1\n- 2\n', 'mapping'),

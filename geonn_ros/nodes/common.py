@@ -232,7 +232,7 @@ def declare_scenario(node, config_path: str):
         values[key] = declare(node, key, default, f'scenario parameter from {Path(config_path).name}', lo, hi)
     if 'agents' not in values:                           # `run --agents N`: the same generated team in every node
         n = declare(node, 'agents', 0, 'team size: 0 = the agents of the config file; N = its first N, or a '
-                    'generated ring of N (as `geonn-ros sim --agents N`)', 0, _INT_RANGES['agents'][1])
+                    'generated team of N (as `geonn-ros sim --agents N`)', 0, _INT_RANGES['agents'][1])
         if n:
             values['agents'] = n
     for key, v in values.items():
