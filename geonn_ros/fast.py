@@ -100,14 +100,37 @@ class NNState(NamedTuple):
 
 # --- error function psi (error_functions.SE3ErrorFunction) --------------------------------------
 
+# The 3x3 products are written out: numba's `@` calls BLAS, ~0.2 us a call at this size. For the
+# diagonal chi and K the scenario builds, every entry is one product plus exact zeros, so these give
+# the same bits as BLAS did.
+
+@njit
+def _mm3(a, g):
+    """a (3, 3) times the rotation block g[:, :3] of g (3, 4)."""
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = a[i, 0] * g[0, j] + a[i, 1] * g[1, j] + a[i, 2] * g[2, j]
+    return out
+
+
+@njit
+def _mv3(a, g):
+    """a (3, 3) times the position column g[:, 3] of g (3, 4)."""
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = a[i, 0] * g[0, 3] + a[i, 1] * g[1, 3] + a[i, 2] * g[2, 3]
+    return out
+
+
 @njit
 def _dpsi(g, chi, K, out):
     """d^L psi = [sk(chi R)^vee ; R^T K p] at g (3, 4) (SE3ErrorFunction.dpsi)."""
-    chiR = chi @ g[:, :3]
+    chiR = _mm3(chi, g)
     out[0] = 0.5 * (chiR[2, 1] - chiR[1, 2])
     out[1] = 0.5 * (chiR[0, 2] - chiR[2, 0])
     out[2] = 0.5 * (chiR[1, 0] - chiR[0, 1])
-    Kp = K @ g[:, 3]
+    Kp = _mv3(K, g)
     for i in range(3):
         out[3 + i] = g[0, i] * Kp[0] + g[1, i] * Kp[1] + g[2, i] * Kp[2]
 
@@ -117,10 +140,10 @@ def _hess(g, chi, K, H):
     """H^L psi at g (erratum form, docs/DESIGN.md section 2.3) written into H (6, 6); returns psi(g) (eq. phi_mlt)."""
     R = g[:, :3]
     p = g[:, 3]
-    chiR = chi @ R
+    chiR = _mm3(chi, g)
     tr = chiR[0, 0] + chiR[1, 1] + chiR[2, 2]
-    KR = K @ R
-    Kp = K @ p
+    KR = _mm3(K, g)
+    Kp = _mv3(K, g)
     q = np.empty(3)
     for i in range(3):
         q[i] = R[0, i] * Kp[0] + R[1, i] * Kp[1] + R[2, i] * Kp[2]
@@ -144,21 +167,26 @@ def _psi_of(chi, tr, p, Kp):
 @njit
 def _psi(g, chi, K):
     """psi(g) (eq. phi_mlt) alone, for the laws that need no Hessian (the same arithmetic as _hess's)."""
-    chiR = chi @ g[:, :3]
-    p = g[:, 3]
-    return _psi_of(chi, chiR[0, 0] + chiR[1, 1] + chiR[2, 2], p, K @ p)
+    chiR = _mm3(chi, g)
+    return _psi_of(chi, chiR[0, 0] + chiR[1, 1] + chiR[2, 2], g[:, 3], _mv3(K, g))
 
 
 # --- small helpers ----------------------------------------------------------------------------
 
 @njit
-def _fro(a):
-    """Frobenius norm of a 2-D array without temporaries."""
+def _fro2(a):
+    """The sum of squares of a 2-D array's entries, row by row, without temporaries."""
     acc = 0.0
     for i in range(a.shape[0]):
         for j in range(a.shape[1]):
             acc += a[i, j] * a[i, j]
-    return math.sqrt(acc)
+    return acc
+
+
+@njit
+def _fro(a):
+    """Frobenius norm of a 2-D array without temporaries."""
+    return math.sqrt(_fro2(a))
 
 
 @njit
@@ -230,17 +258,15 @@ def _nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x):
 
 @njit
 def _hidden(V, x, sigma):
-    """sigma = tanh(V x) (eq. sigma, tanh form) into sigma; returns ||V||^2."""
+    """sigma = tanh(V x) (eq. sigma, tanh form) into sigma; returns ||V||^2 (a monitor figure: summed
+    apart, in the order it was summed in when it shared the loop; the sums need not wait on it)."""
     m, M = V.shape
-    nV2 = 0.0
     for j in range(m):
         acc = 0.0
         for kk in range(M):
-            v = V[j, kk]
-            acc += v * x[kk]
-            nV2 += v * v
+            acc += V[j, kk] * x[kk]
         sigma[j] = math.tanh(acc)
-    return nV2
+    return _fro2(V)
 
 
 @njit
@@ -302,7 +328,6 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out
     sigma = np.empty(m)
     HtXi = np.empty(6 * m)
     Gtd = np.empty(6 * m)
-    col = np.empty(6)
     c1 = rho1 * rates.alpha1 / varsigma
     c2 = kp * rho1 * rates.alpha1
     c3 = rho1 * rates.alpha2
@@ -312,12 +337,10 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out
     _nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x)              # eq. xx
     nV2 = _hidden(V, x, sigma)                                      # eq. sigma (tanh form), and ||V||^2
     u = np.zeros(6)
-    nW2 = 0.0
     for i in range(6):                                              # eq. opt-con2
         acc = 0.0
         for j in range(m):
             acc += W[i, j] * sigma[j]
-            nW2 += W[i, j] * W[i, j]
         u[i] = acc
     u_out[:] = u
     Xi = xi_tilde - xi_star                                         # Xi = xi~ - xi*
@@ -328,23 +351,27 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out
     for r in range(6):
         for q in range(6):
             HtX[r] += H[q, r] * Xi[q]
-    nG2 = 0.0
-    for c in range(6 * m):                                          # (H G)^T Xi = G^T (H^T Xi), G^T dpsi, ||G||
-        a1 = 0.0
-        a2 = 0.0
-        for r in range(6):
+    # (H G)^T Xi = G^T (H^T Xi) and G^T dpsi, column by column, each sum over r in order; swept row
+    # by row, so that the columns are independent (vector) lanes
+    HtXi[:] = 0.0
+    Gtd[:] = 0.0
+    for r in range(6):
+        h = HtX[r]
+        d = d_bg[r]
+        for c in range(6 * m):
             v = grad_W_g[r, c]
-            a1 += v * HtX[r]
-            a2 += v * d_bg[r]
-            nG2 += v * v
-        HtXi[c] = a1
-        Gtd[c] = a2
+            HtXi[c] += v * h
+            Gtd[c] += v * d
+    nG2 = 0.0
+    for c in range(6 * m):                                          # ||G||^2, column-major as before
+        for r in range(6):
+            nG2 += grad_W_g[r, c] * grad_W_g[r, c]
     norm_G = math.sqrt(nG2)
     norm_H = _fro(H)
     norm_Xi = _fro1(Xi)
     norm_dbg = _fro1(d_bg)
     norm_xt = _fro1(xi_tilde)
-    mon_out[0] = math.sqrt(nW2)
+    mon_out[0] = _fro(W)
     mon_out[1] = math.sqrt(nV2)
     mon_out[2] = psi
     mon_out[3] = norm_Xi
@@ -377,17 +404,18 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out
             for q in range(6):
                 acc += A_inv[r, q] * H[q, c]
             L[r, c] = -ad_xt[r, c] - kp * acc
-    for j in range(m):
-        s = sigma[j] / varsigma
-        for c in range(6):
-            cc = 6 * j + c
-            for r in range(6):
-                acc = 0.0
-                for q in range(6):
-                    acc += L[r, q] * grad_W_g[q, cc]
-                col[r] = acc + s * A_inv[r, c]
-            for r in range(6):
-                grad_W_g[r, cc] = grad_W_g[r, cc] + dt * col[r]
+    LG = np.zeros((6, 6 * m))                                       # L G, each sum over q in order
+    for r in range(6):
+        for q in range(6):
+            lrq = L[r, q]
+            for c in range(6 * m):
+                LG[r, c] += lrq * grad_W_g[q, c]
+    for r in range(6):
+        for j in range(m):
+            s = sigma[j] / varsigma
+            for c in range(6):
+                cc = 6 * j + c
+                grad_W_g[r, cc] = grad_W_g[r, cc] + dt * (LG[r, cc] + s * A_inv[r, c])
     _nominal_step(g_star, xi_star, A, kp, chi, K, dt)               # eqs. ideal-error-dynamicsm1/m2
 
 
@@ -466,28 +494,29 @@ def _efficiency(faulted_axis, fault_start, t, e):
 
 
 @njit
-def _accel(t, R, xi, u, pb, out):
-    """RigidBodyModel.accel for one body (eq. agentdynamics); pb its BodyParams."""
+def _accel(t, R, xi, u, pb, out, tmp):
+    """RigidBodyModel.accel for one body (eq. agentdynamics); pb its BodyParams, tmp (21,) scratch
+    (no allocation per call: the plant calls this four times a substep per body)."""
     s = _inertia_shift(pb.inertia_osc, pb.inertia_period, t)
-    Id = np.empty(6)
+    Id = tmp[0:6]
     for i in range(6):
         Id[i] = pb.inertia_diag[i] + s
     gravity, com = pb.gravity, pb.com
-    fg = np.empty(3)                                                # f_g = m R^T gravity
+    fg = tmp[6:9]                                                   # f_g = m R^T gravity
     for i in range(3):
         fg[i] = Id[3] * (R[0, i] * gravity[0] + R[1, i] * gravity[1] + R[2, i] * gravity[2])
     mw = Id[:3] * xi[:3]
     mv = Id[3:] * xi[3:]
     w = xi[:3]
     v = xi[3:]
-    adT = np.empty(6)                                               # ad_xi^T I xi (ad_transpose_apply_se3)
+    adT = tmp[9:15]                                                 # ad_xi^T I xi (ad_transpose_apply_se3)
     adT[0] = (mw[1] * w[2] - mw[2] * w[1]) + (mv[1] * v[2] - mv[2] * v[1])
     adT[1] = (mw[2] * w[0] - mw[0] * w[2]) + (mv[2] * v[0] - mv[0] * v[2])
     adT[2] = (mw[0] * w[1] - mw[1] * w[0]) + (mv[0] * v[1] - mv[1] * v[0])
     adT[3] = mv[1] * w[2] - mv[2] * w[1]
     adT[4] = mv[2] * w[0] - mv[0] * w[2]
     adT[5] = mv[0] * w[1] - mv[1] * w[0]
-    wext = np.empty(6)                                              # [r_c x f_g ; f_g]
+    wext = tmp[15:21]                                               # [r_c x f_g ; f_g]
     wext[0] = com[1] * fg[2] - com[2] * fg[1]
     wext[1] = com[2] * fg[0] - com[0] * fg[2]
     wext[2] = com[0] * fg[1] - com[1] * fg[0]
@@ -501,10 +530,10 @@ def _accel(t, R, xi, u, pb, out):
 
 
 @njit
-def _dexpinv(th, eta, out):
-    """eta + 1/2 ad_th eta + 1/12 ad_th^2 eta (model.dexpinv_se3_apply)."""
-    a1 = np.empty(6)
-    a2 = np.empty(6)
+def _dexpinv(th, eta, out, tmp):
+    """eta + 1/2 ad_th eta + 1/12 ad_th^2 eta (model.dexpinv_se3_apply); tmp (12,) scratch."""
+    a1 = tmp[0:6]
+    a2 = tmp[6:12]
     ad_apply_into(th, eta, a1)
     ad_apply_into(th, a1, a2)
     for i in range(6):
@@ -521,10 +550,12 @@ def _rkmk4_body(t, h, substeps, g, xi, u, pb):
     gst = np.empty((3, 4))
     th = np.empty(6)
     xs = np.empty(6)
+    tmp = np.empty(21)
+    g_old = np.empty((3, 4))
     for s in range(substeps):
         ts = t + s * hs
         gb = g[:3, :]
-        _accel(ts, gb[:, :3], xi, u, pb, a[0])
+        _accel(ts, gb[:, :3], xi, u, pb, a[0], tmp)
         k[0] = xi
         for st in range(3):
             c_k = 1.0 if st == 2 else 0.5
@@ -533,12 +564,13 @@ def _rkmk4_body(t, h, substeps, g, xi, u, pb):
                 xs[i] = xi[i] + c_k * hs * a[st, i]
             exp_se3_elems_into(th[0], th[1], th[2], th[3], th[4], th[5], ex)
             mul_pose_into(gb, ex, gst)
-            _accel(ts + c_k * hs, gst[:, :3], xs, u, pb, a[st + 1])
-            _dexpinv(th, xs, k[st + 1])
+            _accel(ts + c_k * hs, gst[:, :3], xs, u, pb, a[st + 1], tmp)
+            _dexpinv(th, xs, k[st + 1], tmp)
         for i in range(6):
             th[i] = hs / 6.0 * (k[0, i] + 2 * k[1, i] + 2 * k[2, i] + k[3, i])
         exp_se3_elems_into(th[0], th[1], th[2], th[3], th[4], th[5], ex)
-        mul_pose_into(gb.copy(), ex, g[:3, :])
+        g_old[:, :] = gb
+        mul_pose_into(g_old, ex, g[:3, :])
         for i in range(6):
             xi[i] = xi[i] + hs / 6.0 * (a[0, i] + 2 * a[1, i] + 2 * a[2, i] + a[3, i])
 
@@ -597,15 +629,21 @@ def _model_control(t, g, xi, g_d, xi_d, dxi_d, u_out, accel_out, inertia_diag, i
     ad_x = np.empty(6)
     xd = np.empty(6)
     dxd = np.empty(6)
+    Ax = np.empty(6)
+    tmp = np.empty(21)
     for b in range(g.shape[0]):
         _tracking_error(g[b, :3, :], xi[b], g_d[b, :3, :], xi_d[b], g_tilde, xi_tilde)   # eqs. conferr, velerr
         pb = _body(P, b)
-        _accel(t, g[b, :3, :3], xi[b], zero, pb, drift)             # model drift: xi' at u = 0
+        _accel(t, g[b, :3, :3], xi[b], zero, pb, drift, tmp)        # model drift: xi' at u = 0
         Ad_inv_apply_into(g_tilde, xi_d[b], xd)                     # Ad_{g~^-1} xi_d
         Ad_inv_apply_into(g_tilde, dxi_d[b], dxd)                   # Ad_{g~^-1} dxi_d
         ad_apply_into(xi_tilde, xd, ad_x)                           # ad_{xi~} Ad_{g~^-1} xi_d
         _dpsi(g_tilde, law.chi, law.K, dps)
-        Ax = law.A @ xi_tilde
+        for i in range(6):                                          # A xi~ (written out: see _mm3)
+            acc = 0.0
+            for q in range(6):
+                acc += law.A[i, q] * xi_tilde[q]
+            Ax[i] = acc
         s = _inertia_shift(pb.inertia_osc, pb.inertia_period, t)
         e = _fault_level(pb.fault_base, pb.fault_amp, pb.fault_period, t)
         for i in range(6):
@@ -613,7 +651,7 @@ def _model_control(t, g, xi, g_d, xi_d, dxi_d, u_out, accel_out, inertia_diag, i
             v = -tau - Ax[i] - law.kp * dps[i]
             E = _efficiency(pb.fault_mask[i], pb.fault_start, t, e)
             u_out[b, i] = v / (E / (pb.inertia_diag[i] + s))            # u = B^-1 v, B = I^-1 E
-        _accel(t, g[b, :3, :3], xi[b], u_out[b], pb, accel_out[b])
+        _accel(t, g[b, :3, :3], xi[b], u_out[b], pb, accel_out[b], tmp)
 
 
 # --- metrics (metrics.Formation, metrics.error_norms, metrics.MetricsAccumulator) ----------------
