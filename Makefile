@@ -47,11 +47,10 @@ bench: $(STAMP)
 	$(VPY) bench/paper_table.py
 
 # The full stress table: every config/stress case (the dt_* files once) x adaptive, robust, paper, pd, oracle
-# x dt 1, 5, 10 ms x seeds 0-4, 30 s = 1125 runs, batched (geonn_ros.batch; --no-batch: one simulate() each).
-# Measured here (2 cores shared with other agents, load average 7-12): at 6 s a run, ROBUST_JOBS=2, 573 s wall,
-# 231 s CPU; at 30 s <= 5x that CPU, ~19 CPU-min: ~10 min on two free cores with ROBUST_JOBS=2, not measured
-# at 30 s here (the load gave it 0.4-0.8 of a core); the old way (--no-batch) ~69 CPU-min (see README).
-ROBUST_JOBS ?= 1
+# x dt 1, 5, 10 ms x seeds 0-4, 30 s = 1200 runs, batched (geonn_ros.batch; --no-batch: one simulate() each).
+# Measured here on 2026-12-17 (2 vCPUs, load about 1): ROBUST_JOBS=2, 5 min 51 s wall, 689 s CPU
+# (bench/results/robust_full.md). ROBUST_JOBS=1 on a busy machine: one core, about the 689 s CPU (not timed).
+ROBUST_JOBS ?= 2
 bench-robust: $(STAMP)
 	mkdir -p $(OUT)
 	$(VPY) bench/bench_robust.py --seeds 0 1 2 3 4 --dt 0.001 0.005 0.01 --jobs $(ROBUST_JOBS) \
