@@ -34,13 +34,21 @@ run: $(STAMP)
 	@echo "metrics: $(OUT)/run.json (graph), $(OUT)/sim.json (in-process), $(OUT)/sim_robust.json (nn.variant robust); figures: $(OUT)/report/; timings: $(OUT)/timings.json"
 	@cat $(OUT)/run.json
 
-# --durations=15: the slowest tests and their times at the end (where the suite's time goes)
+# The tests that start no graph run on two workers (pytest-xdist, one per core of this machine;
+# XDIST= runs them in one process), then the graph tests one at a time: each starts a graph of its
+# own, and two graphs on two cores starve each other's timeouts. Both parts run whatever the
+# first one's outcome; --durations=15: each part's slowest tests and their times at its end.
+XDIST ?= -n 2
 test: $(STAMP)
-	$(VPY) -m pytest -q --durations=15 test
+	$(VPY) -m pytest -q $(XDIST) --durations=15 -m "not graph" test; unit=$$?; \
+	$(VPY) -m pytest -q --durations=15 -m graph test; graph=$$?; \
+	echo "make test: tests without a graph exit $$unit, graph tests exit $$graph"; \
+	[ $$unit -eq 0 ] && [ $$graph -eq 0 ]
 
-# The fast subset (584 tests, 3 min 34 s here on 2026-12-17): no node processes, no DDS, no paper-length runs (markers: pytest.ini).
+# The fast subset (597 tests, 1 min 14 s on two workers here on 2026-12-17; 2 min 16 s in one process):
+# no node processes, no DDS, no paper-length runs (markers: pytest.ini).
 test-unit: $(STAMP)
-	$(VPY) -m pytest -q -m "not graph and not slow" test
+	$(VPY) -m pytest -q $(XDIST) -m "not graph and not slow" test
 
 bench: $(STAMP)
 	$(VPY) bench/bench_core.py

@@ -45,6 +45,7 @@ setup(
         'test': [
             'pytest>=7',
             'pytest-rerunfailures>=14',       # one more try for a graph test (test/conftest.py GRAPH_RERUNS)
+            'pytest-xdist>=3',                # the tests that start no graph on two workers (Makefile: test)
             'hypothesis>=6',
             'ruff>=0.5',
             'rosbags>=0.10',
