@@ -8,6 +8,7 @@ This module imports nothing of the project (it is the bottom of the layering).
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
 import warnings
@@ -18,6 +19,39 @@ try:                                   # pragma: no cover - depends on the insta
     warnings.filterwarnings('ignore', category=NumbaPerformanceWarning)   # 3x3 products on views
 except ImportError:                    # pragma: no cover
     numba = None
+
+_ROOT = os.path.dirname(os.path.abspath(__file__))
+#: the sources of every compiled kernel and of the helpers they call (kernels.KERNEL_MODULES) and of
+#: the decorators below. numba keys a kernel's cache on its own file only: a kernel of adaptive.py
+#: kept the machine code of fast.py helpers that had changed since it was cached (seen on
+#: 2026-12-17; those helpers gave the same numbers). So the cache directory is keyed on them all.
+KERNEL_SOURCES = ('backend.py', 'fast.py', 'robust.py', 'adaptive.py', os.path.join('groups', 'se3.py'),
+                  os.path.join('groups', 'so3.py'))
+#: the cache directories of this package's kernels: CACHE_PREFIX + the sources' digest, under the
+#: user's NUMBA_CACHE_DIR or else this package's __pycache__ (kernels.prune_caches removes old ones)
+CACHE_PREFIX = 'geonn_ros-kernels-'
+
+
+def sources_digest() -> str:
+    """16 hex digits of the SHA-256 of KERNEL_SOURCES' bytes, in order."""
+    h = hashlib.sha256()
+    for rel in KERNEL_SOURCES:
+        with open(os.path.join(_ROOT, rel), 'rb') as f:
+            h.update(f.read())
+    return h.hexdigest()[:16]
+
+
+def cache_root() -> str:
+    """Where the kernel cache directories live: NUMBA_CACHE_DIR if the user set one, else __pycache__."""
+    return os.environ.get('NUMBA_CACHE_DIR', '').strip() or os.path.join(_ROOT, '__pycache__')
+
+
+#: this process's kernel cache (numba writes it on the first compile; the kernels are decorated after
+#: this module is imported, and numba's locator reads config.CACHE_DIR then). A user NUMBA_CACHE_DIR is
+#: kept in the environment, so child processes arrive at the same directory.
+CACHE_DIR = os.path.join(cache_root(), CACHE_PREFIX + sources_digest())
+if numba is not None:
+    numba.config.CACHE_DIR = CACHE_DIR
 
 ENV = 'GEONN_ROS_BACKEND'
 BACKENDS = ('auto', 'numpy', 'numba')

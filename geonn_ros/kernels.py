@@ -1,9 +1,9 @@
 """The compiled kernels as a set: which there are, whether numba's on-disk cache holds them, and
 compiling all of them once, in one process, before any node needs them.
 
-numba compiles a kernel on its first call and (``cache=True``) writes the machine code next to
-the source (``__pycache__/*.nbi``, ``*.nbc``; ``NUMBA_CACHE_DIR`` elsewhere); later processes load
-it in milliseconds. Five node processes that each compile the same kernels at once on two cores
+numba compiles a kernel on its first call and (``cache=True``) writes the machine code to
+``backend.CACHE_DIR`` (``__pycache__/geonn_ros-kernels-<digest of the kernel sources>``, or under
+``NUMBA_CACHE_DIR``); later processes load it in milliseconds. Five node processes that each compile the same kernels at once on two cores
 took minutes (issue: bring-up gave up). So: ``geonn-ros compile`` (run by ``make setup``) calls
 every entry point a node, ``sim``, ``verify`` or ``report`` calls, with the argument types they
 call it with, and ``geonn-ros run`` does the same in its own process first when :func:`cold`
@@ -138,6 +138,39 @@ def ensure_compiled(what: str = 'geonn-ros', parallel: bool = False, stream=None
     return wall
 
 
+def prune_caches() -> tuple[int, int]:
+    """Remove the kernel caches of other sources: the sibling ``geonn_ros-kernels-*`` directories of
+    backend.CACHE_DIR, and the ``*.nbi`` / ``*.nbc`` files numba wrote beside the sources before the
+    cache was keyed on them (``__pycache__`` of the package and of ``groups``). (files, bytes) removed."""
+    import os
+    import shutil
+    files = size = 0
+
+    def gone(path):
+        nonlocal files, size
+        try:
+            size += os.path.getsize(path)
+            os.remove(path)
+            files += 1
+        except OSError:
+            pass
+    root = os.path.dirname(backend.CACHE_DIR)
+    current = os.path.basename(backend.CACHE_DIR)
+    for name in (os.listdir(root) if os.path.isdir(root) else ()):
+        path = os.path.join(root, name)
+        if name.startswith(backend.CACHE_PREFIX) and name != current and os.path.isdir(path):
+            for base, _dirs, names in os.walk(path):
+                for f in names:
+                    gone(os.path.join(base, f))
+            shutil.rmtree(path, ignore_errors=True)
+    for pkg in (backend._ROOT, os.path.join(backend._ROOT, 'groups')):
+        cache = os.path.join(pkg, '__pycache__')
+        for name in (os.listdir(cache) if os.path.isdir(cache) else ()):
+            if name.endswith(('.nbi', '.nbc')):
+                gone(os.path.join(cache, name))
+    return files, size
+
+
 # --- `geonn-ros compile` ----------------------------------------------------------------------
 
 def add_arguments(sub):
@@ -165,6 +198,10 @@ def cmd_compile(args):
         for name in missing:
             print(name)
         return EXIT_FAILURE if missing else EXIT_OK
+    pruned, pruned_bytes = prune_caches()
+    if pruned and not args.quiet:
+        print(f'geonn-ros compile: removed {pruned} cache files of other kernel sources '
+              f'({pruned_bytes / 1e6:.0f} MB)', file=sys.stderr)
     before = set(cold(parallel))
     if not before and not args.force:
         if not args.quiet:
