@@ -8,7 +8,8 @@ Prints, in one run on this machine:
      peaks do not mix; above 100 agents the simulated time shrinks as 100 / N, so each cell takes
      about the same wall time).
 
-    .venv/bin/python bench/bench_core.py [--quick] [--agents 3 10 ...] [--config F] [--json out.json]
+    .venv/bin/python bench/bench_core.py [--quick] [--only-scaling] [--agents 3 10 ...] [--config F]
+        [--json out.json]
 """
 from __future__ import annotations
 
@@ -87,6 +88,8 @@ def main():
     ap.add_argument('--config', default=CONFIG, help='scenario of parts 2 and 3 (default: config/paper.yaml)')
     ap.add_argument('--only-scaling', action='store_true', help='part 3 alone')
     args = ap.parse_args()
+    if any(n < 1 for n in args.agents):
+        ap.error(f'--agents: team sizes must be at least 1, not {min(args.agents)}')
     from geonn_ros import backend as be
     res = {'machine': {'cpu': cpu_model(), 'cores': os.cpu_count(), 'python': platform.python_version(),
                        'numba': be.compiled()}}

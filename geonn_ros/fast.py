@@ -309,8 +309,9 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out
     """NNController.step for agent b of the state S (eqs. w3, v3, gradwg1, ideal-error-dynamics), in place.
 
     g / g_d (4, 4), xi / xi_d / dxi_d (6,). Out: u_out (6,), mon_out (4,) = ||W||, ||V||, psi(g~),
-    ||xi~ - xi*|| before the update, err_out (ERR_SIZE,) the tracking-error row. grad_W_g and V are
-    each swept twice (a read pass, then the update), the memory-bound minimum.
+    ||xi~ - xi*|| before the update, err_out (ERR_SIZE,) the tracking-error row. grad_W_g is swept
+    row by row (G^T(H^T Xi) and G^T dpsi, then L G: the columns are independent vector lanes), and
+    column by column once for ||G||^2, in the order the law's bits were first computed in; V twice.
     """
     W, V, grad_W_g, g_star, xi_star = S.W[b], S.V[b], S.grad_W_g[b], S.g_star[b], S.xi_star[b]
     kp, A, A_inv, chi, K = law.kp, law.A, law.A_inv, law.chi, law.K

@@ -319,15 +319,14 @@ def lattice_slots(n: int) -> list:
     """n slot positions [m] in the leader's frame: the points of a cubic lattice of spacing 5 m
     that lie at least 10 m from the leader, nearest first (ties: larger x, then y, then z first).
     Neighbours are at least 5 m apart and the team's radius grows as n^(1/3): about 31 m for 1000
-    agents. (A single ring would grow as n: 796 m for 1000, and the leader's first swing of
-    1 rad then carries its far slots hundreds of metres.)"""
-    lo = int(SLOT_MIN_RADIUS / SLOT_SPACING) ** 2                # in lattice units, squared
+    agents. (A single ring grows as n: 796 m for 1000, and the leader's first angular acceleration,
+    4.3 rad/s^2, then asks thousands of m/s^2 of its far slots: docs/DESIGN.md section 5.7.)"""
+    lo = (SLOT_MIN_RADIUS / SLOT_SPACING) ** 2                   # in lattice units, squared
     half = int(SLOT_MIN_RADIUS / SLOT_SPACING) + int((3 * n / (4 * math.pi)) ** (1 / 3)) + 1
     while True:
         pts = sorted(((i * i + j * j + k * k, -i, -j, -k)
                       for i in range(-half, half + 1) for j in range(-half, half + 1)
-                      for k in range(-half, half + 1) if i * i + j * j + k * k >= lo),
-                     key=lambda q: q)
+                      for k in range(-half, half + 1) if i * i + j * j + k * k >= lo))
         # every point nearer than the cube's half-width is in: the first n are the nearest n
         inside = [q for q in pts if q[0] <= half * half]
         if len(inside) >= n:

@@ -182,7 +182,7 @@ def test_generated_slots_are_a_compact_lattice(n):
     k = int(r.max() / 5.0) + 1
     g = np.stack(np.meshgrid(*[np.arange(-k, k + 1) * 5.0] * 3, indexing='ij'), -1).reshape(-1, 3)
     gr = np.linalg.norm(g, axis=1)
-    assert np.sum((gr >= 10.0) & (gr < r.max() - 1e-9)) <= n
+    assert np.sum((gr >= 10.0) & (gr < r.max() - 1e-9)) == np.sum(r < r.max() - 1e-9)
     assert r.max() <= 10.0 + 5.0 * (3 * n / (4 * np.pi)) ** (1 / 3)
 
 
