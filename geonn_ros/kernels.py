@@ -2,13 +2,13 @@
 compiling all of them once, in one process, before any node needs them.
 
 numba compiles a kernel on its first call and (``cache=True``) writes the machine code to
-``backend.CACHE_DIR`` (``__pycache__/geonn_ros-kernels-<digest of the kernel sources>``, or under
-``NUMBA_CACHE_DIR``); later processes load it in milliseconds. Five node processes that each compile the same kernels at once on two cores
-took minutes (issue: bring-up gave up). So: ``geonn-ros compile`` (run by ``make setup``) calls
-every entry point a node, ``sim``, ``verify`` or ``report`` calls, with the argument types they
-call it with, and ``geonn-ros run`` does the same in its own process first when :func:`cold`
-finds a kernel missing from the cache (sources changed, another Python, a new install), so
-node processes only ever load.
+``backend.CACHE_DIR`` (``__pycache__/geonn_ros-kernels-<digest of the kernel sources>``, or
+under ``NUMBA_CACHE_DIR``); later processes load it in milliseconds. Five node processes that
+each compile the same kernels at once on two cores took minutes (issue: bring-up gave up). So:
+``geonn-ros compile`` (run by ``make setup``) calls every entry point a node, ``sim``,
+``verify`` or ``report`` calls, with the argument types they call it with, and ``geonn-ros run``
+does the same in its own process first when :func:`cold` finds a kernel missing from the cache
+(sources changed, another Python, a new install), so node processes only ever load.
 
 Pure core (no ROS import): the message-adapter paths are reached through the group functions
 msg_adapters calls (:func:`geonn_ros.groups.so3.quat_from_rot`, ``rot_from_quat_checked``).

@@ -239,7 +239,7 @@ def _report(summary: dict, as_json: bool) -> int:
     if summary.get('starvation') and (code != EXIT_OK or summary['degraded'] or summary['missed_deadlines']):
         print(f"geonn-ros run: {describe_starvation(summary['starvation'])}", file=sys.stderr)
     out = {k: summary[k] for k in ('controller', 'duration', 'dt', 'seed', 'wall_s', 'startup_s', 'compile_s',
-                                   'realtime_factor', 'agents', 'mode', 'steps')}
+                                   'realtime_factor', 'agents', 'mode', 'steps', 'hosting', 'agents_per_process')}
     for k in ('plant', 'leader', 'published', 'starvation', 'budget', 'hosts'):   # --realtime; --hosts: links
         if k in summary:
             out[k] = summary[k]

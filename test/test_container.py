@@ -130,7 +130,9 @@ def test_container_hosting_lockstep_run_equals_sim_bit_for_bit(tmp_path):
     assert run.returncode == 0, run.stderr
     assert sorted(p.name for p in (tmp_path / 'logs').glob('agents_*.err')) == ['agents_1-2.err', 'agents_3-4.err']
     assert not list((tmp_path / 'logs').glob('agent_?.err')), 'an agent ran in a process of its own'
-    got, want = json.loads(run.stdout)['agents'], json.loads(sim.stdout)['agents']
+    out = json.loads(run.stdout)
+    assert (out['hosting'], out['agents_per_process']) == ('container', 2)     # what ran, in the JSON
+    got, want = out['agents'], json.loads(sim.stdout)['agents']
     assert [a['id'] for a in got] == [b['id'] for b in want] == [1, 2, 3, 4]
     for a, b in zip(got, want):
         assert all(b[k] is not None for k in METRICS), b

@@ -205,6 +205,7 @@ def test_run_agents_n_equals_sim_agents_n_and_verifies(tmp_path):
     run = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'run', *args, '--record', str(bag)],
                          capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
     assert run.returncode == 0, run.stderr
+    assert (json.loads(run.stdout)['hosting'], json.loads(run.stdout)['agents_per_process']) == ('node', 1)
     got, want = json.loads(run.stdout)['agents'], json.loads(sim.stdout)['agents']
     assert [a['id'] for a in got] == [1, 2, 3, 4]
     for a, b in zip(got, want):
