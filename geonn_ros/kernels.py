@@ -140,8 +140,10 @@ def ensure_compiled(what: str = 'geonn-ros', parallel: bool = False, stream=None
 
 def prune_caches() -> tuple[int, int]:
     """Remove the kernel caches of other sources: the sibling ``geonn_ros-kernels-*`` directories of
-    backend.CACHE_DIR, and the ``*.nbi`` / ``*.nbc`` files numba wrote beside the sources before the
-    cache was keyed on them (``__pycache__`` of the package and of ``groups``). (files, bytes) removed."""
+    backend.CACHE_DIR when it is the package's own ``__pycache__`` (a NUMBA_CACHE_DIR may be shared by
+    other checkouts: left alone), and the ``*.nbi`` / ``*.nbc`` files numba wrote beside the sources
+    before the cache was keyed on them (``__pycache__`` of the package and of ``groups``). (files,
+    bytes) removed."""
     import os
     import shutil
     files = size = 0
@@ -156,7 +158,8 @@ def prune_caches() -> tuple[int, int]:
             pass
     root = os.path.dirname(backend.CACHE_DIR)
     current = os.path.basename(backend.CACHE_DIR)
-    for name in (os.listdir(root) if os.path.isdir(root) else ()):
+    own = os.path.abspath(root) == os.path.abspath(os.path.join(backend._ROOT, '__pycache__'))
+    for name in (os.listdir(root) if own and os.path.isdir(root) else ()):
         path = os.path.join(root, name)
         if name.startswith(backend.CACHE_PREFIX) and name != current and os.path.isdir(path):
             for base, _dirs, names in os.walk(path):

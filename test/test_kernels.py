@@ -85,3 +85,16 @@ def test_prune_removes_the_caches_of_other_sources_only(tmp_path, monkeypatch):
     assert not old.exists() and (current / 'x' / 'fast.nn-1.py311.nbi').exists()
     assert (pkg / '__pycache__' / 'fast.cpython-311.pyc').exists()
     assert kernels.prune_caches() == (0, 0)
+
+
+def test_prune_leaves_a_shared_numba_cache_dir_alone(tmp_path, monkeypatch):
+    """Under a NUMBA_CACHE_DIR (other checkouts may share it) the caches of other digests stay."""
+    shared = tmp_path / 'shared'
+    other = shared / (backend.CACHE_PREFIX + 'c' * 16)
+    other.mkdir(parents=True)
+    (other / 'fast.nn-1.py311.nbi').write_bytes(b'1')
+    pkg = tmp_path / 'geonn_ros'
+    (pkg / '__pycache__').mkdir(parents=True)
+    monkeypatch.setattr(backend, '_ROOT', str(pkg))
+    monkeypatch.setattr(backend, 'CACHE_DIR', str(shared / (backend.CACHE_PREFIX + 'a' * 16)))
+    assert kernels.prune_caches() == (0, 0) and (other / 'fast.nn-1.py311.nbi').exists()
