@@ -139,6 +139,52 @@ def test_a_lost_transition_answer_is_recovered_from_the_nodes_state(monkeypatch,
             rclpy.try_shutdown(context=ctx)
 
 
+def test_a_lost_state_answer_is_asked_again(monkeypatch):
+    """A GetState call whose response never comes (its only server at the time is one nobody spins;
+    a server that answers joins 1 s later and, volatile, never sees that first request): after
+    LOST_ANSWER_S the watch asks again and gets the state, instead of waiting the whole timeout
+    out (a graph test once waited 90 s for an agent's first state)."""
+    import threading
+    import time
+
+    from lifecycle_msgs.msg import State
+    from lifecycle_msgs.srv import GetState
+
+    from geonn_ros.ros import graph_watch
+    from geonn_ros.ros.graph_watch import GraphWatch, private_node
+    monkeypatch.setattr(graph_watch, 'LOST_ANSWER_S', 0.5)
+    mute = private_node('late_mute')                        # never spun: its requests are taken by nobody
+    mute[1].create_service(GetState, '/late/get_state', lambda req, resp: resp)
+    nodes, stop = [mute], threading.Event()
+
+    def get_state(request, response):
+        response.current_state = State(label='inactive')
+        return response
+
+    def serve_later():
+        if stop.wait(1.0):
+            return
+        served = private_node('late_served')
+        nodes.append(served)
+        served[1].create_service(GetState, '/late/get_state', get_state)
+        while not stop.is_set():
+            served[2].spin_once(timeout_sec=0.05)
+    server = threading.Thread(target=serve_later)
+    server.start()
+    try:
+        with GraphWatch(int(os.environ['ROS_DOMAIN_ID'])) as watch:
+            t0 = time.monotonic()
+            assert watch.state('late', timeout=30.0) == 'inactive'
+            assert time.monotonic() - t0 < 20.0
+    finally:
+        stop.set()
+        server.join(5)
+        for ctx, node, executor in nodes:
+            executor.shutdown(timeout_sec=1.0)
+            node.destroy_node()
+            rclpy.try_shutdown(context=ctx)
+
+
 def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
     """autostart:=false: every node waits unconfigured; configured, the plant does not step;
     activated (plant last), the run equals `sim`; a shutdown transition ends a node with exit 0."""

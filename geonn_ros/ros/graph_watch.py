@@ -220,9 +220,18 @@ class GraphWatch:
         return [f'{n} ({why})' for n, why in sorted(failed.items())]
 
     def state(self, node: str, timeout: float = 2.0) -> str | None:
-        """The lifecycle state label of ``node`` ('unconfigured', 'inactive', 'active', ...), None if unknown."""
-        r = self._call_all(GetState, {node: topics.get_state_service(node)}, GetState.Request, timeout)[node]
-        return None if isinstance(r, str) else r.current_state.label
+        """The lifecycle state label of ``node`` ('unconfigured', 'inactive', 'active', ...), None if
+        unknown within ``timeout`` [s]. GetState changes nothing, so a call unanswered for
+        LOST_ANSWER_S (its response dropped, see there) is simply asked again."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            r = self._call_all(GetState, {node: topics.get_state_service(node)}, GetState.Request,
+                               max(0.0, min(left, LOST_ANSWER_S)))[node]
+            if not isinstance(r, str):
+                return r.current_state.label
+            if time.monotonic() >= deadline:
+                return None
 
     def recorder_matched(self, expected: dict[str, int]) -> bool:
         """True once ``/recorder/status`` says every topic has at least ``expected[topic]`` publishers matched."""
