@@ -109,6 +109,11 @@ def test_replay_publishes_the_recorded_bytes(recorded, tmp_path):
     from rosgraph_msgs.msg import Clock
     bag, _ = recorded
     offset = 0.1
+    reader = BagReader(bag)
+    start = min(m.log_time_ns for m in reader.messages()) + int(offset * 1e9)
+    want = {topic: [m.data for m in reader.messages(src, start_ns=start)]
+            for topic, src in (('/agent_1/pose', '/agent_1/pose'), ('/replayed/wrench', '/agent_1/wrench'),
+                               ('/clock', '/clock'))}
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     got = {'/agent_1/pose': [], '/replayed/wrench': [], '/clock': []}
@@ -128,18 +133,16 @@ def test_replay_publishes_the_recorded_bytes(recorded, tmp_path):
             while proc.poll() is None and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=0.05)
             deadline = time.monotonic() + 30                     # what is still queued for this listener
-            while any(len(v) < 200 for v in got.values()) and time.monotonic() < deadline:
+            while any(len(got[t]) < len(want[t]) for t in got) and time.monotonic() < deadline:
                 executor.spin_once(timeout_sec=0.05)
             assert proc.poll() == 0, (tmp_path / 'logs' / 'replay.err').read_text()
         node.destroy_node()
     finally:
         ctx.try_shutdown()
-    reader = BagReader(bag)
-    start = min(m.log_time_ns for m in reader.messages()) + int(offset * 1e9)
-    for topic, src in (('/agent_1/pose', '/agent_1/pose'), ('/replayed/wrench', '/agent_1/wrench'),
-                       ('/clock', '/clock')):
-        expected = [m.data for m in reader.messages(src, start_ns=start)]
-        assert len(expected) == 200, src
+    for topic, expected in want.items():
+        # ~200 steps after the offset; a message's log time is the recorder's clock when it arrived,
+        # so the message of the step at the offset falls on either side of it (201 seen once in CI)
+        assert 199 <= len(expected) <= 201, (topic, len(expected))
         assert got[topic] == expected, topic
 
 
