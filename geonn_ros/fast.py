@@ -190,6 +190,16 @@ def _fro(a):
 
 
 @njit
+def _mv(A, x, out):
+    """out = A x for a square A (written out, each row's sum over x in order: see _mm3)."""
+    for i in range(A.shape[0]):
+        acc = 0.0
+        for q in range(A.shape[1]):
+            acc += A[i, q] * x[q]
+        out[i] = acc
+
+
+@njit
 def _fro1(a):
     acc = 0.0
     for i in range(a.shape[0]):
@@ -289,11 +299,9 @@ def _nominal_step(g_star, xi_star, A, kp, chi, K, h):
     ex = np.empty((3, 4))
     gnew = np.empty((3, 4))
     _dpsi(g_star[:3, :], chi, K, d_s)
+    _mv(A, xi_star, dxi_star)
     for i in range(6):
-        acc = 0.0
-        for q in range(6):
-            acc += A[i, q] * xi_star[q]
-        dxi_star[i] = -acc - kp * d_s[i]
+        dxi_star[i] = -dxi_star[i] - kp * d_s[i]
     exp_se3_elems_into(h * xi_star[0], h * xi_star[1], h * xi_star[2], h * xi_star[3], h * xi_star[4],
                        h * xi_star[5], ex)
     mul_pose_into(g_star[:3, :], ex, gnew)
@@ -640,11 +648,7 @@ def _model_control(t, g, xi, g_d, xi_d, dxi_d, u_out, accel_out, inertia_diag, i
         Ad_inv_apply_into(g_tilde, dxi_d[b], dxd)                   # Ad_{g~^-1} dxi_d
         ad_apply_into(xi_tilde, xd, ad_x)                           # ad_{xi~} Ad_{g~^-1} xi_d
         _dpsi(g_tilde, law.chi, law.K, dps)
-        for i in range(6):                                          # A xi~ (written out: see _mm3)
-            acc = 0.0
-            for q in range(6):
-                acc += law.A[i, q] * xi_tilde[q]
-            Ax[i] = acc
+        _mv(law.A, xi_tilde, Ax)                                    # A xi~
         s = _inertia_shift(pb.inertia_osc, pb.inertia_period, t)
         e = _fault_level(pb.fault_base, pb.fault_amp, pb.fault_period, t)
         for i in range(6):
