@@ -15,6 +15,8 @@ msg_adapters calls (:func:`geonn_ros.groups.so3.quat_from_rot`, ``rot_from_quat_
 """
 from __future__ import annotations
 
+import os
+import shutil
 import sys
 import time
 from dataclasses import replace
@@ -144,8 +146,6 @@ def prune_caches() -> tuple[int, int]:
     other checkouts: left alone), and the ``*.nbi`` / ``*.nbc`` files numba wrote beside the sources
     before the cache was keyed on them (``__pycache__`` of the package and of ``groups``). (files,
     bytes) removed."""
-    import os
-    import shutil
     files = size = 0
 
     def gone(path):

@@ -17,7 +17,6 @@ import subprocess
 import sys
 
 import pytest
-import rclpy
 from graph_support import (
     IDS,
     METRICS,
@@ -109,7 +108,7 @@ def test_a_lost_transition_answer_is_recovered_from_the_nodes_state(monkeypatch,
     from lifecycle_msgs.srv import ChangeState, GetState
 
     from geonn_ros.ros import graph_watch
-    from geonn_ros.ros.graph_watch import GraphWatch, private_node
+    from geonn_ros.ros.graph_watch import GraphWatch, close_private, private_node
     monkeypatch.setattr(graph_watch, 'LOST_ANSWER_S', 0.5)
     mute = private_node('mute_transitions')                 # never spun: requests taken by nobody
     mute[1].create_service(ChangeState, '/mute/change_state', lambda req, resp: resp)
@@ -133,10 +132,8 @@ def test_a_lost_transition_answer_is_recovered_from_the_nodes_state(monkeypatch,
     finally:
         stop.set()
         spinner.join(5)
-        for ctx, node, executor in (mute, served):
-            executor.shutdown(timeout_sec=1.0)
-            node.destroy_node()
-            rclpy.try_shutdown(context=ctx)
+        for private in (mute, served):
+            close_private(*private)
 
 
 def test_a_lost_state_answer_is_asked_again(monkeypatch):
@@ -151,7 +148,7 @@ def test_a_lost_state_answer_is_asked_again(monkeypatch):
     from lifecycle_msgs.srv import GetState
 
     from geonn_ros.ros import graph_watch
-    from geonn_ros.ros.graph_watch import GraphWatch, private_node
+    from geonn_ros.ros.graph_watch import GraphWatch, close_private, private_node
     monkeypatch.setattr(graph_watch, 'LOST_ANSWER_S', 0.5)
     mute = private_node('late_mute')                        # never spun: its requests are taken by nobody
     mute[1].create_service(GetState, '/late/get_state', lambda req, resp: resp)
@@ -179,10 +176,8 @@ def test_a_lost_state_answer_is_asked_again(monkeypatch):
     finally:
         stop.set()
         server.join(5)
-        for ctx, node, executor in nodes:
-            executor.shutdown(timeout_sec=1.0)
-            node.destroy_node()
-            rclpy.try_shutdown(context=ctx)
+        for private in nodes:
+            close_private(*private)
 
 
 def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):

@@ -67,6 +67,15 @@ def private_node(name: str, args: list[str] | None = None, domain_id: int | None
     return context, node, executor
 
 
+def close_private(context, node, executor) -> None:
+    """End what :func:`private_node` made: the executor, the node, the context (always the last)."""
+    try:
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
 class GraphWatch:
     """One hidden node in ``domain_id`` (DDS on this host); ``ros_args`` as a node would get them.
 
@@ -91,11 +100,7 @@ class GraphWatch:
         self._status_sub = None
 
     def close(self) -> None:
-        try:
-            self.executor.shutdown(timeout_sec=1.0)
-            self.node.destroy_node()
-        finally:
-            rclpy.try_shutdown(context=self.context)
+        close_private(self.context, self.node, self.executor)
 
     def __enter__(self) -> GraphWatch:
         return self
