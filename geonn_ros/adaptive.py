@@ -161,8 +161,6 @@ class AdaptiveNNController:
     def __init__(self, group, err_fn, gains: NominalGains, params: AdaptiveParams, dt: float, V0, backend='auto',
                  u_limit=None):
         init_nn(self, group, err_fn, gains, params, dt, V0, backend)
-        self.k_d_h, self.lam_h, self.k_w_h = discrete_gains(params, dt)
-        self.lam_t = trusted_lam(params, dt)
         # per-axis actuator limits (eq. r2-aw): ``u_limit`` (6 values, 0: none) if given, else nn.adaptive.u_limit
         lim = np.full(self.n, params.u_limit) if u_limit is None else np.broadcast_to(
             np.asarray(u_limit, float), (self.n,)).copy()
@@ -190,7 +188,16 @@ class AdaptiveNNController:
         if self.backend == 'numba':
             self._state = AdaptiveState(self.W, self.V, self.g_star, self.xi_star, self.first, self.E, self.C)
             self._law = nominal_law(self.gains, self.err_fn)
-            p = self.p
+        self.set_params(self.p)
+
+    def set_params(self, params: AdaptiveParams) -> None:
+        """Run with ``params`` from the next step on (the state carried on): k_d, lam, k_w discretized at
+        the control period (eq. r2-h), the trusted lam_t (eq. r2-lt) and, on numba, the kernel's rates
+        record rebuilt from them."""
+        self.p = p = params
+        self.k_d_h, self.lam_h, self.k_w_h = discrete_gains(p, self.dt)
+        self.lam_t = trusted_lam(p, self.dt)
+        if self.backend == 'numba':
             self._rates = AdaptiveRates(self.k_w_h, self.k_d_h, self.lam_h, p.eps, p.nu, float(self.dt), p.dither,
                                         p.tau_b, self.u_lim, p.s_dead, p.guard_n, self.r1(), self.lam_t)
 

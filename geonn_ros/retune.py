@@ -72,19 +72,7 @@ def apply_gains(ctrl, gains) -> None:
             ctrl._law = nominal_law(ctrl.gains, ctrl.err_fn)       # the compiled kernels' record
     own = {k: g[k] for k in VARIANT_GAINS if k in g}
     if own:
-        _, law = _variant(ctrl)
-        ctrl.p = replace(ctrl.p, **own)
-        ctrl.k_d_h, ctrl.lam_h, ctrl.k_w_h = law.discrete_gains(ctrl.p, ctrl.dt)   # eq. r-h / r2-h
-        if hasattr(law, 'trusted_lam'):
-            ctrl.lam_t = law.trusted_lam(ctrl.p, ctrl.dt)                           # eq. r2-lt
-        rates = getattr(ctrl, '_rates', None)
-        if rates is not None:
-            new = {'k_w_h': ctrl.k_w_h, 'k_d_h': ctrl.k_d_h, 'lam_h': ctrl.lam_h}
-            if 'r1' in rates._fields:
-                new['r1'] = ctrl.r1()
-            if 'lam_t' in rates._fields:
-                new['lam_t'] = ctrl.lam_t
-            ctrl._rates = rates._replace(**new)
+        ctrl.set_params(replace(ctrl.p, **own))      # rediscretized by the law itself (eqs. r-h, r2-h, r2-lt)
 
 
 class GainSchedule:

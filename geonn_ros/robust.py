@@ -65,7 +65,6 @@ class RobustNNController:
 
     def __init__(self, group, err_fn, gains: NominalGains, params: RobustParams, dt: float, V0, backend='auto'):
         init_nn(self, group, err_fn, gains, params, dt, V0, backend)
-        self.k_d_h, self.lam_h, self.k_w_h = discrete_gains(params, dt)
         self.reset()
 
     def reset(self):
@@ -83,9 +82,17 @@ class RobustNNController:
             self.xi_star = np.zeros((B, n))
             self._state = RobustState(self.W, self.V, self.g_star, self.xi_star, np.ones(B, np.bool_))
             self._law = nominal_law(self.gains, self.err_fn)
-            self._rates = RobustRates(self.k_w_h, self.k_d_h, self.lam_h, self.p.eps, self.p.nu, float(self.dt))
             self._mon = np.zeros((B, 5))
             self._u = np.zeros((B, n))
+        self.set_params(self.p)
+
+    def set_params(self, params: RobustParams) -> None:
+        """Run with ``params`` from the next step on (the state carried on): k_d, lam, k_w discretized at
+        the control period (eq. r-h) and, on numba, the kernel's rates record rebuilt from them."""
+        self.p = params
+        self.k_d_h, self.lam_h, self.k_w_h = discrete_gains(params, self.dt)
+        if self.backend == 'numba':
+            self._rates = RobustRates(self.k_w_h, self.k_d_h, self.lam_h, params.eps, params.nu, float(self.dt))
 
     def r1(self) -> float:
         return self.p.k_w / self.p.nu
