@@ -186,7 +186,8 @@ class AdaptiveNNController:
         self._err = np.zeros((B, fast.ERR_SIZE))
         self.errors = None                             # the last step's error_rows (numba: fast._error_row)
         if self.backend == 'numba':
-            self._state = AdaptiveState(self.W, self.V, self.g_star, self.xi_star, self.first, self.E, self.C)
+            self._state = AdaptiveState(self.W, self.V, self.g_star, self.xi_star, self.first, self.E, self.C,
+                                        fast.fro_rows(self.V))
             self._law = nominal_law(self.gains, self.err_fn)
         self.set_params(self.p)
 
@@ -407,7 +408,8 @@ class AdaptiveRates(NamedTuple):
 
 
 class AdaptiveState(NamedTuple):
-    """AdaptiveNNController's state, leading axis B: W, V, g_star, xi_star, first, E (N_EST, 6), C (3,)."""
+    """AdaptiveNNController's state, leading axis B: W, V, g_star, xi_star, first, E (N_EST, 6), C (3,),
+    and V_norm = ||V|| (V stays fixed: its monitor norm is computed once, fast.fro_rows)."""
 
     W: np.ndarray
     V: np.ndarray
@@ -416,6 +418,7 @@ class AdaptiveState(NamedTuple):
     first: np.ndarray
     E: np.ndarray
     C: np.ndarray
+    V_norm: np.ndarray
 
 
 @njit
@@ -446,7 +449,7 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, e
     fast._error_row(g_tilde, xi_tilde, err_out)                    # the tracking-error row (metrics, monitor)
     fast._nominal_start(S.first, b, g_star, xi_star, g_tilde, xi_tilde)
     fast._nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x)         # eq. xx
-    nV2 = fast._hidden(V, x, phi)                                   # sigma = tanh(V x), and ||V||^2
+    fast._tanh_layer(V, x, phi)                                     # sigma = tanh(V x)
     fast._normalize_features(phi, rates.eps)                        # eq. r-phi
     inv_mul_pose_into(g_star[:3, :], g_tilde, bg)
     fast._dpsi(bg, chi, K, e_g)
@@ -619,7 +622,7 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, e
         bmax = max(bmax, E[E_BHAT, i])
         kmin = min(kmin, E[E_KAPPA, i])
     mon_out[0] = W_norm
-    mon_out[1] = math.sqrt(nV2)
+    mon_out[1] = S.V_norm[b]
     mon_out[2] = fast._psi(g_tilde, chi, K)
     mon_out[3] = math.sqrt(Xi2)
     mon_out[4] = norm_s
@@ -636,7 +639,7 @@ def _adaptive_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, e
 @njit
 def adaptive_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """One AdaptiveNNController.step for every agent b; rec = (*AdaptiveState, *NominalLaw, *AdaptiveRates)."""
-    S, law, rates = AdaptiveState(*rec[0:7]), NominalLaw(*rec[7:12]), AdaptiveRates(*rec[12:25])
+    S, law, rates = AdaptiveState(*rec[0:8]), NominalLaw(*rec[8:13]), AdaptiveRates(*rec[13:26])
     for b in range(S.W.shape[0]):
         _adaptive_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b],
                         err_out[b])
@@ -645,7 +648,7 @@ def adaptive_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec)
 @njit_parallel
 def adaptive_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """adaptive_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
-    S, law, rates = AdaptiveState(*rec[0:7]), NominalLaw(*rec[7:12]), AdaptiveRates(*rec[12:25])
+    S, law, rates = AdaptiveState(*rec[0:8]), NominalLaw(*rec[8:13]), AdaptiveRates(*rec[13:26])
     for j in prange(S.W.shape[0]):
         b = np.int64(j)
         _adaptive_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b],
@@ -659,4 +662,4 @@ def adaptive_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, er
                                                                    err_out, *S, *law, *rates)
 
 
-assert (len(AdaptiveState._fields), len(NominalLaw._fields), len(AdaptiveRates._fields)) == (7, 5, 13)
+assert (len(AdaptiveState._fields), len(NominalLaw._fields), len(AdaptiveRates._fields)) == (8, 5, 13)

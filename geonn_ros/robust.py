@@ -80,7 +80,8 @@ class RobustNNController:
             self._err = np.zeros((B, fast.ERR_SIZE))
             self.g_star = np.tile(np.eye(4), (B, 1, 1))
             self.xi_star = np.zeros((B, n))
-            self._state = RobustState(self.W, self.V, self.g_star, self.xi_star, np.ones(B, np.bool_))
+            self._state = RobustState(self.W, self.V, self.g_star, self.xi_star, np.ones(B, np.bool_),
+                                      fast.fro_rows(self.V))
             self._law = nominal_law(self.gains, self.err_fn)
             self._mon = np.zeros((B, 5))
             self._u = np.zeros((B, n))
@@ -159,13 +160,15 @@ class RobustRates(NamedTuple):
 
 
 class RobustState(NamedTuple):
-    """RobustNNController's state, leading axis B: W (n, m), V (m, M), g_star (4, 4), xi_star (n,), first."""
+    """RobustNNController's state, leading axis B: W (n, m), V (m, M), g_star (4, 4), xi_star (n,), first,
+    and V_norm = ||V|| (V stays fixed: its monitor norm is computed once, fast.fro_rows)."""
 
     W: np.ndarray
     V: np.ndarray
     g_star: np.ndarray
     xi_star: np.ndarray
     first: np.ndarray
+    V_norm: np.ndarray
 
 
 @njit
@@ -191,7 +194,7 @@ def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err
     fast._error_row(g_tilde, xi_tilde, err_out)                    # the tracking-error row (metrics, monitor)
     fast._nominal_start(S.first, b, g_star, xi_star, g_tilde, xi_tilde)
     fast._nn_input(g_tilde, xi_tilde, g_d, xi_d, dxi_d, x)         # eq. xx
-    nV2 = fast._hidden(V, x, phi)                                   # sigma = tanh(V x), and ||V||^2
+    fast._tanh_layer(V, x, phi)                                     # sigma = tanh(V x)
     fast._normalize_features(phi, eps)                              # eq. r-phi
     inv_mul_pose_into(g_star[:3, :], g_tilde, bg)
     fast._dpsi(bg, chi, K, e_g)                                     # d^L psi at (g*)^-1 g~
@@ -204,7 +207,7 @@ def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err
         s2 += s[i] * s[i]
     norm_s = math.sqrt(s2)
     mon_out[0] = fast._fro(W)
-    mon_out[1] = math.sqrt(nV2)
+    mon_out[1] = S.V_norm[b]
     mon_out[2] = fast._psi(g_tilde, chi, K)                         # psi(g~)
     mon_out[3] = math.sqrt(Xi2)
     mon_out[4] = norm_s
@@ -222,7 +225,7 @@ def _robust_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err
 @njit
 def robust_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """One RobustNNController.step for every agent b; rec = (*RobustState, *NominalLaw, *RobustRates)."""
-    S, law, rates = RobustState(*rec[0:5]), NominalLaw(*rec[5:10]), RobustRates(*rec[10:16])
+    S, law, rates = RobustState(*rec[0:6]), NominalLaw(*rec[6:11]), RobustRates(*rec[11:17])
     for b in range(S.W.shape[0]):
         _robust_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b],
                       err_out[b])
@@ -231,7 +234,7 @@ def robust_step_serial(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
 @njit_parallel
 def robust_step_parallel(g, xi, g_d, xi_d, dxi_d, u_out, mon_out, err_out, *rec):
     """robust_step_serial with the agents spread over threads (same per-agent code, same numbers)."""
-    S, law, rates = RobustState(*rec[0:5]), NominalLaw(*rec[5:10]), RobustRates(*rec[10:16])
+    S, law, rates = RobustState(*rec[0:6]), NominalLaw(*rec[6:11]), RobustRates(*rec[11:17])
     for j in prange(S.W.shape[0]):
         b = np.int64(j)                  # prange counts in uint64: as int64 the serial per-agent code is reused
         _robust_agent(S, b, g[b], xi[b], g_d[b], xi_d[b], dxi_d[b], law, rates, u_out[b], mon_out[b],
@@ -245,4 +248,4 @@ def robust_step_se3(S, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_
                                                                *S, *law, *rates)
 
 
-assert (len(RobustState._fields), len(NominalLaw._fields), len(RobustRates._fields)) == (5, 5, 6)
+assert (len(RobustState._fields), len(NominalLaw._fields), len(RobustRates._fields)) == (6, 5, 6)
