@@ -378,7 +378,7 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out
 
     g / g_d (4, 4), xi / xi_d / dxi_d (6,). Out: u_out (6,), mon_out (4,) = ||W||, ||V||, psi(g~),
     ||xi~ - xi*|| before the update, err_out (ERR_SIZE,) the tracking-error row. grad_W_g is swept
-    row by row (G^T(H^T Xi) and G^T dpsi, then L G: the columns are independent vector lanes), and
+    column-wise in vector lanes (G^T(H^T Xi) and G^T dpsi, then L G: each column's sums in order), and
     column by column once for ||G||^2 (with ||V||^2 and ||W||^2: _sq_norms), in the order the law's bits
     were first computed in; V twice.
     """
@@ -421,17 +421,17 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out
     for r in range(6):
         for q in range(6):
             HtX[r] += H[q, r] * Xi[q]
-    # (H G)^T Xi = G^T (H^T Xi) and G^T dpsi, column by column, each sum over r in order; swept row
-    # by row, so that the columns are independent (vector) lanes
-    HtXi[:] = 0.0
-    Gtd[:] = 0.0
-    for r in range(6):
-        h = HtX[r]
-        d = d_bg[r]
-        for c in range(6 * m):
+    # (H G)^T Xi = G^T (H^T Xi) and G^T dpsi, column by column, each sum over r in order in a register
+    # (the columns are independent vector lanes)
+    for c in range(6 * m):
+        a1 = 0.0
+        a2 = 0.0
+        for r in range(6):
             v = grad_W_g[r, c]
-            HtXi[c] += v * h
-            Gtd[c] += v * d
+            a1 += v * HtX[r]
+            a2 += v * d_bg[r]
+        HtXi[c] = a1
+        Gtd[c] = a2
     nG2, nV2, nW2 = _sq_norms(grad_W_g, V, W)                       # ||G||^2 column-major, as before
     norm_G = math.sqrt(nG2)
     norm_H = _fro(H)
@@ -471,12 +471,13 @@ def _nn_agent(S, b, g, xi, g_d, xi_d, dxi_d, law, rates, u_out, mon_out, err_out
             for q in range(6):
                 acc += A_inv[r, q] * H[q, c]
             L[r, c] = -ad_xt[r, c] - kp * acc
-    LG = np.zeros((6, 6 * m))                                       # L G, each sum over q in order
-    for r in range(6):
-        for q in range(6):
-            lrq = L[r, q]
-            for c in range(6 * m):
-                LG[r, c] += lrq * grad_W_g[q, c]
+    LG = np.empty((6, 6 * m))                                       # L G, each sum over q in order,
+    for r in range(6):                                              # in a register per column (the
+        for c in range(6 * m):                                      # columns: vector lanes)
+            acc = 0.0
+            for q in range(6):
+                acc += L[r, q] * grad_W_g[q, c]
+            LG[r, c] = acc
     for r in range(6):
         for j in range(m):
             s = sigma[j] / varsigma
