@@ -1,4 +1,6 @@
 """The compiled kernels (fast.py) give the numpy reference's numbers."""
+import math
+
 import numpy as np
 import pytest
 
@@ -306,3 +308,28 @@ def test_every_nn_law_leaves_the_tracking_errors_the_metrics_would_compute(sc, v
                 close(e[:, fast.ERR_XI:], xi_tilde, 1e-13)
             rows[name] = e.copy()
         assert close(rows['numba'], rows['numpy'], 1e-12)
+
+
+def _in_order(pairs):
+    """The in-order sum of a*b over pairs in Python floats (IEEE doubles, the kernels' own operations)."""
+    acc = 0.0
+    for a, b in pairs:
+        acc += a * b
+    return acc
+
+
+@pytest.mark.parametrize('shape', [(6, 50, 42), (6, 7, 5), (4, 3, 2)])
+def test_side_by_side_sums_keep_each_sums_order(shape):
+    """_tanh_layer (four rows at a time) and _sq_norms (three chains in one sweep, or the fallback for
+    other shapes) give exactly the bits of one sum at a time in the original order; fro_rows is _fro."""
+    n, m, M = shape
+    rng = np.random.default_rng(11)
+    G, V, W, x = rng.normal(size=(n, n * m)), rng.normal(size=(m, M)), rng.normal(size=(n, m)), rng.normal(size=M)
+    sigma = np.empty(m)
+    fast._tanh_layer(V, x, sigma)
+    assert [float(s) for s in sigma] == [math.tanh(_in_order(zip(V[j], x))) for j in range(m)]   # libm tanh, as numba
+    sG, sV, sW = fast._sq_norms(G, V, W)
+    assert sG == _in_order((a, a) for a in G.T.ravel())                 # column by column
+    assert sV == _in_order((a, a) for a in V.ravel()) and sW == _in_order((a, a) for a in W.ravel())
+    Vs = rng.normal(size=(3, m, M))
+    assert list(fast.fro_rows(Vs)) == [np.sqrt(_in_order((a, a) for a in v.ravel())) for v in Vs]
