@@ -35,13 +35,15 @@ run: $(STAMP)
 	@cat $(OUT)/run.json
 
 # The tests that start no graph run on two workers (pytest-xdist, one per core of this machine;
-# XDIST= runs them in one process), then the graph tests one at a time: each starts a graph of its
-# own, and two graphs on two cores starve each other's timeouts. Both parts run whatever the
-# first one's outcome; --durations=15: each part's slowest tests and their times at its end.
+# XDIST= runs them in one process), then the graph tests on two workers too, a test module per worker
+# at a time (--dist loadfile: a module's shared recording is made once), each worker in a ROS domain
+# it leases for itself (test/conftest.py); GRAPH_XDIST= runs them one at a time. Both parts run
+# whatever the first one's outcome; --durations=15: each part's slowest tests and their times at its end.
 XDIST ?= -n 2
+GRAPH_XDIST ?= -n 2 --dist loadfile
 test: $(STAMP)
 	$(VPY) -m pytest -q $(XDIST) --durations=15 -m "not graph" test; unit=$$?; \
-	$(VPY) -m pytest -q --durations=15 -m graph test; graph=$$?; \
+	$(VPY) -m pytest -q $(GRAPH_XDIST) --durations=15 -m graph test; graph=$$?; \
 	echo "make test: tests without a graph exit $$unit, graph tests exit $$graph"; \
 	[ $$unit -eq 0 ] && [ $$graph -eq 0 ]
 

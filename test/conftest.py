@@ -5,11 +5,19 @@ from geonn_ros.ros.launcher import LEASE_ENV, DomainLease
 # DDS stays on this host for every test and every child process (network rule).
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 # The caller's ROS_DOMAIN_ID if set; else a free domain leased for the whole session the way the
-# ROS 2 test tools do it (domain_coordinator), handed to every child with the lease marker.
-if not os.environ.get('ROS_DOMAIN_ID', '').strip():
-    _SESSION_DOMAIN = DomainLease()
+# ROS 2 test tools do it (domain_coordinator), handed to every child with the lease marker. Each
+# pytest-xdist worker is a session of its own and leases its own domain: the controller's lease,
+# inherited by every worker, would put two workers' graphs in one domain (each run then refuses
+# the other's nodes as foreign).
+_WORKER = os.environ.get('PYTEST_XDIST_WORKER', '')
+_INHERITED_LEASE = bool(os.environ.get('ROS_DOMAIN_ID', '').strip()) and \
+    os.environ.get(LEASE_ENV, '').strip() == os.environ['ROS_DOMAIN_ID'].strip()
+#: a domain the caller chose (ROS_DOMAIN_ID without our lease marker): every worker would share it
+_CALLERS_DOMAIN = bool(os.environ.get('ROS_DOMAIN_ID', '').strip()) and not _INHERITED_LEASE
+if not os.environ.get('ROS_DOMAIN_ID', '').strip() or (_WORKER and _INHERITED_LEASE):
+    _SESSION_DOMAIN = DomainLease(skip=(int(os.environ['ROS_DOMAIN_ID']),) if _INHERITED_LEASE else ())
     os.environ.update(_SESSION_DOMAIN.env)
-elif os.environ.get(LEASE_ENV, '').strip() != os.environ['ROS_DOMAIN_ID'].strip():
+elif _CALLERS_DOMAIN:
     os.environ.pop(LEASE_ENV, None)          # a marker for another domain is not ours
 
 import pytest  # noqa: E402  (after the environment above, which must be set before anything imports rclpy)
@@ -50,6 +58,15 @@ GRAPH_RERUNS = 1
 
 def marked(module: str, function: str, modules: frozenset, tests: frozenset) -> bool:
     return module in modules or f'{module}::{function}' in tests
+
+
+def pytest_configure(config):
+    """Graph tests on several workers need a domain each: a caller's ROS_DOMAIN_ID would be shared."""
+    workers = getattr(config.option, 'numprocesses', None)          # pytest-xdist's -n (None without it)
+    if not _WORKER and workers and _CALLERS_DOMAIN and 'not graph' not in (config.option.markexpr or ''):
+        raise pytest.UsageError(f'graph tests on several workers (-n) need a domain each, and ROS_DOMAIN_ID='
+                                f'{os.environ["ROS_DOMAIN_ID"]} would be shared by all of them: unset it '
+                                '(each worker then leases a free one), or run the graph tests without -n')
 
 
 def pytest_collection_modifyitems(config, items):

@@ -6,10 +6,16 @@
   GRAPH_TESTS.
 - ``time.sleep`` only inside a loop: a poll that sleeps briefly between checks of its condition. A
   bare sleep that assumes something happened in the meantime is a race on a loaded machine.
+- Under pytest-xdist each worker leases a ROS domain of its own (two graphs in one domain refuse
+  each other's nodes); with a caller's ROS_DOMAIN_ID, graph tests on several workers stop with one line.
 """
 from __future__ import annotations
 
 import ast
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import conftest
@@ -83,3 +89,43 @@ def test_no_fixed_sleep_as_synchronization():
                 if not isinstance(up, (ast.While, ast.For)):
                     bare.append(f'{path.name}:{n.lineno}')
     assert not bare, 'poll the condition instead of sleeping (a loop that checks it): ' + '; '.join(bare)
+
+
+_WHERE_MODULE = """
+import os
+def test_where(worker_id):
+    d = os.environ['ROS_DOMAIN_ID']
+    open(os.path.join(os.environ['PROBE_OUT'], worker_id), 'w').write(d)
+"""
+
+
+def _xdist_session(tmp_path, name, env, *args):
+    """pytest -n 2 on a copy of conftest.py and one module called ``name``: (result, {worker: domain})."""
+    tmp_path.mkdir(exist_ok=True)
+    shutil.copy(TEST / 'conftest.py', tmp_path / 'conftest.py')
+    (tmp_path / f'{name}.py').write_text(_WHERE_MODULE.replace('test_where', 'test_where_a') +
+                                         _WHERE_MODULE.replace('test_where', 'test_where_b'))
+    out = tmp_path / 'out'
+    out.mkdir()
+    r = subprocess.run([sys.executable, '-m', 'pytest', '-q', '-n', '2', '-p', 'no:cacheprovider', *args,
+                        str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                       env={**env, 'PROBE_OUT': str(out)})
+    return r, {p.name: p.read_text() for p in out.iterdir()}
+
+
+def test_each_xdist_worker_leases_its_own_domain(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ('ROS_DOMAIN_ID', conftest.LEASE_ENV)}
+    r, seen = _xdist_session(tmp_path, 'test_where', env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    if len(seen) == 2:                          # both workers took a test (xdist may give one both)
+        assert len(set(seen.values())) == 2, seen
+
+
+def test_graph_tests_on_workers_in_a_callers_domain_stop_with_one_line(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != conftest.LEASE_ENV}
+    r, seen = _xdist_session(tmp_path, 'test_graph', {**env, 'ROS_DOMAIN_ID': '77'})
+    assert r.returncode == 4 and not seen, r.stdout + r.stderr                # a usage error, nothing ran
+    lines = [ln for ln in (r.stdout + r.stderr).splitlines() if 'ROS_DOMAIN_ID=77 would be shared' in ln]
+    assert len(lines) == 1 and 'unset it' in lines[0], r.stdout + r.stderr
+    r, seen = _xdist_session(tmp_path / 'unit', 'test_where', {**env, 'ROS_DOMAIN_ID': '77'}, '-m', 'not graph')
+    assert r.returncode == 0 and set(seen.values()) == {'77'}, r.stdout + r.stderr   # no graph: the caller's domain
