@@ -63,7 +63,8 @@ def marked(module: str, function: str, modules: frozenset, tests: frozenset) -> 
 def pytest_configure(config):
     """Graph tests on several workers need a domain each: a caller's ROS_DOMAIN_ID would be shared."""
     workers = getattr(config.option, 'numprocesses', None)          # pytest-xdist's -n (None without it)
-    if not _WORKER and workers and _CALLERS_DOMAIN and 'not graph' not in (config.option.markexpr or ''):
+    worker = hasattr(config, 'workerinput')                       # this process is an xdist worker
+    if not worker and workers and _CALLERS_DOMAIN and 'not graph' not in (config.option.markexpr or ''):
         raise pytest.UsageError(f'graph tests on several workers (-n) need a domain each, and ROS_DOMAIN_ID='
                                 f'{os.environ["ROS_DOMAIN_ID"]} would be shared by all of them: unset it '
                                 '(each worker then leases a free one), or run the graph tests without -n')

@@ -100,7 +100,8 @@ def test_where(worker_id):
 
 
 def _xdist_session(tmp_path, name, env, *args):
-    """pytest -n 2 on a copy of conftest.py and one module called ``name``: (result, {worker: domain})."""
+    """pytest -n 2 on a copy of conftest.py and one module called ``name``: (result, {worker: domain}).
+    The session is a fresh one even when this test runs in a worker (no PYTEST_XDIST_* inherited)."""
     tmp_path.mkdir(exist_ok=True)
     shutil.copy(TEST / 'conftest.py', tmp_path / 'conftest.py')
     (tmp_path / f'{name}.py').write_text(_WHERE_MODULE.replace('test_where', 'test_where_a') +
@@ -109,7 +110,7 @@ def _xdist_session(tmp_path, name, env, *args):
     out.mkdir()
     r = subprocess.run([sys.executable, '-m', 'pytest', '-q', '-n', '2', '-p', 'no:cacheprovider', *args,
                         str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=tmp_path,
-                       env={**env, 'PROBE_OUT': str(out)})
+                       env={**{k: v for k, v in env.items() if not k.startswith('PYTEST_')}, 'PROBE_OUT': str(out)})
     return r, {p.name: p.read_text() for p in out.iterdir()}
 
 
