@@ -47,7 +47,7 @@ test: $(STAMP)
 	echo "make test: tests without a graph exit $$unit, graph tests exit $$graph"; \
 	[ $$unit -eq 0 ] && [ $$graph -eq 0 ]
 
-# The fast subset (597 tests, 1 min 14 s on two workers here on 2026-12-17; 2 min 16 s in one process):
+# The fast subset (602 tests, 1 min 40 s on two workers here on 2026-12-18; 597 in 1 min 14 s on 12-17):
 # no node processes, no DDS, no paper-length runs (markers: pytest.ini).
 test-unit: $(STAMP)
 	$(VPY) -m pytest -q $(XDIST) -m "not graph and not slow" test
