@@ -22,28 +22,26 @@ VARIANT_GAINS = ('k_d', 'k_w', 'lam')
 
 
 def _variant(ctrl):
-    """'robust' / 'adaptive' and the module of that law, or (None, None) for the others."""
+    """'robust' / 'adaptive', or None for the other controllers."""
     from .adaptive import AdaptiveNNController
     from .robust import RobustNNController
     if isinstance(ctrl, RobustNNController):
-        from . import robust
-        return 'robust', robust
+        return 'robust'
     if isinstance(ctrl, AdaptiveNNController):
-        from . import adaptive
-        return 'adaptive', adaptive
-    return None, None
+        return 'adaptive'
+    return None
 
 
 def gain_names(ctrl) -> tuple:
     """The gains of ``ctrl`` a gains event may change."""
-    return ('kp', 'A_diag') + (VARIANT_GAINS if _variant(ctrl)[0] else ())
+    return ('kp', 'A_diag') + (VARIANT_GAINS if _variant(ctrl) else ())
 
 
 def check_gains(ctrl, gains) -> None:
     """FaultError with one reason if ``gains`` ((name, value), ...) names a gain ``ctrl`` does not have
     or a value outside the scenario's range for it."""
     from .scenario import FLOAT_RANGES, VECTOR_RANGES
-    variant, _ = _variant(ctrl)
+    variant = _variant(ctrl)
     have = gain_names(ctrl)
     for name, v in gains:
         if name not in have:
