@@ -355,15 +355,24 @@ def test_realtime_future_stamp_is_rejected_and_the_agent_goes_on(tmp_path):
         future = time.time_ns() + 10 ** 6 * 10 ** 9                # 1e6 s past the agent's clock
         for k in range(30):
             msgs = drv.messages(k)
-            stamp = time.time_ns()
-            for m in msgs.values():
-                m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp, 10 ** 9)
             before = len(drv.wrench)
-            drv.publish(msgs, only=('lpose', 'ltwist', 'laccel'))
-            drv.publish(msgs, only=('twist', 'pose'))
-            # the first: matched is not yet acting on a loaded machine (CI once took > 10 s for it)
-            probe.spin_until(lambda: len(drv.wrench) > before, UP_TIMEOUT if k == 0 else 10.0,
-                             f'a wrench after state {k}')
+            # the first: matched is not yet acting on a loaded machine (CI once took > 10 s for it). The
+            # agent acts only on a state younger than its state_timeout (0.1 s): one that reached it later
+            # (a busy machine) is skipped, so the state goes again, freshly stamped, each second until a
+            # wrench answers (a fresh-clone CI beside a second test worker once waited 90 s for one sent once)
+            end = time.monotonic() + (UP_TIMEOUT if k == 0 else 10.0)
+            while True:
+                stamp = time.time_ns()
+                for m in msgs.values():
+                    m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp, 10 ** 9)
+                drv.publish(msgs, only=('lpose', 'ltwist', 'laccel'))
+                drv.publish(msgs, only=('twist', 'pose'))
+                try:
+                    probe.spin_until(lambda: len(drv.wrench) > before, 1.0, f'a wrench after state {k}')
+                    break
+                except AssertionError:
+                    if time.monotonic() > end:
+                        raise
             u = np.array([getattr(drv.wrench[-1][1].wrench.torque, a) for a in 'xyz'])
             assert np.all(np.isfinite(u)), (k, u)
             if k == 5:
