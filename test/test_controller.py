@@ -49,7 +49,7 @@ def attitude_run(controller_name, T=10.0, dt=1e-3, settle=6.0):
 
 
 def test_nn_tracks_attitude_on_so3():
-    nn, pd = attitude_run('nn'), attitude_run('pd')
+    nn, pd = attitude_run('nn', dt=2e-3), attitude_run('pd', dt=2e-3)   # nn: 0.012 at 2 ms (0.008 at 1 ms)
     assert np.all(np.isfinite(nn))
     assert nn.max() < 0.02, nn.max()
     assert pd.max() > 3 * nn.max()           # unknown torque bias: PD keeps an offset, NN learns it

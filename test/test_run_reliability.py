@@ -351,12 +351,16 @@ def test_a_stopped_leader_degrades_the_run(runs, tmp_path):
     assert run.wait() == 3, run.stderr()
     lines = error_lines(run.stderr())
     assert len(lines) == 1 and lines[0].startswith('geonn-ros run: degraded lockstep run'), run.stderr()
-    assert 'zero wrench steps {1: ' in lines[0] and f'logs kept in {logs}' in lines[0], lines
+    assert f'logs kept in {logs}' in lines[0], lines
     assert logs.is_relative_to(tmp_path)
     assert (logs / 'plant.err').exists() and 'no wrench from agents' in _read(logs / 'plant.err')
     out = json.loads(run.stdout())
-    assert out['degraded']['zero_wrench_steps']['1'] >= 1
-    assert all(x['missed_steps'] >= 1 for x in out['agents'])
+    # which agents go silent depends on which of them the stopped leader's last state reached (the
+    # leader may stop between its deliveries: one CI run had agent 2 alone): at least one, each named
+    zero = out['degraded']['zero_wrench_steps']
+    assert zero and all(n >= 1 for n in zero.values()), zero
+    assert 'zero wrench steps {' + ', '.join(f'{i}: {n}' for i, n in zero.items()) + '}' in lines[0], (lines, zero)
+    assert {str(x['id']): x['missed_steps'] for x in out['agents'] if x['missed_steps']} == zero, out['agents']
 
 
 def test_a_rogue_nan_pose_publisher_degrades_the_run(runs):
