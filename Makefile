@@ -35,13 +35,13 @@ run: $(STAMP)
 	@cat $(OUT)/run.json
 
 # The tests that start no graph run on two workers (pytest-xdist, one per core of this machine;
-# XDIST= runs them in one process), then the graph tests one at a time. GRAPH_XDIST='-n 2 --dist
-# loadfile' runs them on two workers too, a module per worker, each worker in a ROS domain it leases
-# for itself (test/conftest.py): 10.5 min instead of about 16 here, but in one of three fresh-clone
-# trials a real-time test then failed twice (docs/DESIGN.md section 10), so it is not the default.
+# XDIST= runs them in one process), then the graph tests on two workers too, a module per worker
+# (--dist loadfile), each worker in a ROS domain it leases for itself (test/conftest.py): about 10 min
+# instead of about 16 one at a time (GRAPH_XDIST= runs them one at a time; docs/DESIGN.md section 10).
+# A ROS_DOMAIN_ID of the caller's is one domain for every graph: they then run one at a time in it.
 # Both parts run whatever the first one's outcome; --durations=15: each part's slowest tests.
 XDIST ?= -n 2
-GRAPH_XDIST ?=
+GRAPH_XDIST ?= $(if $(ROS_DOMAIN_ID),,-n 2 --dist loadfile)
 test: $(STAMP)
 	$(VPY) -m pytest -q $(XDIST) --durations=15 -m "not graph" test; unit=$$?; \
 	$(VPY) -m pytest -q $(GRAPH_XDIST) --durations=15 -m graph test; graph=$$?; \
