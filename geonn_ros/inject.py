@@ -154,32 +154,12 @@ def find_domain(node_name: str) -> int:
 
 
 def set_fault(domain: int, node_name: str, text: str, timeout: float, param: str = PLANT_FAULT_PARAM):
-    """(successful, reason) from the node's parameter service; None if no node answered in time."""
-    import rclpy
-    from rcl_interfaces.srv import SetParameters
-    from rclpy.parameter import Parameter
-
-    from .ros.graph_watch import private_node
-    context, node, executor = private_node('_geonn_fault', domain_id=domain)
-    try:
-        client = node.create_client(SetParameters, f'/{node_name}/set_parameters')
-        end = time.monotonic() + timeout
-        while not client.service_is_ready():
-            if time.monotonic() > end:
-                return None
-            executor.spin_once(timeout_sec=0.05)
-        future = client.call_async(SetParameters.Request(
-            parameters=[Parameter(param, value=text).to_parameter_msg()]))
-        while not future.done():
-            if time.monotonic() > end:
-                return None
-            executor.spin_once(timeout_sec=0.05)
-        r = future.result().results[0]
-        return r.successful, r.reason
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+    """(successful, reason) from the node's parameter service; None if no node answered in time (an
+    answer Fast DDS dropped is recovered from the parameter's value: GraphWatch.set_string_parameter)."""
+    from .ros.graph_watch import GraphWatch
+    # dds_env={}: DDS as node_environment() left it (the user's choice, else on this host)
+    with GraphWatch(domain, name='_geonn_fault', dds_env={}) as watch:
+        return watch.set_string_parameter(node_name, param, text, timeout)
 
 
 def cmd_fault(args) -> int:

@@ -180,6 +180,55 @@ def test_a_lost_state_answer_is_asked_again(monkeypatch):
             close_private(*private)
 
 
+REQUEST = '{agent: 2, axes: [0], efficiency: 0.5}'
+
+
+@pytest.mark.parametrize('values, answer', [
+    (['', REQUEST], (True, '')),           # held after the request, not before: it was accepted, its answer lost
+    (['', ''], None),                      # never held: refused or not taken, unknown (no answer)
+    ([REQUEST, REQUEST], None)])           # held before already: cannot tell (no answer)
+def test_a_lost_set_parameter_answer_is_recovered_from_the_parameter(monkeypatch, values, answer):
+    """A SetParameters call whose response never comes (here: a server nobody spins): a set is not
+    asked twice (`geonn-ros fault` would add a second event); after LOST_ANSWER_S the watch reads the
+    parameter (GetParameters), and only a value that is the request now and was not before counts
+    as accepted."""
+    import threading
+
+    from rcl_interfaces.msg import ParameterType, ParameterValue
+    from rcl_interfaces.srv import GetParameters, SetParameters
+
+    from geonn_ros.ros import graph_watch
+    from geonn_ros.ros.graph_watch import GraphWatch, close_private, private_node
+    monkeypatch.setattr(graph_watch, 'LOST_ANSWER_S', 0.5)
+    mute = private_node('mute_params')                      # never spun: its requests are taken by nobody
+    mute[1].create_service(SetParameters, '/mute/set_parameters', lambda req, resp: resp)
+    served, asked = private_node('mute_params_get'), []
+
+    def get_parameters(request, response):                  # the first answer: before the set; then after
+        asked.append(list(request.names))
+        value = values[min(len(asked) - 1, len(values) - 1)]
+        response.values = [ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)]
+        return response
+    served[1].create_service(GetParameters, '/mute/get_parameters', get_parameters)
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            served[2].spin_once(timeout_sec=0.05)
+    spinner = threading.Thread(target=spin)
+    spinner.start()
+    try:
+        with GraphWatch(int(os.environ['ROS_DOMAIN_ID'])) as watch:
+            assert watch.set_string_parameter('mute', 'fault', REQUEST, 30.0 if answer else 4.0) == answer
+        assert asked and all(names == ['fault'] for names in asked), asked
+        assert len(asked) >= 2 if values[0] != REQUEST else len(asked) == 1   # read again only if it can tell
+    finally:
+        stop.set()
+        spinner.join(5)
+        for private in (mute, served):
+            close_private(*private)
+
+
 def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
     """autostart:=false: every node waits unconfigured; configured, the plant does not step;
     activated (plant last), the run equals `sim`; a shutdown transition ends a node with exit 0."""

@@ -26,8 +26,11 @@ from collections import Counter
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.srv import ChangeState, GetState
+from rcl_interfaces.msg import SetParametersResult
+from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64MultiArray
@@ -237,6 +240,47 @@ class GraphWatch:
                 return r.current_state.label
             if time.monotonic() >= deadline:
                 return None
+
+    # ------------------------------------------------------------ a running node's parameters
+    def string_parameter(self, node: str, name: str, timeout: float) -> str | None:
+        """The value of ``node``'s string parameter ``name`` (its GetParameters service), None if no
+        answer within ``timeout`` [s]. GetParameters changes nothing: a call unanswered for
+        LOST_ANSWER_S is asked again, as :meth:`state` does."""
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            r = self._call_all(GetParameters, {node: f'/{node}/get_parameters'},
+                               lambda: GetParameters.Request(names=[name]), max(0.0, min(left, LOST_ANSWER_S)))[node]
+            if not isinstance(r, str):
+                return r.values[0].string_value if r.values else ''
+            if time.monotonic() >= deadline:
+                return None
+
+    def set_string_parameter(self, node: str, name: str, text: str, timeout: float) -> tuple[bool, str] | None:
+        """(successful, reason) of setting ``node``'s string parameter ``name`` to ``text`` over its
+        SetParameters service (as ``ros2 param set``), None if no answer within ``timeout`` [s].
+
+        A set is not safe to ask twice (a fault event would be added twice), so an answer lost (see
+        LOST_ANSWER_S) is recovered from the parameter itself: a parameter takes a value only when its
+        node accepts it, so one that holds ``text`` now and did not before the request was accepted.
+        One that held ``text`` already cannot tell: the call then stays unanswered."""
+        deadline = time.monotonic() + timeout
+        before = self.string_parameter(node, name, timeout)
+        if before is None:
+            return None
+
+        def request():
+            return SetParameters.Request(parameters=[Parameter(name, value=text).to_parameter_msg()])
+
+        def recover(n):
+            if before != text and self.string_parameter(n, name, min(5.0, LOST_ANSWER_S)) == text:
+                return SetParameters.Response(results=[SetParametersResult(successful=True)])
+            return None
+        r = self._call_all(SetParameters, {node: f'/{node}/set_parameters'}, request,
+                           max(0.0, deadline - time.monotonic()), recover=recover)[node]
+        if isinstance(r, str) or not r.results:
+            return None
+        return r.results[0].successful, r.results[0].reason
 
     def recorder_matched(self, expected: dict[str, int]) -> bool:
         """True once ``/recorder/status`` says every topic has at least ``expected[topic]`` publishers matched."""
