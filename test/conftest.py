@@ -48,6 +48,10 @@ SLOW_TESTS = frozenset({'test_adaptive::test_adaptive_holds_the_bounds_where_rob
                         'test_robust::test_robust_rms_at_a_quarter_ms_within_twice_the_1_ms_rms',
                         'test_robust::test_the_paper_law_misses_the_same_bounds'})
 
+#: run first: the longest test (75-115 s, a compile of every kernel into an empty cache); on two workers
+#: the other worker's share then runs beside it rather than after it (pytest-xdist hands tests out in order)
+FIRST_TESTS = frozenset({'test_kernels::test_compile_fills_an_empty_cache_and_check_sees_it'})
+
 
 #: a graph test that fails gets this many more tries (pytest-rerunfailures), as ROS 2's own CI
 #: reruns its launch tests (`colcon test --retest-until-pass`): their pass/fail can hang on DDS
@@ -83,6 +87,7 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.unit)
         if marked(module, function, SLOW_MODULES, SLOW_TESTS):
             item.add_marker(pytest.mark.slow)
+    items.sort(key=lambda it: f'{it.path.stem}::{getattr(it, "originalname", it.name)}' not in FIRST_TESTS)  # stable
 
 
 @pytest.fixture
