@@ -227,34 +227,31 @@ class GraphWatch:
                 failed[n] = 'refused'
         return [f'{n} ({why})' for n, why in sorted(failed.items())]
 
-    def state(self, node: str, timeout: float = 2.0) -> str | None:
-        """The lifecycle state label of ``node`` ('unconfigured', 'inactive', 'active', ...), None if
-        unknown within ``timeout`` [s]. GetState changes nothing, so a call unanswered for
-        LOST_ANSWER_S (its response dropped, see there) is simply asked again."""
+    def _ask_until_answered(self, srv_type, service: str, request, timeout: float):
+        """The response of a call that changes nothing, None if unanswered within ``timeout`` [s]: a
+        call unanswered for LOST_ANSWER_S (its response dropped, see there) is simply asked again."""
         deadline = time.monotonic() + timeout
         while True:
             left = deadline - time.monotonic()
-            r = self._call_all(GetState, {node: topics.get_state_service(node)}, GetState.Request,
-                               max(0.0, min(left, LOST_ANSWER_S)))[node]
+            r = self._call_all(srv_type, {service: service}, request, max(0.0, min(left, LOST_ANSWER_S)))[service]
             if not isinstance(r, str):
-                return r.current_state.label
+                return r
             if time.monotonic() >= deadline:
                 return None
 
+    def state(self, node: str, timeout: float = 2.0) -> str | None:
+        """The lifecycle state label of ``node`` ('unconfigured', 'inactive', 'active', ...), None if
+        unknown within ``timeout`` [s] (GetState, asked again when unanswered)."""
+        r = self._ask_until_answered(GetState, topics.get_state_service(node), GetState.Request, timeout)
+        return None if r is None else r.current_state.label
+
     # ------------------------------------------------------------ a running node's parameters
     def string_parameter(self, node: str, name: str, timeout: float) -> str | None:
-        """The value of ``node``'s string parameter ``name`` (its GetParameters service), None if no
-        answer within ``timeout`` [s]. GetParameters changes nothing: a call unanswered for
-        LOST_ANSWER_S is asked again, as :meth:`state` does."""
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            r = self._call_all(GetParameters, {node: f'/{node}/get_parameters'},
-                               lambda: GetParameters.Request(names=[name]), max(0.0, min(left, LOST_ANSWER_S)))[node]
-            if not isinstance(r, str):
-                return r.values[0].string_value if r.values else ''
-            if time.monotonic() >= deadline:
-                return None
+        """The value of ``node``'s string parameter ``name``, None if no answer within ``timeout`` [s]
+        (GetParameters, asked again when unanswered, as :meth:`state`)."""
+        r = self._ask_until_answered(GetParameters, f'/{node}/get_parameters',
+                                     lambda: GetParameters.Request(names=[name]), timeout)
+        return None if r is None else (r.values[0].string_value if r.values else '')
 
     def set_string_parameter(self, node: str, name: str, text: str, timeout: float) -> tuple[bool, str] | None:
         """(successful, reason) of setting ``node``'s string parameter ``name`` to ``text`` over its
