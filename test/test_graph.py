@@ -9,6 +9,7 @@ The probe and the graph helpers are in graph_support.py (shared with test_graph_
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -96,19 +97,40 @@ def test_lockstep_run_matches_in_process_sim(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # managed nodes: brought up over the standard lifecycle services, as any orchestrator can
 
+@contextlib.contextmanager
+def _serving(served, *others):
+    """Spin the private node ``served`` (graph_watch.private_node's triple) in a thread while the block
+    runs; then close it and ``others`` (servers nobody spins: their requests are taken by nobody)."""
+    import threading
+
+    from geonn_ros.ros.graph_watch import close_private
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            served[2].spin_once(timeout_sec=0.05)
+    spinner = threading.Thread(target=spin)
+    spinner.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        spinner.join(5)
+        for private in (*others, served):
+            close_private(*private)
+
+
 @pytest.mark.parametrize('state_after, failed', [('inactive', []), ('unconfigured', ['mute (no answer)'])])
 def test_a_lost_transition_answer_is_recovered_from_the_nodes_state(monkeypatch, state_after, failed):
     """A change_state call whose response never comes (rmw_fastrtps drops it when the server's
     response writer has not matched the client yet; here: a server nobody spins): after
     LOST_ANSWER_S the watch asks GetState; the goal state counts as done, any other state leaves
     the call unanswered."""
-    import threading
-
     from lifecycle_msgs.msg import State
     from lifecycle_msgs.srv import ChangeState, GetState
 
     from geonn_ros.ros import graph_watch
-    from geonn_ros.ros.graph_watch import GraphWatch, close_private, private_node
+    from geonn_ros.ros.graph_watch import GraphWatch, private_node
     monkeypatch.setattr(graph_watch, 'LOST_ANSWER_S', 0.5)
     mute = private_node('mute_transitions')                 # never spun: requests taken by nobody
     mute[1].create_service(ChangeState, '/mute/change_state', lambda req, resp: resp)
@@ -119,21 +141,8 @@ def test_a_lost_transition_answer_is_recovered_from_the_nodes_state(monkeypatch,
         return response
 
     served[1].create_service(GetState, '/mute/get_state', get_state)
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set():
-            served[2].spin_once(timeout_sec=0.05)
-    spinner = threading.Thread(target=spin)
-    spinner.start()
-    try:
-        with GraphWatch(int(os.environ['ROS_DOMAIN_ID'])) as watch:
-            assert watch.change_state(['mute'], 'configure', 5.0 if failed else 30.0) == failed
-    finally:
-        stop.set()
-        spinner.join(5)
-        for private in (mute, served):
-            close_private(*private)
+    with _serving(served, mute), GraphWatch(int(os.environ['ROS_DOMAIN_ID'])) as watch:
+        assert watch.change_state(['mute'], 'configure', 5.0 if failed else 30.0) == failed
 
 
 def test_a_lost_state_answer_is_asked_again(monkeypatch):
@@ -192,13 +201,11 @@ def test_a_lost_set_parameter_answer_is_recovered_from_the_parameter(monkeypatch
     asked twice (`geonn-ros fault` would add a second event); after LOST_ANSWER_S the watch reads the
     parameter (GetParameters), and only a value that is the request now and was not before counts
     as accepted."""
-    import threading
-
     from rcl_interfaces.msg import ParameterType, ParameterValue
     from rcl_interfaces.srv import GetParameters, SetParameters
 
     from geonn_ros.ros import graph_watch
-    from geonn_ros.ros.graph_watch import GraphWatch, close_private, private_node
+    from geonn_ros.ros.graph_watch import GraphWatch, private_node
     monkeypatch.setattr(graph_watch, 'LOST_ANSWER_S', 0.5)
     mute = private_node('mute_params')                      # never spun: its requests are taken by nobody
     mute[1].create_service(SetParameters, '/mute/set_parameters', lambda req, resp: resp)
@@ -210,23 +217,11 @@ def test_a_lost_set_parameter_answer_is_recovered_from_the_parameter(monkeypatch
         response.values = [ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)]
         return response
     served[1].create_service(GetParameters, '/mute/get_parameters', get_parameters)
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set():
-            served[2].spin_once(timeout_sec=0.05)
-    spinner = threading.Thread(target=spin)
-    spinner.start()
-    try:
+    with _serving(served, mute):
         with GraphWatch(int(os.environ['ROS_DOMAIN_ID'])) as watch:
             assert watch.set_string_parameter('mute', 'fault', REQUEST, 30.0 if answer else 4.0) == answer
         assert asked and all(names == ['fault'] for names in asked), asked
         assert len(asked) >= 2 if values[0] != REQUEST else len(asked) == 1   # read again only if it can tell
-    finally:
-        stop.set()
-        spinner.join(5)
-        for private in (mute, served):
-            close_private(*private)
 
 
 def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
