@@ -74,10 +74,15 @@ def pytest_configure(config):
                                 '(each worker then leases a free one), or run the graph tests without -n')
 
 
+def _name(item) -> tuple[str, str]:
+    """(module, function) of a collected test, as the marker sets name it."""
+    return item.path.stem, getattr(item, 'originalname', item.name)
+
+
 def pytest_collection_modifyitems(config, items):
     rerun = config.pluginmanager.hasplugin('rerunfailures')     # the test extra installs it
     for item in items:
-        module, function = item.path.stem, getattr(item, 'originalname', item.name)
+        module, function = _name(item)
         graph = marked(module, function, GRAPH_MODULES, GRAPH_TESTS)
         if graph:
             item.add_marker(pytest.mark.graph)
@@ -87,7 +92,7 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.unit)
         if marked(module, function, SLOW_MODULES, SLOW_TESTS):
             item.add_marker(pytest.mark.slow)
-    items.sort(key=lambda it: f'{it.path.stem}::{getattr(it, "originalname", it.name)}' not in FIRST_TESTS)  # stable
+    items.sort(key=lambda it: not marked(*_name(it), frozenset(), FIRST_TESTS))      # stable: the rest in order
 
 
 @pytest.fixture
