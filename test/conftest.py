@@ -44,6 +44,7 @@ GRAPH_TESTS = frozenset({'test_cli::test_node_subcommands_reject_bad_parameters'
 #: paper-length closed-loop runs (minutes on 2 cores)
 SLOW_MODULES = frozenset({'test_acceptance', 'test_kernels'})
 SLOW_TESTS = frozenset({'test_adaptive::test_adaptive_holds_the_bounds_where_robust_needs_b_max',
+                        'test_adaptive::test_adaptive_acceptance_at_10_ms_over_the_benchs_30_s',
                         'test_robust::test_robust_meets_the_issue_12_bounds',
                         'test_robust::test_robust_rms_at_a_quarter_ms_within_twice_the_1_ms_rms',
                         'test_robust::test_the_paper_law_misses_the_same_bounds'})

@@ -119,22 +119,41 @@ def wait_for_messages(path, n: int, timeout: float, alive=lambda: True) -> int:
         time.sleep(0.02)
 
 
+class WentPastItsChecks(BaseException):
+    """Raised (through any ``except Exception``) where a command run by :func:`in_process` would take a
+    ROS domain or open a DDS participant: an in-process test is for what a command decides first."""
+
+
+#: the commands that talk to a graph: in :func:`in_process` they must refuse before any DDS
+_GRAPH_COMMANDS = ('run', 'fault', 'disturb', 'gains')
+
+
 def in_process(args):
     """`geonn-ros <args>` in this process through ``cli.main`` (the code the entry point runs, without
     ~1.2 s of interpreter start-up and imports per call): an object with the ``returncode``,
     ``stdout`` and ``stderr`` a process would give. Warnings are recorded with ``always`` and
     printed into its stderr, as a fresh process prints them (pytest would swallow them), so a
-    one-line check stays as strict. For commands that start no ROS context (sim, verify, report).
+    one-line check stays as strict. For commands that start no ROS context (sim, verify, report),
+    and for the refusals of those that would (run, fault, disturb, gains): a run that goes on to
+    lease a domain, or a command that opens a DDS participant, raises WentPastItsChecks.
     """
     import contextlib
     import io
     import types
     import warnings
+    from unittest import mock
 
     from geonn_ros import cli
     out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
-            warnings.catch_warnings(record=True) as caught:
+    with contextlib.ExitStack() as stack:
+        if args[:1] and args[0] in _GRAPH_COMMANDS:
+            def went_past(*_a, **_k):
+                raise WentPastItsChecks(f'geonn-ros {" ".join(args)}: went past its input checks to the graph')
+            stack.enter_context(mock.patch('geonn_ros.run.open_domain', went_past))
+            stack.enter_context(mock.patch('geonn_ros.ros.graph_watch.GraphWatch.__init__', went_past))
+        stack.enter_context(contextlib.redirect_stdout(out))
+        stack.enter_context(contextlib.redirect_stderr(err))
+        caught = stack.enter_context(warnings.catch_warnings(record=True))
         warnings.simplefilter('always')                 # every warning printed, as a fresh process would
         try:
             code = cli.main(args)

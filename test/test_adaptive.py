@@ -375,15 +375,22 @@ def test_per_axis_limits_from_the_plant_and_both_backends_agree():
 
 # --- acceptance, a CI subset of bench/bench_robust.py (a few seconds of sim each) ----------------------------
 
-@pytest.mark.parametrize('case,dt,duration', [('slots_yaw', 0.01, 30.0), ('faults_wide', 0.01, 30.0),
-                                              ('light', 0.01, 30.0), ('delay1', 0.01, 30.0), ('delay2', 0.01, 30.0),
-                                              ('heavy', 0.01, 30.0), ('heavy20', 0.01, 30.0), ('tiny', 0.01, 30.0),
-                                              ('tiny', 0.005, 10.0), ('noise', 0.001, 8.0), ('sat10', 0.005, 5.0)])
+@pytest.mark.parametrize('case,dt,duration', [('tiny', 0.005, 10.0), ('noise', 0.001, 8.0), ('sat10', 0.005, 5.0)])
 def test_adaptive_acceptance_subset(case, dt, duration, monkeypatch):
-    """Bounds of issue 18 on the true position error (settled window t >= 3 s; at 10 ms the bench's 30 s, which
-    cost about a second each: the 6 s runs of before put the slower fall of b^ after the faults at 4 s (eq. r2-fall)
-    in a 3 s window, RMS 0.012 m where the 30 s run has 0.004-0.006 m); on saturated cases every
+    """Bounds of issue 18 on the true position error (settled window t >= 3 s); on saturated cases every
     commanded |u_i| is within plant.u_limit_i and ||W|| within k_w / nu; the guard's count is reported."""
+    _acceptance(case, dt, duration, monkeypatch)
+
+
+@pytest.mark.parametrize('case', ['slots_yaw', 'faults_wide', 'light', 'delay1', 'delay2', 'heavy', 'heavy20', 'tiny'])
+def test_adaptive_acceptance_at_10_ms_over_the_benchs_30_s(case, monkeypatch):
+    """The same bounds at 10 ms over the bench's 30 s (paper-length runs, about a second each: marked slow).
+    The 6 s runs of before put the slower fall of b^ after the faults at 4 s (eq. r2-fall) in a 3 s window,
+    RMS 0.012 m where the 30 s run has 0.004-0.006 m."""
+    _acceptance(case, 0.01, 30.0, monkeypatch)
+
+
+def _acceptance(case, dt, duration, monkeypatch):
     import geonn_ros.sim as sim_mod
     sc = adaptive(load_scenario(f'config/stress/{case}.yaml')).with_overrides(dt=dt, duration=duration)
     sc = sc.replace(substeps=round(dt / 0.001))

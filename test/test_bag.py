@@ -522,10 +522,13 @@ def summary_section(data: bytes) -> tuple[int, int]:
     return start, len(data) - 8 - 4
 
 
-def test_summary_crc_flip_every_byte_falls_back_to_the_data(msgs):
-    """A flipped byte anywhere in the summary (statistics, channels, indexes, footer) never loses messages."""
+def test_summary_crc_flip_every_byte_falls_back_to_the_data():
+    """A flipped byte anywhere in the summary (statistics, channels, indexes, footer) never loses messages.
+    60 messages in 12 chunks: the summary is ~9.7 kB either way (the schemas' text is most of it), and
+    each of its bytes costs a full scan of the data (200 messages: 12 s, 60: 5 s)."""
+    msgs = make_messages(60)
     buf = io.BytesIO()
-    write_bag(buf, msgs, chunk_size=3000)
+    write_bag(buf, msgs, chunk_size=1500)
     data = buf.getvalue()
     start, crc_end = summary_section(data)
     expected_counts = {t: sum(1 for m in msgs if m[0] == t) for t in TYPES}

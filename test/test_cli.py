@@ -16,11 +16,11 @@ AGENT_KEYS = {'id', 'pos_err_max_settled', 'pos_err_rms_settled', 'rot_err_max_s
 
 
 def run(*args, **kw):
-    """`geonn-ros <args>`: `sim` in this process (support.in_process); any other command, or a call
-    with subprocess options, as a process of its own (test_the_entry_point_process_answers_as_main_does:
-    the two agree)."""
+    """`geonn-ros <args>`: `sim`, and the refusals of `run`, in this process (support.in_process: a
+    run that would go on to take a domain raises there); any other command, or a call with subprocess
+    options, as a process of its own (test_the_entry_point_process_answers_as_main_does: the two agree)."""
     args = [str(a) for a in args]
-    if args[:1] == ['sim'] and not kw:
+    if args[:1] in (['sim'], ['run']) and not kw:
         return in_process(args)
     return run_process(*args, **kw)
 
@@ -158,7 +158,7 @@ def test_large_team_setup_is_linear():
         Plant(sc)
         return time.perf_counter() - t0
     setup(200)                                            # warm up
-    small, large = min(setup(1000) for _ in range(3)), min(setup(8000) for _ in range(3))
+    small, large = min(setup(500) for _ in range(3)), min(setup(4000) for _ in range(3))
     # 8x the agents: linear is ~8x, the old linear search per lookup was ~64x
     assert large < 25 * small, (small, large)
 
@@ -359,3 +359,12 @@ def test_paper_config_has_only_the_scenario_section():
     from geonn_ros.scenario import load_scenario
     for p in sorted((ROOT / 'config').rglob('*.yaml')):
         load_scenario(p)
+
+
+@pytest.mark.parametrize('args', [['run', '--config', 'config/paper.yaml', '--duration', '0.01'],
+                                  ['fault', '--agent', '1', '--axes', '0', '--efficiency', '0.5', '--domain', '0']])
+def test_in_process_commands_cannot_reach_a_graph(args):
+    """The in-process runner stops a command that passed its checks before it takes a domain or opens DDS."""
+    from support import WentPastItsChecks
+    with pytest.raises(WentPastItsChecks, match='went past its input checks'):
+        in_process(args)

@@ -27,6 +27,7 @@ from graph_support import (
     write_config,
 )
 from rosgraph_msgs.msg import Clock
+from support import in_process
 
 from geonn_ros.bringup import StartupWatch
 from geonn_ros.graph_spec import (
@@ -145,7 +146,6 @@ def test_container_hosting_lockstep_run_equals_sim_bit_for_bit(tmp_path):
 def test_run_refuses_agents_per_process_without_container_hosting_and_with_hosts():
     for extra, words in ((['--agents-per-process', '2'], '--hosting container'),
                          (['--hosting', 'container', '--hosts'], '--hosting node')):
-        r = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'run', '--config', str(CONFIG), '--duration',
-                            '0.01', *extra], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        r = in_process(['run', '--config', str(CONFIG), '--duration', '0.01', *extra])   # raises past the checks
         assert r.returncode == 2 and words in r.stderr, r.stderr
 

@@ -12,9 +12,12 @@ from geonn_ros.sim import simulate
 
 
 def attitude_run(controller_name, T=10.0, dt=1e-3, settle=6.0):
-    """Rigid body attitude (SO(3) only) with unknown inertia, a torque bias and a fault."""
-    J = np.array([1.2, 0.8, 1.0])
-    E = np.array([0.6, 1.0, 1.0])
+    """Rigid body attitude (SO(3) only) with unknown inertia, a torque bias and a fault: the angle [rad]
+    between R and R_d from t = settle on. The reference is made for every step at once and the body's
+    rate is integrated in floats (the test's plant, not the controller, was most of its time)."""
+    J = (1.2, 0.8, 1.0)
+    E = (0.6, 1.0, 1.0)
+    bias = (0.8, -0.5, 0.3)
     axis = np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5])
     gains = NominalGains(kp=1.0, A=4 * np.eye(3))
     ef = SO3ErrorFunction(np.diag([10.0, 8.0, 12.0]))
@@ -24,28 +27,32 @@ def attitude_run(controller_name, T=10.0, dt=1e-3, settle=6.0):
         ctrl = NNController(SO3, ef, gains, NNParams(hidden=30), dt, V0)
     else:
         ctrl = PDController(SO3, ef, gains, 1)
+    n = int(T / dt)
+    t = np.arange(n) * dt
+    Rd = SO3.exp(0.5 * np.sin(t)[:, None] * axis)           # (n, 3, 3)
+    wd = 0.5 * np.cos(t)[:, None] * axis
+    dwd = -0.5 * np.sin(t)[:, None] * axis
     R = SO3.exp(np.array([0.5, -0.3, 0.2]))[None]
-    w = np.zeros((1, 3))
-    errs = []
-    for k in range(int(T / dt)):
-        t = k * dt
-        Rd = SO3.exp(0.5 * np.sin(t) * axis)[None]
-        wd = (0.5 * np.cos(t) * axis)[None]
-        dwd = (-0.5 * np.sin(t) * axis)[None]
-        u = ctrl.step(t, R, w, Rd, wd, dwd)
-        errs.append(np.arccos(np.clip((np.trace((Rd[0].T @ R[0])) - 1) / 2, -1, 1)))
+    w = (0.0, 0.0, 0.0)
+    Rs = np.empty((n, 3, 3))
 
-        def f(w):                          # w' = J^-1 ad_w^T J w + J^-1 E u + torque bias
-            return np.cross(J * w, w) / J + E * u / J + np.array([0.8, -0.5, 0.3])
-        a1 = f(w)                          # kinematics do not enter w': RK4 on w, exp for R
-        a2 = f(w + dt / 2 * a1)
-        a3 = f(w + dt / 2 * a2)
-        a4 = f(w + dt * a3)
-        w_new = w + dt / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
-        R = R @ SO3.exp(dt / 2 * (w + w_new))
+    def f(w, u):                           # w' = J^-1 (J w) x w + J^-1 E u + torque bias
+        a, b, c = J[0] * w[0], J[1] * w[1], J[2] * w[2]
+        cross = (b * w[2] - c * w[1], c * w[0] - a * w[2], a * w[1] - b * w[0])
+        return tuple(cross[i] / J[i] + E[i] * u[i] / J[i] + bias[i] for i in range(3))
+
+    for k in range(n):
+        u = ctrl.step(k * dt, R, np.array([w]), Rd[k:k + 1], wd[k:k + 1], dwd[k:k + 1])[0].tolist()
+        Rs[k] = R[0]
+        a1 = f(w, u)                       # kinematics do not enter w': RK4 on w, exp for R
+        a2 = f(tuple(w[i] + dt / 2 * a1[i] for i in range(3)), u)
+        a3 = f(tuple(w[i] + dt / 2 * a2[i] for i in range(3)), u)
+        a4 = f(tuple(w[i] + dt * a3[i] for i in range(3)), u)
+        w_new = tuple(w[i] + dt / 6 * (a1[i] + 2 * a2[i] + 2 * a3[i] + a4[i]) for i in range(3))
+        R = R @ SO3.exp(dt / 2 * (np.array(w) + np.array(w_new)))
         w = w_new
-    errs = np.array(errs)
-    return errs[int(settle / dt):]
+    cos = (np.einsum('kij,kij->k', Rd, Rs) - 1) / 2         # trace(Rd^T R) = sum of the elementwise product
+    return np.arccos(np.clip(cos, -1, 1))[int(settle / dt):]
 
 
 def test_nn_tracks_attitude_on_so3():

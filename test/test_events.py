@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from support import in_process
 
 from geonn_ros.faults import (
     MAX_SCALE,
@@ -185,10 +186,8 @@ def test_scenario_entries_of_every_kind(tmp_path):
     (('gains', '--agent', '2'), 'a gains event sets at least one of kp'),
 ])
 def test_the_commands_refuse_a_bad_request_before_any_node_is_asked(args, words):
-    import subprocess
-    import sys
-    r = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', *args, '--domain', '0', '--timeout', '1'],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    """In this process: a command that went on to open a DDS participant would raise (support.in_process)."""
+    r = in_process([*args, '--domain', '0', '--timeout', '1'])
     assert r.returncode == 2 and r.stderr.count('\n') == 1 and words in r.stderr and 'Traceback' not in r.stderr, \
         r.stderr
 

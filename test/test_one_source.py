@@ -1,5 +1,6 @@
 """One source for each fact: topic names, row layouts, exit codes, parameter ranges and keys."""
 import ast
+import functools
 import math
 import re
 from pathlib import Path
@@ -120,21 +121,17 @@ GRAPH_NAME = re.compile(r'^/(agent_|leader/|plant/|clock$|diagnostics$)')
 def test_topic_names_and_exit_codes_are_written_down_once():
     """No module but topics.py spells a graph topic name; no module but errors.py binds an EXIT_*
     name to a number (the others import them: recording, verify, report, replay, the nodes)."""
-    root = Path(__file__).resolve().parents[1]
     names, codes = [], []
-    for pkg in ('geonn_ros', 'msg_adapters'):
-        for path in sorted((root / pkg).rglob('*.py')):
-            rel = path.relative_to(root).as_posix()
-            tree = ast.parse(path.read_text(), rel)
-            if rel != 'geonn_ros/topics.py':
-                names += [f'{rel}:{line} {text!r}' for line, text in _literals(tree) if GRAPH_NAME.match(text)]
-            if rel != 'geonn_ros/errors.py':
-                for node in ast.walk(tree):
-                    if isinstance(node, ast.Assign) and isinstance(node.value, (ast.Constant, ast.Tuple)):
-                        targets = [t for tgt in node.targets
-                                   for t in (tgt.elts if isinstance(tgt, ast.Tuple) else [tgt])]
-                        codes += [f'{rel}:{node.lineno} {t.id}' for t in targets
-                                  if isinstance(t, ast.Name) and t.id.startswith('EXIT_')]
+    for rel, tree in _package_trees():
+        if rel != 'geonn_ros/topics.py':
+            names += [f'{rel}:{line} {text!r}' for line, text in _literals(tree) if GRAPH_NAME.match(text)]
+        if rel != 'geonn_ros/errors.py':
+            for node in ast.walk(tree):
+                if isinstance(node, ast.Assign) and isinstance(node.value, (ast.Constant, ast.Tuple)):
+                    targets = [t for tgt in node.targets
+                               for t in (tgt.elts if isinstance(tgt, ast.Tuple) else [tgt])]
+                    codes += [f'{rel}:{node.lineno} {t.id}' for t in targets
+                              if isinstance(t, ast.Name) and t.id.startswith('EXIT_')]
     assert not names, 'topic names outside geonn_ros/topics.py: ' + '; '.join(names)
     assert not codes, 'exit codes outside geonn_ros/errors.py: ' + '; '.join(codes)
 
@@ -152,13 +149,12 @@ def test_recording_and_lockstep_take_the_shared_definitions():
 def test_sim_json_has_the_documented_keys():
     """`geonn-ros sim --json` prints at least the documented schema (summary.SUMMARY_KEYS, AGENT_SUMMARY_KEYS)."""
     import json
-    import subprocess
-    import sys
+
+    from support import in_process
 
     from geonn_ros.summary import AGENT_SUMMARY_KEYS, SUMMARY_KEYS
     config = Path(__file__).resolve().parents[1] / 'config' / 'paper.yaml'
-    r = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', str(config),
-                        '--duration', '0.05', '--json', '--quiet'], capture_output=True, text=True, timeout=300)
+    r = in_process(['sim', '--config', str(config), '--duration', '0.05', '--json', '--quiet'])
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert set(SUMMARY_KEYS) <= set(out), set(SUMMARY_KEYS) - set(out)
@@ -174,13 +170,14 @@ def _with_parents(tree):
     return tree
 
 
-def _package_trees():
-    """(relative path, AST with ``parent`` links) of every module of geonn_ros and msg_adapters."""
+@functools.cache
+def _package_trees() -> tuple:
+    """(relative path, AST with ``parent`` links) of every module of geonn_ros and msg_adapters, parsed
+    once for every check of this module (they only read the trees)."""
     root = Path(__file__).resolve().parents[1]
-    for pkg in ('geonn_ros', 'msg_adapters'):
-        for path in sorted((root / pkg).rglob('*.py')):
-            rel = path.relative_to(root).as_posix()
-            yield rel, _with_parents(ast.parse(path.read_text(), rel))
+    return tuple((path.relative_to(root).as_posix(),
+                  _with_parents(ast.parse(path.read_text(), path.relative_to(root).as_posix())))
+                 for pkg in ('geonn_ros', 'msg_adapters') for path in sorted((root / pkg).rglob('*.py')))
 
 
 def _number(node, value) -> bool:

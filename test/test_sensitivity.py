@@ -35,7 +35,9 @@ def sigma_at(t, V, om, ph):
     return np.tanh(V @ np.sin(om * t + ph))
 
 
-def simulate(problem, W, T=1.0, h=1e-3, with_sens=False):
+def simulate(problem, W, T=1.0, h=2e-3, with_sens=False):
+    """RK4 at h = 2 ms: the sensitivity and the finite difference agree to ~4e-8 (~1e-8 at 1 ms, twice the time),
+    250x inside the test's tolerance; a wrong term in lemma3_rhs is off by O(|S|) ~ 0.1."""
     gains, ef, B, V, _, om, ph, d_amp, g, xi = problem
     Sg = np.zeros((N, N * M_HID))
     Sx = np.zeros((N, N * M_HID))
