@@ -125,7 +125,7 @@ class WentPastItsChecks(BaseException):
 
 
 #: the commands that talk to a graph: in :func:`in_process` they must refuse before any DDS
-_GRAPH_COMMANDS = ('run', 'fault', 'disturb', 'gains')
+_GRAPH_COMMANDS = ('run', 'fault', 'disturb', 'gains', 'replay')
 
 
 def in_process(args):
@@ -134,8 +134,9 @@ def in_process(args):
     ``stdout`` and ``stderr`` a process would give. Warnings are recorded with ``always`` and
     printed into its stderr, as a fresh process prints them (pytest would swallow them), so a
     one-line check stays as strict. For commands that start no ROS context (sim, verify, report),
-    and for the refusals of those that would (run, fault, disturb, gains): a run that goes on to
-    lease a domain, or a command that opens a DDS participant, raises WentPastItsChecks.
+    and for the refusals of those that would (run, fault, disturb, gains, replay): a run that goes on
+    to lease a domain, a command that opens a DDS participant, or a replay that sets up its DDS
+    environment, raises WentPastItsChecks.
     """
     import contextlib
     import io
@@ -151,6 +152,7 @@ def in_process(args):
                 raise WentPastItsChecks(f'geonn-ros {" ".join(args)}: went past its input checks to the graph')
             stack.enter_context(mock.patch('geonn_ros.run.open_domain', went_past))
             stack.enter_context(mock.patch('geonn_ros.ros.graph_watch.GraphWatch.__init__', went_past))
+            stack.enter_context(mock.patch('geonn_ros.ros.launcher.ros_env', went_past))     # replay: DDS env next
         stack.enter_context(contextlib.redirect_stdout(out))
         stack.enter_context(contextlib.redirect_stderr(err))
         caught = stack.enter_context(warnings.catch_warnings(record=True))

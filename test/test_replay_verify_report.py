@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 import pytest
+from support import in_process
 
 from geonn_ros.bag import BagReader, BagWriter
 from geonn_ros.graph_spec import GraphSpec
@@ -22,8 +23,18 @@ DURATION, SETTLE = 0.3, 0.1                         # settle early so the settle
 
 
 def cli(*argv, timeout=120):
-    return subprocess.run(CLI + [str(a) for a in argv], capture_output=True, text=True, env=ros_env(),
-                          timeout=timeout)
+    """`geonn-ros <argv>`: verify and report in this process (support.in_process: what the process
+    would print and exit with; test_cli checks the two agree), replay as a process (a ROS context)."""
+    argv = [str(a) for a in argv]
+    if argv[:1] in (['verify'], ['report']):
+        return in_process(argv)
+    return subprocess.run(CLI + argv, capture_output=True, text=True, env=ros_env(), timeout=timeout)
+
+
+def refusal(*argv):
+    """A command's answer to bad input, in this process for every command (replay too: going on to its
+    DDS setup raises support.WentPastItsChecks)."""
+    return in_process([str(a) for a in argv])
 
 
 @pytest.fixture(scope='module')
@@ -176,7 +187,7 @@ def test_bad_input_one_line_exit_2(bad_files, command, kind, tmp_path):
         if kind == 'no_topics':
             argv += ['--topics', '/agent_1/pose']
         argv += ['--rate', '1000']
-    r = cli(*argv)
+    r = refusal(*argv)
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and 'Traceback' not in r.stderr, r.stderr
@@ -188,7 +199,7 @@ def test_bad_options_exit_2(recorded):
     for argv in (['replay', bag, '--rate', '0'], ['replay', bag, '--remap', 'nonsense'],
                  ['replay', bag, '--topics', '/no/such/topic'], ['replay', bag, '--start-offset', '-1'],
                  ['verify', bag, '--tolerance', 'nan'], ['report', bag, '--out', '/proc/forbidden/x']):
-        r = cli(*argv)
+        r = refusal(*argv)
         assert r.returncode == 2 and r.stderr.count('\n') == 1 and 'Traceback' not in r.stderr, (argv, r.stderr)
 
 
@@ -338,7 +349,7 @@ def test_bad_input_table(recorded, undecodable, tmp_path, argv, says):
         for k, v in subs.items():
             a = a.replace(k, v)
         args.append(a)
-    r = cli(*args, timeout=60)
+    r = refusal(*args)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert len(lines) == 1 and 'Traceback' not in r.stderr, r.stderr
