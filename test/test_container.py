@@ -121,8 +121,7 @@ def test_container_hosting_lockstep_run_equals_sim_bit_for_bit(tmp_path):
     config = write_config(tmp_path / 'short.yaml', settle_time=0.1)
     env = {k: v for k, v in os.environ.items() if k not in ('ROS_DOMAIN_ID', 'GEONN_ROS_DOMAIN_LEASE')}
     args = ['--config', str(config), '--agents', '4', '--duration', '0.3', '--json', '--quiet']
-    sim = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', *args], capture_output=True, text=True,
-                         timeout=120, cwd=ROOT)
+    sim = in_process(['sim', *args])
     assert sim.returncode == 0, sim.stderr
     bag = tmp_path / 'four.mcap'
     run = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'run', *args, '--hosting', 'container',
@@ -138,8 +137,7 @@ def test_container_hosting_lockstep_run_equals_sim_bit_for_bit(tmp_path):
     for a, b in zip(got, want):
         assert all(b[k] is not None for k in METRICS), b
         assert {k: a[k] for k in (*METRICS, 'diverged')} == {k: b[k] for k in (*METRICS, 'diverged')}
-    ver = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'verify', str(bag)], capture_output=True, text=True,
-                         timeout=120, cwd=ROOT)
+    ver = in_process(['verify', str(bag)])
     assert ver.returncode == 0 and 'agents [1, 2, 3, 4]' in ver.stdout, ver.stdout + ver.stderr
 
 

@@ -32,6 +32,7 @@ from graph_support import (
     write_config,
 )
 from rosgraph_msgs.msg import Clock
+from support import in_process
 
 import msg_adapters as ma
 from geonn_ros.graph_spec import GraphSpec
@@ -76,8 +77,7 @@ def test_graph_is_decentralized_and_stops_cleanly_on(sig, tmp_path):
 
 def test_lockstep_run_matches_in_process_sim(tmp_path):
     config = write_config(tmp_path / 'short.yaml', settle_time=0.5, duration=1.5)
-    sim = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', str(config), '--json'],
-                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    sim = in_process(['sim', '--config', str(config), '--json'])
     assert sim.returncode == 0, sim.stderr
     sim = json.loads(sim.stdout)
     run = run_graph(GraphSpec(load_scenario(config), str(config), timeout=150.0))
@@ -232,8 +232,7 @@ def test_managed_nodes_are_brought_up_over_the_lifecycle_services(tmp_path):
     from geonn_ros.ros.graph_watch import GraphWatch
 
     config = write_config(tmp_path / 'lc.yaml', settle_time=0.1, duration=0.3)
-    sim = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', str(config), '--json'],
-                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    sim = in_process(['sim', '--config', str(config), '--json'])
     assert sim.returncode == 0, sim.stderr
     ref = {a['id']: a for a in json.loads(sim.stdout)['agents']}
     env = ros_env()
@@ -283,8 +282,7 @@ def test_run_agents_n_equals_sim_agents_n_and_verifies(tmp_path):
     env.pop('GEONN_ROS_DOMAIN_LEASE', None)
     args = ['--config', str(ROOT / 'config' / 'paper.yaml'), '--agents', '4', '--duration', '0.3', '--json',
             '--quiet']
-    sim = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', *args], capture_output=True, text=True,
-                         timeout=120, cwd=ROOT)
+    sim = in_process(['sim', *args])
     assert sim.returncode == 0, sim.stderr
     bag = tmp_path / 'four.mcap'
     run = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'run', *args, '--record', str(bag)],
@@ -295,6 +293,5 @@ def test_run_agents_n_equals_sim_agents_n_and_verifies(tmp_path):
     assert [a['id'] for a in got] == [1, 2, 3, 4]
     for a, b in zip(got, want):
         assert {k: a[k] for k in METRICS} == {k: b[k] for k in METRICS}
-    ver = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'verify', str(bag)], capture_output=True, text=True,
-                         timeout=120, cwd=ROOT)
+    ver = in_process(['verify', str(bag)])
     assert ver.returncode == 0 and 'agents [1, 2, 3, 4]' in ver.stdout, ver.stdout + ver.stderr

@@ -39,6 +39,7 @@ from graph_support import (
     write_config,
 )
 from rosgraph_msgs.msg import Clock
+from support import in_process
 
 import msg_adapters as ma
 from geonn_ros.graph_spec import node_argv
@@ -243,8 +244,7 @@ def test_silent_leader_agent_waits_and_warns(tmp_path):
 def test_killed_agent_plant_goes_on_others_unaffected(tmp_path):
     steps = 1500
     config = write_config(tmp_path / 'kill.yaml', settle_time=0.3, duration=steps / 1000)
-    sim = subprocess.run([sys.executable, '-m', 'geonn_ros.cli', 'sim', '--config', str(config), '--json'],
-                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    sim = in_process(['sim', '--config', str(config), '--json'])
     assert sim.returncode == 0, sim.stderr
     ref = {a['id']: a for a in json.loads(sim.stdout)['agents']}
     killed = 2

@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 from graph_support import IDS, METRICS, ROOT
+from support import in_process
 
 from geonn_ros.graph_spec import GraphSpec
 from geonn_ros.recording import iter_steps, open_recording
@@ -37,8 +38,7 @@ def test_run_equals_sim_with_realism_and_verify_passes(tmp_path):
     sc = load_scenario(config)
     assert sc.realism.noisy and sc.realism.saturated and sc.realism.input_delay_steps == 1 \
         and sc.realism.output_delay_steps == 1
-    sim = subprocess.run(CLI + ['sim', '--config', str(config), '--json', '--quiet'], capture_output=True, text=True,
-                         timeout=120, cwd=ROOT)
+    sim = in_process(['sim', '--config', str(config), '--json', '--quiet'])
     assert sim.returncode == 0, sim.stderr
     ref = json.loads(sim.stdout)['agents']
     bag = tmp_path / 'realism.mcap'
@@ -51,7 +51,7 @@ def test_run_equals_sim_with_realism_and_verify_passes(tmp_path):
             assert ran[key] == want[key], (ran['id'], key, ran[key], want[key])
         assert ran['measured'] == want['measured']      # what the agents measured: theirs, = sim's
         assert ran['measured']['pos_err_max_settled'] != ran['pos_err_max_settled']   # noise is on
-    r = subprocess.run(CLI + ['verify', str(bag)], capture_output=True, text=True, env=ros_env(), timeout=120)
+    r = in_process(['verify', str(bag)])
     assert r.returncode == 0 and 'verify: OK' in r.stdout, r.stdout + r.stderr
 
     # the recording holds what the agents saw: the measured states of the simulator, step by step

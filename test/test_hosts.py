@@ -28,6 +28,7 @@ import time
 
 import pytest
 from graph_support import IDS, METRICS, ROOT, expected_subscriptions, graph_spec, write_config
+from support import in_process
 
 from geonn_ros.ros import netns
 from geonn_ros.ros.netns import Hosts
@@ -224,8 +225,7 @@ def test_two_nodes_on_one_host_talk_over_udp_not_shared_memory():
 @needs_hosts
 def test_run_across_hosts_equals_sim_and_every_topic_crosses_a_link(tmp_path):
     config = write_config(tmp_path / 'short.yaml', settle_time=0.1, duration=0.3)
-    sim = subprocess.run([*CLI, 'sim', '--config', str(config), '--json', '--quiet'], capture_output=True,
-                         text=True, timeout=120, cwd=ROOT)
+    sim = in_process(['sim', '--config', str(config), '--json', '--quiet'])
     assert sim.returncode == 0, sim.stderr
     sim = json.loads(sim.stdout)
     rec = tmp_path / 'hosts.mcap'
@@ -242,7 +242,7 @@ def test_run_across_hosts_equals_sim_and_every_topic_crosses_a_link(tmp_path):
         for key in METRICS:
             assert ref[key] is not None
             assert ran[key] == ref[key], f'agent {ran["id"]} {key}: {ran[key]!r} across hosts, {ref[key]!r} in sim'
-    verify = subprocess.run([*CLI, 'verify', str(rec)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    verify = in_process(['verify', str(rec)])
     assert verify.returncode == 0, verify.stdout + verify.stderr
     # Every topic has its publisher and its subscribers on different hosts (the layout), and each
     # host's samples show on its veth: per step an agent host receives its pose and twist and the
@@ -488,8 +488,7 @@ def test_a_host_publishing_garbage_poses_for_agent_1_is_rejected_and_the_others_
     agent 1 logs an ERROR and answers those steps with a zero wrench (no NaN reaches the plant),
     flags the second publisher; agents 2 and 3 equal `sim` exactly."""
     config = write_config(tmp_path / 'rogue.yaml', settle_time=0.1, duration=0.6)
-    sim = subprocess.run([*CLI, 'sim', '--config', str(config), '--json'], capture_output=True, text=True,
-                         timeout=120, cwd=ROOT)
+    sim = in_process(['sim', '--config', str(config), '--json'])
     assert sim.returncode == 0, sim.stderr
     ref = {a['id']: a for a in json.loads(sim.stdout)['agents']}
     names = [netns.GROUND, *(f'agent{i}' for i in IDS), 'rogue']

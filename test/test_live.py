@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 from graph_support import write_config
+from support import in_process
 
 from geonn_ros import topics
 from geonn_ros.bag import BagReader, message_definition
@@ -267,8 +268,7 @@ def test_the_server_listens_on_loopback_only(live_run):
 
 def test_the_live_run_is_still_sim_bit_for_bit(live_run):
     _, run, _, _, _, err, config = live_run
-    sim = subprocess.run(CLI + ['sim', '--config', str(config), '--json', '--quiet'], capture_output=True, text=True,
-                         timeout=300)
+    sim = in_process(['sim', '--config', str(config), '--json', '--quiet'])
     assert sim.returncode == 0, sim.stderr
     sim = json.loads(sim.stdout)
     assert run['mode'] == 'lockstep' and 'degraded' not in run, run

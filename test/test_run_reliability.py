@@ -24,6 +24,7 @@ import warnings
 from pathlib import Path
 
 import pytest
+from support import in_process
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
 from geonn_ros.ros.launcher import LEASE_ENV, DomainLease
@@ -550,22 +551,13 @@ def test_bad_input_is_one_line_exit_2_before_any_node(argv, want, tmp_path):
     a_file.write_text('x')
     fill = {'tmp': tmp_path, 'existing': existing, 'file': a_file}
     argv = [a.format(**fill) for a in argv]
-    p = subprocess.Popen(CLI + argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env={**run_env(), 'TMPDIR': str(tmp_path)}, cwd=ROOT)
-    nodes = set()
-    while p.poll() is None:                                    # no node is ever started
-        try:
-            kids = open(f'/proc/{p.pid}/task/{p.pid}/children').read().split()
-        except OSError:
-            kids = []
-        nodes |= set(kids)
-        time.sleep(0.02)
-    out, err = p.communicate(timeout=120)
+    # in this process: a run that got as far as taking a domain (where nodes start) raises there
+    r = in_process([*CLI[3:], *argv])
+    err = r.stderr
     lines = err.splitlines()
-    assert p.returncode == 2 and len(lines) == 1, (argv, p.returncode, err)
-    assert want.format(**fill) in lines[0] and 'Traceback' not in err and out == '', (argv, err)
+    assert r.returncode == 2 and len(lines) == 1, (argv, r.returncode, err)
+    assert want.format(**fill) in lines[0] and 'Traceback' not in err and r.stdout == '', (argv, err)
     assert 'geonn_run_' not in lines[0], err                    # names no log directory
-    assert not nodes, f'processes started: {nodes}'
     assert existing.read_bytes() == b'keep me'
     assert not Path('/proc/geonn_logs').exists()
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support import in_process
 
 from geonn_ros import topics
 from geonn_ros.bag import BagReader
@@ -200,10 +201,9 @@ def test_rosbags_and_mcap_ros2_read_every_topic(recording):
 
 def test_viz_leaves_the_run_alone(recording, tmp_path):
     bag, run = recording
-    r = subprocess.run(CLI + ['verify', str(bag)], capture_output=True, text=True, env=ros_env(), timeout=300)
+    r = in_process(['verify', str(bag)])
     assert r.returncode == 0 and 'max |difference| 0.000e+00' in r.stdout + r.stderr, r.stdout + r.stderr
-    r = subprocess.run(CLI + ['sim', '--config', str(CONFIG), '--duration', str(DURATION), '--json', '--quiet'],
-                       capture_output=True, text=True, timeout=300)
+    r = in_process(['sim', '--config', str(CONFIG), '--duration', str(DURATION), '--json', '--quiet'])
     sim = json.loads(r.stdout)
     for a, b in zip(run['agents'], sim['agents']):
         assert {k: a[k] for k in b} == b                                   # bit for bit
