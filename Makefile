@@ -16,6 +16,7 @@ $(STAMP): setup.py setup.cfg package.xml
 	$(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q -U pip
 	$(VPY) -m pip install -q -e '.[ros,test,fast,live]'
+	$(VPY) -m compileall -q geonn_ros msg_adapters   # bytecode, as pip writes it for a non-editable install
 	$(VENV)/bin/geonn-ros compile     # every kernel into numba's cache, once: node processes only load them
 	touch $(STAMP)
 
@@ -40,18 +41,22 @@ run: $(STAMP)
 # instead of about 16 one at a time (GRAPH_XDIST= runs them one at a time; docs/DESIGN.md section 10).
 # A ROS_DOMAIN_ID of the caller's is one domain for every graph: they then run one at a time in it.
 # Both parts run whatever the first one's outcome; --durations=15: each part's slowest tests.
+# PYTHONDONTWRITEBYTECODE (set on some machines, this one among them): unset for the tests, so each
+# pytest worker reads the test modules' rewritten bytecode from test/__pycache__ rather than
+# rewriting their asserts again (~5 s per worker and session here), and no process recompiles a module.
 XDIST ?= -n 2
 GRAPH_XDIST ?= $(if $(ROS_DOMAIN_ID),,-n 2 --dist loadfile)
+PYTEST := PYTHONDONTWRITEBYTECODE= $(VPY) -m pytest
 test: $(STAMP)
-	$(VPY) -m pytest -q $(XDIST) --durations=15 -m "not graph" test; unit=$$?; \
-	$(VPY) -m pytest -q $(GRAPH_XDIST) --durations=15 -m graph test; graph=$$?; \
+	$(PYTEST) -q $(XDIST) --durations=15 -m "not graph" test; unit=$$?; \
+	$(PYTEST) -q $(GRAPH_XDIST) --durations=15 -m graph test; graph=$$?; \
 	echo "make test: tests without a graph exit $$unit, graph tests exit $$graph"; \
 	[ $$unit -eq 0 ] && [ $$graph -eq 0 ]
 
 # The fast subset (602 tests, 1 min 40 s on two workers here on 2026-12-18; 597 in 1 min 14 s on 12-17):
 # no node processes, no DDS, no paper-length runs (markers: pytest.ini).
 test-unit: $(STAMP)
-	$(VPY) -m pytest -q $(XDIST) -m "not graph and not slow" test
+	$(PYTEST) -q $(XDIST) -m "not graph and not slow" test
 
 bench: $(STAMP)
 	$(VPY) bench/bench_core.py

@@ -35,9 +35,9 @@ def _run(duration: float, fault_at: float) -> RunData:
 
 
 def test_the_gif_has_one_frame_per_tenth_of_a_second_and_is_small(tmp_path):
-    run = _run(2.0, fault_at=1.0)
+    run = _run(1.0, fault_at=0.5)                # 11 frames (3D frames cost ~0.3 s each here)
     n = write_gif(run, tmp_path / 'f.gif', color)
-    assert n == len(frame_times(2.0)) == 21
+    assert n == len(frame_times(1.0)) == 11
     im = Image.open(tmp_path / 'f.gif')
     assert im.n_frames == n and im.size[0] >= 300
     assert (tmp_path / 'f.gif').stat().st_size < 2_000_000
