@@ -70,6 +70,11 @@ def test_scenario_faults_in_a_lockstep_run_equal_sim_and_are_recorded(tmp_path):
     assert n == 2 and [(e.agent, e.t, e.efficiency) for e in events] == [(2, 0.2, 0.2), (1, 0.3, 0.5)]
     ver = _cli('verify', bag, timeout=120)
     assert ver.returncode == 0, ver.stdout + ver.stderr
+    rep = _cli('report', bag, '--out', tmp_path / 'report', '--json', '--animation')
+    assert rep.returncode == 0, rep.stderr
+    assert [e['t'] for e in json.loads(rep.stdout)['events']] == [0.2, 0.3]
+    from PIL import Image  # the formation flying, 10 frames per s: t = 0, 0.1, ..., 0.5 (the last step is 0.599 s)
+    assert Image.open(tmp_path / 'report' / 'formation.gif').n_frames == 6
 
 
 def _plant_stepping(log_dir) -> bool:
@@ -116,12 +121,10 @@ def test_a_fault_injected_live_is_applied_recorded_and_replayed_by_sim(tmp_path)
     assert _metrics(json.loads(plain.stdout))[2] != _metrics(got)[2]   # and it is not the scenario's run
     ver = _cli('verify', bag, timeout=120)
     assert ver.returncode == 0, ver.stdout + ver.stderr
-    rep = _cli('report', bag, '--out', tmp_path / 'report', '--json', '--animation', timeout=240)
+    rep = _cli('report', bag, '--out', tmp_path / 'report', '--json')     # --animation: the scenario-faults test
     assert rep.returncode == 0, rep.stderr
     assert json.loads(rep.stdout)['events'][0]['t'] == live['t']
     assert (tmp_path / 'report' / 'tracking_errors.png').is_file()
-    from PIL import Image  # the formation flying, 10 frames per s
-    assert Image.open(tmp_path / 'report' / 'formation.gif').n_frames >= 25
 
 
 def test_the_plant_refuses_bad_requests_with_the_reason(tmp_path):
