@@ -347,7 +347,7 @@ def test_estimator_and_guard_hold_under_sensor_noise(paper, h):
     """0.02 std of white noise on the measured twist (config/stress/noise.yaml): the estimate cannot be resolved
     from the dither there, and it must not run away (it reached the 1e6 clip before eq. r2-sig); the guard does
     not take the noise for a sampling-rate oscillation (its floor). On the compiled backend where there is one
-    (3000 steps at 1 ms: 6 s on numpy; the backends' per-step agreement: test_adaptive_kernel_matches_numpy_per_step)."""
+    (3000 steps at 1 ms: 6 s on numpy; per-step agreement of the two: test_adaptive_kernel_matches_numpy_per_step)."""
     c = ctrl(paper, h, 'auto')
     bh = _axis_plant(c, int(3.0 / h), lambda k: 2.0, noise=0.02)
     assert 0.5 <= bh.min() and bh.max() <= 5 * 2.0, (bh.min(), bh.max())      # b = 2, b_init = 1
