@@ -37,7 +37,7 @@ run: $(STAMP)
 
 # The tests that start no graph run on two workers (pytest-xdist, one per core of this machine;
 # XDIST= runs them in one process), then the graph tests on two workers too, a module per worker
-# (--dist loadfile), each worker in a ROS domain it leases for itself (test/conftest.py): about 10 min
+# (--dist loadfile), each worker in a ROS domain it leases for itself (test/conftest.py): about 9 min
 # instead of about 16 one at a time (GRAPH_XDIST= runs them one at a time; docs/DESIGN.md section 10).
 # A ROS_DOMAIN_ID of the caller's is one domain for every graph: they then run one at a time in it.
 # Both parts run whatever the first one's outcome; --durations=15: each part's slowest tests.
@@ -53,7 +53,7 @@ test: $(STAMP)
 	echo "make test: tests without a graph exit $$unit, graph tests exit $$graph"; \
 	[ $$unit -eq 0 ] && [ $$graph -eq 0 ]
 
-# The fast subset (602 tests, 1 min 40 s on two workers here on 2026-12-18; 597 in 1 min 14 s on 12-17):
+# The fast subset (596 tests, 1 min 8 s on two workers here on 2026-12-18 at cd8d991; 602 in 2 min 0 s at a97b2e1):
 # no node processes, no DDS, no paper-length runs (markers: pytest.ini).
 test-unit: $(STAMP)
 	$(PYTEST) -q $(XDIST) -m "not graph and not slow" test
