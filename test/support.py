@@ -128,8 +128,26 @@ class WentPastItsChecks(BaseException):
 _GRAPH_COMMANDS = ('run', 'fault', 'disturb', 'gains', 'replay')
 
 
+#: the commands that start no ROS context: a test runs them in its own process (:func:`geonn_ros`)
+IN_PROCESS = ('sim', 'verify', 'report')
+
+
+def geonn_ros(*args, timeout: float = 300, **kw):
+    """`geonn-ros <args>` as a test runs it: sim, verify and report in this process (:func:`in_process`,
+    what the process would print and exit with); any other command (run, a node, replay, fault asking a
+    live graph) as a process of its own, its output captured as text, with ``timeout`` [s] and the
+    subprocess options ``kw`` (env, cwd)."""
+    import subprocess
+    import sys
+    args = [str(a) for a in args]
+    if args[0] in IN_PROCESS:
+        return in_process(args)
+    return subprocess.run([sys.executable, '-m', 'geonn_ros.cli', *args], capture_output=True, text=True,
+                          timeout=timeout, **kw)
+
+
 def in_process(args):
-    """`geonn-ros <args>` in this process through ``cli.main`` (the code the entry point runs, without
+    """`geonn-ros <args>` (each made a str) in this process through ``cli.main`` (the code the entry point runs, without
     ~1.2 s of interpreter start-up and imports per call): an object with the ``returncode``,
     ``stdout`` and ``stderr`` a process would give. Warnings are recorded with ``always`` and
     printed into its stderr, as a fresh process prints them (pytest would swallow them), so a
@@ -145,6 +163,7 @@ def in_process(args):
     from unittest import mock
 
     from geonn_ros import cli
+    args = [str(a) for a in args]
     out, err = io.StringIO(), io.StringIO()
     with contextlib.ExitStack() as stack:
         if args[:1] and args[0] in _GRAPH_COMMANDS:

@@ -5,7 +5,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from support import in_process
+from support import geonn_ros, in_process
 
 CMD = [sys.executable, '-m', 'geonn_ros.cli']
 ROOT = Path(__file__).resolve().parents[1]
@@ -15,14 +15,12 @@ AGENT_KEYS = {'id', 'pos_err_max_settled', 'pos_err_rms_settled', 'rot_err_max_s
               'vel_err_rms_settled', 'u_max', 'diverged'}
 
 
-def run(*args, **kw):
-    """`geonn-ros <args>`: `sim`, and the refusals of `run`, in this process (support.in_process: a
-    run that would go on to take a domain raises there); any other command, or a call with subprocess
-    options, as a process of its own (test_the_entry_point_process_answers_as_main_does: the two agree)."""
-    args = [str(a) for a in args]
-    if args[:1] in (['sim'], ['run']) and not kw:
-        return in_process(args)
-    return run_process(*args, **kw)
+def run(*args):
+    """`geonn-ros <args>` (support.geonn_ros: `sim` in this process, a node command as a process); `run`,
+    which this module calls for its refusals only, in this process too (support.in_process: a run that
+    would go on to take a domain raises there). test_the_entry_point_process_answers_as_main_does: the
+    process and the call agree."""
+    return in_process(args) if str(args[0]) == 'run' else geonn_ros(*args)
 
 
 def run_process(*args, **kw):

@@ -17,7 +17,7 @@ import time
 
 import yaml
 from graph_support import CONFIG, METRICS, ROOT
-from support import in_process
+from support import geonn_ros, in_process
 
 CLI = [sys.executable, '-m', 'geonn_ros.cli']
 
@@ -31,12 +31,9 @@ def _config(tmp_path, **params):
 
 
 def _cli(*args, timeout=300, **kw):
-    """`geonn-ros <args>`: sim, verify and report in this process (support.in_process), the rest as a
-    process of its own (run, and fault / disturb / gains asking the running graph's nodes)."""
-    args = [str(a) for a in args]
-    if args[0] in ('sim', 'verify', 'report') and not kw:
-        return in_process(args)
-    return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT, **kw)
+    """`geonn-ros <args>` (support.geonn_ros: sim, verify and report in this process; run, and fault /
+    disturb / gains asking the running graph's nodes, as processes)."""
+    return geonn_ros(*args, timeout=timeout, cwd=ROOT, **kw)
 
 
 def _metrics(summary):
@@ -98,7 +95,7 @@ def test_a_fault_injected_live_is_applied_recorded_and_replayed_by_sim(tmp_path)
         ok = _cli('fault', '--agent', 2, '--axes', 0, 4, '--efficiency', 0.2, timeout=60)
         assert ok.returncode == 0 and ok.stdout.startswith('plant (ROS_DOMAIN_ID=') and 'accepted: agent 2' in \
             ok.stdout and ok.stdout.count('\n') == 1, ok.stdout + ok.stderr
-        bad = in_process(['fault', '--agent', '2', '--axes', '0', '4', '--efficiency', '1.5'])   # refused first
+        bad = in_process(['fault', '--agent', 2, '--axes', 0, 4, '--efficiency', 1.5])   # refused first
         assert bad.returncode == 2 and bad.stderr.count('\n') == 1 and 'efficiency' in bad.stderr, bad.stderr
         out, err = run.communicate(timeout=300)
     finally:

@@ -16,7 +16,7 @@ import warnings
 from pathlib import Path
 
 import pytest
-from support import in_process
+from support import geonn_ros
 
 from geonn_ros.bag import BagReader, BagTruncatedWarning
 from geonn_ros.graph_spec import GraphSpec, graph_topics, node_argv
@@ -243,8 +243,7 @@ def test_sigkill_leaves_a_readable_file(tmp_path):
     assert reader.truncated and reader.message_counts()['/agent_1/wrench'] > 10
     for argv in (['verify', str(bag)], ['report', str(bag), '--out', str(tmp_path / 'rep'), '--json'],
                  ['replay', str(bag), '--rate', '100', '--topics', '/agent_1/pose']):
-        r = in_process(argv) if argv[0] != 'replay' else \
-            subprocess.run(CLI + argv, capture_output=True, text=True, env=env, timeout=120)
+        r = geonn_ros(*argv, env=env, timeout=120)
         # verify may find a sample DDS dropped on the way to the recorder (exit 1, see the report
         # on LOCKSTEP_QOS depth); what matters here is that the cut file is read, not refused (2)
         ok = (0, 1) if argv[0] == 'verify' else (0,)

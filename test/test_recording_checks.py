@@ -17,7 +17,7 @@ import subprocess
 import sys
 
 import pytest
-from support import copy_recording, header_stamp, in_process, write_recording
+from support import copy_recording, geonn_ros, header_stamp, write_recording
 
 from geonn_ros.bag import BagReader, BagWriter
 from geonn_ros.ros.launcher import ros_env
@@ -27,10 +27,8 @@ DURATION = 0.3                                         # 300 steps of 1 ms, agen
 
 
 def cli(*argv, timeout=120):
-    argv = [str(a) for a in argv]
-    if argv[:1] in (['verify'], ['report']):
-        return in_process(argv)
-    return subprocess.run(CLI + argv, capture_output=True, text=True, env=ros_env(), timeout=timeout)
+    """`geonn-ros <argv>` (support.geonn_ros: verify and report in this process, replay as a process)."""
+    return geonn_ros(*argv, timeout=timeout, env=ros_env())
 
 
 def error_line(r, command, status=2):

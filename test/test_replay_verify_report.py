@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
-from support import in_process
+from support import geonn_ros, in_process
 
 from geonn_ros.bag import BagReader, BagWriter
 from geonn_ros.graph_spec import GraphSpec
@@ -23,18 +22,14 @@ DURATION, SETTLE = 0.3, 0.1                         # settle early so the settle
 
 
 def cli(*argv, timeout=120):
-    """`geonn-ros <argv>`: verify and report in this process (support.in_process: what the process
-    would print and exit with; test_cli checks the two agree), replay as a process (a ROS context)."""
-    argv = [str(a) for a in argv]
-    if argv[:1] in (['verify'], ['report']):
-        return in_process(argv)
-    return subprocess.run(CLI + argv, capture_output=True, text=True, env=ros_env(), timeout=timeout)
+    """`geonn-ros <argv>` (support.geonn_ros: verify and report in this process, replay as a process)."""
+    return geonn_ros(*argv, timeout=timeout, env=ros_env())
 
 
 def refusal(*argv):
     """A command's answer to bad input, in this process for every command (replay too: going on to its
     DDS setup raises support.WentPastItsChecks)."""
-    return in_process([str(a) for a in argv])
+    return in_process(argv)
 
 
 @pytest.fixture(scope='module')
