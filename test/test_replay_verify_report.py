@@ -182,7 +182,9 @@ def test_bad_input_one_line_exit_2(bad_files, command, kind, tmp_path):
         if kind == 'no_topics':
             argv += ['--topics', '/agent_1/pose']
         argv += ['--rate', '1000']
-    r = refusal(*argv)
+    # replay meets a corrupt chunk only when it plays it, which may be after its DDS set-up (where the
+    # recording put message #150 decides): that one as a process, as a user runs it
+    r = cli(*argv) if (command, kind) == ('replay', 'corrupt') else refusal(*argv)
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and 'Traceback' not in r.stderr, r.stderr
