@@ -175,9 +175,9 @@ def _package_trees() -> tuple:
     """(relative path, AST with ``parent`` links) of every module of geonn_ros and msg_adapters, parsed
     once for every check of this module (they only read the trees)."""
     root = Path(__file__).resolve().parents[1]
-    return tuple((path.relative_to(root).as_posix(),
-                  _with_parents(ast.parse(path.read_text(), path.relative_to(root).as_posix())))
-                 for pkg in ('geonn_ros', 'msg_adapters') for path in sorted((root / pkg).rglob('*.py')))
+    rels = [path.relative_to(root).as_posix() for pkg in ('geonn_ros', 'msg_adapters')
+            for path in sorted((root / pkg).rglob('*.py'))]
+    return tuple((rel, _with_parents(ast.parse((root / rel).read_text(), rel))) for rel in rels)
 
 
 def _number(node, value) -> bool:

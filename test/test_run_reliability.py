@@ -33,7 +33,8 @@ from geonn_ros.verdict import degradation, describe_degradation
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'paper.yaml'
-CLI = [sys.executable, '-m', 'geonn_ros.cli', 'run', '--config', str(CONFIG)]
+RUN = ['run', '--config', str(CONFIG)]                   # `geonn-ros run` on the paper scenario
+CLI = [sys.executable, '-m', 'geonn_ros.cli', *RUN]
 UP_TIMEOUT = 90.0                       # [s] wall: six processes importing on 2 loaded vCPUs
 #: [s] wall for every node of a failed run to be gone: `run` gives them its end grace
 #: (run.END_STOP_GRACE_S, 20 s) before SIGKILL; ~0.45 CPU-s each to exit, on a loaded CI machine
@@ -552,7 +553,7 @@ def test_bad_input_is_one_line_exit_2_before_any_node(argv, want, tmp_path):
     fill = {'tmp': tmp_path, 'existing': existing, 'file': a_file}
     argv = [a.format(**fill) for a in argv]
     # in this process: a run that got as far as taking a domain (where nodes start) raises there
-    r = in_process([*CLI[3:], *argv])
+    r = in_process([*RUN, *argv])
     err = r.stderr
     lines = err.splitlines()
     assert r.returncode == 2 and len(lines) == 1, (argv, r.returncode, err)
