@@ -111,8 +111,18 @@ def _kind(pid: int) -> str | None:
     return None
 
 
+def _children(pid: int) -> list[int]:
+    out = []
+    try:
+        for t in os.listdir(f'/proc/{pid}/task'):
+            out += [int(p) for p in Path(f'/proc/{pid}/task/{t}/children').read_text().split()]
+    except OSError:
+        pass
+    return out
+
+
 class Sampler:
-    """CPU series and peak RSS of every node process (children of the run's process)."""
+    """CPU series and peak RSS of every node process (the run's children, or its fork server's)."""
 
     def __init__(self, run_pid: int):
         self.run_pid = run_pid
@@ -126,13 +136,14 @@ class Sampler:
         now = time.monotonic()
         pss = now - self._pss_at >= 0.5                # smaps_rollup walks the page tables: twice a second
         pss_sum = 0.0
+        parents = {self.run_pid, *_children(self.run_pid)}     # the run and its fork server
         for entry in os.scandir('/proc'):
             if not entry.name.isdigit():
                 continue
             pid = int(entry.name)
             if pid not in self.kind:
                 st = _stat(pid)
-                if st is None or st[0] != self.run_pid:
+                if st is None or st[0] not in parents:
                     continue
                 k = _kind(pid)
                 if k is None:

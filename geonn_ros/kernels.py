@@ -101,6 +101,20 @@ def _warm_paths(parallel: bool):
     return paths
 
 
+#: the paths of :func:`_warm_paths` a node process takes (the fork server loads these before it forks)
+NODE_PATHS = ('agent ', 'plant', 'messages')
+
+
+def warm_nodes() -> None:
+    """Call the kernels a node calls (loading them from the cache, compiling them when cold): what
+    ``ros.forkserver`` does once so that no forked node makes numba's first call itself."""
+    if backend.DEFAULT != 'numba':
+        return
+    for label, thunk in _warm_paths(False):
+        if label.startswith(NODE_PATHS):
+            thunk()
+
+
 def compile_all(parallel: bool = True, progress=None) -> dict[str, float]:
     """Call every kernel entry point once so numba compiles (or loads) and caches it; label ->
     wall seconds. ``progress(label, i, n)`` before each path. Nothing to do on the numpy backend."""

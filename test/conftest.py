@@ -29,7 +29,7 @@ import pytest  # noqa: E402  (after the environment above, which must be set bef
 GRAPH_MODULES = frozenset({'test_graph', 'test_graph_faults', 'test_recorder', 'test_replay_verify_report',
                            'test_colcon', 'test_launcher', 'test_run_reliability', 'test_graph_realism',
                            'test_hosts', 'test_realtime', 'test_viz_recording', 'test_live',
-                           'test_graph_fault_events', 'test_bench_scale'})
+                           'test_graph_fault_events', 'test_bench_scale', 'test_forkserver'})
 GRAPH_TESTS = frozenset({'test_cli::test_node_subcommands_reject_bad_parameters',
                          'test_container::test_container_refuses_bad_ids_and_a_node_name_remap',
                          'test_container::test_agents_in_a_container_are_nodes_of_their_own_with_only_their_own_topics',

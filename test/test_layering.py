@@ -38,7 +38,7 @@ LAYERS = (
             'geonn_ros.dds', 'msg_adapters.viz', 'geonn_ros.live')),   # live: the Foxglove server, no ROS
     # processes and hosts (no ROS import: they set the ROS environment of their children). The `ros`
     # package spans two layers: its graph_watch is run's own rclpy node, built on nodes.common.
-    ('process', ('geonn_ros.ros', 'geonn_ros.ros.launcher', 'geonn_ros.ros.netns')),
+    ('process', ('geonn_ros.ros', 'geonn_ros.ros.launcher', 'geonn_ros.ros.netns', 'geonn_ros.ros.forkserver')),
     ('nodes', ('geonn_ros.nodes', 'geonn_ros.nodes.common', 'geonn_ros.nodes.leader', 'geonn_ros.nodes.agent',
                'geonn_ros.nodes.plant', 'geonn_ros.nodes.recorder', 'geonn_ros.nodes.viz',
                'geonn_ros.nodes.live', 'geonn_ros.nodes.container',

@@ -184,9 +184,12 @@ def test_bad_input_one_line_exit_2(bad_files, command, kind, tmp_path):
         argv += ['--rate', '1000']
     # replay meets a corrupt chunk only when it plays it, which may be after its DDS set-up (where the
     # recording put message #150 decides): that one as a process, as a user runs it
-    r = cli(*argv) if (command, kind) == ('replay', 'corrupt') else refusal(*argv)
+    playing = (command, kind) == ('replay', 'corrupt')
+    r = cli(*argv) if playing else refusal(*argv)
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    if playing:       # set up before it met the chunk, it said what it will not publish (no tf2_msgs here)
+        lines = [ln for ln in lines if not ln.startswith('replay: not publishing ')]
     assert len(lines) == 1 and 'Traceback' not in r.stderr, r.stderr
     assert lines[0].startswith(f'geonn-ros {command}: error:'), lines
 

@@ -75,22 +75,27 @@ class Run:
         return self.popen.pid
 
     def children(self) -> dict[int, str]:
-        """pid -> command line of each live child of the run."""
+        """pid -> command line of each live descendant of the run (its nodes are children of its
+        fork server, ``ros.forkserver``, or its own when exec'd)."""
         kids = {}
-        try:
-            tasks = os.listdir(f'/proc/{self.pid}/task')
-        except OSError:
-            return kids
-        for t in tasks:
+        todo = [self.pid]
+        while todo:
+            parent = todo.pop()
             try:
-                pids = open(f'/proc/{self.pid}/task/{t}/children').read().split()
+                tasks = os.listdir(f'/proc/{parent}/task')
             except OSError:
                 continue
-            for p in map(int, pids):
+            for t in tasks:
                 try:
-                    kids[p] = open(f'/proc/{p}/cmdline', 'rb').read().replace(b'\0', b' ').decode()
+                    pids = open(f'/proc/{parent}/task/{t}/children').read().split()
                 except OSError:
-                    pass
+                    continue
+                for p in map(int, pids):
+                    try:
+                        kids[p] = open(f'/proc/{p}/cmdline', 'rb').read().rstrip(b'\0').replace(b'\0', b' ').decode()
+                    except OSError:
+                        continue
+                    todo.append(p)
         self.seen |= set(kids)
         return kids
 

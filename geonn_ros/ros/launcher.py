@@ -7,7 +7,9 @@ context manager a group always stops everything, also when the body raises.
 
 Children start with default signal dispositions and an empty signal mask, whatever the caller's
 (``nohup``, ``trap '' INT``), and get SIGTERM from the kernel when the process that started them
-dies, even by SIGKILL (``PR_SET_PDEATHSIG``; Linux), so no node outlives its supervisor.
+dies, even by SIGKILL (``PR_SET_PDEATHSIG``; Linux), so no node outlives its supervisor. The
+package's own nodes are forked from a warm fork server (``ros.forkserver``) rather than exec'd,
+unless ``GEONN_ROS_FORK_SERVER=0``; the rest of this contract holds for them the same way.
 
 DDS stays on this host: :func:`ros_env` gives ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a
 ``ROS_DOMAIN_ID``, and every child inherits the group's environment. A domain this project picks
@@ -17,15 +19,18 @@ per domain id) for as long as the lease is held; :class:`DomainLease`.
 from __future__ import annotations
 
 import atexit
-import ctypes
 import os
 import signal
 import subprocess
+import sys
 import time
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
+
+from . import forkserver
+from .forkserver import child_setup
 
 if TYPE_CHECKING:                         # typing.Self is Python >= 3.11; setup.py allows 3.10
     from typing import Self
@@ -172,27 +177,6 @@ def ros_env(domain_id: int | None = None, base: dict | None = None) -> dict[str,
 
 # ------------------------------------------------------------------ children
 
-_PR_SET_PDEATHSIG = 1
-try:
-    _LIBC = ctypes.CDLL(None, use_errno=True)            # loaded here: nothing is loaded after fork
-    _PRCTL = _LIBC.prctl
-except (OSError, AttributeError):                         # not Linux: no parent-death signal
-    _PRCTL = None
-
-
-def _child_setup(parent_pid: int, death_signal: int | None):
-    """``preexec_fn``: default dispositions, empty mask, and die with the parent (runs after fork)."""
-    def setup():
-        signal.pthread_sigmask(signal.SIG_SETMASK, [])
-        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
-            signal.signal(sig, signal.SIG_DFL)
-        if death_signal is not None and _PRCTL is not None:
-            _PRCTL(_PR_SET_PDEATHSIG, int(death_signal), 0, 0, 0)
-            if os.getppid() != parent_pid:                # the parent died before prctl: follow it now
-                os.kill(os.getpid(), death_signal)
-    return setup
-
-
 class ChildFailed(RuntimeError):
     """A child process exited with a non-zero status while the group was waiting."""
 
@@ -261,11 +245,17 @@ class ProcessGroup:
     them. With ``log_dir``, output goes to ``<log_dir>/<name>.out`` and ``.err`` by default.
     ``death_signal`` (default SIGTERM; None: none) is what each child gets when this process dies;
     it is tied to the thread that starts the child, so start children from a long-lived thread.
+    ``fork_server`` (default: on, on Linux, unless ``GEONN_ROS_FORK_SERVER=0``): a node of this
+    package (``python -m geonn_ros.nodes.<kind>``) is forked from a warm server process
+    (``ros.forkserver``: ~0.15 CPU-s to start, not ~2) instead of exec'd; ``start`` then returns a
+    :class:`~geonn_ros.ros.forkserver.ForkedProcess`, which answers as a Popen does.
     """
 
     def __init__(self, env: dict | None = None, log_dir: str | os.PathLike | None = None,
-                 cwd: str | os.PathLike | None = None, death_signal: int | None = signal.SIGTERM):
+                 cwd: str | os.PathLike | None = None, death_signal: int | None = signal.SIGTERM,
+                 fork_server: bool | None = None):
         self.env = ros_env() if env is None else dict(env)
+        self.fork_server = forkserver.enabled() if fork_server is None else bool(fork_server)
         self.log_dir = None if log_dir is None else Path(log_dir)
         self.cwd = cwd
         self.death_signal = death_signal
@@ -303,17 +293,53 @@ class ProcessGroup:
         files: list[IO] = []
         out, out_path = self._open(stdout, name, 'out', files)
         err, err_path = self._open(stderr, name, 'err', files)
+        env = self.env if env is None else env
+        cwd = self.cwd if cwd is None else cwd
         try:
-            popen = subprocess.Popen([str(a) for a in argv], env=self.env if env is None else env,
-                                     cwd=self.cwd if cwd is None else cwd, stdin=subprocess.DEVNULL,
-                                     stdout=out, stderr=err, start_new_session=True,
-                                     preexec_fn=_child_setup(os.getpid(), self.death_signal))
+            popen = self._fork(argv, env, cwd, out, err)
+            if popen is None:
+                popen = subprocess.Popen([str(a) for a in argv], env=env, cwd=cwd, stdin=subprocess.DEVNULL,
+                                         stdout=out, stderr=err, start_new_session=True,
+                                         preexec_fn=child_setup(os.getpid(), self.death_signal))
         except BaseException:
             for f in files:
                 f.close()
             raise
         self.children[name] = Child(name, list(argv), popen, out_path, err_path, files)
         return popen
+
+    def _fork(self, argv, env, cwd, out, err):
+        """``argv`` forked by this process's fork server (``ros.forkserver``) when it is a node
+        the server runs and its output is not a pipe; None: exec it."""
+        if not self.fork_server or subprocess.PIPE in (out, err):
+            return None
+        module = forkserver.forkable_module(argv)
+        if module is None:
+            return None
+        server = forkserver.server_for(env)
+        if server is None:
+            return None
+        opened = []
+
+        def fd(target, default: int) -> int:
+            if target is None:
+                return default
+            if target is subprocess.DEVNULL:
+                opened.append(os.open(os.devnull, os.O_RDWR))
+                return opened[-1]
+            return target.fileno()
+        try:
+            stdin = fd(subprocess.DEVNULL, 0)
+            out_fd = fd(out, 1)
+            err_fd = out_fd if err is subprocess.STDOUT else fd(err, 2)
+            return server.spawn(module, [str(a) for a in argv[3:]], env, os.fspath(cwd or os.getcwd()),
+                                (stdin, out_fd, err_fd), self.death_signal, title=[str(a) for a in argv])
+        except forkserver.ForkFailed as exc:
+            print(f'geonn-ros: {exc}; starting {module} as a fresh process', file=sys.stderr, flush=True)
+            return None
+        finally:
+            for f in opened:
+                os.close(f)
 
     # ------------------------------------------------------------ query / wait
     def __getitem__(self, name: str) -> subprocess.Popen:
