@@ -8,6 +8,9 @@ to be configured" log line and out again on SIGINT:
      loaded the agent's kernels (a fork server's work, done once), the child running the same
      `cli.main(['agent', ...])`: the same two figures; then one forked node asked its lifecycle state
      and configured over DDS, to show that it is a working node;
+  2b. what `run` does since the fork server (geonn_ros/ros/forkserver.py): a ProcessGroup forks the
+     node from its server: wall to ready and the node's CPU-s at ready (from /proc), and once the
+     server's own start;
   3. the parts of the fresh start measured in this process: the imports, and the first kernel calls
      (numba's set-up of its target, which imports scipy.linalg to find BLAS, and the agent's kernels).
 
@@ -113,6 +116,39 @@ def forked(ros_args, logs: str, n: int) -> tuple[list[tuple[float, float]], dict
                  'exit_status': os.waitstatus_to_exitcode(status)}
 
 
+def _proc_cpu(pid: int) -> float:
+    """user + sys CPU-s of a live process (/proc/<pid>/stat), for a process that is not our child."""
+    fields = open(f'/proc/{pid}/stat').read().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def via_server(argv, logs: str, n: int) -> tuple[list[tuple[float, float]], dict]:
+    """What `run` does now: a ProcessGroup forks each node from its fork server (ros.forkserver).
+    Per node: wall to ready and its CPU-s at ready (from /proc: the node is the server's child);
+    once: the server's start (wall, and its CPU-s when ready)."""
+    from geonn_ros.ros import forkserver
+    from geonn_ros.ros.launcher import ProcessGroup
+    env = dict(os.environ)
+    t0 = time.monotonic()
+    server = forkserver.server_for(env)
+    if server is None:
+        raise SystemExit('bench_startup: the fork server did not start')
+    server_once = {'wall_s': round(time.monotonic() - t0, 3), 'cpu_s': round(_proc_cpu(server.pid), 3)}
+    out = []
+    with ProcessGroup(env=env, log_dir=logs, fork_server=True) as group:
+        for i in range(n):
+            name = f'served_{i}'
+            t1 = time.monotonic()
+            p = group.start(name, argv)
+            _wait_ready(os.path.join(logs, f'{name}.err'), p.pid)
+            wall = time.monotonic() - t1
+            out.append((wall, _proc_cpu(p.pid)))
+            p.send_signal(signal.SIGINT)
+            if p.wait(30) != 0:
+                raise SystemExit(f'bench_startup: a served node exited {p.returncode} (log {logs}/{name}.err)')
+    return out, server_once
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--repeat', type=int, default=3, help='node starts of each kind (default 3)')
@@ -141,11 +177,14 @@ def main(argv=None) -> int:
         t_kernels = time.process_time() - t0
         scipy_linalg = 'scipy.linalg' in sys.modules               # imported there by numba, looking for BLAS
         forked_runs, dds = forked(ros_args, logs, args.repeat)
+        served_runs, server_once = via_server(argv_node, logs, args.repeat)
     finally:
         lease.release()
     med = lambda xs: sorted(xs)[len(xs) // 2]                  # noqa: E731
     res = {'fresh': {'wall_s': [round(w, 3) for w, _ in fresh_runs], 'cpu_s': [round(c, 3) for _, c in fresh_runs]},
            'forked': {'wall_s': [round(w, 3) for w, _ in forked_runs], 'cpu_s': [round(c, 3) for _, c in forked_runs]},
+           'fork_server': {'wall_s': [round(w, 3) for w, _ in served_runs],
+                           'cpu_s': [round(c, 3) for _, c in served_runs], 'server_start': server_once},
            'parts_cpu_s': {'imports': round(t_imports, 3), 'first_kernel_calls': round(t_kernels, 3)},
            'scipy_linalg_imported_by_the_first_call': scipy_linalg,
            'forked_node_over_dds': dds, 'logs': logs}
@@ -154,6 +193,10 @@ def main(argv=None) -> int:
     for kind in ('fresh', 'forked'):
         print(f'  {kind:7s} wall {med(res[kind]["wall_s"]):5.2f} s   CPU {med(res[kind]["cpu_s"]):5.2f} s   '
               f'(each: {res[kind]["cpu_s"]} CPU-s)')
+    srv = res['fork_server']
+    print(f'  fork server (what run does): wall {med(srv["wall_s"]):5.2f} s   CPU {med(srv["cpu_s"]):5.2f} s   '
+          f'(each: {srv["cpu_s"]} CPU-s at ready; the server itself once: {srv["server_start"]["wall_s"]:.2f} s wall, '
+          f'{srv["server_start"]["cpu_s"]:.2f} CPU-s)')
     p = res['parts_cpu_s']
     print(f'  parts of a fresh start, in this process: imports {p["imports"]:.2f} CPU-s; the first kernel calls '
           f'(numba\'s set-up{" with scipy.linalg" if scipy_linalg else ""}, the agent\'s kernels) '

@@ -73,6 +73,8 @@ READY_TIMEOUT_S = 180.0            # the server's imports and kernel loads (comp
 SPAWN_TIMEOUT_S = 30.0
 MODULE = 'geonn_ros.ros.forkserver'
 _SERVER_CWD = '/'                  # the server's: it holds no caller's directory open
+#: not `-m geonn_ros.ros.forkserver`: the package imports this module first (runpy would warn, run it twice)
+_SERVER_MAIN = f'import sys; from {MODULE} import main; sys.exit(main())'
 _MAX_MSG = 1 << 20
 
 
@@ -180,7 +182,7 @@ class ForkServer:
         self.dead = False
         self.modules = tuple(modules)
         try:
-            argv = [sys.executable, '-m', MODULE, str(theirs.fileno()), '.' * TITLE_ROOM]
+            argv = [sys.executable, '-c', _SERVER_MAIN, str(theirs.fileno()), '.' * TITLE_ROOM]
             self.process = subprocess.Popen(argv, env=dict(env), cwd=_SERVER_CWD, pass_fds=[theirs.fileno()],
                                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                             start_new_session=True, preexec_fn=child_setup(os.getpid(), death_signal))
@@ -398,7 +400,7 @@ def _become_node(req: dict, fds: list[int], sock, wake: tuple[int, int], server_
     signal.signal(signal.SIGPIPE, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_SETMASK, [])
     os.chdir(req['cwd'])
-    if sys.path and sys.path[0] == _SERVER_CWD:              # `python -m` puts its cwd first: the node's
+    if sys.path and sys.path[0] in ('', _SERVER_CWD):        # the server's `-c` put '' first; `-m`, its cwd
         sys.path[0] = req['cwd']
     os.environ.clear()
     os.environ.update(req['env'])
