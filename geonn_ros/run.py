@@ -290,6 +290,8 @@ def run_graph(spec: GraphSpec, progress=None, keep_logs: bool = False, domain_id
     requested = _requested_domain(domain_id)
     tried: list[int] = []
     with _run_hosts(spec.hosts, spec.ids, spec.record is not None) as on_hosts:
+        if on_hosts is None:
+            _prestart_fork_server(spec)
         while True:
             lease, watch = open_domain(requested, spec.common(), spec.overrides, tried, on_hosts)
             try:
@@ -380,8 +382,7 @@ def _run(spec: GraphSpec, logs: Path, lease, watch, hosts, t0: float, progress) 
     logs.mkdir(parents=True, exist_ok=True)
     for stale in [logs / 'plant.json', logs / 'leader.json', *(logs / f'agent_{i}.json' for i in ids)]:
         stale.unlink(missing_ok=True)                      # a reused --log-dir: never read an old summary
-    env = {**ros_env(lease.domain_id), LEASE_ENV: str(lease.domain_id)}
-    env.setdefault('PYTHONUNBUFFERED', '1')
+    env = _child_env(lease.domain_id)
     expected_nodes = Counter('/' + name for name in spec.node_names())
     expected_pubs = spec.topics()
     state = {'wall_s': 0.0, 'sim_t': None, 'duration': spec.scenario.duration, 'realtime_factor': None}
@@ -566,6 +567,28 @@ def _refuse_foreign(watch, expected_nodes, expected_pubs, domain_id) -> None:
         what = names(foreign) if foreign else ', '.join(f'{t} ({n} publishers)' for t, n in excess.items())
         raise _LateForeign(f'ROS_DOMAIN_ID={domain_id} has nodes or publishers that are not this '
                            f'run\'s ({what}); stopped before the first step, refusing to share the domain')
+
+
+def _child_env(domain_id: int | None) -> dict:
+    """The environment of the run's nodes: DDS on this host, in the run's domain. ``None``: the fork
+    server's, before the domain is known (it opens no DDS; each node it forks gets the nodes' env)."""
+    env = ros_env(0 if domain_id is None else domain_id)
+    if domain_id is None:
+        env.pop('ROS_DOMAIN_ID')
+    else:
+        env[LEASE_ENV] = str(domain_id)
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    return env
+
+
+def _prestart_fork_server(spec: GraphSpec) -> None:
+    """Start the nodes' fork server (ros.forkserver) now, beside the domain's set-up, rather than at
+    the first node: ~1.5 s less to step 0. Not when a kernel is cold: ``_run`` compiles it first, and
+    the server would compile it beside it."""
+    from . import backend, kernels
+    from .ros import forkserver
+    if forkserver.enabled() and not kernels.cold(len(spec.ids) >= backend.PARALLEL_MIN_AGENTS):
+        forkserver.prestart(_child_env(None))
 
 
 def _compile_kernels(n_agents: int) -> float | None:

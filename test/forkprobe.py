@@ -23,6 +23,7 @@ def main():
             'sigpipe': int(signal.getsignal(signal.SIGPIPE)),
             'mask': sorted(int(s) for s in signal.pthread_sigmask(signal.SIG_BLOCK, [])),
             'cmdline': open('/proc/self/cmdline', 'rb').read().rstrip(b'\0').decode().split('\0'),
+            'environ': [e for e in open('/proc/self/environ', 'rb').read().decode().split('\0') if e],
         }), flush=True)
         print('to stderr', file=sys.stderr, flush=True)
         return int(sys.argv[2])

@@ -96,6 +96,9 @@ def test_a_forked_node_has_its_own_session_env_cwd_argv_signals_and_exit_status(
     assert seen['env'] == {'FORKPROBE_MINE': 'yes', 'ROS_DOMAIN_ID': '77'}           # the request's, not the server's
     assert seen['argv'][1:] == ['report', '3'] and seen['argv'][0].endswith('forkprobe.py')
     assert seen['cmdline'] == [sys.executable, '-m', 'forkprobe', 'report', '3']     # what ps shows
+    environ = dict(e.split('=', 1) for e in seen['environ'])                         # /proc/<pid>/environ
+    assert environ['ROS_DOMAIN_ID'] == '77' and environ['FORKPROBE_MINE'] == 'yes'
+    assert 'FORKPROBE_SERVER' not in environ and forkserver.ROOM_ENV not in environ
     assert seen['sigint_is_python_default'] and seen['sigterm'] == int(signal.SIG_DFL)
     assert seen['sigchld'] == int(signal.SIG_DFL) and seen['sigpipe'] == int(signal.SIG_IGN)
     assert seen['mask'] == []

@@ -6,12 +6,13 @@ processes pays that seven times, at once, on a machine that may have two cores. 
 pays it once: one process, started by a supervisor (:class:`~geonn_ros.ros.launcher.ProcessGroup`)
 at its first node, imports every node module and loads the nodes' kernels from numba's cache; then,
 per node, it forks, and the fork becomes the node: a session of its own (pid = process group), the
-supervisor's environment and working directory for it, its argv (also as its ``/proc`` command
-line, so ``ps`` shows the node), its output files, default signal dispositions, and the module's
-``main()``. rclpy is imported in the server but never initialized, so no DDS participant crosses a
-fork; the threads that do exist in the server are the BLAS pools and the tracing library's
-listeners, which their libraries re-create or do without after a fork (checked: every graph test
-runs its nodes this way).
+supervisor's environment and working directory for it, its argv, its output files, default signal
+dispositions, and the module's ``main()``; its argv and environment are also written over the ones
+``/proc/<pid>/cmdline`` and ``/proc/<pid>/environ`` show, so ``ps`` and a look at a node's
+``ROS_DOMAIN_ID`` see the node, not the server. rclpy is imported in the server but never
+initialized, so no DDS participant crosses a fork; the threads that do exist in the server are
+the BLAS pools and the tracing library's listeners, which their libraries re-create or do without
+after a fork (checked: every graph test runs its nodes this way).
 
 The node is the server's child, not the supervisor's: the server reaps it and sends its exit status
 back, and :class:`ForkedProcess` gives the supervisor the Popen calls it uses (``pid``, ``poll``,
@@ -35,6 +36,7 @@ Protocol: a SOCK_SEQPACKET socket pair, one JSON object per message, file descri
 """
 from __future__ import annotations
 
+import atexit
 import ctypes
 import importlib
 import json
@@ -67,8 +69,10 @@ IMPORT_TIME_ENV = ('PYTHON', 'NUMBA_', 'GEONN_ROS_', 'LD_', 'OPENBLAS_', 'OMP_',
 MAX_SERVERS = 2
 #: the exit status of a node whose server died before reporting it (the node got its death signal)
 LOST = 255
-#: the server's command line has room for this many bytes of a node's (``ps`` shows the node)
+#: the server's command line and environment have room for this many bytes of a node's (so that
+#: ``ps`` and ``/proc/<pid>/environ`` show the node's); ROOM_ENV holds the environment's room
 TITLE_ROOM = 16384
+ROOM_ENV = 'GEONN_ROS_FORK_SERVER_ROOM'
 READY_TIMEOUT_S = 180.0            # the server's imports and kernel loads (compiles, on a cold cache)
 SPAWN_TIMEOUT_S = 30.0
 MODULE = 'geonn_ros.ros.forkserver'
@@ -171,7 +175,7 @@ class ForkServer:
     """
 
     def __init__(self, env: dict, modules=FORKABLE, ready_timeout: float = READY_TIMEOUT_S,
-                 death_signal: int = signal.SIGTERM):
+                 death_signal: int = signal.SIGTERM, wait: bool = True):
         mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         self._lock = threading.RLock()
         self._sock = mine
@@ -183,21 +187,29 @@ class ForkServer:
         self.modules = tuple(modules)
         try:
             argv = [sys.executable, '-c', _SERVER_MAIN, str(theirs.fileno()), '.' * TITLE_ROOM]
-            self.process = subprocess.Popen(argv, env=dict(env), cwd=_SERVER_CWD, pass_fds=[theirs.fileno()],
+            self.process = subprocess.Popen(argv, env={**env, ROOM_ENV: '.' * TITLE_ROOM}, cwd=_SERVER_CWD,
+                                            pass_fds=[theirs.fileno()],
                                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                             start_new_session=True, preexec_fn=child_setup(os.getpid(), death_signal))
         finally:
             theirs.close()
+        self.pid = self.process.pid
         mine.send(json.dumps({'modules': self.modules}).encode())     # what to load (not on its command line)
-        deadline = time.monotonic() + ready_timeout
+        self._ready_by = time.monotonic() + ready_timeout
+        if wait:
+            self.ready()
+
+    def ready(self) -> None:
+        """Wait until the server has loaded what it forks (at once when it has); ForkFailed if it
+        died or did not get there by its deadline (then it is closed)."""
         with self._lock:
             while 'ready' not in self._replies:
-                if self.dead or time.monotonic() > deadline:
+                if self.dead or time.monotonic() > self._ready_by:
+                    late = not self.dead
                     self.close()
-                    raise ForkFailed('the fork server did not start' if self.dead else
-                                     f'the fork server was not ready within {ready_timeout:.0f} s')
-                self._pump(min(0.5, max(0.0, deadline - time.monotonic())))
-        self.pid = self.process.pid
+                    raise ForkFailed('the fork server was not ready in time' if late else
+                                     'the fork server exited before it was ready')
+                self._pump(min(0.5, max(0.0, self._ready_by - time.monotonic())))
 
     # ------------------------------------------------------------ messages
     def _pump(self, timeout: float) -> None:
@@ -258,6 +270,7 @@ class ForkServer:
         req = {'module': module, 'args': [str(a) for a in args], 'env': dict(env), 'cwd': str(cwd),
                'death_signal': None if death_signal is None else int(death_signal),
                'title': [str(a) for a in (title or [sys.executable, '-m', module, *args])]}
+        self.ready()
         with self._lock:
             if self.dead:
                 raise ForkFailed('the fork server has exited')
@@ -308,48 +321,84 @@ def _idle(server: ForkServer) -> bool:
     return server.dead or server.live() == 0
 
 
-def server_for(env: dict) -> ForkServer | None:
+def server_for(env: dict, wait: bool = True) -> ForkServer | None:
     """This process's server for ``env`` (started at the first call), or None if it cannot run
-    here (said once on stderr: the nodes are then exec'd, as without it)."""
+    here (said once on stderr: the nodes are then exec'd, as without it). ``wait`` False: start it
+    and return at once (a caller with other set-up to do meanwhile; the first spawn waits)."""
     key = _key(env)
     with _SERVERS_LOCK:
-        server = _SERVERS.get(key)
-        if server is not None and not server.dead:
-            return server
         if key in _UNAVAILABLE:
             return None
-        for other_key, other in list(_SERVERS.items()):
-            if len(_SERVERS) >= MAX_SERVERS and _idle(other):
-                other.close()
-                del _SERVERS[other_key]
+        server = _SERVERS.get(key)
         try:
-            server = ForkServer(env)
+            if server is None or server.dead:
+                for other_key, other in list(_SERVERS.items()):
+                    if len(_SERVERS) >= MAX_SERVERS and _idle(other):
+                        other.close()
+                        del _SERVERS[other_key]
+                server = _SERVERS[key] = ForkServer(env, wait=False)
+            if wait:
+                server.ready()
         except (ForkFailed, OSError) as exc:
             _UNAVAILABLE[key] = str(exc)
+            _SERVERS.pop(key, None)
             print(f'geonn-ros: {exc}; starting every node as a fresh process', file=sys.stderr, flush=True)
             return None
-        _SERVERS[key] = server
         return server
+
+
+def prestart(env: dict) -> None:
+    """Start the server for ``env`` now, without waiting for it (see :func:`server_for`)."""
+    if enabled(env):
+        server_for(env, wait=False)
+
+
+@atexit.register
+def _close_servers() -> None:
+    """At exit (after launcher's handler has stopped every group: registered before it): close each
+    server and reap it, so its nodes' CPU counts in this process's children (``/usr/bin/time``)."""
+    for server in list(_SERVERS.values()):
+        server.close()
 
 
 # ---------------------------------------------------------------------------------- the server's side
 
 
 
-def _set_title(argv: list[str]) -> None:
-    """Write ``argv`` over this process's command line (``/proc/<pid>/cmdline``, what ``ps`` shows),
-    as far as the original one's room goes; the rest NUL. The interpreter keeps its own copy."""
+def _proc_areas() -> tuple[int, int, int, int] | None:
+    """(arg_start, arg_end, env_start, env_end) of this process: fields 48-51 of stat(5)."""
     try:
         with open('/proc/self/stat', 'rb') as f:
             fields = f.read().rsplit(b')', 1)[1].split()
-        start, end = int(fields[45]), int(fields[46])       # arg_start, arg_end: fields 48, 49 of stat(5)
+        return int(fields[45]), int(fields[46]), int(fields[47]), int(fields[48])
     except (OSError, IndexError, ValueError):
-        return
-    room = end - start
-    if room <= 1:
-        return
-    data = b'\0'.join(os.fsencode(a) for a in argv)[:room - 1]
+        return None
+
+
+def _overwrite(start: int, end: int, entries: list[bytes]) -> None:
+    """Write NUL-terminated ``entries`` over [start, end), whole entries only, the rest NUL."""
+    room, data = end - start, b''
+    for e in entries:
+        if len(data) + len(e) + 1 > room:
+            break
+        data += e + b'\0'
     ctypes.memmove(start, data + b'\0' * (room - len(data)), room)
+
+
+def _set_title(argv: list[str], env: dict | None = None) -> None:
+    """Write ``argv`` over this process's command line (``/proc/<pid>/cmdline``, what ``ps`` shows)
+    and ``env`` over its initial environment (``/proc/<pid>/environ``), as far as their room goes
+    (the server is started with room in both). Only once the interpreter holds its own copies:
+    argv is copied at start-up, and after ``os.environ`` was reset nothing points into the area."""
+    areas = _proc_areas()
+    if areas is None:
+        return
+    arg_start, arg_end, env_start, env_end = areas
+    _overwrite(arg_start, arg_end, [os.fsencode(a) for a in argv])
+    if env is not None and env_end > env_start:
+        first = [k for k in PER_NODE_ENV if k in env]       # what a reader looks for, kept if room runs out
+        keys = first + [k for k in env if k not in first]
+        _overwrite(env_start, env_end, [os.fsencode(f'{k}={env[k]}') for k in keys])
 
 
 def _threads() -> int:
@@ -404,7 +453,7 @@ def _become_node(req: dict, fds: list[int], sock, wake: tuple[int, int], server_
         sys.path[0] = req['cwd']
     os.environ.clear()
     os.environ.update(req['env'])
-    _set_title(req['title'])
+    _set_title(req['title'], req['env'])
     module = sys.modules[req['module']]
     sys.argv = [getattr(module, '__file__', req['module']), *req['args']]
     return module.main
