@@ -122,9 +122,13 @@ def test_exit_by_signal_and_by_exception_are_reported_as_popen_would(server, tmp
     assert 'RuntimeError: forkprobe raised' in (tmp_path / 'raiser.err').read_text()
 
 
-def test_a_module_the_server_did_not_load_is_refused(server, tmp_path):
+def test_a_module_the_server_did_not_load_or_a_fork_that_cannot_set_up_is_refused(server, tmp_path):
     with pytest.raises(forkserver.ForkFailed, match='not one this server loaded'):
         server.spawn('json.tool', [], _env(), str(tmp_path), (0, 1, 2), None)
+    with pytest.raises(forkserver.ForkFailed, match='could not start forkprobe.*No such file'):
+        server.spawn('forkprobe', ['report', '0'], _env(), str(tmp_path / 'missing'), (0, 1, 2), None)
+    p = _spawn(server, tmp_path, ['report', '0'], name='after')      # the server goes on
+    assert p.wait(30) == 0
 
 
 def test_nodes_die_with_their_server_and_are_reported_lost(tmp_path):

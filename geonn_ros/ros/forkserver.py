@@ -65,7 +65,7 @@ PER_NODE_ENV = ('ROS_DOMAIN_ID', 'GEONN_ROS_DOMAIN_LEASE')
 #: e.g. a test runner's, is only the node's)
 IMPORT_TIME_ENV = ('PYTHON', 'NUMBA_', 'GEONN_ROS_', 'LD_', 'OPENBLAS_', 'OMP_', 'MKL_', 'AMENT_', 'LTTNG_',
                    'RMW_', 'RCUTILS_', 'VIRTUAL_ENV', 'PATH', 'HOME', 'LANG', 'LC_')
-#: servers kept per process; one more starts only after an idle one is closed
+#: servers kept per process: when another one starts, idle ones beyond this are closed first
 MAX_SERVERS = 2
 #: the exit status of a node whose server died before reporting it (the node got its death signal)
 LOST = 255
@@ -133,12 +133,12 @@ class ForkedProcess:
 
     stdin = stdout = stderr = None
 
-    def __init__(self, server: ForkServer, pid: int, args: list[str]):
-        self._server, self.pid, self.args, self.returncode = server, pid, args, None
+    def __init__(self, server: ForkServer, rid: int, pid: int, args: list[str]):
+        self._server, self._rid, self.pid, self.args, self.returncode = server, rid, pid, args, None
 
     def poll(self) -> int | None:
         if self.returncode is None:
-            self.returncode = self._server.status(self.pid)
+            self.returncode = self._server.status(self._rid, self.pid)
         return self.returncode
 
     def wait(self, timeout: float | None = None) -> int:
@@ -170,8 +170,11 @@ class ForkServer:
     """One server process and the socket to it; :meth:`spawn` forks a node.
 
     Started with ``env`` (a ProcessGroup's environment); raises :class:`ForkFailed` if it does not
-    report ready within ``ready_timeout`` [s]. ``death_signal``: what the server gets when this
-    process dies. Thread-safe: one lock around the socket.
+    report ready within ``ready_timeout`` [s] (``wait`` False: at the first :meth:`spawn`). The
+    server exits when this process closes its end of the socket (at exit, or when it dies: the kernel
+    closes it); started from the main thread it also gets ``death_signal`` when this process dies
+    (``PR_SET_PDEATHSIG`` is tied to the starting thread, which another thread's end would trigger).
+    Nodes are known by request id, not pid (a pid can come back). Thread-safe: one lock around the socket.
     """
 
     def __init__(self, env: dict, modules=FORKABLE, ready_timeout: float = READY_TIMEOUT_S,
@@ -179,11 +182,14 @@ class ForkServer:
         mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         self._lock = threading.RLock()
         self._sock = mine
-        self._exits: dict[int, int] = {}
+        self._exits: dict[int, int] = {}               # request id -> exit status
         self._replies: dict[int, dict] = {}
         self._next = 0
-        self._spawned: set[int] = set()
+        self._spawned: set[int] = set()               # request ids of the nodes forked
         self.dead = False
+        self.owner = os.getpid()
+        if threading.current_thread() is not threading.main_thread():
+            death_signal = None
         self.modules = tuple(modules)
         try:
             argv = [sys.executable, '-c', _SERVER_MAIN, str(theirs.fileno()), '.' * TITLE_ROOM]
@@ -206,7 +212,7 @@ class ForkServer:
             while 'ready' not in self._replies:
                 if self.dead or time.monotonic() > self._ready_by:
                     late = not self.dead
-                    self.close()
+                    self.close(kill=True)
                     raise ForkFailed('the fork server was not ready in time' if late else
                                      'the fork server exited before it was ready')
                 self._pump(min(0.5, max(0.0, self._ready_by - time.monotonic())))
@@ -215,6 +221,8 @@ class ForkServer:
     def _pump(self, timeout: float) -> None:
         """Read what the server sent, waiting up to ``timeout`` [s] for the first message."""
         if self.dead:
+            if timeout > 0:
+                time.sleep(timeout)                         # a caller polling a node of a dead server
             return
         wait = timeout
         while True:
@@ -230,7 +238,7 @@ class ForkServer:
                 return
             msg = json.loads(data)
             if 'exit' in msg:
-                self._exits[int(msg['exit'])] = int(msg['status'])
+                self._exits[int(msg['id'])] = int(msg['status'])
             elif 'ready' in msg:
                 self._replies['ready'] = msg
             else:
@@ -247,13 +255,13 @@ class ForkServer:
             self._pump(0.0)
             return len(self._spawned - set(self._exits))
 
-    def status(self, pid: int) -> int | None:
-        """The exit status of node ``pid``: None while it runs; :data:`LOST` if the server died
-        and the node is gone without a status."""
+    def status(self, rid: int, pid: int) -> int | None:
+        """The exit status of the node of request ``rid`` (process ``pid``): None while it runs;
+        :data:`LOST` if the server died and the node is gone without a status."""
         with self._lock:
             self._pump(0.0)
-            if pid in self._exits:
-                return self._exits[pid]
+            if rid in self._exits:
+                return self._exits[rid]
             if not self.dead:
                 return None
         try:
@@ -279,21 +287,26 @@ class ForkServer:
             try:
                 socket.send_fds(self._sock, [json.dumps(req).encode()], list(fds))
             except OSError as exc:
-                self.dead = True
+                self.close(kill=True)
                 raise ForkFailed(f'the fork server is gone ({exc})') from None
             deadline = time.monotonic() + SPAWN_TIMEOUT_S
             while rid not in self._replies:
                 if self.dead or time.monotonic() > deadline:
-                    raise ForkFailed('the fork server exited' if self.dead else 'the fork server did not answer')
+                    late = not self.dead
+                    self.close(kill=True)                   # never a late fork beside the exec'd fallback
+                    raise ForkFailed('the fork server did not answer' if late else 'the fork server exited')
                 self._pump(0.5)
             reply = self._replies.pop(rid)
-        if 'error' in reply:
-            raise ForkFailed(reply['error'])
-        self._spawned.add(int(reply['pid']))
-        return ForkedProcess(self, int(reply['pid']), [*(title or [sys.executable, '-m', module]), *args])
+            if 'error' in reply:
+                raise ForkFailed(reply['error'])
+            self._spawned.add(rid)
+        return ForkedProcess(self, rid, int(reply['pid']), [*(title or [sys.executable, '-m', module]), *args])
 
-    def close(self) -> None:
-        """Close the socket; the server then exits and its nodes get their death signal."""
+    def close(self, kill: bool = False) -> None:
+        """Close the socket; the server then exits and its nodes get their death signal. ``kill``:
+        SIGKILL it too (a server that failed: it must not fork or compile on)."""
+        if kill and self.process.poll() is None:
+            self.process.kill()
         with self._lock:
             self.dead = True
             try:
@@ -353,12 +366,28 @@ def prestart(env: dict) -> None:
         server_for(env, wait=False)
 
 
+def _forget_servers() -> None:
+    """In a fork of the owner (``os.fork``): its copies of the sockets closed, no server of its
+    own; the servers stay the parent's (no lock taken: another thread may have held it at the fork)."""
+    for server in list(_SERVERS.values()):
+        try:
+            server._sock.close()
+        except OSError:
+            pass
+    _SERVERS.clear()
+
+
+if hasattr(os, 'register_at_fork'):
+    os.register_at_fork(after_in_child=_forget_servers)
+
+
 @atexit.register
 def _close_servers() -> None:
     """At exit (after launcher's handler has stopped every group: registered before it): close each
     server and reap it, so its nodes' CPU counts in this process's children (``/usr/bin/time``)."""
     for server in list(_SERVERS.values()):
-        server.close()
+        if server.owner == os.getpid():
+            server.close()
 
 
 # ---------------------------------------------------------------------------------- the server's side
@@ -388,8 +417,10 @@ def _overwrite(start: int, end: int, entries: list[bytes]) -> None:
 def _set_title(argv: list[str], env: dict | None = None) -> None:
     """Write ``argv`` over this process's command line (``/proc/<pid>/cmdline``, what ``ps`` shows)
     and ``env`` over its initial environment (``/proc/<pid>/environ``), as far as their room goes
-    (the server is started with room in both). Only once the interpreter holds its own copies:
-    argv is copied at start-up, and after ``os.environ`` was reset nothing points into the area."""
+    (the server is started with room in both). Done once the interpreter holds its own copies (argv
+    is copied at start-up; after ``os.environ`` was reset libc's ``environ`` no longer points into
+    the area): what still does (glibc's program name, a value a C library cached from ``getenv`` in
+    the server) reads the node's bytes from then on; nothing of ours does."""
     areas = _proc_areas()
     if areas is None:
         return
@@ -399,13 +430,6 @@ def _set_title(argv: list[str], env: dict | None = None) -> None:
         first = [k for k in PER_NODE_ENV if k in env]       # what a reader looks for, kept if room runs out
         keys = first + [k for k in env if k not in first]
         _overwrite(env_start, env_end, [os.fsencode(f'{k}={env[k]}') for k in keys])
-
-
-def _threads() -> int:
-    try:
-        return len(os.listdir('/proc/self/task'))
-    except OSError:
-        return threading.active_count()
 
 
 def _warm(modules) -> None:
@@ -424,8 +448,9 @@ def _send(sock, msg: dict) -> bool:
         return False
 
 
-def _become_node(req: dict, fds: list[int], sock, wake: tuple[int, int], server_pid: int):
-    """In the fork: become the requested node; return its ``main``."""
+def _become_node(req: dict, fds: list[int], sock, wake: tuple[int, int], server_pid: int, setup_w: int):
+    """In the fork: become the requested node; return its ``main``. One byte on ``setup_w`` once it
+    is the node (its session, signals, cwd, environment): only then does the server give its pid."""
     signal.set_wakeup_fd(-1)
     for fd in wake:
         os.close(fd)
@@ -456,7 +481,18 @@ def _become_node(req: dict, fds: list[int], sock, wake: tuple[int, int], server_
     _set_title(req['title'], req['env'])
     module = sys.modules[req['module']]
     sys.argv = [getattr(module, '__file__', req['module']), *req['args']]
+    os.write(setup_w, b'\0')
+    os.close(setup_w)
     return module.main
+
+
+def _set_up(setup_r: int, timeout: float = SPAWN_TIMEOUT_S) -> str | None:
+    """In the server: wait for the fork's set-up byte; None when it is the node, else the problem."""
+    ready, _, _ = select.select([setup_r], [], [], timeout)
+    data = os.read(setup_r, 4096) if ready else b''
+    if data == b'\0':
+        return None
+    return data[1:].decode(errors='replace') or 'the fork exited during its set-up'
 
 
 def serve(fd: int) -> object | None:
@@ -476,11 +512,9 @@ def serve(fd: int) -> object | None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)           # the supervisor ends it (EOF, SIGTERM)
     if not _send(sock, {'ready': server_pid}):
         return None
+    ids: dict[int, int] = {}                                # node pid -> request id
     while True:
-        try:
-            readable, _, _ = select.select([sock, wake_r], [], [], 1.0)
-        except InterruptedError:
-            readable = []
+        readable, _, _ = select.select([sock, wake_r], [], [], 1.0)
         if wake_r in readable:
             try:
                 os.read(wake_r, 4096)
@@ -493,7 +527,9 @@ def serve(fd: int) -> object | None:
                 break
             if pid == 0:
                 break
-            _send(sock, {'exit': pid, 'status': os.waitstatus_to_exitcode(status)})
+            rid = ids.pop(pid, None)
+            if rid is not None:                             # a fork that failed its set-up was refused
+                _send(sock, {'exit': pid, 'id': rid, 'status': os.waitstatus_to_exitcode(status)})
         if sock not in readable:
             continue
         try:
@@ -508,6 +544,7 @@ def serve(fd: int) -> object | None:
                 raise ForkFailed(f'module {req["module"]} is not one this server loaded')
             for stream in (sys.stdout, sys.stderr):
                 stream.flush()
+            setup_r, setup_w = os.pipe()
             pid = os.fork()
         except (ForkFailed, OSError) as exc:
             for f in fds:
@@ -516,24 +553,27 @@ def serve(fd: int) -> object | None:
             continue
         if pid == 0:
             try:
-                return _become_node(req, fds, sock, (wake_r, wake_w), server_pid)
+                os.close(setup_r)
+                return _become_node(req, fds, sock, (wake_r, wake_w), server_pid, setup_w)
             except BaseException as exc:                    # noqa: BLE001 - never back into the server's loop
                 try:
-                    os.write(2, f'geonn-ros fork server: could not start {req["module"]}: {exc!r}\n'.encode())
+                    os.write(setup_w, b'E' + f'could not start {req["module"]}: {exc!r}'.encode())
                 finally:
                     os._exit(70)
+        os.close(setup_w)
         for f in fds:
             os.close(f)
-        _send(sock, {'id': req['id'], 'pid': pid})
-
-
-def _exit_status(code) -> int:
-    if code is None:
-        return 0
-    if isinstance(code, int):
-        return code
-    print(code, file=sys.stderr)
-    return 1
+        problem = _set_up(setup_r)
+        os.close(setup_r)
+        if problem is None:
+            ids[pid] = req['id']
+            _send(sock, {'id': req['id'], 'pid': pid})
+        else:
+            try:
+                os.kill(pid, signal.SIGKILL)                # reaped by the loop; its status is nobody's
+            except ProcessLookupError:
+                pass
+            _send(sock, {'id': req['id'], 'error': problem})
 
 
 def main(argv=None) -> int:

@@ -332,7 +332,7 @@ class ProcessGroup:
             stdin = fd(subprocess.DEVNULL, 0)
             out_fd = fd(out, 1)
             err_fd = out_fd if err is subprocess.STDOUT else fd(err, 2)
-            return server.spawn(module, [str(a) for a in argv[3:]], env, os.fspath(cwd or os.getcwd()),
+            return server.spawn(module, [str(a) for a in argv[3:]], env, os.path.abspath(os.fspath(cwd or os.getcwd())),
                                 (stdin, out_fd, err_fd), self.death_signal, title=[str(a) for a in argv])
         except forkserver.ForkFailed as exc:
             print(f'geonn-ros: {exc}; starting {module} as a fresh process', file=sys.stderr, flush=True)
