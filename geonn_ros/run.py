@@ -588,7 +588,7 @@ def _prestart_fork_server(spec: GraphSpec) -> None:
     from . import backend, kernels
     from .ros import forkserver
     if forkserver.enabled() and not kernels.cold(len(spec.ids) >= backend.PARALLEL_MIN_AGENTS):
-        forkserver.prestart(_child_env(None))
+        forkserver.server_for(_child_env(None), wait=False)
 
 
 def _compile_kernels(n_agents: int) -> float | None:

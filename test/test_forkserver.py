@@ -201,6 +201,7 @@ def test_a_group_reports_a_forked_nodes_exit_status_and_output(tmp_path):
         ok = group.start('help', [sys.executable, '-m', 'geonn_ros.cli', '--help'])
         bad = group.start('bad', [sys.executable, '-m', 'geonn_ros.cli', 'no-such-command'])
         assert isinstance(ok, ForkedProcess) and isinstance(bad, ForkedProcess)
+        assert ok.args == [sys.executable, '-m', 'geonn_ros.cli', '--help']        # as Popen's args
         assert group.wait_for(timeout=60) == {'help': 0, 'bad': 2}
     assert 'usage: geonn-ros' in (tmp_path / 'help.out').read_text()
     assert 'no-such-command' in (tmp_path / 'bad.err').read_text()

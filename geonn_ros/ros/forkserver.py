@@ -16,9 +16,10 @@ after a fork (checked: every graph test runs its nodes this way).
 
 The node is the server's child, not the supervisor's: the server reaps it and sends its exit status
 back, and :class:`ForkedProcess` gives the supervisor the Popen calls it uses (``pid``, ``poll``,
-``wait``, ``returncode``, ``send_signal``). Lifetimes chain as before: the server gets SIGTERM when
-the supervisor dies (``PR_SET_PDEATHSIG``), each node gets its group's death signal when the server
-dies. A node whose server died before reporting its exit gets status :data:`LOST`.
+``wait``, ``returncode``, ``send_signal``). Lifetimes chain as before: the server exits when the
+supervisor closes or loses its end of the socket (and gets SIGTERM when a supervisor's main thread
+started it: ``PR_SET_PDEATHSIG``), each node gets its group's death signal when the server dies. A
+node whose server died before reporting its exit gets status :data:`LOST`.
 
 What is forked: ``[sys.executable, '-m', <module>, ...]`` for a module of :data:`FORKABLE` (the
 nodes of ``graph_spec.NODE_MODULES`` and ``geonn_ros.cli``) whose output is not a pipe; anything
@@ -31,8 +32,9 @@ Protocol: a SOCK_SEQPACKET socket pair, one JSON object per message, file descri
   supervisor -> server  {"modules": [...]} once (what to load); then per node
                         {"id": n, "module": m, "args": [...], "env": {...}, "cwd": d, "title": [...],
                          "death_signal": s or null}  + fds [stdin, stdout, stderr]
-  server -> supervisor  {"ready": pid} once; {"id": n, "pid": p} or {"id": n, "error": text};
-                        {"exit": p, "status": s} per node (Popen's sign convention)
+  server -> supervisor  {"ready": pid} once; {"id": n, "pid": p} once the fork is the node, or
+                        {"id": n, "error": text}; {"exit": p, "id": n, "status": s} per node
+                        (Popen's sign convention)
 """
 from __future__ import annotations
 
@@ -112,17 +114,22 @@ except (OSError, AttributeError):                         # not Linux: no parent
     _LIBC = _PRCTL = None
 
 
+def _die_with_parent(parent_pid: int, death_signal: int | None) -> None:
+    """In a fresh fork: ``death_signal`` from the kernel when the parent dies (``PR_SET_PDEATHSIG``)."""
+    if death_signal is not None and _PRCTL is not None:
+        _PRCTL(_PR_SET_PDEATHSIG, int(death_signal), 0, 0, 0)
+        if os.getppid() != parent_pid:                    # the parent died before prctl: follow it now
+            os.kill(os.getpid(), int(death_signal))
+
+
 def child_setup(parent_pid: int, death_signal: int | None):
     """``preexec_fn`` of an exec'd child: default dispositions, empty mask, and die with the
-    parent (``PR_SET_PDEATHSIG``; runs after fork, before exec)."""
+    parent (runs after fork, before exec)."""
     def setup():
         signal.pthread_sigmask(signal.SIG_SETMASK, [])
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
             signal.signal(sig, signal.SIG_DFL)
-        if death_signal is not None and _PRCTL is not None:
-            _PRCTL(_PR_SET_PDEATHSIG, int(death_signal), 0, 0, 0)
-            if os.getppid() != parent_pid:                # the parent died before prctl: follow it now
-                os.kill(os.getpid(), death_signal)
+        _die_with_parent(parent_pid, death_signal)
     return setup
 
 
@@ -300,7 +307,7 @@ class ForkServer:
             if 'error' in reply:
                 raise ForkFailed(reply['error'])
             self._spawned.add(rid)
-        return ForkedProcess(self, rid, int(reply['pid']), [*(title or [sys.executable, '-m', module]), *args])
+        return ForkedProcess(self, rid, int(reply['pid']), req['title'])
 
     def close(self, kill: bool = False) -> None:
         """Close the socket; the server then exits and its nodes get their death signal. ``kill``:
@@ -360,12 +367,6 @@ def server_for(env: dict, wait: bool = True) -> ForkServer | None:
         return server
 
 
-def prestart(env: dict) -> None:
-    """Start the server for ``env`` now, without waiting for it (see :func:`server_for`)."""
-    if enabled(env):
-        server_for(env, wait=False)
-
-
 def _forget_servers() -> None:
     """In a fork of the owner (``os.fork``): its copies of the sockets closed, no server of its
     own; the servers stay the parent's (no lock taken: another thread may have held it at the fork)."""
@@ -391,8 +392,6 @@ def _close_servers() -> None:
 
 
 # ---------------------------------------------------------------------------------- the server's side
-
-
 
 def _proc_areas() -> tuple[int, int, int, int] | None:
     """(arg_start, arg_end, env_start, env_end) of this process: fields 48-51 of stat(5)."""
@@ -456,11 +455,7 @@ def _become_node(req: dict, fds: list[int], sock, wake: tuple[int, int], server_
         os.close(fd)
     sock.close()
     os.setsid()
-    death = req.get('death_signal')
-    if death is not None and _PRCTL is not None:
-        _PRCTL(_PR_SET_PDEATHSIG, int(death), 0, 0, 0)
-        if os.getppid() != server_pid:                      # the server died before prctl
-            os.kill(os.getpid(), int(death))
+    _die_with_parent(server_pid, req.get('death_signal'))
     for target, fd in enumerate(fds[:3]):
         os.dup2(fd, target)
     for fd in fds:
@@ -474,7 +469,7 @@ def _become_node(req: dict, fds: list[int], sock, wake: tuple[int, int], server_
     signal.signal(signal.SIGPIPE, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_SETMASK, [])
     os.chdir(req['cwd'])
-    if sys.path and sys.path[0] in ('', _SERVER_CWD):        # the server's `-c` put '' first; `-m`, its cwd
+    if sys.path and sys.path[0] == '':                       # the server's `-c` put '' first; `-m` would the cwd
         sys.path[0] = req['cwd']
     os.environ.clear()
     os.environ.update(req['env'])

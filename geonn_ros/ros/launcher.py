@@ -247,7 +247,7 @@ class ProcessGroup:
     it is tied to the thread that starts the child, so start children from a long-lived thread.
     ``fork_server`` (default: on, on Linux, unless ``GEONN_ROS_FORK_SERVER=0``): a node of this
     package (``python -m geonn_ros.nodes.<kind>``) is forked from a warm server process
-    (``ros.forkserver``: ~0.15 CPU-s to start, not ~2) instead of exec'd; ``start`` then returns a
+    (``ros.forkserver``: ~0.1 CPU-s to start, not ~2) instead of exec'd; ``start`` then returns a
     :class:`~geonn_ros.ros.forkserver.ForkedProcess`, which answers as a Popen does.
     """
 
