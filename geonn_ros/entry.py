@@ -1,15 +1,18 @@
 """The `geonn-ros` console command: stop signals are held (:mod:`geonn_ros.signals`) before the
 heavy imports, then :func:`geonn_ros.cli.main` runs. ``geonn_ros/__init__`` imports nothing, so
-the window without a handler is the interpreter's own start-up only."""
+the window without a handler is the interpreter's own start-up only. Its result printed, the process
+ends without the interpreter's teardown (:func:`geonn_ros.exiting.exit_now`)."""
 from __future__ import annotations
 
 import sys
 
 from . import signals
 from .errors import EXIT_INTERRUPTED
+from .exiting import exit_now
 
 
 def main() -> int:
+    """Run the command and end the process with its exit status (never returns but by an exception)."""
     signals.hold()
     try:
         from .cli import main as cli_main
@@ -18,8 +21,8 @@ def main() -> int:
     except KeyboardInterrupt:
         print(f'geonn-ros: interrupted ({signals.received() or "SIGINT"}) while starting; nothing was run',
               file=sys.stderr)
-        return EXIT_INTERRUPTED
-    return cli_main()
+        exit_now(EXIT_INTERRUPTED)
+    exit_now(cli_main())
 
 
 if __name__ == '__main__':

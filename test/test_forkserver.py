@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from geonn_ros.graph_spec import node_argv
 from geonn_ros.ros import forkserver
 from geonn_ros.ros.forkserver import LOST, ForkedProcess, ForkServer, forkable_module
 from geonn_ros.ros.launcher import ProcessGroup, ros_env
@@ -205,3 +206,33 @@ def test_a_group_reports_a_forked_nodes_exit_status_and_output(tmp_path):
         assert group.wait_for(timeout=60) == {'help': 0, 'bad': 2}
     assert 'usage: geonn-ros' in (tmp_path / 'help.out').read_text()
     assert 'no-such-command' in (tmp_path / 'bad.err').read_text()
+
+
+def _shared_memory_files(pid: int) -> set[str]:
+    """The Fast DDS shared-memory files the process holds open (its segments' and ports' locks)."""
+    out = set()
+    for fd in os.listdir(f'/proc/{pid}/fd'):
+        try:
+            target = os.readlink(f'/proc/{pid}/fd/{fd}')
+        except OSError:
+            continue
+        if target.startswith('/dev/shm/fastrtps'):
+            out.add(target)
+    return out
+
+
+def test_a_forked_node_that_ends_leaves_no_shared_memory_file(tmp_path):
+    """A forked node ends without the interpreter's teardown (geonn_ros.exiting): its DDS
+    participant must still be gone, and Fast DDS's files of it in /dev/shm with it (C's exit runs
+    the library's clean-up; os._exit would leave them, and an executor still holding the node its
+    participant)."""
+    with ProcessGroup(env=ros_env(), log_dir=tmp_path, fork_server=True) as group:
+        p = group.start('agent_1', node_argv('agent', {'id': 1, 'config': str(TEST.parent / 'config' / 'paper.yaml'),
+                                                       'autostart': False}))
+        assert isinstance(p, ForkedProcess)
+        _wait_text(tmp_path / 'agent_1.err', 'waiting to be configured', timeout=60)
+        held = _shared_memory_files(p.pid)
+        assert held, 'the node holds no Fast DDS shared-memory file: is shared memory off here?'
+        p.send_signal(signal.SIGINT)
+        assert group.wait_for('agent_1', timeout=30) == {'agent_1': 0}
+    assert not [f for f in held if os.path.exists(f)]

@@ -21,7 +21,7 @@ PACKAGES = ('geonn_ros', 'msg_adapters')
 LAYERS = (
     # the bottom: imports nothing of the project but other base modules
     ('base', ('geonn_ros', 'geonn_ros.errors', 'geonn_ros.topics', 'geonn_ros.units', 'geonn_ros.backend',
-              'geonn_ros.progress', 'geonn_ros.summary', 'geonn_ros.signals')),
+              'geonn_ros.progress', 'geonn_ros.summary', 'geonn_ros.signals', 'geonn_ros.exiting')),
     ('groups', ('geonn_ros.groups', 'geonn_ros.groups.base', 'geonn_ros.groups.so3', 'geonn_ros.groups.se3')),
     ('math', ('geonn_ros.fast', 'geonn_ros.error_functions', 'geonn_ros.model', 'geonn_ros.controller',
               'geonn_ros.robust', 'geonn_ros.adaptive', 'geonn_ros.metrics', 'geonn_ros.realism',

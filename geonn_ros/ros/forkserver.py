@@ -51,6 +51,7 @@ import sys
 import threading
 import time
 
+from ..exiting import exit_now
 from ..graph_spec import NODE_MODULES
 
 __all__ = ['FORKABLE', 'LOST', 'ENV_SWITCH', 'ForkFailed', 'ForkServer', 'ForkedProcess', 'enabled',
@@ -575,8 +576,12 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     node_main = serve(int(argv[0]))
     if node_main is None:
-        return 0
-    return node_main()                                      # the node: exits as `python -m module` would
+        exit_now(0)                                         # the server, once its supervisor is gone
+    try:
+        code = node_main()
+    except SystemExit as exc:                               # the node: exits as `python -m module` would
+        code = exc.code
+    exit_now(code)
 
 
 if __name__ == '__main__':

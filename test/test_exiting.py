@@ -1,0 +1,47 @@
+"""geonn_ros.exiting.exit_now: the process ends as its exit would, without the interpreter's teardown."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+SCRIPT = '''
+import atexit, sys, threading, time
+from geonn_ros.exiting import exit_now
+
+class Teardown:
+    def __del__(self):
+        sys.stderr.write('torn down\\n')
+
+kept = Teardown()                                   # a module global: freed only by the teardown
+atexit.register(lambda: sys.stderr.write('first registered\\n'))
+atexit.register(lambda: sys.stderr.write('last registered\\n'))
+threading.Thread(target=time.sleep, args=(60,), daemon=True).start()
+if sys.argv[1] == 'worker':                         # a non-daemon thread: waited for, as at exit
+    threading.Thread(target=lambda: (time.sleep(0.3), print('worker done'))).start()
+print('buffered, not flushed')                      # stdout is a pipe: block-buffered
+exit_now(int(sys.argv[2]) if sys.argv[2].lstrip('-').isdigit() else sys.argv[2])
+'''
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, '-c', SCRIPT, *args], capture_output=True, text=True, timeout=60)
+
+
+def test_exit_now_runs_atexit_flushes_and_skips_the_teardown():
+    r = _run('plain', '3')
+    assert r.returncode == 3
+    assert r.stdout == 'buffered, not flushed\n'
+    assert r.stderr == 'last registered\nfirst registered\n'      # atexit's order; no "torn down"
+
+
+def test_exit_now_takes_the_low_byte_of_the_code_as_an_exit_does():
+    assert _run('plain', '300').returncode == 300 & 0xFF
+    assert _run('plain', '-1').returncode == 255
+
+
+def test_a_message_or_a_live_worker_thread_takes_the_interpreters_own_exit():
+    r = _run('plain', 'stopped: a message')
+    assert r.returncode == 1 and r.stderr.startswith('stopped: a message\n'), r.stderr
+    assert 'torn down' in r.stderr
+    w = _run('worker', '0')
+    assert w.returncode == 0 and 'worker done' in w.stdout and 'torn down' in w.stderr
