@@ -11,6 +11,8 @@ to be configured" log line and out again on SIGINT:
   2b. what `run` does since the fork server (geonn_ros/ros/forkserver.py): a ProcessGroup forks the
      node from its server: wall to ready and the node's CPU-s at ready (from /proc), and once the
      server's own start;
+  the exit of 1 and 2b: from SIGINT to the node's end, wall and CPU-s (1 ends in the interpreter's
+     teardown, 2b without it: geonn_ros/exiting.py);
   3. the parts of the fresh start measured in this process: the imports, and the first kernel calls
      (numba's set-up of its target, which imports scipy.linalg to find BLAS, and the agent's kernels).
 
@@ -61,12 +63,14 @@ def fresh(argv, logs: str, n: int) -> list[tuple[float, float]]:
                     raise SystemExit(f'bench_startup: the fresh node did not start (log {log})')
                 time.sleep(0.005)
             wall = time.monotonic() - t0
+            at_ready = _proc_cpu(p.pid)
         finally:
+            t_stop = time.monotonic()
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
             _, _, ru = os.wait4(p.pid, 0)
             p.returncode = 0                       # reaped here; keep Popen from waiting again
-        out.append((wall, _cpu(ru)))
+        out.append((wall, _cpu(ru), time.monotonic() - t_stop, _cpu(ru) - at_ready))
     return out
 
 
@@ -142,8 +146,17 @@ def via_server(argv, logs: str, n: int) -> tuple[list[tuple[float, float]], dict
             p = group.start(name, argv)
             _wait_ready(os.path.join(logs, f'{name}.err'), p.pid)
             wall = time.monotonic() - t1
-            out.append((wall, _proc_cpu(p.pid)))
+            at_ready = _proc_cpu(p.pid)
+            t_stop = time.monotonic()
             p.send_signal(signal.SIGINT)
+            last = at_ready
+            while p.poll() is None:                # the node is the server's child: its CPU from /proc
+                try:
+                    last = _proc_cpu(p.pid)
+                except OSError:
+                    pass
+                time.sleep(0.001)
+            out.append((wall, at_ready, time.monotonic() - t_stop, last - at_ready))
             if p.wait(30) != 0:
                 raise SystemExit(f'bench_startup: a served node exited {p.returncode} (log {logs}/{name}.err)')
     return out, server_once
@@ -181,10 +194,14 @@ def main(argv=None) -> int:
     finally:
         lease.release()
     med = lambda xs: sorted(xs)[len(xs) // 2]                  # noqa: E731
-    res = {'fresh': {'wall_s': [round(w, 3) for w, _ in fresh_runs], 'cpu_s': [round(c, 3) for _, c in fresh_runs]},
+    res = {'fresh': {'wall_s': [round(r[0], 3) for r in fresh_runs], 'cpu_s': [round(r[1], 3) for r in fresh_runs],
+                     'exit_wall_s': [round(r[2], 3) for r in fresh_runs],
+                     'exit_cpu_s': [round(r[3], 3) for r in fresh_runs]},
            'forked': {'wall_s': [round(w, 3) for w, _ in forked_runs], 'cpu_s': [round(c, 3) for _, c in forked_runs]},
-           'fork_server': {'wall_s': [round(w, 3) for w, _ in served_runs],
-                           'cpu_s': [round(c, 3) for _, c in served_runs], 'server_start': server_once},
+           'fork_server': {'wall_s': [round(r[0], 3) for r in served_runs],
+                           'cpu_s': [round(r[1], 3) for r in served_runs],
+                           'exit_wall_s': [round(r[2], 3) for r in served_runs],
+                           'exit_cpu_s': [round(r[3], 3) for r in served_runs], 'server_start': server_once},
            'parts_cpu_s': {'imports': round(t_imports, 3), 'first_kernel_calls': round(t_kernels, 3)},
            'scipy_linalg_imported_by_the_first_call': scipy_linalg,
            'forked_node_over_dds': dds, 'logs': logs}
@@ -197,6 +214,9 @@ def main(argv=None) -> int:
     print(f'  fork server (what run does): wall {med(srv["wall_s"]):5.2f} s   CPU {med(srv["cpu_s"]):5.2f} s   '
           f'(each: {srv["cpu_s"]} CPU-s at ready; the server itself once: {srv["server_start"]["wall_s"]:.2f} s wall, '
           f'{srv["server_start"]["cpu_s"]:.2f} CPU-s)')
+    print(f'  out on SIGINT, to its end: fresh (the interpreter\'s teardown) wall '
+          f'{med(res["fresh"]["exit_wall_s"]):5.2f} s, CPU {med(res["fresh"]["exit_cpu_s"]):5.2f} s; forked from the '
+          f'server (geonn_ros.exiting) wall {med(srv["exit_wall_s"]):5.2f} s, CPU {med(srv["exit_cpu_s"]):5.2f} s')
     p = res['parts_cpu_s']
     print(f'  parts of a fresh start, in this process: imports {p["imports"]:.2f} CPU-s; the first kernel calls '
           f'(numba\'s set-up{" with scipy.linalg" if scipy_linalg else ""}, the agent\'s kernels) '
