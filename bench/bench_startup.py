@@ -11,8 +11,8 @@ to be configured" log line and out again on SIGINT:
   2b. what `run` does since the fork server (geonn_ros/ros/forkserver.py): a ProcessGroup forks the
      node from its server: wall to ready and the node's CPU-s at ready (from /proc), and once the
      server's own start;
-  the exit of 1 and 2b: from SIGINT to the node's end, wall and CPU-s (1 ends in the interpreter's
-     teardown, 2b without it: geonn_ros/exiting.py);
+  the exit of 1 and 2b: from SIGINT to the node's end, wall and CPU-s (both end in the interpreter's
+     own exit, most of it numba's teardown: a node has a DDS participant, geonn_ros/exiting.py);
   3. the parts of the fresh start measured in this process: the imports, and the first kernel calls
      (numba's set-up of its target, which imports scipy.linalg to find BLAS, and the agent's kernels).
 
@@ -214,9 +214,9 @@ def main(argv=None) -> int:
     print(f'  fork server (what run does): wall {med(srv["wall_s"]):5.2f} s   CPU {med(srv["cpu_s"]):5.2f} s   '
           f'(each: {srv["cpu_s"]} CPU-s at ready; the server itself once: {srv["server_start"]["wall_s"]:.2f} s wall, '
           f'{srv["server_start"]["cpu_s"]:.2f} CPU-s)')
-    print(f'  out on SIGINT, to its end: fresh (the interpreter\'s teardown) wall '
-          f'{med(res["fresh"]["exit_wall_s"]):5.2f} s, CPU {med(res["fresh"]["exit_cpu_s"]):5.2f} s; forked from the '
-          f'server (geonn_ros.exiting) wall {med(srv["exit_wall_s"]):5.2f} s, CPU {med(srv["exit_cpu_s"]):5.2f} s')
+    print(f'  out on SIGINT, to its end: fresh wall {med(res["fresh"]["exit_wall_s"]):5.2f} s, '
+          f'CPU {med(res["fresh"]["exit_cpu_s"]):5.2f} s; forked from the server wall '
+          f'{med(srv["exit_wall_s"]):5.2f} s, CPU {med(srv["exit_cpu_s"]):5.2f} s')
     p = res['parts_cpu_s']
     print(f'  parts of a fresh start, in this process: imports {p["imports"]:.2f} CPU-s; the first kernel calls '
           f'(numba\'s set-up{" with scipy.linalg" if scipy_linalg else ""}, the agent\'s kernels) '

@@ -54,12 +54,7 @@ def build_parser():
     report.add_arguments(sub)
     replay.add_arguments(sub)
     verify.add_arguments(sub)
-    try:
-        from .nodes import recorder
-    except ImportError:                                   # no rclpy here: no recorder subcommand
-        recorder = None
-    if recorder is not None:
-        recorder.add_arguments(sub)
+    _add_recorder(sub)
     for name in ('leader', 'agent', 'plant'):
         p = sub.add_parser(name, help=f'the {name} node alone, as `ros2 run geonn_ros {name}` starts it',
                            description=f'Start the {name} node; everything after the name goes to rclpy, e.g. '
@@ -67,6 +62,27 @@ def build_parser():
         p.add_argument('ros_args', nargs=argparse.REMAINDER, help='--ros-args ...')   # for --help only:
         # main() hands `geonn-ros <node> ...` to rclpy before argparse sees it
     return parser
+
+
+def _add_recorder(sub):
+    """The recorder's subcommand; parsing it imports no rclpy (the node module does, when it runs), so
+    `sim`, `verify` and `report` start and end without it (geonn_ros/exiting.py)."""
+    p = sub.add_parser('recorder', help='record every topic of the graph to an MCAP file (the recorder node)')
+    p.add_argument('output', metavar='FILE.mcap')
+    p.add_argument('--config', default='', help='scenario YAML (ROS params format; default: the packaged '
+                                                 'config/paper.yaml)')
+    p.add_argument('--controller', default='', help='controller name to note in the metadata')
+    p.add_argument('--compression', default='none', choices=['none', 'lz4', 'zstd'])
+    p.set_defaults(func=_cmd_recorder)
+
+
+def _cmd_recorder(args):
+    try:
+        from .nodes import recorder
+    except ImportError as exc:                            # no rclpy or ROS message packages here
+        raise UsageError(f'geonn-ros recorder: error: needs rclpy and the ROS 2 message packages '
+                         f"(pip install -e '.[ros]', or a sourced ROS 2 Jazzy): {exc}") from None
+    return recorder.cmd_recorder(args)
 
 
 def run_node_command(name, args):

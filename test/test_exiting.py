@@ -45,3 +45,15 @@ def test_a_message_or_a_live_worker_thread_takes_the_interpreters_own_exit():
     assert 'torn down' in r.stderr
     w = _run('worker', '0')
     assert w.returncode == 0 and 'worker done' in w.stdout and 'torn down' in w.stderr
+
+
+def test_a_process_that_imported_rclpy_takes_the_teardown_unless_told_it_made_no_participant():
+    """rclpy imported: a DDS participant may exist, and Fast DDS's files in /dev/shm are removed only by
+    its exit handlers, which os._exit skips; the fork server says it made none."""
+    script = SCRIPT.replace('from geonn_ros.exiting import exit_now',
+                            'from geonn_ros.exiting import exit_now\nimport rclpy')
+    r = subprocess.run([sys.executable, '-c', script, 'plain', '4'], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 4 and 'torn down' in r.stderr, r.stderr
+    told = script.replace('exit_now(int(', 'exit_now(participant=False, code=int(')
+    r = subprocess.run([sys.executable, '-c', told, 'plain', '4'], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 4 and 'torn down' not in r.stderr, r.stderr

@@ -209,23 +209,24 @@ def test_a_group_reports_a_forked_nodes_exit_status_and_output(tmp_path):
 
 
 def _shared_memory_files(pid: int) -> set[str]:
-    """The Fast DDS shared-memory files the process holds open (its segments' and ports' locks)."""
+    """The Fast DDS shared-memory files the process holds open and no other process does: its data
+    segment's lock (``fastrtps_<id>_el``). Its ports' locks (``fastrtps_port<n>_el``) are held by
+    every participant listening on that port, another test's graph among them."""
     out = set()
     for fd in os.listdir(f'/proc/{pid}/fd'):
         try:
             target = os.readlink(f'/proc/{pid}/fd/{fd}')
         except OSError:
             continue
-        if target.startswith('/dev/shm/fastrtps'):
+        if target.startswith('/dev/shm/fastrtps_') and not target.startswith('/dev/shm/fastrtps_port'):
             out.add(target)
     return out
 
 
 def test_a_forked_node_that_ends_leaves_no_shared_memory_file(tmp_path):
-    """A forked node ends without the interpreter's teardown (geonn_ros.exiting): its DDS
-    participant must still be gone, and Fast DDS's files of it in /dev/shm with it (C's exit runs
-    the library's clean-up; os._exit would leave them, and an executor still holding the node its
-    participant)."""
+    """rmw_fastrtps uses shared memory on LOCALHOST; only Fast DDS's exit handlers remove its files in
+    /dev/shm, after the participant is gone (run_nodes shuts the executor down first: it held the
+    node). A forked node takes the interpreter's own exit (geonn_ros.exiting): nothing left."""
     with ProcessGroup(env=ros_env(), log_dir=tmp_path, fork_server=True) as group:
         p = group.start('agent_1', node_argv('agent', {'id': 1, 'config': str(TEST.parent / 'config' / 'paper.yaml'),
                                                        'autostart': False}))
@@ -235,4 +236,4 @@ def test_a_forked_node_that_ends_leaves_no_shared_memory_file(tmp_path):
         assert held, 'the node holds no Fast DDS shared-memory file: is shared memory off here?'
         p.send_signal(signal.SIGINT)
         assert group.wait_for('agent_1', timeout=30) == {'agent_1': 0}
-    assert not [f for f in held if os.path.exists(f)]
+    assert not [f for f in held | {f[:-len('_el')] for f in held} if os.path.exists(f)]   # segment and lock

@@ -374,7 +374,6 @@ def run_nodes(node_factories, args=None, prog='node'):
         return EXIT_BAD_INPUT
     nodes = []
     code = EXIT_OK
-    executor = None
     stop = _StopFlag()                                    # a node may install its own handlers after this
     try:
         executor = make_executor()
@@ -424,12 +423,6 @@ def run_nodes(node_factories, args=None, prog='node'):
             finish = getattr(node, 'finish', None)
             if finish is not None:
                 finish()
-        # the executor holds its nodes: until it is shut down, destroying them leaves the process's DDS
-        # participant (and its shared-memory segments) to the interpreter's teardown, which the
-        # process may skip (geonn_ros.exiting)
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-        for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
     return code

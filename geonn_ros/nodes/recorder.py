@@ -367,20 +367,13 @@ def main(args=None):
     return run_node(lambda executor: RecorderNode(), args, prog='recorder')
 
 
-def add_arguments(sub):
-    p = sub.add_parser('recorder', help='record every topic of the graph to an MCAP file (the recorder node)')
-    p.add_argument('output', metavar='FILE.mcap')
-    p.add_argument('--config', default=default_config_path(), help='scenario YAML (ROS params format)')
-    p.add_argument('--controller', default='', help='controller name to note in the metadata')
-    p.add_argument('--compression', default='none', choices=['none', 'lz4', 'zstd'])
-    p.set_defaults(func=cmd_recorder)
-
-
 def cmd_recorder(args):
+    """`geonn-ros recorder FILE.mcap [...]` (the arguments: geonn_ros.cli, which needs no rclpy to parse them)."""
     from ..dds import node_environment
     node_environment()                                    # DDS on this host; the graph's own domain id
+    config = args.config or default_config_path()
     ros_args = ['recorder', '--ros-args', '-p', f'output:={Path(args.output).resolve()}',
-                '-p', f'config:={Path(args.config).resolve()}', '-p', f'compression:={args.compression}']
+                '-p', f'config:={Path(config).resolve()}', '-p', f'compression:={args.compression}']
     if args.controller:
         ros_args += ['-p', f'controller:={args.controller}']
     return main(ros_args)

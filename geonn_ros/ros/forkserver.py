@@ -575,13 +575,9 @@ def serve(fd: int) -> object | None:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     node_main = serve(int(argv[0]))
-    if node_main is None:
-        exit_now(0)                                         # the server, once its supervisor is gone
-    try:
-        code = node_main()
-    except SystemExit as exc:                               # the node: exits as `python -m module` would
-        code = exc.code
-    exit_now(code)
+    if node_main is None:                                   # the server, once its supervisor is gone: it
+        exit_now(0, participant=False)                      # imported rclpy, never initialized it
+    return node_main()                                      # the node: exits as `python -m module` would
 
 
 if __name__ == '__main__':
