@@ -524,9 +524,9 @@ def summary_section(data: bytes) -> tuple[int, int]:
 
 def test_summary_crc_flip_every_byte_falls_back_to_the_data():
     """A flipped byte anywhere in the summary (statistics, channels, indexes, footer) never loses messages.
-    60 messages in 12 chunks: the summary is ~9.7 kB either way (the schemas' text is most of it), and
-    each of its bytes costs a full scan of the data (200 messages: 12 s, 60: 5 s)."""
-    msgs = make_messages(60)
+    30 messages in 6 chunks: the summary is ~9 kB either way (the schemas' text is most of it), and
+    each of its bytes costs a full scan of the data (200 messages: 12 s, 60: 5 s; 30: 4.3 s on 2026-12-18)."""
+    msgs = make_messages(30)
     buf = io.BytesIO()
     write_bag(buf, msgs, chunk_size=1500)
     data = buf.getvalue()

@@ -69,9 +69,9 @@ def test_a_test_that_starts_processes_or_rclpy_is_graph():
     for path, tree in _modules():
         if path.stem in conftest.GRAPH_MODULES:
             continue
-        source = path.read_text()
+        lines = path.read_text().splitlines()
         for name, fn in _tests(tree).items():
-            body = ast.get_source_segment(source, fn) or ''
+            body = '\n'.join(lines[fn.lineno - 1:fn.end_lineno])      # its lines (get_source_segment: 10x slower)
             if any(sign in body for sign in GRAPH_SIGNS) and f'{path.stem}::{name}' not in conftest.GRAPH_TESTS:
                 unmarked.append(f'{path.stem}::{name}')
     assert not unmarked, f'add to conftest.GRAPH_TESTS (or the module to GRAPH_MODULES): {unmarked}'
