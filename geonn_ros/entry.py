@@ -22,7 +22,16 @@ def main() -> int:
         print(f'geonn-ros: interrupted ({signals.received() or "SIGINT"}) while starting; nothing was run',
               file=sys.stderr)
         exit_now(EXIT_INTERRUPTED)
-    exit_now(cli_main())
+    try:
+        code = cli_main()
+    except Exception:                           # noqa: BLE001 - re-raised unless a stop signal caused it
+        if not signals.received():
+            raise
+        # the signal's KeyboardInterrupt, raised inside an import, came out as another exception: numpy
+        # wraps whatever its extension's import raises in an ImportError (seen: SIGTERM 1 s into `run`)
+        print(f'geonn-ros: interrupted ({signals.received()})', file=sys.stderr)
+        code = EXIT_INTERRUPTED
+    exit_now(code)
 
 
 if __name__ == '__main__':

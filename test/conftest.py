@@ -119,3 +119,10 @@ def pytest_terminal_summary(terminalreporter):
         for nodeid, text in _RERUNS:
             terminalreporter.write_line(f'RERUN {nodeid}: first failure:')
             terminalreporter.write_line('\n'.join(text.splitlines()[-25:]))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """The shared memory of the nodes this session killed (SIGKILL tests, a crash): Fast DDS removes a
+    participant's segment in its exit handlers only (launcher.remove_dead_fastdds_segments)."""
+    from geonn_ros.ros.launcher import remove_dead_fastdds_segments
+    remove_dead_fastdds_segments()

@@ -57,3 +57,30 @@ def test_a_process_that_imported_rclpy_takes_the_teardown_unless_told_it_made_no
     told = script.replace('exit_now(int(', 'exit_now(participant=False, code=int(')
     r = subprocess.run([sys.executable, '-c', told, 'plain', '4'], capture_output=True, text=True, timeout=60)
     assert r.returncode == 4 and 'torn down' not in r.stderr, r.stderr
+
+
+def test_only_the_segments_of_gone_participants_are_removed(tmp_path):
+    """launcher.remove_dead_fastdds_segments: a segment whose lock nobody holds, older than the grace
+    time, goes with its lock; a held lock (a live participant), a port, a young file and other files stay."""
+    import fcntl
+    import os
+    import time
+
+    from geonn_ros.ros.launcher import remove_dead_fastdds_segments
+    names = ['fastrtps_dead', 'fastrtps_live', 'fastrtps_port7000', 'fastrtps_young', 'other']
+    for n in names:
+        (tmp_path / n).write_bytes(b'x' * 10)
+        if n != 'other':
+            (tmp_path / f'{n}_el').write_bytes(b'')
+    old = time.time() - 60
+    for p in tmp_path.iterdir():
+        if 'young' not in p.name:
+            os.utime(p, (old, old))
+    held = os.open(tmp_path / 'fastrtps_live_el', os.O_RDONLY)
+    try:
+        fcntl.flock(held, fcntl.LOCK_SH)                             # as a live participant holds its lock
+        assert remove_dead_fastdds_segments(shm_dir=str(tmp_path)) == 1
+    finally:
+        os.close(held)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        f for n in names[1:] for f in ([n, f'{n}_el'] if n != 'other' else [n]))

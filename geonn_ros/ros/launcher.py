@@ -422,6 +422,8 @@ class ProcessGroup:
             except subprocess.TimeoutExpired:      # unkillable (e.g. stuck in the kernel)
                 self.returncodes[name] = c.popen.returncode
             c.close_files()                        # pipes stay open for the caller to read
+        if any(code is not None and code < 0 and code != -signal.SIGINT for code in self.returncodes.values()):
+            remove_dead_fastdds_segments()         # a killed node's shared memory stays otherwise
         return dict(self.returncodes)
 
     def __enter__(self) -> Self:
@@ -429,6 +431,53 @@ class ProcessGroup:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.stop()
+
+
+SHM_DIR = '/dev/shm'
+
+
+def remove_dead_fastdds_segments(min_age_s: float = 10.0, shm_dir: str = SHM_DIR) -> int:
+    """Remove the shared-memory segments of Fast DDS participants that are gone; how many.
+
+    A participant creates ``fastrtps_<id>`` (0.5 MB of RAM here) and holds a lock on
+    ``fastrtps_<id>_el`` while it lives; Fast DDS removes both in its exit handlers, so a process that
+    was killed (SIGKILL, a crash) leaves them for good (the next participant does not reclaim them).
+    A segment is dead when its lock can be taken (every live participant's is held: checked on the
+    processes of a running graph). ``ProcessGroup.stop`` calls it when a child ended by a signal
+    other than SIGINT; the test session at its end. Ports
+    (``fastrtps_port<n>``) are shared by every participant on them and left alone, as is anything
+    younger than ``min_age_s`` (a participant between creating the file and locking it)."""
+    import fcntl
+    removed = 0
+    try:
+        names = os.listdir(shm_dir)
+    except OSError:
+        return 0
+    now = time.time()
+    for name in names:
+        if not (name.startswith('fastrtps_') and name.endswith('_el')) or name.startswith('fastrtps_port'):
+            continue
+        lock = os.path.join(shm_dir, name)
+        try:
+            if now - os.stat(lock).st_mtime < min_age_s:
+                continue
+            fd = os.open(lock, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:                        # held: its participant lives
+                continue
+            for path in (lock[:-len('_el')], lock):
+                try:
+                    os.unlink(path)
+                except FileNotFoundError:
+                    pass
+            removed += 1
+        finally:
+            os.close(fd)
+    return removed
 
 
 def install_sigterm_exit(exit_code: int = 128 + signal.SIGTERM) -> None:
