@@ -1,7 +1,8 @@
 """The `geonn-ros` console command: stop signals are held (:mod:`geonn_ros.signals`) before the
 heavy imports, then :func:`geonn_ros.cli.main` runs. ``geonn_ros/__init__`` imports nothing, so
-the window without a handler is the interpreter's own start-up only. Its result printed, the process
-ends without the interpreter's teardown (:func:`geonn_ros.exiting.exit_now`)."""
+the window without a handler is the interpreter's own start-up only. Its result printed, a command
+that never imported rclpy (`sim`, `verify`, `report`) ends without the interpreter's teardown
+(:func:`geonn_ros.exiting.exit_now`); one that did takes the interpreter's own exit."""
 from __future__ import annotations
 
 import sys

@@ -11,7 +11,8 @@ multiprocessing ends its forked children.
 Fast DDS removes its shared-memory files in /dev/shm there (a process that ends without them leaves
 the files for good), and rmw_fastrtps uses shared memory whenever discovery is LOCALHOST, whatever
 ``FASTDDS_BUILTIN_TRANSPORTS`` says (measured). Running them by C's ``exit()`` instead, while the
-interpreter is still alive, crashed one node in about seven hundred ends (SIGSEGV in the viz node).
+interpreter is still alive, crashed one node in a run of the graph tests (the viz node, SIGSEGV inside
+``exit()``; some seven hundred node ends in that run, none in ~600 more tried after).
 So a process that may have had a DDS participant takes the interpreter's own exit: the teardown is
 skipped only where rclpy was never imported, or where the caller knows that no participant was
 made (the fork server, which imports rclpy for its nodes and never initializes it).
