@@ -79,9 +79,11 @@ def _add_recorder(sub):
 def _cmd_recorder(args):
     try:
         from .nodes import recorder
-    except ImportError as exc:                            # no rclpy or ROS message packages here
+    except ModuleNotFoundError as exc:                    # no rclpy or ROS message packages here
+        if exc.name is None or exc.name.split('.')[0] in ('geonn_ros', 'msg_adapters'):
+            raise
         raise UsageError(f'geonn-ros recorder: error: needs rclpy and the ROS 2 message packages '
-                         f"(pip install -e '.[ros]', or a sourced ROS 2 Jazzy): {exc}") from None
+                         f"(pip install -e '.[ros]', or a sourced ROS 2 Jazzy): no module {exc.name!r}") from None
     return recorder.cmd_recorder(args)
 
 

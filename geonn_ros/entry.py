@@ -25,12 +25,15 @@ def main() -> int:
         exit_now(EXIT_INTERRUPTED)
     try:
         code = cli_main()
-    except Exception:                           # noqa: BLE001 - re-raised unless a stop signal caused it
+    except Exception as exc:                    # noqa: BLE001 - re-raised unless a stop signal came first
         if not signals.received():
             raise
         # the signal's KeyboardInterrupt, raised inside an import, came out as another exception: numpy
         # wraps whatever its extension's import raises in an ImportError (seen: SIGTERM 1 s into `run`)
-        print(f'geonn-ros: interrupted ({signals.received()})', file=sys.stderr)
+        from .errors import one_line
+        first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), '')[:120]
+        print(one_line(f'geonn-ros: interrupted ({signals.received()}); on the way out: '
+                       f'{type(exc).__name__}{": " + first if first else ""}'), file=sys.stderr)
         code = EXIT_INTERRUPTED
     exit_now(code)
 

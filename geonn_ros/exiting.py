@@ -31,14 +31,21 @@ def exit_now(code=0, participant: bool | None = None):
     imported). The interpreter's own exit (``sys.exit(code)``) instead for a participant, a code of
     another kind (a message, as ``sys.exit('text')`` takes) or a live non-daemon thread."""
     participant = 'rclpy' in sys.modules if participant is None else participant
-    if participant or (code is not None and not isinstance(code, int)):
-        sys.exit(code)
+    if participant or (code is not None and not (isinstance(code, int) and -2**31 <= code < 2**31)):
+        sys.exit(code)                                       # a message, or an int C's exit cannot take
     if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
         sys.exit(code)
     atexit._run_exitfuncs()                                  # noqa: SLF001 - what Py_FinalizeEx runs first
+    status = 0 if code is None else code & 0xFF
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
-        except (OSError, ValueError, AttributeError):        # closed, broken or None: ignored at exit too
+        except (ValueError, AttributeError):                 # closed, or None: nothing to flush
             pass
-    os._exit(0 if code is None else code & 0xFF)
+        except OSError as exc:                               # a full disk, a closed pipe: as the interpreter's
+            try:                                             # exit does, say so and exit 120, never 0 on lost output
+                os.write(2, f'Exception ignored on flushing {getattr(stream, "name", "a stream")}: {exc}\n'.encode())
+            except OSError:
+                pass
+            status = 120
+    os._exit(status)

@@ -1,8 +1,11 @@
 """geonn_ros.exiting.exit_now: the process ends as its exit would, without the interpreter's teardown."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
+
+import pytest
 
 SCRIPT = '''
 import atexit, sys, threading, time
@@ -47,9 +50,23 @@ def test_a_message_or_a_live_worker_thread_takes_the_interpreters_own_exit():
     assert w.returncode == 0 and 'worker done' in w.stdout and 'torn down' in w.stderr
 
 
+def test_output_lost_at_the_flush_is_exit_120_as_the_interpreter_makes_it():
+    """stdout to a pipe whose reader is gone (a full disk likewise): the buffered line cannot be
+    flushed; the interpreter's own exit says so and exits 120, so exit_now never reports 0."""
+    script = ('import sys\nfrom geonn_ros.exiting import exit_now\nprint("lost")\nsys.stdin.read()\n'
+              'exit_now(0)\n')
+    env = {k: v for k, v in os.environ.items() if k != 'PYTHONUNBUFFERED'}
+    p = subprocess.Popen([sys.executable, '-c', script], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, env=env)
+    p.stdout.close()                                            # the reader goes before the child flushes
+    _, err = p.communicate(b'', timeout=60)
+    assert p.returncode == 120 and b'Broken pipe' in err, (p.returncode, err)
+
+
 def test_a_process_that_imported_rclpy_takes_the_teardown_unless_told_it_made_no_participant():
     """rclpy imported: a DDS participant may exist, and Fast DDS's files in /dev/shm are removed only by
     its exit handlers, which os._exit skips; the fork server says it made none."""
+    pytest.importorskip('rclpy')
     script = SCRIPT.replace('from geonn_ros.exiting import exit_now',
                             'from geonn_ros.exiting import exit_now\nimport rclpy')
     r = subprocess.run([sys.executable, '-c', script, 'plain', '4'], capture_output=True, text=True, timeout=60)
@@ -61,9 +78,9 @@ def test_a_process_that_imported_rclpy_takes_the_teardown_unless_told_it_made_no
 
 def test_only_the_segments_of_gone_participants_are_removed(tmp_path):
     """launcher.remove_dead_fastdds_segments: a segment whose lock nobody holds, older than the grace
-    time, goes with its lock; a held lock (a live participant), a port, a young file and other files stay."""
+    time, goes with its lock; a held lock (a live participant), a port, a young file, a FIFO, a symbolic
+    link and other files stay, and nothing blocks."""
     import fcntl
-    import os
     import time
 
     from geonn_ros.ros.launcher import remove_dead_fastdds_segments
@@ -76,6 +93,11 @@ def test_only_the_segments_of_gone_participants_are_removed(tmp_path):
     for p in tmp_path.iterdir():
         if 'young' not in p.name:
             os.utime(p, (old, old))
+    os.mkfifo(tmp_path / 'fastrtps_fifo_el')                     # /dev/shm is everyone's: a FIFO must not block
+    os.symlink(tmp_path / 'fastrtps_dead_el', tmp_path / 'fastrtps_link_el')     # nor a link be followed
+    os.utime(tmp_path / 'fastrtps_fifo_el', (old, old))
+    os.utime(tmp_path / 'fastrtps_link_el', (old, old), follow_symlinks=False)
+    names += ['fastrtps_fifo_el', 'fastrtps_link_el']
     held = os.open(tmp_path / 'fastrtps_live_el', os.O_RDONLY)
     try:
         fcntl.flock(held, fcntl.LOCK_SH)                             # as a live participant holds its lock
@@ -83,4 +105,4 @@ def test_only_the_segments_of_gone_participants_are_removed(tmp_path):
     finally:
         os.close(held)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
-        f for n in names[1:] for f in ([n, f'{n}_el'] if n != 'other' else [n]))
+        f for n in names[1:] for f in ([n, f'{n}_el'] if not n.endswith('_el') and n != 'other' else [n]))

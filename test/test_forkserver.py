@@ -237,3 +237,23 @@ def test_a_forked_node_that_ends_leaves_no_shared_memory_file(tmp_path):
         p.send_signal(signal.SIGINT)
         assert group.wait_for('agent_1', timeout=30) == {'agent_1': 0}
     assert not [f for f in held | {f[:-len('_el')] for f in held} if os.path.exists(f)]   # segment and lock
+
+
+def test_a_killed_nodes_shared_memory_is_removed_when_its_group_stops(tmp_path):
+    """SIGKILL skips Fast DDS's exit handlers, so the segment stays in /dev/shm; a group whose child
+    ended by a signal removes the segments nobody holds a lock on (launcher.remove_dead_fastdds_segments)."""
+    with ProcessGroup(env=ros_env(), log_dir=tmp_path, fork_server=True) as group:
+        p = group.start('agent_1', node_argv('agent', {'id': 1, 'config': str(TEST.parent / 'config' / 'paper.yaml'),
+                                                       'autostart': False}))
+        _wait_text(tmp_path / 'agent_1.err', 'waiting to be configured', timeout=60)
+        held = _shared_memory_files(p.pid)
+        assert held, 'the node holds no Fast DDS shared-memory file: is shared memory off here?'
+        deadline = time.monotonic() + 30
+        while any(time.time() - os.stat(f).st_mtime < 2.5 for f in held):      # past the cleanup's grace time
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        p.kill()
+        assert group.wait_for('agent_1', timeout=30) == {'agent_1': -signal.SIGKILL}
+        assert all(os.path.exists(f) for f in held)             # killed: nothing of Fast DDS removed them
+    assert group.returncodes['agent_1'] == -signal.SIGKILL
+    assert not [f for f in held | {f[:-len('_el')] for f in held} if os.path.exists(f)]

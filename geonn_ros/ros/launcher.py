@@ -423,7 +423,7 @@ class ProcessGroup:
                 self.returncodes[name] = c.popen.returncode
             c.close_files()                        # pipes stay open for the caller to read
         if any(code is not None and code < 0 and code != -signal.SIGINT for code in self.returncodes.values()):
-            remove_dead_fastdds_segments()         # a killed node's shared memory stays otherwise
+            remove_dead_fastdds_segments(min_age_s=2.0)    # a killed node's shared memory stays otherwise
         return dict(self.returncodes)
 
     def __enter__(self) -> Self:
@@ -446,35 +446,51 @@ def remove_dead_fastdds_segments(min_age_s: float = 10.0, shm_dir: str = SHM_DIR
     processes of a running graph). ``ProcessGroup.stop`` calls it when a child ended by a signal
     other than SIGINT; the test session at its end. Ports
     (``fastrtps_port<n>``) are shared by every participant on them and left alone, as is anything
-    younger than ``min_age_s`` (a participant between creating the file and locking it)."""
+    younger than ``min_age_s`` (a participant between creating the file and locking it), and anything
+    not a regular file of this user's (/dev/shm is everyone's: a FIFO would block the open). Never
+    raises: a file it cannot check or remove stays."""
     import fcntl
+    import stat
     removed = 0
     try:
         names = os.listdir(shm_dir)
     except OSError:
         return 0
     now = time.time()
+    flags = os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
     for name in names:
         if not (name.startswith('fastrtps_') and name.endswith('_el')) or name.startswith('fastrtps_port'):
             continue
         lock = os.path.join(shm_dir, name)
         try:
-            if now - os.stat(lock).st_mtime < min_age_s:
-                continue
-            fd = os.open(lock, os.O_RDONLY)
+            fd = os.open(lock, flags)
         except OSError:
             continue
         try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode) or st.st_uid != os.geteuid() or now - st.st_mtime < min_age_s:
+                continue
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:                        # held: its participant lives
                 continue
-            for path in (lock[:-len('_el')], lock):
+            segment = lock[:-len('_el')]
+            try:
+                seg = os.lstat(segment)
+                if stat.S_ISREG(seg.st_mode) and seg.st_uid == os.geteuid():
+                    os.unlink(segment)
+                os.unlink(lock)
+                removed += 1
+            except FileNotFoundError:
+                removed += 1
                 try:
-                    os.unlink(path)
-                except FileNotFoundError:
+                    os.unlink(lock)
+                except OSError:
                     pass
-            removed += 1
+            except OSError:
+                pass
+        except OSError:
+            pass
         finally:
             os.close(fd)
     return removed
