@@ -50,7 +50,8 @@ def _cpu(ru) -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def fresh(argv, logs: str, n: int) -> list[tuple[float, float]]:
+def fresh(argv, logs: str, n: int) -> list[tuple[float, float, float, float]]:
+    """Per start: (wall to ready, CPU-s in all, wall of the exit, CPU-s of the exit)."""
     out = []
     for i in range(n):
         log = os.path.join(logs, f'fresh_{i}.err')
@@ -126,9 +127,10 @@ def _proc_cpu(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
 
 
-def via_server(argv, logs: str, n: int) -> tuple[list[tuple[float, float]], dict]:
+def via_server(argv, logs: str, n: int) -> tuple[list[tuple[float, float, float, float]], dict]:
     """What `run` does now: a ProcessGroup forks each node from its fork server (ros.forkserver).
-    Per node: wall to ready and its CPU-s at ready (from /proc: the node is the server's child);
+    Per node: wall to ready, its CPU-s at ready (from /proc: the node is the server's child), the
+    exit's wall and CPU-s;
     once: the server's start (wall, and its CPU-s when ready)."""
     from geonn_ros.ros import forkserver
     from geonn_ros.ros.launcher import ProcessGroup

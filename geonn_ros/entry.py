@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 
 from . import signals
-from .errors import EXIT_INTERRUPTED
+from .errors import EXIT_INTERRUPTED, one_line
 from .exiting import exit_now
 
 
@@ -30,7 +30,6 @@ def main() -> int:
             raise
         # the signal's KeyboardInterrupt, raised inside an import, came out as another exception: numpy
         # wraps whatever its extension's import raises in an ImportError (seen: SIGTERM 1 s into `run`)
-        from .errors import one_line
         first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), '')[:120]
         print(one_line(f'geonn-ros: interrupted ({signals.received()}); on the way out: '
                        f'{type(exc).__name__}{": " + first if first else ""}'), file=sys.stderr)

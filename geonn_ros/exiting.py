@@ -29,7 +29,8 @@ def exit_now(code=0, participant: bool | None = None):
     """End the process with ``code`` (None: 0; an int: its low byte, as an exit status is).
     ``participant``: whether this process may have made a DDS participant (None: if rclpy was
     imported). The interpreter's own exit (``sys.exit(code)``) instead for a participant, a code of
-    another kind (a message, as ``sys.exit('text')`` takes) or a live non-daemon thread."""
+    another kind (a message, as ``sys.exit('text')`` takes) or a live non-daemon thread. A stream
+    that cannot be flushed: one line on fd 2 and status 120, as the interpreter's exit gives."""
     participant = 'rclpy' in sys.modules if participant is None else participant
     if participant or (code is not None and not (isinstance(code, int) and -2**31 <= code < 2**31)):
         sys.exit(code)                                       # a message, or an int C's exit cannot take

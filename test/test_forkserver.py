@@ -223,17 +223,22 @@ def _shared_memory_files(pid: int) -> set[str]:
     return out
 
 
+def _waiting_agent(group, tmp_path):
+    """(process, its own shared-memory files): agent 1 forked by ``group``, waiting to be configured."""
+    p = group.start('agent_1', node_argv('agent', {'id': 1, 'config': str(TEST.parent / 'config' / 'paper.yaml'),
+                                                   'autostart': False}))
+    assert isinstance(p, ForkedProcess)
+    _wait_text(tmp_path / 'agent_1.err', 'waiting to be configured', timeout=60)
+    held = _shared_memory_files(p.pid)
+    assert held, 'the node holds no Fast DDS shared-memory file: is shared memory off here?'
+    return p, held
+
+
 def test_a_forked_node_that_ends_leaves_no_shared_memory_file(tmp_path):
     """rmw_fastrtps uses shared memory on LOCALHOST; only Fast DDS's exit handlers remove its files in
-    /dev/shm, after the participant is gone (run_nodes shuts the executor down first: it held the
-    node). A forked node takes the interpreter's own exit (geonn_ros.exiting): nothing left."""
+    /dev/shm. A forked node takes the interpreter's own exit (geonn_ros.exiting): nothing left."""
     with ProcessGroup(env=ros_env(), log_dir=tmp_path, fork_server=True) as group:
-        p = group.start('agent_1', node_argv('agent', {'id': 1, 'config': str(TEST.parent / 'config' / 'paper.yaml'),
-                                                       'autostart': False}))
-        assert isinstance(p, ForkedProcess)
-        _wait_text(tmp_path / 'agent_1.err', 'waiting to be configured', timeout=60)
-        held = _shared_memory_files(p.pid)
-        assert held, 'the node holds no Fast DDS shared-memory file: is shared memory off here?'
+        p, held = _waiting_agent(group, tmp_path)
         p.send_signal(signal.SIGINT)
         assert group.wait_for('agent_1', timeout=30) == {'agent_1': 0}
     assert not [f for f in held | {f[:-len('_el')] for f in held} if os.path.exists(f)]   # segment and lock
@@ -243,11 +248,7 @@ def test_a_killed_nodes_shared_memory_is_removed_when_its_group_stops(tmp_path):
     """SIGKILL skips Fast DDS's exit handlers, so the segment stays in /dev/shm; a group whose child
     ended by a signal removes the segments nobody holds a lock on (launcher.remove_dead_fastdds_segments)."""
     with ProcessGroup(env=ros_env(), log_dir=tmp_path, fork_server=True) as group:
-        p = group.start('agent_1', node_argv('agent', {'id': 1, 'config': str(TEST.parent / 'config' / 'paper.yaml'),
-                                                       'autostart': False}))
-        _wait_text(tmp_path / 'agent_1.err', 'waiting to be configured', timeout=60)
-        held = _shared_memory_files(p.pid)
-        assert held, 'the node holds no Fast DDS shared-memory file: is shared memory off here?'
+        p, held = _waiting_agent(group, tmp_path)
         deadline = time.monotonic() + 30
         while any(time.time() - os.stat(f).st_mtime < 2.5 for f in held):      # past the cleanup's grace time
             assert time.monotonic() < deadline

@@ -477,19 +477,15 @@ def remove_dead_fastdds_segments(min_age_s: float = 10.0, shm_dir: str = SHM_DIR
             segment = lock[:-len('_el')]
             try:
                 seg = os.lstat(segment)
-                if stat.S_ISREG(seg.st_mode) and seg.st_uid == os.geteuid():
-                    os.unlink(segment)
-                os.unlink(lock)
-                removed += 1
             except FileNotFoundError:
-                removed += 1
-                try:
-                    os.unlink(lock)
-                except OSError:
-                    pass
-            except OSError:
-                pass
-        except OSError:
+                seg = None                         # the segment already gone: its lock goes alone
+            if seg is not None:
+                if not stat.S_ISREG(seg.st_mode) or seg.st_uid != os.geteuid():
+                    continue                       # not a segment of this user's: both stay
+                os.unlink(segment)
+            os.unlink(lock)
+            removed += 1
+        except OSError:                            # gone meanwhile, or not ours to remove: it stays
             pass
         finally:
             os.close(fd)
