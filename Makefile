@@ -44,7 +44,7 @@ run: $(STAMP)
 # PYTHONDONTWRITEBYTECODE (set on some machines, this one among them): unset for the tests, so each
 # pytest worker reads the test modules' rewritten bytecode from test/__pycache__ rather than
 # rewriting their asserts again (~5 s per worker and session here), and no process recompiles a module.
-XDIST ?= -n 2
+XDIST ?= -n 2 --dist loadgroup
 GRAPH_XDIST ?= $(if $(ROS_DOMAIN_ID),,-n 2 --dist loadfile)
 PYTEST := PYTHONDONTWRITEBYTECODE= $(VPY) -m pytest
 test: $(STAMP)

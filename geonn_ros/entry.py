@@ -1,6 +1,7 @@
-"""The `geonn-ros` console command: stop signals are held (:mod:`geonn_ros.signals`) before the
-heavy imports, then :func:`geonn_ros.cli.main` runs. ``geonn_ros/__init__`` imports nothing, so
-the window without a handler is the interpreter's own start-up only. Its result printed, a command
+"""The `geonn-ros` console command: stop signals are remembered (:mod:`geonn_ros.signals`) from
+before the heavy imports, acted on once they are done, then :func:`geonn_ros.cli.main` runs with
+them raising KeyboardInterrupt. ``geonn_ros/__init__`` imports nothing, so the window without a
+handler is the interpreter's own start-up only. Its result printed, a command
 that never imported rclpy (`sim`, `verify`, `report`) ends without the interpreter's teardown
 (:func:`geonn_ros.exiting.exit_now`); one that did takes the interpreter's own exit."""
 from __future__ import annotations
@@ -14,14 +15,11 @@ from .exiting import exit_now
 
 def main() -> int:
     """Run the command and end the process with its exit status (never returns but by an exception)."""
-    signals.hold()
-    try:
-        from .cli import main as cli_main
-        if signals.received():                  # its KeyboardInterrupt was swallowed in an import
-            raise KeyboardInterrupt
-    except KeyboardInterrupt:
-        print(f'geonn-ros: interrupted ({signals.received() or "SIGINT"}) while starting; nothing was run',
-              file=sys.stderr)
+    signals.hold(raising=False)                 # remembered only: a raise inside importlib can escape as a
+    from .cli import main as cli_main           # traceback ("Exception ignored in ...") or another type
+    signals.hold()                              # from here a stop signal raises KeyboardInterrupt
+    if signals.received():
+        print(f'geonn-ros: interrupted ({signals.received()}) while starting; nothing was run', file=sys.stderr)
         exit_now(EXIT_INTERRUPTED)
     try:
         code = cli_main()

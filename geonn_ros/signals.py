@@ -2,10 +2,13 @@
 
 Python's defaults end the process without a word on SIGTERM and SIGHUP, and the first seconds of
 `geonn-ros` are imports (numpy, numba, rclpy): a signal then gave exit 129 and no message.
-:func:`hold` (called by :mod:`geonn_ros.entry` before anything heavy is imported) makes each of them
-raise KeyboardInterrupt once, as SIGINT does, and remembers the first; ``run`` holds them again for
-the run with the same handler (``run_cli._StopOnSignals``) and asks :func:`received` whether one
-came before it, so no stop signal is lost between the two. A signal the caller ignores (``nohup``,
+:mod:`geonn_ros.entry` calls ``hold(raising=False)`` before anything heavy is imported: each stop
+signal is then only remembered, since an exception raised inside importlib's own machinery can
+escape as an "Exception ignored" traceback or another exception type; once the imports are done it
+calls :func:`hold`, which makes each of them raise KeyboardInterrupt once, as SIGINT does, and
+asks :func:`received` whether one came during the imports. ``run`` holds them again for the run
+with the same handler (``run_cli._StopOnSignals``) and asks :func:`received` whether one came
+before it, so no stop signal is lost between the three. A signal the caller ignores (``nohup``,
 ``trap '' HUP``) stays ignored.
 """
 from __future__ import annotations
@@ -24,15 +27,20 @@ def handler(signum, frame) -> None:
         raise KeyboardInterrupt
 
 
-def hold() -> dict:
-    """Every stop signal not ignored by the caller raises KeyboardInterrupt (once) and is remembered;
-    the handlers it replaced (signal -> handler), for :func:`release`."""
+def remember(signum, frame) -> None:
+    """Every stop signal is remembered; nothing is raised (the imports of :mod:`geonn_ros.entry`)."""
+    _received.append(signal.Signals(signum).name)
+
+
+def hold(raising: bool = True) -> dict:
+    """Every stop signal not ignored by the caller is remembered and, with ``raising``, raises
+    KeyboardInterrupt (once); the handlers it replaced (signal -> handler), for :func:`release`."""
     old = {}
     for sig in STOP_SIGNALS:
         previous = signal.getsignal(sig)
         if previous is not signal.SIG_IGN:
             old[sig] = previous
-            signal.signal(sig, handler)
+            signal.signal(sig, handler if raising else remember)
     return old
 
 

@@ -49,6 +49,12 @@ SLOW_TESTS = frozenset({'test_adaptive::test_adaptive_holds_the_bounds_where_rob
                         'test_robust::test_robust_rms_at_a_quarter_ms_within_twice_the_1_ms_rms',
                         'test_robust::test_the_paper_law_misses_the_same_bounds'})
 
+#: unit modules whose tests read results computed once per module (a batch of closed-loop runs, a set
+#: of recordings): under pytest-xdist's ``--dist loadgroup`` (`make test`'s XDIST) each is one group,
+#: all of it on one worker, so those results are computed once rather than once per worker (with plain
+#: ``-n 2`` test_robust's 0.25 ms runs, ~40 s, were computed by both workers)
+SHARED_RESULT_MODULES = frozenset({'test_robust', 'test_acceptance', 'test_recording_checks'})
+
 #: run first: the longest test (75-115 s, a compile of every kernel into an empty cache); on two workers
 #: the other worker's share then runs beside it rather than after it (pytest-xdist hands tests out in order)
 FIRST_TESTS = frozenset({'test_kernels::test_compile_fills_an_empty_cache_and_check_sees_it'})
@@ -93,6 +99,8 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.unit)
         if marked(module, function, SLOW_MODULES, SLOW_TESTS):
             item.add_marker(pytest.mark.slow)
+        if module in SHARED_RESULT_MODULES:
+            item.add_marker(pytest.mark.xdist_group(module))
     items.sort(key=lambda it: not marked(*_name(it), frozenset(), FIRST_TESTS))      # stable: the rest in order
 
 

@@ -27,6 +27,39 @@ def run_process(*args, **kw):
     return subprocess.run(CMD + [str(a) for a in args], capture_output=True, text=True, timeout=300, **kw)
 
 
+def test_a_stop_signal_during_the_imports_is_remembered_and_raises_only_after_them():
+    """entry holds stop signals first with ``raising=False``: one that lands in an import is only
+    remembered (a KeyboardInterrupt raised inside importlib's machinery printed a traceback: 2 of 96
+    signalled starts), and the raising handler installed after the imports still sees it."""
+    import os
+    import signal
+    import time
+
+    from geonn_ros import signals
+
+    quiet = signals.hold(raising=False)
+    try:
+        os.kill(os.getpid(), signal.SIGTERM)
+        deadline = time.monotonic() + 5.0
+        while signals.received() is None and time.monotonic() < deadline:
+            time.sleep(0.01)                              # poll: the handler runs between bytecodes; raises nothing
+        assert signals.received() == 'SIGTERM'
+        raising = signals.hold()
+        try:
+            assert signals.received() == 'SIGTERM'        # what entry checks once its imports are done
+            signals.release({}, forget=True)
+            with pytest.raises(KeyboardInterrupt):
+                os.kill(os.getpid(), signal.SIGHUP)
+                while time.monotonic() < deadline + 5.0:
+                    time.sleep(0.01)
+            assert signals.received() == 'SIGHUP'
+        finally:
+            signals.release(raising)
+    finally:
+        signals.release(quiet)
+    assert signal.getsignal(signal.SIGTERM) is not signals.remember and signals.received() is None
+
+
 @pytest.mark.parametrize('args', [
     ['sim', '--config', 'missing.yaml'],
     ['sim', '--config', 'config/paper.yaml', '--duration', '1e300'],
