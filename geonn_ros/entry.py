@@ -15,8 +15,10 @@ from .exiting import exit_now
 
 def main() -> int:
     """Run the command and end the process with its exit status (never returns but by an exception)."""
-    signals.hold(raising=False)                 # remembered only: a raise inside importlib can escape as a
-    from .cli import main as cli_main           # traceback ("Exception ignored in ...") or another type
+    # remembered only during the imports: a KeyboardInterrupt raised inside importlib's machinery can
+    # escape as the interpreter's traceback ("Exception ignored in ...") or as another exception type
+    signals.hold(raising=False)
+    from .cli import main as cli_main
     signals.hold()                              # from here a stop signal raises KeyboardInterrupt
     if signals.received():
         print(f'geonn-ros: interrupted ({signals.received()}) while starting; nothing was run', file=sys.stderr)
