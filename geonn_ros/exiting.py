@@ -13,9 +13,16 @@ the files for good), and rmw_fastrtps uses shared memory whenever discovery is L
 ``FASTDDS_BUILTIN_TRANSPORTS`` says (measured). Running them by C's ``exit()`` instead, while the
 interpreter is still alive, crashed one node in a run of the graph tests (the viz node, SIGSEGV inside
 ``exit()``; some seven hundred node ends in that run, none in ~600 more tried after).
-So a process that may have had a DDS participant takes the interpreter's own exit: the teardown is
-skipped only where rclpy was never imported, or where the caller knows that no participant was
-made (the fork server, which imports rclpy for its nodes and never initializes it).
+So a process that may still have a DDS participant takes the interpreter's own exit: the teardown is
+skipped only where rclpy was never imported, where the caller knows that no participant was made
+(the fork server, which imports rclpy for its nodes and never initializes it), or where the process's
+participant is gone: a node process once ``nodes.common.run_nodes`` has shut down its executor (the
+EventsExecutor holds its nodes), destroyed its nodes, shut down its context and collected the
+reference cycles that still held the rcl nodes, and its process holds no Fast DDS shared-memory file
+open any more (:func:`participants`, `fastdds_files_open`). Fast DDS removes a participant's
+shared-memory files when the participant is deleted, so ``os._exit`` after that leaves none
+(measured on a forked agent: nothing left in /dev/shm; without the executor's shutdown or the
+collection its segment and lock stayed mapped, and were left behind).
 """
 from __future__ import annotations
 
@@ -24,14 +31,44 @@ import os
 import sys
 import threading
 
+#: whether this process may have a DDS participant, as :func:`participants` was last told (None: never told)
+_participants: bool | None = None
+
+
+def participants(alive: bool) -> None:
+    """What ``nodes.common.run_nodes`` says of its process: True once it initialized rclpy, False once
+    its executor, nodes and context are gone (every participant of the process deleted)."""
+    global _participants
+    _participants = alive
+
+
+def fastdds_files_open(fd_dir: str = '/proc/self/fd') -> bool:
+    """Whether this process holds a Fast DDS shared-memory file open (/dev/shm/fastrtps_*: the lock of
+    its own segment, its ports' locks; a participant holds them from its creation to its deletion),
+    i.e. may still have a participant; True when it cannot tell. (The segments of other participants
+    it wrote to stay mapped after its own is deleted, without a descriptor: they are theirs to remove.)"""
+    try:
+        names = os.listdir(fd_dir)
+    except OSError:
+        return True
+    for name in names:
+        try:
+            if os.readlink(os.path.join(fd_dir, name)).startswith('/dev/shm/fastrtps_'):
+                return True
+        except OSError:                                      # closed since the listing (its own, among them)
+            continue
+    return False
+
 
 def exit_now(code=0, participant: bool | None = None):
     """End the process with ``code`` (None: 0; an int: its low byte, as an exit status is).
-    ``participant``: whether this process may have made a DDS participant (None: if rclpy was
-    imported). The interpreter's own exit (``sys.exit(code)``) instead for a participant, a code of
-    another kind (a message, as ``sys.exit('text')`` takes) or a live non-daemon thread. A stream
-    that cannot be flushed: one line on fd 2 and status 120, as the interpreter's exit gives."""
-    participant = 'rclpy' in sys.modules if participant is None else participant
+    ``participant``: whether this process may have a DDS participant (None: if rclpy was imported and
+    :func:`participants` did not say that they are gone). The interpreter's own exit
+    (``sys.exit(code)``) instead for a participant, a code of another kind (a message, as
+    ``sys.exit('text')`` takes) or a live non-daemon thread. A stream that cannot be flushed: one
+    line on fd 2 and status 120, as the interpreter's exit gives."""
+    if participant is None:
+        participant = 'rclpy' in sys.modules and _participants is not False
     if participant or (code is not None and not (isinstance(code, int) and -2**31 <= code < 2**31)):
         sys.exit(code)                                       # a message, or an int C's exit cannot take
     if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):

@@ -74,6 +74,27 @@ def test_a_process_that_imported_rclpy_takes_the_teardown_unless_told_it_made_no
     told = script.replace('exit_now(int(', 'exit_now(participant=False, code=int(')
     r = subprocess.run([sys.executable, '-c', told, 'plain', '4'], capture_output=True, text=True, timeout=60)
     assert r.returncode == 4 and 'torn down' not in r.stderr, r.stderr
+    for said, torn in ((True, True), (False, False)):     # what run_nodes tells of its participant at its end
+        gone = script.replace('\nimport rclpy', f'\nimport rclpy\nfrom geonn_ros.exiting import participants\n'
+                                                 f'participants({said})')
+        r = subprocess.run([sys.executable, '-c', gone, 'plain', '4'], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 4 and ('torn down' in r.stderr) == torn, (said, r.stderr)
+
+
+def test_an_open_fast_dds_shared_memory_file_means_a_participant_may_be_left(tmp_path):
+    """run_nodes' check of its process (/proc/self/fd): any descriptor on /dev/shm/fastrtps_* (its segment's
+    or a port's lock), or a directory it cannot read, keeps the interpreter's exit."""
+    from geonn_ros.exiting import fastdds_files_open
+    fds = tmp_path / 'fd'
+    fds.mkdir()
+    (fds / '0').symlink_to('/dev/pts/0')
+    (fds / '3').symlink_to('/dev/shm/sem.other')
+    (fds / '4').symlink_to('socket:[123]')
+    assert not fastdds_files_open(str(fds))
+    (fds / '5').symlink_to('/dev/shm/fastrtps_0123456789abcdef_el')
+    assert fastdds_files_open(str(fds))
+    assert fastdds_files_open(str(tmp_path / 'missing'))
+    assert isinstance(fastdds_files_open(), bool)            # this process's own, readable here
 
 
 def test_only_the_segments_of_gone_participants_are_removed(tmp_path):

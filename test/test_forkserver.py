@@ -235,8 +235,9 @@ def _waiting_agent(group, tmp_path):
 
 
 def test_a_forked_node_that_ends_leaves_no_shared_memory_file(tmp_path):
-    """rmw_fastrtps uses shared memory on LOCALHOST; only Fast DDS's exit handlers remove its files in
-    /dev/shm. A forked node takes the interpreter's own exit (geonn_ros.exiting): nothing left."""
+    """rmw_fastrtps uses shared memory on LOCALHOST; Fast DDS removes a participant's files in /dev/shm
+    when the participant is deleted (or by its exit handlers). A forked node ends without the
+    interpreter's teardown once run_nodes deleted its participant (geonn_ros.exiting): nothing left."""
     with ProcessGroup(env=ros_env(), log_dir=tmp_path, fork_server=True) as group:
         p, held = _waiting_agent(group, tmp_path)
         p.send_signal(signal.SIGINT)

@@ -28,7 +28,6 @@ wires topics, parameters and timers to it.
 from __future__ import annotations
 
 import json
-import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -42,6 +41,7 @@ from msg_adapters import cdr
 
 from .. import topics
 from ..errors import one_line
+from ..exiting import exit_now
 from ..faults import FaultError, check_event, event_json, parse_request, when_live
 from ..lockstep import ERROR, STREAMS, AgentCore, AgentSync
 from ..realtime import ControlTiming, CpuWait
@@ -366,4 +366,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    exit_now(main())                  # the teardown skipped once run_nodes deleted the participant

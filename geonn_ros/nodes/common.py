@@ -7,6 +7,7 @@ override it exactly as ROS users expect; the scenario is then validated by the s
 """
 from __future__ import annotations
 
+import gc
 import math
 import os
 import signal
@@ -32,6 +33,7 @@ from .. import topics
 from ..backend import BackendError
 from ..bringup import STARTING
 from ..errors import EXIT_BAD_INPUT, EXIT_OK
+from ..exiting import fastdds_files_open, participants
 from ..scenario import FLOAT_RANGES as _FLOAT_RANGES  # the ranges ROS enforces: the scenario's own table
 from ..scenario import INT_RANGES as _INT_RANGES
 from ..scenario import ConfigError, packaged_config, read_params_file, scenario_from_params
@@ -361,7 +363,21 @@ def run_nodes(node_factories, args=None, prog='node'):
     """:func:`run_node` for several nodes in one process (ROS 2 composition: one rclpy context,
     one executor; ``nodes/container.py``): each factory builds one node, in order; spin until every
     node is done (its ``done_future``, or a shutdown transition) or a signal; then each node drains,
-    flushes, finishes and is destroyed. The exit status is the worst of the nodes'."""
+    flushes, finishes and is destroyed. The exit status is the worst of the nodes'.
+
+    Then the process's DDS participant is gone, or known not to be: the rcl nodes go with the last
+    reference to their Python nodes (reference cycles, and this function's frame while it runs), so
+    the cycles are collected once it has returned, and a process that holds no Fast DDS shared-memory
+    file open any more is told so (``exiting.participants``: its end may skip the teardown)."""
+    participants(True)
+    try:
+        return _run_nodes(node_factories, args, prog)
+    finally:
+        gc.collect()
+        participants(fastdds_files_open())
+
+
+def _run_nodes(node_factories, args, prog):
     try:
         with _stderr_held(drop_on=(UnknownROSArgsError, RCLError, RCLInvalidROSArgsError)):
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -374,6 +390,7 @@ def run_nodes(node_factories, args=None, prog='node'):
         return EXIT_BAD_INPUT
     nodes = []
     code = EXIT_OK
+    executor = None
     stop = _StopFlag()                                    # a node may install its own handlers after this
     try:
         executor = make_executor()
@@ -423,6 +440,9 @@ def run_nodes(node_factories, args=None, prog='node'):
             finish = getattr(node, 'finish', None)
             if finish is not None:
                 finish()
+        if executor is not None:                          # the EventsExecutor holds its nodes: their DDS
+            executor.shutdown()                           # participant outlived destroy_node without this
+        for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
     return code

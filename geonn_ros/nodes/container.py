@@ -27,6 +27,7 @@ from rclpy.utilities import remove_ros_args
 
 from .. import topics
 from ..errors import EXIT_BAD_INPUT
+from ..exiting import exit_now
 from .agent import AgentNode
 from .common import run_nodes
 
@@ -77,4 +78,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    exit_now(main())                  # the teardown skipped once run_nodes deleted the participant

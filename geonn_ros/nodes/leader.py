@@ -10,7 +10,6 @@ for, and which readings are rejected, is :class:`geonn_ros.lockstep.LeaderSchedu
 from __future__ import annotations
 
 import json
-import sys
 import time
 
 from geometry_msgs.msg import AccelStamped, PoseStamped, TwistStamped
@@ -22,6 +21,7 @@ import msg_adapters as ma
 from msg_adapters import cdr
 
 from .. import topics
+from ..exiting import exit_now
 from ..lockstep import LeaderSchedule
 from ..realtime import CpuWait, TickStats, integrate_elapsed
 from ..sim import Leader, step_time
@@ -200,4 +200,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    exit_now(main())                  # the teardown skipped once run_nodes deleted the participant

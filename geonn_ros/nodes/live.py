@@ -32,6 +32,7 @@ from msg_adapters.viz import TfStream
 
 from .. import topics
 from ..bag import cdr_leading_stamp_ns, message_class
+from ..exiting import exit_now
 from ..live import DEFAULT_PORT, HOST, LiveError, LiveServer, StreamThrottle
 from ..viz import VIZ_RATE_HZ
 from .common import (
@@ -160,4 +161,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    exit_now(main())                  # the teardown skipped once run_nodes deleted the participant

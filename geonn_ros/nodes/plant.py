@@ -38,7 +38,6 @@ The summary's ``degraded`` section counts what makes a run not a clean lockstep 
 from __future__ import annotations
 
 import json
-import sys
 import time
 
 import numpy as np
@@ -55,6 +54,7 @@ from msg_adapters import cdr
 
 from .. import topics
 from ..errors import EXIT_FAILURE, one_line
+from ..exiting import exit_now
 from ..faults import MAX_SCALE, FaultError, check_event, event_json, parse_request, when_live
 from ..groups.so3 import quat_from_rot
 from ..lockstep import OK, WARN, GroundTruth, WrenchBarrier
@@ -663,4 +663,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    exit_now(main())                  # the teardown skipped once run_nodes deleted the participant

@@ -51,6 +51,7 @@ from msg_adapters.viz import TfStream
 from .. import topics as topic_names
 from ..bag import BagError, BagWriter, Qos, cdr_leading_stamp_ns, message_class, normalize_type_name
 from ..errors import EXIT_FAILURE, EXIT_OK
+from ..exiting import exit_now
 from ..scenario import read_params_file
 from ..units import NS_PER_S
 from ..viz import VIZ_RATE_HZ
@@ -380,4 +381,4 @@ def cmd_recorder(args):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    exit_now(main())                  # the teardown skipped once run_nodes deleted the participant

@@ -19,7 +19,6 @@ its stamp is due (:class:`geonn_ros.viz.FrameBuilder`). ``geonn-ros run`` starts
 from __future__ import annotations
 
 import math
-import sys
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped, WrenchStamped
@@ -34,6 +33,7 @@ from msg_adapters.viz import frame_to_marker_array
 
 from .. import topics
 from ..bag import cdr_leading_stamp_ns
+from ..exiting import exit_now
 from ..units import NS_PER_S_FLOAT
 from ..viz import TRAIL_LENGTH_S, TRAIL_PERIOD_S, VIZ_RATE_HZ, FrameBuilder, truth_pose, truth_stamp_ns
 from .common import (
@@ -209,4 +209,4 @@ def main(args=None):
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    exit_now(main())                  # the teardown skipped once run_nodes deleted the participant

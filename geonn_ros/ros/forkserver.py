@@ -577,7 +577,9 @@ def main(argv=None) -> int:
     node_main = serve(int(argv[0]))
     if node_main is None:                                   # the server, once its supervisor is gone: it
         exit_now(0, participant=False)                      # imported rclpy, never initialized it
-    return node_main()                                      # the node: exits as `python -m module` would
+    # the node: exits as `python -m module` would (its modules' __main__ end by exit_now too), without
+    # the interpreter's teardown once run_nodes has deleted its participant (exiting.participants)
+    exit_now(node_main())
 
 
 if __name__ == '__main__':
