@@ -25,6 +25,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 from graph_support import IDS, METRICS, ROOT, expected_subscriptions, graph_spec, write_config
@@ -136,6 +137,10 @@ def test_a_child_on_a_host_dies_with_its_sigkilled_supervisor():
         names = _ours(sup.pid)
         assert len(names) == 3
         for pid, ns in zip(pids, sorted(n for n in names if not n.endswith('bridge'))):
+            deadline = time.monotonic() + 10                   # `ip netns exec` enters the namespace, then execs
+            while Path(f'/proc/{pid}/cmdline').read_bytes().split(b'\0')[0] != b'sleep':    # sleep: poll for the exec
+                assert time.monotonic() < deadline, Path(f'/proc/{pid}/cmdline').read_bytes()
+                time.sleep(0.01)
             assert os.stat(f'/proc/{pid}/ns/net').st_ino == os.stat(f'/var/run/netns/{ns}').st_ino
             inside = subprocess.run(['ip', 'netns', 'pids', ns], capture_output=True, text=True).stdout.split()
             assert inside == [str(pid)], (ns, inside, pids)        # ip execs the command: same pid
