@@ -4,8 +4,9 @@ A process of this package holds numpy, numba, llvmlite and scipy; the interprete
 all of that down object by object, about 0.3 CPU-s and 0.4 s per process here. :func:`exit_now` ends
 the process with what an exit does that can matter: threads that are not daemons are waited for
 (the interpreter's own exit is taken then: it does that), the ``atexit`` handlers run (last
-registered first, as at exit), the standard streams are flushed; then ``os._exit``, as
-multiprocessing ends its forked children.
+registered first, as at exit), the standard streams are flushed (Python's, then the C library's
+stdio buffers: rcutils writes its log lines there with ``RCUTILS_LOGGING_USE_STDOUT``); then
+``os._exit``, as multiprocessing ends its forked children.
 
 ``os._exit`` also skips the C and C++ libraries' exit handlers, and one library of ours needs them:
 Fast DDS removes its shared-memory files in /dev/shm there (a process that ends without them leaves
@@ -86,4 +87,14 @@ def exit_now(code=0, participant: bool | None = None):
             except OSError:
                 pass
             status = 120
+    _flush_c_streams()                                       # e.g. rcutils' log lines on C's stdout (buffered)
     os._exit(status)
+
+
+def _flush_c_streams() -> None:
+    """fflush(NULL): what C's exit() would write of the C library's stdio buffers."""
+    try:
+        import ctypes
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):                        # no C library to ask: nothing buffered there
+        pass

@@ -367,17 +367,20 @@ def run_nodes(node_factories, args=None, prog='node'):
 
     Then the process's DDS participant is gone, or known not to be: the rcl nodes go with the last
     reference to their Python nodes (reference cycles, and this function's frame while it runs), so
-    the cycles are collected once it has returned, and a process that holds no Fast DDS shared-memory
-    file open any more is told so (``exiting.participants``: its end may skip the teardown)."""
+    the cycles are collected once it has returned, and a process whose participant held Fast DDS
+    shared-memory files open before the clean-up and holds none after it is told so
+    (``exiting.participants``: its end may skip the teardown)."""
     participants(True)
+    shared_memory: list = []                              # the participant was seen holding Fast DDS files
     try:
-        return _run_nodes(node_factories, args, prog)
+        return _run_nodes(node_factories, args, prog, shared_memory)
     finally:
         gc.collect()
-        participants(fastdds_files_open())
+        # without shared memory (e.g. UDP only, as under --hosts) the files say nothing: the teardown stays
+        participants(not shared_memory or fastdds_files_open())
 
 
-def _run_nodes(node_factories, args, prog):
+def _run_nodes(node_factories, args, prog, shared_memory: list):
     try:
         with _stderr_held(drop_on=(UnknownROSArgsError, RCLError, RCLInvalidROSArgsError)):
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -440,6 +443,8 @@ def _run_nodes(node_factories, args, prog):
             finish = getattr(node, 'finish', None)
             if finish is not None:
                 finish()
+        if fastdds_files_open():
+            shared_memory.append(True)
         if executor is not None:                          # the EventsExecutor holds its nodes: their DDS
             executor.shutdown()                           # participant outlived destroy_node without this
         for node in nodes:

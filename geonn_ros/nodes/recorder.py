@@ -112,8 +112,7 @@ class RecorderNode(ManagedNode):
         # A KeyboardInterrupt raised inside a write could leave a chunk half built: replace rclpy's
         # SIGINT/SIGTERM handling by a flag that ends the spin loop between callbacks.
         self.done_future = _StopRequest()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._on_signal)
+        self._replaced_handlers = {sig: signal.signal(sig, self._on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
         self.output = declare(self, 'output', '', 'MCAP file to write (created; parents too)', read_only=True)
         config = declare(self, 'config', default_config_path(), 'scenario YAML (ROS params format)', read_only=True)
         self.controller = declare(self, 'controller', '', 'controller the agents run (nn | pd), for the metadata',
@@ -344,14 +343,18 @@ class RecorderNode(ManagedNode):
             return
         self.closed = True
         drained = self.drain()
+        for sig, handler in self._replaced_handlers.items():      # the signal table held this node (and its
+            signal.signal(sig, handler)                            # DDS participant) past run_nodes' end
         try:
-            self.bag.add_metadata({'finished_utc': datetime.now(timezone.utc).isoformat(timespec='seconds'),
-                                   'recorder_wall_s': f'{time.time() - self.t_wall0:.3f}',
-                                   'message_counts': json.dumps(self.counts),
-                                   'dropped_inactive': str(self.dropped_inactive),
-                                   'clock_rejected': str(self.clock_rejected),
-                                   'tf_dropped': str(self.tf.dropped if self.tf is not None else 0)})
-            self.bag.close()
+            try:
+                self.bag.add_metadata({'finished_utc': datetime.now(timezone.utc).isoformat(timespec='seconds'),
+                                       'recorder_wall_s': f'{time.time() - self.t_wall0:.3f}',
+                                       'message_counts': json.dumps(self.counts),
+                                       'dropped_inactive': str(self.dropped_inactive),
+                                       'clock_rejected': str(self.clock_rejected),
+                                       'tf_dropped': str(self.tf.dropped if self.tf is not None else 0)})
+            finally:
+                self.bag.close()                           # the summary and the file's close, whatever came before
         except (BagError, OSError) as exc:
             text = exc if isinstance(exc, BagError) else f'cannot finalize {self.output}: {exc.strerror or exc}'
             print(f'recorder: error: {text}', file=sys.stderr)
