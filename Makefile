@@ -53,7 +53,7 @@ test: $(STAMP)
 	echo "make test: tests without a graph exit $$unit, graph tests exit $$graph"; \
 	[ $$unit -eq 0 ] && [ $$graph -eq 0 ]
 
-# The fast subset (600 tests, 71-75 s on two workers here on 2026-12-18 at bdd5a83; 596 in 1 min 8 s at cd8d991):
+# The fast subset (604 tests, 69 s on two workers here on 2026-12-18 at c999758; 600 in 71-75 s at bdd5a83):
 # no node processes, no DDS, no paper-length runs (markers: pytest.ini).
 test-unit: $(STAMP)
 	$(PYTEST) -q $(XDIST) -m "not graph and not slow" test
