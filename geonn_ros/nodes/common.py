@@ -359,6 +359,10 @@ def run_node(node_factory, args=None, prog='node'):
     return run_nodes([node_factory], args, prog)
 
 
+#: how long run_nodes waits for its executor's shutdown at the end [s]
+EXECUTOR_SHUTDOWN_TIMEOUT_S = 2.0
+
+
 def run_nodes(node_factories, args=None, prog='node'):
     """:func:`run_node` for several nodes in one process (ROS 2 composition: one rclpy context,
     one executor; ``nodes/container.py``): each factory builds one node, in order; spin until every
@@ -445,9 +449,13 @@ def _run_nodes(node_factories, args, prog, shared_memory: list):
                 finish()
         if fastdds_files_open():
             shared_memory.append(True)
-        if executor is not None:                          # the EventsExecutor holds its nodes: their DDS
-            executor.shutdown()                           # participant outlived destroy_node without this
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
+        # The EventsExecutor holds its nodes (and so the participant) until it is shut down. Shut down
+        # after the context, as its destructor did at the interpreter's exit: before it (a live context,
+        # the timers' thread running) the leader once hung there for good (1 node end in ~1400).
+        # Bounded: a shutdown that times out keeps its nodes, and the process then takes the teardown.
+        if executor is not None:
+            executor.shutdown(timeout_sec=EXECUTOR_SHUTDOWN_TIMEOUT_S)
     return code
