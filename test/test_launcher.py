@@ -152,7 +152,9 @@ def _claim_in_subprocess(domain_id: int, marker: str | None) -> str:
 
 
 def test_domain_leases_are_exclusive_and_released():
-    a, b = DomainLease(), DomainLease()
+    # from the top of the range: the other worker's tests lease the lowest free domain, and one took
+    # `a`'s the moment it was released (the last check then said busy; seen once in a fresh-clone CI)
+    a, b = DomainLease(skip=range(1, 91)), DomainLease(skip=range(1, 91))
     try:
         assert a.domain_id != b.domain_id and {a.domain_id, b.domain_id} <= set(range(1, 101))
         assert _claim_in_subprocess(a.domain_id, marker=None) == 'busy'
