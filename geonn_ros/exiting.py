@@ -17,12 +17,12 @@ interpreter is still alive, crashed one node in a run of the graph tests (the vi
 So a process that may still have a DDS participant takes the interpreter's own exit: the teardown is
 skipped only where rclpy was never imported, where the caller knows that no participant was made
 (the fork server, which imports rclpy for its nodes and never initializes it), or where the process's
-participant is gone: a node process once ``nodes.common.run_nodes`` has shut down its executor (the
-EventsExecutor holds its nodes), destroyed its nodes, shut down its context and collected the
-reference cycles that still held the rcl nodes, and its process holds no Fast DDS shared-memory file
-open any more (:func:`participants`, `fastdds_files_open`). Fast DDS removes a participant's
-shared-memory files when the participant is deleted, so ``os._exit`` after that leaves none
-(measured on a forked agent: nothing left in /dev/shm; without the executor's shutdown or the
+participant is gone: a node process once ``nodes.common.run_nodes`` has destroyed its nodes, shut
+down its context and then its executor (the EventsExecutor holds its nodes) and collected the
+reference cycles that still held the rcl nodes, and its process, which held Fast DDS shared-memory
+files open before, holds none any more (:func:`participants`, :func:`fastdds_files_open`). Fast DDS
+removes a participant's shared-memory files when the participant is deleted, so ``os._exit`` after
+that leaves none (measured on a forked agent: nothing left in /dev/shm; without the executor's shutdown or the
 collection its segment and lock stayed mapped, and were left behind).
 """
 from __future__ import annotations
@@ -37,8 +37,9 @@ _participants: bool | None = None
 
 
 def participants(alive: bool) -> None:
-    """What ``nodes.common.run_nodes`` says of its process: True once it initialized rclpy, False once
-    its executor, nodes and context are gone (every participant of the process deleted)."""
+    """What ``nodes.common.run_nodes`` says of its process: True from its start, False once its nodes,
+    context and executor are gone and so is every Fast DDS shared-memory file it held (its participant
+    deleted)."""
     global _participants
     _participants = alive
 

@@ -19,17 +19,17 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _received: list[str] = []
 
 
-def handler(signum, frame) -> None:
-    """The first stop signal raises KeyboardInterrupt; every one is remembered (repeats raise nothing)."""
-    first = not _received
-    _received.append(signal.Signals(signum).name)
-    if first:
-        raise KeyboardInterrupt
-
-
 def remember(signum, frame) -> None:
     """Every stop signal is remembered; nothing is raised (the imports of :mod:`geonn_ros.entry`)."""
     _received.append(signal.Signals(signum).name)
+
+
+def handler(signum, frame) -> None:
+    """The first stop signal raises KeyboardInterrupt; every one is remembered (repeats raise nothing)."""
+    first = not _received
+    remember(signum, frame)
+    if first:
+        raise KeyboardInterrupt
 
 
 def hold(raising: bool = True) -> dict:

@@ -374,27 +374,27 @@ def run_nodes(node_factories, args=None, prog='node'):
     the cycles are collected once it has returned, and a process whose participant held Fast DDS
     shared-memory files open before the clean-up and holds none after it is told so
     (``exiting.participants``: its end may skip the teardown)."""
-    participants(True)
-    shared_memory: list = []                              # the participant was seen holding Fast DDS files
-    try:
-        return _run_nodes(node_factories, args, prog, shared_memory)
-    finally:
-        gc.collect()
-        # without shared memory (e.g. UDP only, as under --hosts) the files say nothing: the teardown stays
-        participants(not shared_memory or fastdds_files_open())
+    participants(True)                                    # stays so if _run_nodes raises
+    code, shared_memory = _run_nodes(node_factories, args, prog)
+    gc.collect()
+    # without shared memory (e.g. UDP only, as under --hosts) the files say nothing: the teardown stays
+    participants(not shared_memory or fastdds_files_open())
+    return code
 
 
-def _run_nodes(node_factories, args, prog, shared_memory: list):
+def _run_nodes(node_factories, args, prog) -> tuple[int, bool]:
+    """run_nodes' work: (exit status, whether the participant held Fast DDS shared-memory files
+    before the clean-up)."""
     try:
         with _stderr_held(drop_on=(UnknownROSArgsError, RCLError, RCLInvalidROSArgsError)):
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except UnknownROSArgsError as exc:                    # e.g. `--ros-args -x` (not an RCLError)
         print(f'{prog}: error: unknown ROS arguments: {" ".join(_arg_list(exc))}', file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return EXIT_BAD_INPUT, False
     except (RCLError, RCLInvalidROSArgsError) as exc:     # e.g. a malformed --params-file or --ros-args
         msg = str(exc).split(', at /')[0].splitlines()[0] if str(exc) else type(exc).__name__
         print(f'{prog}: error: {msg}', file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return EXIT_BAD_INPUT, False
     nodes = []
     code = EXIT_OK
     executor = None
@@ -447,8 +447,7 @@ def _run_nodes(node_factories, args, prog, shared_memory: list):
             finish = getattr(node, 'finish', None)
             if finish is not None:
                 finish()
-        if fastdds_files_open():
-            shared_memory.append(True)
+        shared_memory = fastdds_files_open()
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
@@ -458,4 +457,4 @@ def _run_nodes(node_factories, args, prog, shared_memory: list):
         # Bounded: a shutdown that times out keeps its nodes, and the process then takes the teardown.
         if executor is not None:
             executor.shutdown(timeout_sec=EXECUTOR_SHUTDOWN_TIMEOUT_S)
-    return code
+    return code, shared_memory
